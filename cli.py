@@ -1,0 +1,141 @@
+"""The ``mftraj`` command: thin Typer wrappers over library functions that tests call directly.
+
+Each command builds the stage configs from its options, calls one ``run_*`` function and prints
+a short summary. Bad input is reported as one line ``error: ...`` and exit status 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from .config import ImputeConfig, ParseConfig, PreprocessConfig
+
+app = typer.Typer(
+    help="MFTraj: map-free, behavior-driven trajectory prediction. Raw data -> cached features -> model.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+Dataset = Annotated[str, typer.Argument(help="ngsim, highd or argoverse1")]
+
+
+def _friendly(fn):
+    """Turn expected errors (bad input, bad options) into one line and exit status 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+        try:
+            return fn(*args, **kwargs)
+        except (ValueError, FileNotFoundError, NotADirectoryError) as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+@app.command()
+@_friendly
+def preprocess(
+    dataset: Dataset,
+    raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
+    out_dir: Annotated[Path, typer.Argument(help="output folder (created; reused as a cache)")],
+    workers: Annotated[Optional[int], typer.Option(help="processes working at once [default: all cores]")] = None,
+    shard: Annotated[str, typer.Option(help="I/N: process only the I-th of N parts of the scenes")] = "0/1",
+    location: Annotated[Optional[list[str]], typer.Option(help="NGSIM CSV: Location to keep (repeatable) [default: us-101, i-80]")] = None,
+    rate_hz: Annotated[Optional[float], typer.Option(help="canonical rate [default: 5 highway, 10 Argoverse]")] = None,
+    merge_lanes_from: Annotated[int, typer.Option(help="US-101: merge Lane_ID >= this (0 = off)")] = ParseConfig.ngsim_merge_lanes_from,
+    max_gap_s: Annotated[float, typer.Option(help="longest gap bridged by linear imputation (s); longer gaps split the track")] = ImputeConfig.max_gap_s,
+    chunk_scenes: Annotated[Optional[int], typer.Option(help="scenes per output file [default: 1 highway, 256 Argoverse]")] = None,
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+) -> None:
+    """Parse a raw dataset into canonical tracks and impute dropped frames (cached, resumable)."""
+    from .pipeline.preprocess import parse_shard, run_preprocess
+
+    parse = ParseConfig(
+        rate_hz=rate_hz,
+        ngsim_locations=tuple(location) if location else ParseConfig.ngsim_locations,
+        ngsim_merge_lanes_from=merge_lanes_from,
+    )
+    cfg = PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s))
+    res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),
+                         chunk_scenes=chunk_scenes, progress=progress)
+    rows = sum(c["rows"] for c in res["chunks"])
+    scenes = sum(len(c["scenes"]) for c in res["chunks"])
+    done = ", ".join(f"{st} {n}" for st, n in res["computed"].items())
+    typer.echo(f"{scenes} scenes, {rows} track rows in {out_dir} (chunks computed: {done})")
+    if res["manifest"] is None:
+        typer.echo(f"shard {shard} done; {out_dir}/manifest.json appears when every shard has finished")
+
+
+@app.command()
+@_friendly
+def check(
+    dataset: Dataset,
+    raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
+) -> None:
+    """Validate a raw folder against the dataset's data manifest and print what is missing or wrong."""
+    from .pipeline.check import run_check
+
+    problems = run_check(dataset, raw_dir)
+    for p in problems:
+        typer.echo(p)
+    if problems:
+        raise typer.Exit(1)
+    typer.echo(f"{raw_dir}: OK")
+
+
+@app.command()
+@_friendly
+def verify(out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")]) -> None:
+    """Check a preprocessed folder: missing shards, missing or stale output files."""
+    from .pipeline.manifest import verify as run_verify
+
+    problems = run_verify(out_dir)
+    for p in problems:
+        typer.echo(p)
+    if problems:
+        raise typer.Exit(1)
+    typer.echo(f"{out_dir}: complete")
+
+
+@app.command()
+@_friendly
+def synth(
+    dataset: Annotated[str, typer.Argument(help="ngsim, highd or argoverse")],
+    out_dir: Annotated[Path, typer.Argument(help="folder to write raw files into")],
+    preset: Annotated[str, typer.Option(help="small or full (full NGSIM scale)")] = "small",
+    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+    recordings: Annotated[Optional[int], typer.Option(help="recordings to write [default: the preset's]")] = None,
+    duration_s: Annotated[Optional[float], typer.Option(help="length of each recording (s) [default: the preset's]")] = None,
+    scenarios: Annotated[Optional[int], typer.Option(help="Argoverse: scenarios to write [default: the preset's]")] = None,
+    layout: Annotated[str, typer.Option(help="NGSIM: txt (original files) or csv (data.transportation.gov export)")] = "txt",
+) -> None:
+    """Generate a seeded highway microsimulation (IDM + MOBIL) in a dataset's exact raw layout."""
+    import dataclasses
+
+    from .pipeline.synth import PRESETS, run_synth
+
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    changes = {"seed": seed}
+    for name, value in (("n_recordings", recordings), ("duration_s", duration_s), ("n_scenarios", scenarios)):
+        if value is not None:
+            changes[name] = value
+    cfg = dataclasses.replace(PRESETS[preset], **changes)
+    files = run_synth(dataset, out_dir, cfg, layout=layout)
+    typer.echo(f"wrote {len(files)} files to {out_dir}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

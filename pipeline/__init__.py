@@ -1,0 +1,1 @@
+"""Offline preprocessing: raw datasets -> canonical tracks -> behavior features -> samples."""

@@ -1,0 +1,255 @@
+"""``mftraj preprocess``: a raw folder -> ``parsed/`` -> ``tracks/``, chunk by chunk, cached and shardable.
+
+Scenes are independent, so the unit of work is a *chunk*: a fixed, deterministic group of
+consecutive scenes (one scene for highway recordings, a few hundred Argoverse scenarios). Each
+chunk's output of each stage is one Parquet file whose name and metadata carry a cache key:
+the hash of the stage's config, its code version and the key of its input (for ``parse``: the
+chunk's scenes and the SHA-256 of their raw files). A run recomputes a stage of a chunk only when
+that key changed, so a rerun does no work, a changed imputation option redoes ``tracks`` but not
+``parse``, and an edited raw file redoes only its chunk.
+
+``--shard I/N`` keeps the chunks whose index is I modulo N, so a job array spreads a dataset over
+machines into the same folder. Each shard writes ``manifest.d/shard-I-of-N.json``; whichever
+shard completes the set assembles ``manifest.json``. Memory is bounded by one chunk per worker.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import polars as pl
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from .. import __version__
+from ..config import PreprocessConfig, config_hash, to_dict
+from . import store
+from .adapters import SceneRef, canonical_name, get_adapter
+from .impute import compute_imputed
+from .schema import InputError, validate_tracks
+
+log = logging.getLogger(__name__)
+
+STAGES = {"parse": "parsed", "tracks": "tracks"}  # stage -> output folder
+STAGE_VERSION = {"parse": 1, "tracks": 1}  # bump when a stage's code changes its output
+DEFAULT_CHUNK_SCENES = {"ngsim": 1, "highd": 1, "argoverse1": 256}
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """A fixed group of consecutive scenes: the unit of work, caching and sharding."""
+
+    index: int
+    scenes: tuple[SceneRef, ...]
+
+    @property
+    def name(self) -> str:
+        return f"part-{self.index:05d}"
+
+    @property
+    def files(self) -> list[str]:
+        return sorted({f for s in self.scenes for f in s.files})
+
+
+def plan_chunks(scenes: list[SceneRef], chunk_scenes: int) -> list[Chunk]:
+    """Group the (name-sorted) scenes into chunks of ``chunk_scenes`` consecutive scenes."""
+    scenes = sorted(scenes, key=lambda s: s.name)
+    names = [s.name for s in scenes]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})[0]
+        raise InputError(f"two raw files give the same scene name {dup!r}; rename one")
+    return [Chunk(i, tuple(scenes[j : j + chunk_scenes])) for i, j in enumerate(range(0, len(scenes), chunk_scenes))]
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` -> (I, N) with 0 <= I < N."""
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must look like I/N (e.g. 0/4), got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard {text}: need 0 <= I < N")
+    return i, n
+
+
+def _list_files(raw_dir: Path) -> list[str]:
+    return sorted(
+        str(p.relative_to(raw_dir))
+        for p in raw_dir.rglob("*")
+        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(raw_dir).parts)
+    )
+
+
+def list_scenes_cached(dataset: str, raw_dir: Path, cfg: PreprocessConfig, cache_dir: Path) -> list[SceneRef]:
+    """The adapter's scene list, cached on the folder's listing (names, sizes, mtimes) and options."""
+    if not raw_dir.is_dir():
+        raise InputError(f"{raw_dir}: raw folder does not exist")
+    files = _list_files(raw_dir)
+    if not files:
+        raise InputError(f"{raw_dir}: raw folder is empty")
+    stamps = [[f, (raw_dir / f).stat().st_size, (raw_dir / f).stat().st_mtime_ns] for f in files]
+    key = config_hash("scenes", dataset, cfg.parse, stamps)
+    cache = cache_dir / f"scenes-{key}.json"
+    if cache.exists():
+        import json
+
+        return [SceneRef(s["name"], tuple(s["files"]), tuple(s["select"])) for s in json.loads(cache.read_text())]
+    scenes = get_adapter(dataset).list_scenes(raw_dir, cfg.parse)
+    if not scenes:
+        raise InputError(f"{raw_dir}: no {dataset} scenes found")
+    store.atomic_write_json(cache, [dataclasses.asdict(s) for s in scenes])  # type: ignore[arg-type]
+    return scenes
+
+
+def _output(out_dir: Path, stage: str, chunk: Chunk, key: str) -> Path:
+    return out_dir / STAGES[stage] / f"{chunk.name}-{key[:12]}.parquet"
+
+
+def _meta(path: Path) -> dict:
+    import json
+
+    return json.loads((pq.read_schema(path).metadata or {}).get(b"mftraj.meta", b"{}"))
+
+
+def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys: dict, cfg: PreprocessConfig) -> dict:
+    """Bring one chunk's ``parsed`` and ``tracks`` files up to date; return its manifest record.
+
+    Runs in a worker process. The record is the same whether the files were computed now or
+    reused (the stage statistics live in each file's metadata), so manifests are deterministic.
+    """
+    adapter = get_adapter(dataset)
+    rate_hz = cfg.parse.rate_hz or adapter.RATE_HZ
+    computed: list[str] = []
+    parsed_path = _output(out_dir, "parse", chunk, keys["parse"])
+    tracks_path = _output(out_dir, "tracks", chunk, keys["tracks"])
+    if not store.is_current(tracks_path, keys["tracks"]):
+        if store.is_current(parsed_path, keys["parse"]):
+            parsed, scene_stats = pl.read_parquet(parsed_path), _meta(parsed_path)["scenes"]
+        else:
+            parts, scene_stats = [], {}
+            for ref in chunk.scenes:
+                df, stats = adapter.read_scene(raw_dir, ref, cfg.parse)
+                if stats.get("duplicates_dropped"):
+                    log.warning("%s: dropped %d duplicated rows", ref.name, stats["duplicates_dropped"])
+                parts.append(df)
+                scene_stats[ref.name] = stats
+            parsed = pl.concat(parts) if parts else pl.DataFrame()
+            store.write_parquet(parsed, parsed_path, keys["parse"], {"scenes": scene_stats})
+            computed.append("parse")
+        tracks = validate_tracks(compute_imputed(parsed, cfg.impute, rate_hz), f"tracks of {chunk.name}")
+        n_imputed = tracks.height - parsed.height
+        store.write_parquet(tracks, tracks_path, keys["tracks"], {"scenes": scene_stats, "imputed": n_imputed})
+        computed.append("tracks")
+    meta = _meta(tracks_path)
+    counts = pl.scan_parquet(tracks_path).select(
+        rows=pl.len(), agents=pl.struct("scene", "agent").n_unique(), segments=pl.struct("scene", "agent", "segment").n_unique()
+    ).collect().row(0, named=True)
+    return {
+        "name": chunk.name,
+        "scenes": {s.name: {"files": list(s.files), **meta["scenes"].get(s.name, {})} for s in chunk.scenes},
+        "keys": dict(keys),
+        "outputs": {st: str(_output(out_dir, st, chunk, keys[st]).relative_to(out_dir)) for st in STAGES},
+        **counts,
+        "imputed_rows": meta["imputed"],
+        "computed": computed,  # dropped from the manifest; tells callers (and tests) what ran
+    }
+
+
+def _worker_init(threads: int) -> None:
+    os.environ.setdefault("POLARS_MAX_THREADS", str(threads))
+
+
+def run_preprocess(
+    dataset: str,
+    raw_dir: Path,
+    out_dir: Path,
+    cfg: PreprocessConfig | None = None,
+    workers: int | None = None,
+    shard: tuple[int, int] = (0, 1),
+    chunk_scenes: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run every preprocessing stage on this shard's chunks and return what it did.
+
+    Parameters
+    ----------
+    dataset : ``ngsim``, ``highd`` or ``argoverse1``.
+    raw_dir, out_dir : the raw folder and the output folder (created if needed).
+    cfg : the stage configs (defaults if None); ``cfg.parse.dataset`` is overwritten by ``dataset``.
+    workers : processes working on chunks at once (default: the machine's cores); outputs do not
+        depend on it.
+    shard : (I, N): process only the chunks with index I modulo N.
+    chunk_scenes : scenes per chunk (default per dataset); part of the plan, so keep it equal across
+        the shards of one job.
+
+    Returns
+    -------
+    ``{"manifest": path or None, "chunks": [...records...], "computed": {stage: n_chunks}}``.
+    """
+    dataset = canonical_name(dataset)
+    cfg = cfg or PreprocessConfig()
+    cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset))
+    raw_dir, out_dir = Path(raw_dir), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cache_dir = out_dir / ".cache"
+    for folder in STAGES.values():
+        store.remove_temporaries(out_dir / folder)
+
+    scenes = list_scenes_cached(dataset, raw_dir, cfg, cache_dir)
+    chunks = plan_chunks(scenes, chunk_scenes or DEFAULT_CHUNK_SCENES[dataset])
+    i_shard, n_shards = shard
+    mine = [c for c in chunks if c.index % n_shards == i_shard]
+    used = sorted({f for c in mine for f in c.files})
+    fingerprints = store.fingerprint_files(raw_dir, used, cache_dir / "fingerprints.json")
+
+    jobs = []
+    for c in mine:
+        pkey = config_hash("parse", STAGE_VERSION["parse"], dataset, cfg.parse,
+                           [dataclasses.asdict(s) for s in c.scenes], {f: fingerprints[f]["sha256"] for f in c.files})
+        tkey = config_hash("tracks", STAGE_VERSION["tracks"], pkey, cfg.impute)
+        jobs.append((c, {"parse": pkey, "tracks": tkey}))
+
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
+    records: list[dict] = []
+    bar = tqdm(total=len(jobs), desc=f"preprocess {dataset}", unit="chunk", disable=not progress)
+    if workers == 1:
+        for c, keys in jobs:
+            records.append(process_chunk(dataset, raw_dir, out_dir, c, keys, cfg))
+            bar.update()
+    else:
+        import multiprocessing as mp
+
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init, initargs=(threads,)) as pool:
+            futures = [pool.submit(process_chunk, dataset, raw_dir, out_dir, c, keys, cfg) for c, keys in jobs]
+            for fut in as_completed(futures):
+                records.append(fut.result())
+                bar.update()
+    bar.close()
+    records.sort(key=lambda r: r["name"])
+    computed = {st: sum(st in r["computed"] for r in records) for st in STAGES}
+
+    plan_key = config_hash("plan", dataset, cfg, [[s.name for s in c.scenes] for c in chunks])
+    part = {
+        "mftraj_version": __version__,
+        "dataset": dataset,
+        "raw_dir": os.path.relpath(raw_dir.resolve(), out_dir.resolve()),
+        "rate_hz": cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ,
+        "config": to_dict(cfg),
+        "config_hash": config_hash(cfg),
+        "plan_key": plan_key,
+        "n_chunks": len(chunks),
+        "stages": {st: {"folder": folder, "version": STAGE_VERSION[st]} for st, folder in STAGES.items()},
+        "raw_files": fingerprints,
+        "chunks": [{k: v for k, v in r.items() if k != "computed"} for r in records],
+    }
+    from .manifest import write_shard_manifest
+
+    manifest_path = write_shard_manifest(out_dir, part, shard)
+    return {"manifest": manifest_path, "chunks": records, "computed": computed}

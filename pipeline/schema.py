@@ -1,0 +1,139 @@
+"""The canonical track table: one row per agent per frame, metric, the one contract between stages.
+
+Every dataset adapter returns exactly this table and every later stage reads only it. This module
+owns the column list, dtypes, units, sort key and the validation run on every adapter's output; it
+does no I/O.
+
+Columns
+-------
+========== ======== =======================================================================
+column     dtype    meaning (units)
+========== ======== =======================================================================
+dataset    str      ``ngsim``, ``highd``, ``argoverse1``
+scene      str      one recording (NGSIM file or Location+period, highD recording+direction,
+                    one Argoverse scenario); scenes never share agents
+agent      int64    agent id, unique within the scene (NGSIM/highD: the source's vehicle id,
+                    so id-based splits keep working; Argoverse: rank of TRACK_ID in the file)
+source_id  str      the source's own id when it is not an integer (Argoverse TRACK_ID), else null
+frame      int64    step index on the scene's regular grid at the canonical rate (``dt_s``)
+t          float64  time of the frame, seconds since the scene's frame 0 = ``frame * dt_s``
+x, y       float64  position in metres. Highway data (NGSIM, highD): x longitudinal, positive in
+                    the direction of travel, y lateral, positive towards higher lane numbers
+                    (to the right of the driver). Argoverse: the city frame, unchanged.
+observed   bool     true where the row was in the raw data, false where it was imputed
+available  int64    the first frame at which the row's values are known: ``frame`` for observed
+                    rows, the frame of the next real observation for imputed ones. A consumer
+                    predicting at frame t may use a row only if ``available <= t`` (the causality
+                    rule of :mod:`mftraj.pipeline.impute`)
+segment    int32    continuous piece of the agent's track; a gap longer than the imputation
+                    limit starts a new segment instead of being bridged
+agent_type str      ``car``, ``truck``, ``motorcycle``, ``vehicle`` (class unknown)
+role       str      ``agent`` (Argoverse's AGENT), ``av`` (the recording vehicle), ``other``
+lane       int16    the source's lane id (NGSIM US-101 lanes >= 6 merged into 6); null if none
+length     float32  vehicle length along its heading (m); null if the source has none
+width      float32  vehicle width (m); null if the source has none
+========== ======== =======================================================================
+
+Sorted by (scene, agent, frame); (scene, agent, frame) is unique.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+TRACK_SCHEMA: dict[str, pl.DataType] = {
+    "dataset": pl.String(),
+    "scene": pl.String(),
+    "agent": pl.Int64(),
+    "source_id": pl.String(),
+    "frame": pl.Int64(),
+    "t": pl.Float64(),
+    "x": pl.Float64(),
+    "y": pl.Float64(),
+    "observed": pl.Boolean(),
+    "available": pl.Int64(),
+    "segment": pl.Int32(),
+    "agent_type": pl.String(),
+    "role": pl.String(),
+    "lane": pl.Int16(),
+    "length": pl.Float32(),
+    "width": pl.Float32(),
+}
+TRACK_COLUMNS: list[str] = list(TRACK_SCHEMA)
+SORT_KEY: list[str] = ["scene", "agent", "frame"]
+AGENT_TYPES = ("car", "truck", "motorcycle", "vehicle")
+ROLES = ("agent", "av", "other")
+FEET_TO_M = 0.3048
+
+
+def frame_time(frame: pl.Expr, rate_hz: float) -> pl.Expr:
+    """``t = frame / rate_hz`` in seconds, correctly rounded, for every adapter and stage alike.
+
+    polars divides by a scalar by multiplying with its reciprocal (3 / 5 -> 0.6000000000000001);
+    numpy's true division is exact-rounded, so ``t`` equals what a user computes as ``k / rate``.
+    """
+    return frame.map_batches(lambda s: pl.Series(s.to_numpy().astype(np.float64) / rate_hz), return_dtype=pl.Float64)
+
+
+class InputError(ValueError):
+    """Bad raw input; the message is one line naming the file and, where known, row and column."""
+
+
+def conform(df: pl.DataFrame) -> pl.DataFrame:
+    """Add the imputation columns for raw (all observed) rows, cast to the schema, order and sort.
+
+    Adapters build the columns they know; this fills ``observed``/``available``/``segment`` for
+    freshly parsed rows, fills absent optional columns with nulls and returns the canonical table.
+    """
+    defaults = {
+        "source_id": pl.lit(None, pl.String()),
+        "observed": pl.lit(True),
+        "available": pl.col("frame"),
+        "segment": pl.lit(0, pl.Int32()),
+        "lane": pl.lit(None, pl.Int16()),
+        "length": pl.lit(None, pl.Float32()),
+        "width": pl.lit(None, pl.Float32()),
+    }
+    missing = {k: v.alias(k) for k, v in defaults.items() if k not in df.columns}
+    if missing:
+        df = df.with_columns(**missing)
+    df = df.select(pl.col(c).cast(dt) for c, dt in TRACK_SCHEMA.items())
+    return df.sort(SORT_KEY)
+
+
+def validate_tracks(df: pl.DataFrame, source: str = "tracks") -> pl.DataFrame:
+    """Check that ``df`` is a canonical track table; raise :class:`InputError` naming the problem.
+
+    Checks the exact columns and dtypes, the sort order, uniqueness of (scene, agent, frame),
+    finite coordinates and times, and the enumerated values. Returns ``df`` unchanged.
+    """
+    if list(df.schema) != TRACK_COLUMNS:
+        raise InputError(f"{source}: columns {list(df.schema)} are not the canonical {TRACK_COLUMNS}")
+    for col, dt in TRACK_SCHEMA.items():
+        if df.schema[col] != dt:
+            raise InputError(f"{source}: column {col} has dtype {df.schema[col]}, expected {dt}")
+    if df.height == 0:
+        return df
+    bad = df.select(
+        nonfinite=(~pl.col("x").is_finite() | ~pl.col("y").is_finite() | ~pl.col("t").is_finite()).any(),
+        nulls=pl.any_horizontal(pl.col(["scene", "agent", "frame", "t", "x", "y"]).is_null()).any(),
+        types=(~pl.col("agent_type").is_in(AGENT_TYPES)).any(),
+        roles=(~pl.col("role").is_in(ROLES)).any(),
+        dup=pl.struct(SORT_KEY).is_duplicated().any(),
+        early=(pl.col("available") < pl.col("frame")).any(),
+    ).row(0, named=True)
+    if bad["nulls"]:
+        raise InputError(f"{source}: null scene/agent/frame/t/x/y")
+    if bad["nonfinite"]:
+        raise InputError(f"{source}: NaN or infinite x, y or t")
+    if bad["types"] or bad["roles"]:
+        raise InputError(f"{source}: agent_type/role outside {AGENT_TYPES}/{ROLES}")
+    if bad["dup"]:
+        raise InputError(f"{source}: duplicated (scene, agent, frame) rows")
+    if bad["early"]:
+        raise InputError(f"{source}: a row is available before its own frame")
+    key = df.select(SORT_KEY)
+    if not key.equals(key.sort(SORT_KEY)):
+        raise InputError(f"{source}: rows are not sorted by {SORT_KEY}")
+    return df

@@ -1,0 +1,108 @@
+"""The output folder on disk: atomic writes, cache keys in Parquet metadata, raw-file fingerprints.
+
+Every file a stage writes appears atomically (written to a temporary name in the same folder,
+then ``os.replace``d), so a killed job never leaves a file that a later run would trust. Stage
+outputs are content-addressed: their name carries the cache key of everything they depend on
+(``tracks/part-00003-<key>.parquet``), and the key is repeated in the file's metadata. A run
+reuses a file only when its key matches; files that no manifest references any more are removed
+once a complete run has written its manifest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import polars as pl
+import pyarrow.parquet as pq
+
+KEY_FIELD = b"mftraj.key"
+TMP_MARK = ".tmp-"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the new one, never a part."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, obj: dict) -> None:
+    """Write ``obj`` as indented, key-sorted JSON, atomically."""
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def write_parquet(df: pl.DataFrame, path: Path, key: str, meta: dict | None = None) -> None:
+    """Write ``df`` to ``path`` atomically with the cache ``key`` (and ``meta``) in its metadata."""
+    table = df.to_arrow()
+    kv = {KEY_FIELD: key.encode()}
+    if meta:
+        kv[b"mftraj.meta"] = json.dumps(meta, sort_keys=True).encode()
+    table = table.replace_schema_metadata({**(table.schema.metadata or {}), **kv})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
+    pq.write_table(table, tmp, compression="zstd")
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def parquet_key(path: Path) -> str | None:
+    """The cache key stored in a Parquet file's metadata, or None if absent or unreadable."""
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except (OSError, ValueError, pq.lib.ArrowException):
+        return None
+    key = meta.get(KEY_FIELD)
+    return key.decode() if key else None
+
+
+def is_current(path: Path, key: str) -> bool:
+    """True if ``path`` exists and was written with ``key`` (a file a run may reuse)."""
+    return path.exists() and parquet_key(path) == key
+
+
+def remove_temporaries(folder: Path) -> None:
+    """Delete temporary files left by killed writers."""
+    if folder.exists():
+        for p in folder.rglob(f"*{TMP_MARK}*"):
+            p.unlink(missing_ok=True)
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def fingerprint_files(raw_dir: Path, rel_paths: list[str], cache_path: Path | None) -> dict[str, dict]:
+    """Size and SHA-256 of each raw file, reusing earlier hashes when size and mtime are unchanged.
+
+    The stat cache (``cache_path``) only avoids re-reading unchanged files; a changed size or
+    modification time always re-hashes, so an edited raw file is never mistaken for the old one.
+    """
+    cache: dict = {}
+    if cache_path is not None and cache_path.exists():
+        try:
+            cache = json.loads(cache_path.read_text())
+        except ValueError:
+            cache = {}
+    out, fresh = {}, {}
+    for rel in rel_paths:
+        st = (raw_dir / rel).stat()
+        stamp = [st.st_size, st.st_mtime_ns]
+        hit = cache.get(rel)
+        digest = hit["sha256"] if hit and hit.get("stamp") == stamp else sha256_file(raw_dir / rel)
+        out[rel] = {"size": st.st_size, "sha256": digest}
+        fresh[rel] = {"stamp": stamp, "sha256": digest}
+    if cache_path is not None and fresh != {k: cache.get(k) for k in fresh}:
+        atomic_write_json(cache_path, {**cache, **fresh})
+    return out
