@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .config import ImputeConfig, ParseConfig, PreprocessConfig
+from .config import FeaturesConfig, ImputeConfig, ParseConfig, PreprocessConfig
 
 app = typer.Typer(
     help="MFTraj: map-free, behavior-driven trajectory prediction. Raw data -> cached features -> model.",
@@ -52,10 +52,19 @@ def preprocess(
     rate_hz: Annotated[Optional[float], typer.Option(help="canonical rate [default: 5 highway, 10 Argoverse]")] = None,
     merge_lanes_from: Annotated[int, typer.Option(help="US-101: merge Lane_ID >= this (0 = off)")] = ParseConfig.ngsim_merge_lanes_from,
     max_gap_s: Annotated[float, typer.Option(help="longest gap bridged by linear imputation (s); longer gaps split the track")] = ImputeConfig.max_gap_s,
+    radius_m: Annotated[float, typer.Option(help="graph edge where agents are at most this far apart (m)")] = FeaturesConfig.radius_m,
+    weighting: Annotated[str, typer.Option(help="edge weight: distance (the paper's), inverse or binary")] = FeaturesConfig.weighting,
+    d_min_m: Annotated[float, typer.Option(help="distances below this count as this (m)")] = FeaturesConfig.d_min_m,
+    katz_alpha_rel: Annotated[float, typer.Option(help="Katz alpha as a fraction of 1/lambda_max")] = FeaturesConfig.katz_alpha_rel,
+    degree: Annotated[str, typer.Option(help="textbook (|N_i|) or paper (cumulative over time)")] = FeaturesConfig.degree,
+    closeness: Annotated[str, typer.Option(help="textbook (shortest paths) or paper (direct neighbours)")] = FeaturesConfig.closeness,
+    eigenvector: Annotated[str, typer.Option(help="textbook (Perron vector) or paper (sum of distances / lambda)")] = FeaturesConfig.eigenvector,
+    power: Annotated[str, typer.Option(help="textbook (normalised subgraph centrality) or paper (truncated series)")] = FeaturesConfig.power,
+    power_terms: Annotated[int, typer.Option(help="terms of the paper's power series")] = FeaturesConfig.power_terms,
     chunk_scenes: Annotated[Optional[int], typer.Option(help="scenes per output file [default: 1 highway, 256 Argoverse]")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
-    """Parse a raw dataset into canonical tracks and impute dropped frames (cached, resumable)."""
+    """Parse a raw dataset, impute dropped frames and compute behavior features (cached, resumable)."""
     from .pipeline.preprocess import parse_shard, run_preprocess
 
     parse = ParseConfig(
@@ -63,7 +72,11 @@ def preprocess(
         ngsim_locations=tuple(location) if location else ParseConfig.ngsim_locations,
         ngsim_merge_lanes_from=merge_lanes_from,
     )
-    cfg = PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s))
+    features = FeaturesConfig(
+        radius_m=radius_m, weighting=weighting, d_min_m=d_min_m, katz_alpha_rel=katz_alpha_rel, degree=degree,
+        closeness=closeness, eigenvector=eigenvector, power=power, power_terms=power_terms,
+    )
+    cfg = PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s), features=features)
     res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),
                          chunk_scenes=chunk_scenes, progress=progress)
     rows = sum(c["rows"] for c in res["chunks"])

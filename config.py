@@ -35,12 +35,48 @@ class ImputeConfig:
     max_gap_s: float = 1.0  # a gap of missing frames longer than this splits the track (seconds)
 
 
+WEIGHTINGS = ("distance", "inverse", "binary")
+VARIANTS = ("textbook", "paper")
+
+
+@dataclass(frozen=True)
+class FeaturesConfig:
+    """Dynamic geometric graphs, six centralities, behavior criteria (``mftraj.pipeline.features``).
+
+    See ``docs/features.md`` for every formula, the paper's beside it, and why these defaults.
+    """
+
+    radius_m: float = 30.0  # edge where two agents are at most this far apart (m); ~100 ft as HLTP
+    weighting: str = "distance"  # A_ij: "distance" (the paper's d_ij), "inverse" (1/d_ij), "binary"
+    d_min_m: float = 1.0  # distances below this count as this (m), so coincident agents stay finite
+    katz_alpha_rel: float = 0.5  # Katz alpha as a fraction of 1/lambda_max of the frame's graph
+    degree: str = "textbook"  # "textbook" |N_i| per frame, "paper" cumulative along the track
+    closeness: str = "textbook"  # "textbook" over shortest paths, "paper" over direct neighbours
+    eigenvector: str = "textbook"  # "textbook" Perron vector, "paper" sum_j d_ij / lambda
+    power: str = "textbook"  # "textbook" diag(exp(D^-1/2 A D^-1/2)), "paper" truncated sum_k A^k_ii / k!
+    power_terms: int = 20  # K of the paper's truncated power series
+
+    def __post_init__(self) -> None:
+        if not self.radius_m > 0:
+            raise ValueError(f"features: radius_m must be > 0, got {self.radius_m}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"features: weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
+        for name in ("degree", "closeness", "eigenvector", "power"):
+            if getattr(self, name) not in VARIANTS:
+                raise ValueError(f"features: {name} must be one of {VARIANTS}, got {getattr(self, name)!r}")
+        if not 0 < self.katz_alpha_rel < 1:
+            raise ValueError(f"features: katz_alpha_rel must be in (0, 1), got {self.katz_alpha_rel}")
+        if not self.d_min_m > 0 or self.power_terms < 1:
+            raise ValueError("features: d_min_m must be > 0 and power_terms >= 1")
+
+
 @dataclass(frozen=True)
 class PreprocessConfig:
     """Everything ``mftraj preprocess`` computes, stage by stage."""
 
     parse: ParseConfig = field(default_factory=ParseConfig)
     impute: ImputeConfig = field(default_factory=ImputeConfig)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
 
 
 def to_dict(cfg: Any) -> dict:

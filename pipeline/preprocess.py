@@ -30,13 +30,14 @@ from .. import __version__
 from ..config import PreprocessConfig, config_hash, to_dict
 from . import store
 from .adapters import SceneRef, canonical_name, get_adapter
+from .features import FEATURE_COLUMNS, KERNEL_VERSION, compute_features
 from .impute import compute_imputed
 from .schema import InputError, validate_tracks
 
 log = logging.getLogger(__name__)
 
-STAGES = {"parse": "parsed", "tracks": "tracks"}  # stage -> output folder
-STAGE_VERSION = {"parse": 1, "tracks": 1}  # bump when a stage's code changes its output
+STAGES = {"parse": "parsed", "tracks": "tracks", "features": "features"}  # stage -> output folder, in order
+STAGE_VERSION = {"parse": 1, "tracks": 1, "features": KERNEL_VERSION}  # bump when a stage's output changes
 DEFAULT_CHUNK_SCENES = {"ngsim": 1, "highd": 1, "argoverse1": 256}
 
 
@@ -117,43 +118,65 @@ def _meta(path: Path) -> dict:
 
 
 def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys: dict, cfg: PreprocessConfig) -> dict:
-    """Bring one chunk's ``parsed`` and ``tracks`` files up to date; return its manifest record.
+    """Bring one chunk's ``parsed``, ``tracks`` and ``features`` files up to date; return its record.
 
-    Runs in a worker process. The record is the same whether the files were computed now or
-    reused (the stage statistics live in each file's metadata), so manifests are deterministic.
+    Runs in a worker process. A stage is computed only if its file with the current key is absent,
+    and its input is read from disk when that is current. The record is the same whether the files
+    were computed now or reused (stage statistics live in each file's metadata), so manifests are
+    deterministic.
     """
     adapter = get_adapter(dataset)
     rate_hz = cfg.parse.rate_hz or adapter.RATE_HZ
+    paths = {st: _output(out_dir, st, chunk, keys[st]) for st in STAGES}
+    data: dict[str, pl.DataFrame] = {}
     computed: list[str] = []
-    parsed_path = _output(out_dir, "parse", chunk, keys["parse"])
-    tracks_path = _output(out_dir, "tracks", chunk, keys["tracks"])
-    if not store.is_current(tracks_path, keys["tracks"]):
-        if store.is_current(parsed_path, keys["parse"]):
-            parsed, scene_stats = pl.read_parquet(parsed_path), _meta(parsed_path)["scenes"]
-        else:
-            parts, scene_stats = [], {}
-            for ref in chunk.scenes:
-                df, stats = adapter.read_scene(raw_dir, ref, cfg.parse)
-                if stats.get("duplicates_dropped"):
-                    log.warning("%s: dropped %d duplicated rows", ref.name, stats["duplicates_dropped"])
-                parts.append(df)
-                scene_stats[ref.name] = stats
-            parsed = pl.concat(parts) if parts else pl.DataFrame()
-            store.write_parquet(parsed, parsed_path, keys["parse"], {"scenes": scene_stats})
-            computed.append("parse")
-        tracks = validate_tracks(compute_imputed(parsed, cfg.impute, rate_hz), f"tracks of {chunk.name}")
-        n_imputed = tracks.height - parsed.height
-        store.write_parquet(tracks, tracks_path, keys["tracks"], {"scenes": scene_stats, "imputed": n_imputed})
-        computed.append("tracks")
-    meta = _meta(tracks_path)
-    counts = pl.scan_parquet(tracks_path).select(
-        rows=pl.len(), agents=pl.struct("scene", "agent").n_unique(), segments=pl.struct("scene", "agent", "segment").n_unique()
+
+    def parse() -> tuple[pl.DataFrame, dict]:
+        parts, scene_stats = [], {}
+        for ref in chunk.scenes:
+            df, stats = adapter.read_scene(raw_dir, ref, cfg.parse)
+            if stats.get("duplicates_dropped"):
+                log.warning("%s: dropped %d duplicated rows", ref.name, stats["duplicates_dropped"])
+            parts.append(df)
+            scene_stats[ref.name] = stats
+        return pl.concat(parts), {"scenes": scene_stats}
+
+    def tracks() -> tuple[pl.DataFrame, dict]:
+        parsed = get("parse")
+        df = validate_tracks(compute_imputed(parsed, cfg.impute, rate_hz), f"tracks of {chunk.name}")
+        return df, {**_meta(paths["parse"]), "imputed": df.height - parsed.height}
+
+    def features() -> tuple[pl.DataFrame, dict]:
+        df = compute_features(get("tracks"), cfg.features)
+        return df.with_columns(pl.col(FEATURE_COLUMNS).cast(pl.Float32)), {}
+
+    compute = {"parse": parse, "tracks": tracks, "features": features}
+
+    def get(stage: str) -> pl.DataFrame:
+        if stage not in data:
+            if store.is_current(paths[stage], keys[stage]):
+                data[stage] = pl.read_parquet(paths[stage])
+            else:
+                data[stage], meta = compute[stage]()
+                store.write_parquet(data[stage], paths[stage], keys[stage], meta)
+                computed.append(stage)
+        return data[stage]
+
+    for stage in STAGES:
+        if not store.is_current(paths[stage], keys[stage]):
+            get(stage)
+
+    meta = _meta(paths["tracks"])
+    counts = pl.scan_parquet(paths["tracks"]).select(
+        rows=pl.len(),
+        agents=pl.struct("scene", "agent").n_unique(),
+        segments=pl.struct("scene", "agent", "segment").n_unique(),
     ).collect().row(0, named=True)
     return {
         "name": chunk.name,
         "scenes": {s.name: {"files": list(s.files), **meta["scenes"].get(s.name, {})} for s in chunk.scenes},
         "keys": dict(keys),
-        "outputs": {st: str(_output(out_dir, st, chunk, keys[st]).relative_to(out_dir)) for st in STAGES},
+        "outputs": {st: str(p.relative_to(out_dir)) for st, p in paths.items()},
         **counts,
         "imputed_rows": meta["imputed"],
         "computed": computed,  # dropped from the manifest; tells callers (and tests) what ran
@@ -161,7 +184,11 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
 
 
 def _worker_init(threads: int) -> None:
+    # Workers share the cores: each gets its slice of threads for polars and the numba kernels.
     os.environ.setdefault("POLARS_MAX_THREADS", str(threads))
+    from . import kernels
+
+    kernels.set_threads(threads)
 
 
 def run_preprocess(
@@ -212,7 +239,8 @@ def run_preprocess(
         pkey = config_hash("parse", STAGE_VERSION["parse"], dataset, cfg.parse,
                            [dataclasses.asdict(s) for s in c.scenes], {f: fingerprints[f]["sha256"] for f in c.files})
         tkey = config_hash("tracks", STAGE_VERSION["tracks"], pkey, cfg.impute)
-        jobs.append((c, {"parse": pkey, "tracks": tkey}))
+        fkey = config_hash("features", STAGE_VERSION["features"], tkey, cfg.features)
+        jobs.append((c, {"parse": pkey, "tracks": tkey, "features": fkey}))
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
     records: list[dict] = []

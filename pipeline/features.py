@@ -1,0 +1,103 @@
+"""Tracks -> behavior features: the graph of every frame, six centralities, 18 criteria per agent-frame.
+
+This module turns a canonical track table into arrays, calls the numba kernels of
+:mod:`mftraj.pipeline.kernels` and turns their output back into a table keyed like the tracks
+(scene, agent, frame) with the same ``available`` column. It does no I/O.
+
+Causality. The graph of frame f has one node per agent *observed* at f. An agent whose position
+at f was imputed is not a node: that position depends on its next observation, after f. Its
+centralities at f are instead interpolated linearly between those at its two anchor observations,
+exactly like its position, so they carry the same ``available`` frame. The criteria are backward
+differences along each track segment, so a feature row depends only on rows at or before it, and
+the tracks' rule carries over unchanged: a sample at frame t uses a feature row only if
+``available <= t``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+from ..config import WEIGHTINGS, FeaturesConfig
+from . import kernels
+
+KERNEL_VERSION = 1  # bump when a kernel's output changes
+FEATURE_COLUMNS: list[str] = list(kernels.CRITERIA_COLUMNS)
+KEY_COLUMNS = ["scene", "agent", "frame", "available"]
+
+
+def _run_starts(*keys: np.ndarray) -> np.ndarray:
+    """Offsets (CSR) of the runs of equal consecutive key tuples, including the end."""
+    n = len(keys[0])
+    change = np.zeros(n, dtype=bool)
+    if n:
+        change[0] = True
+        for k in keys:
+            change[1:] |= k[1:] != k[:-1]
+    return np.append(np.flatnonzero(change), n).astype(np.int64)
+
+
+def _codes(s: pl.Series) -> np.ndarray:
+    """Integer codes of a column, equal where the values are equal (for run detection)."""
+    return s.cast(pl.Categorical).to_physical().to_numpy() if s.dtype == pl.String else s.to_numpy()
+
+
+def compute_centralities(obs: pl.DataFrame, cfg: FeaturesConfig) -> np.ndarray:
+    """The six centralities of every row of ``obs`` (observed rows sorted by scene, frame, agent)."""
+    positions = np.ascontiguousarray(obs.select("x", "y").to_numpy(), dtype=np.float64)
+    offsets = _run_starts(_codes(obs["scene"]), obs["frame"].to_numpy())
+    return kernels.compute_frame_centralities(
+        positions,
+        offsets,
+        radius_m=cfg.radius_m,
+        weighting=WEIGHTINGS.index(cfg.weighting),
+        d_min_m=cfg.d_min_m,
+        katz_alpha_rel=cfg.katz_alpha_rel,
+        paper_closeness=cfg.closeness == "paper",
+        paper_eigenvector=cfg.eigenvector == "paper",
+        paper_power=cfg.power == "paper",
+        power_terms=cfg.power_terms,
+    )
+
+
+def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig) -> pl.DataFrame:
+    """The 18 behavior criteria (BMI, BTI, BCI of six centralities) of every row of ``tracks``.
+
+    Parameters
+    ----------
+    tracks : canonical track table (imputed rows included), sorted by (scene, agent, frame).
+    cfg : graph and centrality options.
+
+    Returns
+    -------
+    ``scene, agent, frame, available`` and the float64 columns ``FEATURE_COLUMNS``
+    (``bmi_degree`` ... ``bci_katz``), one row per row of ``tracks``, in the same order.
+    """
+    n = tracks.height
+    rows = tracks.with_row_index("_row")
+    obs = rows.filter(pl.col("observed")).sort(["scene", "frame", "agent"])
+    cent = np.zeros((n, 6), dtype=np.float64)
+    have = np.zeros(n, dtype=bool)
+    if obs.height:
+        obs_rows = obs["_row"].to_numpy()
+        cent[obs_rows] = compute_centralities(obs, cfg)
+        have[obs_rows] = True
+
+    # Imputed rows lie strictly inside a segment, between two observed rows of the same agent:
+    # interpolate their centralities between those anchors, one numpy operation at a time.
+    imp = np.flatnonzero(~have)
+    if imp.size:
+        idx = np.arange(n)
+        prev_obs = np.maximum.accumulate(np.where(have, idx, -1))
+        next_obs = np.minimum.accumulate(np.where(have, idx, n)[::-1])[::-1]
+        a, b = prev_obs[imp], next_obs[imp]
+        frame = tracks["frame"].to_numpy()
+        w = ((frame[imp] - frame[a]) / (frame[b] - frame[a]))[:, None]
+        cent[imp] = cent[a] + (cent[b] - cent[a]) * w
+
+    track_offsets = _run_starts(_codes(tracks["scene"]), tracks["agent"].to_numpy(), tracks["segment"].to_numpy())
+    criteria = kernels.compute_behavior_criteria(
+        cent, tracks["t"].to_numpy().astype(np.float64), track_offsets, cumulative_degree=cfg.degree == "paper"
+    )
+    feats = pl.DataFrame({name: criteria[:, i] for i, name in enumerate(FEATURE_COLUMNS)})
+    return pl.concat([tracks.select(KEY_COLUMNS), feats], how="horizontal")

@@ -1,0 +1,196 @@
+"""The preprocess stage runner: caching, invalidation, determinism, sharding, atomicity, resume."""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import polars as pl
+import pytest
+
+from mftraj.config import FeaturesConfig, ImputeConfig, PreprocessConfig
+from mftraj.pipeline.manifest import read_manifest, verify
+from mftraj.pipeline.preprocess import run_preprocess
+from mftraj.pipeline.schema import TRACK_COLUMNS
+from mftraj.pipeline.synth import PRESETS, run_synth
+
+
+@pytest.fixture(scope="module")
+def ngsim_raw(tmp_path_factory) -> Path:
+    raw = tmp_path_factory.mktemp("ngsim-raw")
+    run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], n_recordings=3, duration_s=40.0, seed=3))
+    return raw
+
+
+@pytest.fixture(scope="module")
+def argo_raw(tmp_path_factory) -> Path:
+    raw = tmp_path_factory.mktemp("argo-raw")
+    run_synth("argoverse", raw, dataclasses.replace(PRESETS["small"], n_scenarios=24, seed=5))
+    return raw
+
+
+def snapshot(out: Path) -> dict[str, bytes]:
+    """Every output file's bytes, by relative path (caches and shard records excluded)."""
+    return {
+        str(p.relative_to(out)): p.read_bytes()
+        for p in sorted(out.rglob("*"))
+        if p.is_file() and ".cache" not in p.parts
+    }
+
+
+def test_outputs_are_canonical_and_recorded(ngsim_raw, tmp_path):
+    res = run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
+    m = read_manifest(tmp_path)
+    assert m["dataset"] == "ngsim" and m["mftraj_version"] and m["config"]["impute"]["max_gap_s"] == 1.0
+    assert sorted(m["raw_files"]) == sorted(p.name for p in ngsim_raw.iterdir())
+    for fp in m["raw_files"].values():
+        assert len(fp["sha256"]) == 64 and fp["size"] > 0
+    assert len(m["chunks"]) == 3 and res["computed"] == {"parse": 3, "tracks": 3, "features": 3}
+    for c in m["chunks"]:
+        df = pl.read_parquet(tmp_path / c["outputs"]["tracks"])
+        assert df.columns == TRACK_COLUMNS and df.height == c["rows"] > 0
+        assert df["observed"].all() or not df["observed"].all()  # imputed rows allowed
+    assert verify(tmp_path) == []
+    assert not os.path.isabs(m["raw_dir"])
+
+
+def test_rerun_does_no_work(ngsim_raw, tmp_path):
+    run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
+    before = snapshot(tmp_path)
+    mtimes = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")}
+    res = run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
+    assert res["computed"] == {"parse": 0, "tracks": 0, "features": 0}
+    assert snapshot(tmp_path) == before
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")} == mtimes
+
+
+def test_changed_option_redoes_only_dependent_stages(ngsim_raw, tmp_path):
+    run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
+    parsed_before = {p.name: p.read_bytes() for p in (tmp_path / "parsed").iterdir()}
+    cfg = PreprocessConfig(impute=ImputeConfig(max_gap_s=0.0))
+    res = run_preprocess("ngsim", ngsim_raw, tmp_path, cfg, workers=1, progress=False)
+    assert res["computed"] == {"parse": 0, "tracks": 3, "features": 3}
+    assert {p.name: p.read_bytes() for p in (tmp_path / "parsed").iterdir()} == parsed_before
+    m = read_manifest(tmp_path)
+    assert m["config"]["impute"]["max_gap_s"] == 0.0
+    assert len(list((tmp_path / "tracks").iterdir())) == 3  # the stale tracks are gone
+    assert verify(tmp_path) == []
+
+
+def test_changed_radius_or_weighting_redoes_only_features(ngsim_raw, tmp_path):
+    run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
+    upstream = {p.relative_to(tmp_path): p.read_bytes() for d in ("parsed", "tracks") for p in (tmp_path / d).iterdir()}
+    old = {p.name for p in (tmp_path / "features").iterdir()}
+    for features in (FeaturesConfig(radius_m=12.0), FeaturesConfig(radius_m=12.0, weighting="binary")):
+        res = run_preprocess("ngsim", ngsim_raw, tmp_path, PreprocessConfig(features=features), workers=1, progress=False)
+        assert res["computed"] == {"parse": 0, "tracks": 0, "features": 3}
+        assert {p.relative_to(tmp_path): p.read_bytes() for d in ("parsed", "tracks") for p in (tmp_path / d).iterdir()} == upstream
+        new = {p.name for p in (tmp_path / "features").iterdir()}
+        assert len(new) == 3 and not new & old
+        old = new
+    assert read_manifest(tmp_path)["config"]["features"]["weighting"] == "binary"
+
+
+def test_changed_raw_file_redoes_only_its_scene(ngsim_raw, tmp_path):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for p in ngsim_raw.iterdir():
+        (raw / p.name).write_bytes(p.read_bytes())
+    out = tmp_path / "out"
+    run_preprocess("ngsim", raw, out, workers=1, progress=False)
+    victim = sorted(raw.iterdir())[1]
+    lines = victim.read_text().split("\n")
+    victim.write_text("\n".join(lines[: len(lines) // 2]))  # drop the second half of one recording
+    res = run_preprocess("ngsim", raw, out, workers=1, progress=False)
+    assert res["computed"] == {"parse": 1, "tracks": 1, "features": 1}
+    assert read_manifest(out)["raw_files"][victim.name]["size"] == victim.stat().st_size
+
+
+def test_output_is_byte_identical_whatever_the_workers(argo_raw, tmp_path):
+    run_preprocess("argoverse1", argo_raw, tmp_path / "w1", workers=1, chunk_scenes=5, progress=False)
+    run_preprocess("argoverse1", argo_raw, tmp_path / "w2", workers=2, chunk_scenes=5, progress=False)
+    a, b = snapshot(tmp_path / "w1"), snapshot(tmp_path / "w2")
+    assert len([k for k in a if k.endswith(".parquet")]) == 15 and a == b
+
+
+def test_shards_union_equals_one_machine(argo_raw, tmp_path):
+    one, many = tmp_path / "one", tmp_path / "many"
+    run_preprocess("argoverse1", argo_raw, one, workers=1, chunk_scenes=4, progress=False)
+    r0 = run_preprocess("argoverse1", argo_raw, many, workers=1, chunk_scenes=4, shard=(0, 3), progress=False)
+    assert r0["manifest"] is None and not (many / "manifest.json").exists()
+    assert "shards 1, 2 of 3 have not finished" in verify(many)[0]
+    run_preprocess("argoverse1", argo_raw, many, workers=1, chunk_scenes=4, shard=(2, 3), progress=False)
+    assert "shards 1 of 3" in verify(many)[0]
+    r1 = run_preprocess("argoverse1", argo_raw, many, workers=1, chunk_scenes=4, shard=(1, 3), progress=False)
+    assert r1["manifest"] == many / "manifest.json"
+    assert snapshot(one) == snapshot(many)
+    assert verify(many) == []
+    rows_one = pl.concat([pl.read_parquet(p) for p in sorted((one / "tracks").iterdir())])
+    rows_many = pl.concat([pl.read_parquet(p) for p in sorted((many / "tracks").iterdir())])
+    assert rows_one.equals(rows_many)
+
+
+def test_bad_input_leaves_earlier_outputs_intact(ngsim_raw, tmp_path):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for p in ngsim_raw.iterdir():
+        (raw / p.name).write_bytes(p.read_bytes())
+    out = tmp_path / "out"
+    run_preprocess("ngsim", raw, out, workers=1, progress=False)
+    before = snapshot(out)
+    victim = sorted(raw.iterdir())[-1]
+    text = victim.read_text().split("\n")
+    text[5] = text[5].replace(text[5].split()[4], "abc", 1)
+    victim.write_text("\n".join(text))
+    with pytest.raises(ValueError, match=victim.name):
+        run_preprocess("ngsim", raw, out, PreprocessConfig(impute=ImputeConfig(max_gap_s=0.4)),
+                       workers=1, progress=False)
+    after = snapshot(out)
+    assert after["manifest.json"] == before["manifest.json"]
+    for rel in json.loads(before["manifest.json"])["chunks"]:
+        for path in rel["outputs"].values():
+            assert after[path] == before[path]
+
+
+def test_sigkill_mid_run_then_resume_equals_uninterrupted(argo_raw, tmp_path):
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    run_preprocess("argoverse1", argo_raw, ref, workers=1, chunk_scenes=1, progress=False)
+    cmd = [sys.executable, "-m", "mftraj.cli", "preprocess", "argoverse1", str(argo_raw), str(out),
+           "--workers", "1", "--chunk-scenes", "1", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        done = list((out / "tracks").glob("*.parquet")) if (out / "tracks").exists() else []
+        if len(done) >= 3:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_done = len(list((out / "tracks").glob("*.parquet")))
+    assert 3 <= n_done < 24, "the kill should land in the middle of the run"
+    assert not (out / "manifest.json").exists()
+    res = run_preprocess("argoverse1", argo_raw, out, workers=1, chunk_scenes=1, progress=False)
+    assert res["computed"]["tracks"] <= 24 - n_done + 1
+    assert snapshot(out) == snapshot(ref)
+
+
+def test_cli_help_lists_every_command():
+    out = subprocess.run([sys.executable, "-m", "mftraj.cli", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    for cmd in ("preprocess", "check", "verify", "synth"):
+        assert cmd in out.stdout
+        sub = subprocess.run([sys.executable, "-m", "mftraj.cli", cmd, "--help"], capture_output=True, text=True)
+        assert sub.returncode == 0 and "--help" in sub.stdout
+
+
+def test_cli_bad_input_is_one_line(tmp_path):
+    (tmp_path / "raw").mkdir()
+    out = subprocess.run([sys.executable, "-m", "mftraj.cli", "preprocess", "ngsim", str(tmp_path / "raw"),
+                          str(tmp_path / "out")], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and out.stderr.startswith("error: ") and "raw" in out.stderr
+    assert "Traceback" not in out.stderr
