@@ -18,8 +18,9 @@ source_id  str      the source's own id when it is not an integer (Argoverse TRA
 frame      int64    step index on the scene's regular grid at the canonical rate (``dt_s``)
 t          float64  time of the frame, seconds since the scene's frame 0 = ``frame * dt_s``
 x, y       float64  position in metres. Highway data (NGSIM, highD): x longitudinal, positive in
-                    the direction of travel, y lateral, positive towards higher lane numbers
-                    (to the right of the driver). Argoverse: the city frame, unchanged.
+                    the direction of travel, y lateral, positive to the right of the driver
+                    (NGSIM's Local_X; highD's upper direction is turned by 180 degrees so both
+                    directions agree). Argoverse: the city frame, unchanged.
 observed   bool     true where the row was in the raw data, false where it was imputed
 available  int64    the first frame at which the row's values are known: ``frame`` for observed
                     rows, the frame of the next real observation for imputed ones. A consumer
@@ -29,7 +30,9 @@ segment    int32    continuous piece of the agent's track; a gap longer than the
                     limit starts a new segment instead of being bridged
 agent_type str      ``car``, ``truck``, ``motorcycle``, ``vehicle`` (class unknown)
 role       str      ``agent`` (Argoverse's AGENT), ``av`` (the recording vehicle), ``other``
-lane       int16    the source's lane id (NGSIM US-101 lanes >= 6 merged into 6); null if none
+lane       int16    the source's lane id, numbered as the source does (NGSIM US-101 lanes >= 6
+                    merged into 6; highD ids grow to the driver's left in the upper direction);
+                    adjacent lanes differ by 1; null if none
 length     float32  vehicle length along its heading (m); null if the source has none
 width      float32  vehicle width (m); null if the source has none
 ========== ======== =======================================================================

@@ -1,0 +1,216 @@
+"""The Argoverse 1.1 motion-forecasting adapter: one scenario CSV -> one canonical scene.
+
+This module owns the Argoverse 1 raw layout (``TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME``, one
+file per 5 s scenario, train/val with 50 distinct timestamps, test with 20) and its quirks: the
+irregular timestamps are snapped to the scenario's 10 Hz step grid (a row's step is the rank of
+its TIMESTAMP among the file's distinct timestamps, HiVT's convention), TRACK_ID UUIDs become
+integer agents (their rank in the sorted distinct TRACK_IDs) and the city goes into the scene's
+stats. Reading one file never looks at another, and no Python runs per row: each file is one
+polars ``read_csv`` with an explicit schema plus vectorised checks, so 200k+ files stay cheap.
+It does not centre, rotate or window anything (that is :mod:`mftraj.pipeline.samples`' job).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from pathlib import Path, PurePosixPath
+
+import polars as pl
+
+from ...config import ParseConfig
+from ..rawcsv import raise_at_row, read_csv_checked
+from ..schema import InputError, conform, frame_time, validate_tracks
+from . import SceneRef
+
+RATE_HZ = 10.0
+DATASET = "argoverse1"
+LABEL = "Argoverse 1 scenario"  # = manifest title + file role, so foreign headers are named right
+SCHEMA: dict[str, pl.DataType] = {
+    "TIMESTAMP": pl.Float64(),  # s
+    "TRACK_ID": pl.String(),
+    "OBJECT_TYPE": pl.String(),
+    "X": pl.Float64(),  # m, city frame
+    "Y": pl.Float64(),  # m, city frame
+    "CITY_NAME": pl.String(),
+}
+ROLE = {"AGENT": "agent", "AV": "av", "OTHERS": "other"}
+CITIES = ("PIT", "MIA")
+STEPS = (50, 20)  # distinct timestamps of a train/val file and of a test file
+
+_TS = pl.col("TIMESTAMP")
+_FIRST_DISTINCT = pl.struct("TRACK_ID", "TIMESTAMP").is_first_distinct()
+# One pass over a file answers every check; built once because building expressions per file
+# costs as much as running them on a 1,000-row scenario.
+_SUMMARY = [
+    (~pl.col("X").is_finite()).any().alias("bad_x"),
+    (~pl.col("Y").is_finite()).any().alias("bad_y"),
+    (~pl.col("OBJECT_TYPE").is_in(list(ROLE))).any().alias("bad_type"),
+    (~pl.col("CITY_NAME").is_in(list(CITIES))).any().alias("bad_city"),
+    pl.col("CITY_NAME").n_unique().alias("cities"),
+    (_TS.diff() < 0).any().alias("back"),
+    _TS.n_unique().alias("steps"),
+    pl.col("TRACK_ID").filter(pl.col("OBJECT_TYPE") == "AGENT").n_unique().alias("agents"),
+    pl.col("TRACK_ID").n_unique().alias("tracks"),
+    pl.struct("TRACK_ID", "OBJECT_TYPE").n_unique().alias("track_types"),
+    (~_FIRST_DISTINCT).sum().alias("dups"),
+    _TS.first().alias("t0"),
+    pl.col("CITY_NAME").first().alias("city"),
+]
+_FRAME = (_TS.rank("dense") - 1).cast(pl.Int64)  # step = rank of TIMESTAMP among the distinct ones
+# Every canonical column but dataset/scene, already in the schema's dtypes, so that
+# schema.conform has nothing to fill in and only casts (no-ops) and sorts.
+_CANONICAL = [
+    (pl.col("TRACK_ID").rank("dense") - 1).cast(pl.Int64).alias("agent"),
+    pl.col("TRACK_ID").alias("source_id"),
+    _FRAME.alias("frame"),
+    frame_time(_FRAME, RATE_HZ).alias("t"),
+    pl.col("X").alias("x"),
+    pl.col("Y").alias("y"),
+    pl.lit(True).alias("observed"),
+    _FRAME.alias("available"),
+    pl.lit(0, pl.Int32).alias("segment"),
+    pl.lit("vehicle").alias("agent_type"),
+    # AGENT -> agent, AV -> av, OTHERS -> other (values checked before); cheaper than replace_strict.
+    pl.when(pl.col("OBJECT_TYPE") == "OTHERS")
+    .then(pl.lit("other"))
+    .otherwise(pl.col("OBJECT_TYPE").str.to_lowercase())
+    .alias("role"),
+    pl.lit(None, pl.Int16).alias("lane"),
+    pl.lit(None, pl.Float32).alias("length"),
+    pl.lit(None, pl.Float32).alias("width"),
+]
+
+
+def _check_rate(cfg: ParseConfig) -> None:
+    if cfg.rate_hz is not None and cfg.rate_hz != RATE_HZ:
+        raise ValueError(
+            f"Argoverse 1 is read at its {RATE_HZ:g} Hz step grid only, not rate_hz={cfg.rate_hz}"
+        )
+
+
+def list_scenes(raw_dir: Path, cfg: ParseConfig) -> list[SceneRef]:
+    """One scene per ``*.csv`` under ``raw_dir`` (recursive; hidden files and folders skipped).
+
+    The scene name is the file stem (the scenario id); where stems collide across sub-folders,
+    each colliding file is named by its relative path without suffix, joined with ``-``
+    (``train/data/1.csv`` -> ``train-data-1``). Reads no file.
+    """
+    _check_rate(cfg)
+    raw_dir = Path(raw_dir)
+    if not raw_dir.is_dir():
+        raise InputError(f"{raw_dir}: raw folder does not exist")
+    rels: list[PurePosixPath] = []
+    others = 0
+    # os.walk's DirEntry types avoid one stat() per file, which matters at 200k+ scenarios.
+    for root, dirs, files in os.walk(raw_dir):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        base = PurePosixPath(Path(root).relative_to(raw_dir).as_posix())
+        for f in files:
+            if f.startswith("."):
+                continue
+            if f.endswith(".csv"):
+                rels.append(base / f)
+            else:
+                others += 1
+    if not rels:
+        what = (
+            f"no Argoverse 1 scenario CSVs (*.csv), {others} other files" if others else "raw folder is empty"
+        )
+        raise InputError(f"{raw_dir}: {what}")
+    stems = Counter(r.stem for r in rels)
+    refs = [
+        SceneRef(r.stem if stems[r.stem] == 1 else "-".join(r.with_suffix("").parts), (r.as_posix(),))
+        for r in rels
+    ]
+    names = Counter(ref.name for ref in refs)
+    clash = sorted(n for n, k in names.items() if k > 1)
+    if clash:
+        raise InputError(f"{raw_dir}: two files give the scene name {clash[0]!r}; rename one")
+    return sorted(refs, key=lambda ref: ref.name)
+
+
+def read_scene(raw_dir: Path, ref: SceneRef, cfg: ParseConfig) -> tuple[pl.DataFrame, dict]:
+    """The scene of ``ref`` as the canonical table, and its stats (see :func:`read_argoverse`)."""
+    _check_rate(cfg)
+    return read_argoverse(Path(raw_dir) / ref.files[0], ref.name)
+
+
+def read_argoverse(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
+    """Read one Argoverse 1 scenario CSV into the canonical track table.
+
+    Parameters
+    ----------
+    path : the scenario file.
+    scene : the scene name to write in the ``scene`` column.
+
+    Returns
+    -------
+    tracks : canonical table (``dataset`` = ``argoverse1``), one row per (track, step):
+        ``frame`` = step (rank of TIMESTAMP among the distinct timestamps, 0-based), ``t`` =
+        frame / 10 s, ``agent`` = rank of TRACK_ID among the sorted distinct TRACK_IDs,
+        ``source_id`` = TRACK_ID, ``x, y`` = X, Y (m, city frame), ``role`` from OBJECT_TYPE,
+        ``agent_type`` = ``vehicle``; no lane, length or width.
+    stats : ``{"city": "PIT" | "MIA", "steps": 50 | 20, "timestamp0_s": first TIMESTAMP,
+        "duplicates_dropped": n}``.
+
+    Raises
+    ------
+    InputError
+        one line naming the file and, where it applies, the line and column: a wrong header
+        (another dataset's file, missing or extra columns), a non-numeric or empty field, a
+        truncated last line, NaN or infinite X/Y, an unknown OBJECT_TYPE or CITY_NAME, two
+        cities, a TIMESTAMP smaller than the one before it, a count of distinct timestamps
+        other than 50 or 20, a track with two OBJECT_TYPEs, not exactly one AGENT track.
+    """
+    df = read_csv_checked(path, SCHEMA, LABEL, final_newline=True)
+    q = df.select(_SUMMARY).row(0, named=True)
+    # The cheap summary above decides; the row lookups run only for a file that fails.
+    bad_rows = {
+        "bad_x": ("X", ~pl.col("X").is_finite(), "{value} is not a finite coordinate"),
+        "bad_y": ("Y", ~pl.col("Y").is_finite(), "{value} is not a finite coordinate"),
+        "bad_type": ("OBJECT_TYPE", ~pl.col("OBJECT_TYPE").is_in(list(ROLE)),
+                     "unknown OBJECT_TYPE {value!r} (expected AV, AGENT or OTHERS)"),
+        "bad_city": ("CITY_NAME", ~pl.col("CITY_NAME").is_in(list(CITIES)),
+                     "unknown CITY_NAME {value!r} (expected PIT or MIA)"),
+    }  # fmt: skip
+    for flag, (col, mask, what) in bad_rows.items():
+        if q[flag]:
+            raise_at_row(path, df, mask, col, what)
+    if q["cities"] > 1:
+        raise_at_row(
+            path,
+            df,
+            pl.col("CITY_NAME") != q["city"],
+            "CITY_NAME",
+            f"{{value}} after {q['city']}: one city per scenario",
+        )
+    if q["back"]:
+        raise_at_row(
+            path,
+            df,
+            _TS.diff() < 0,
+            "TIMESTAMP",
+            "{value} is smaller than the TIMESTAMP before it (time goes back)",
+        )
+    if q["steps"] not in STEPS:
+        raise InputError(
+            f"{path}: {q['steps']} distinct timestamps; an Argoverse 1 scenario has 50 (train/val) or 20 (test)"
+        )
+    if q["track_types"] != q["tracks"]:
+        raise_at_row(
+            path,
+            df,
+            pl.col("OBJECT_TYPE") != pl.col("OBJECT_TYPE").first().over("TRACK_ID"),
+            "OBJECT_TYPE",
+            "{value}: this TRACK_ID had another OBJECT_TYPE earlier in the file",
+        )
+    if q["agents"] != 1:
+        raise InputError(f"{path}: {q['agents']} AGENT tracks; an Argoverse 1 scenario has exactly one")
+
+    if q["dups"]:
+        df = df.filter(_FIRST_DISTINCT)  # keep the first of each duplicated (TRACK_ID, TIMESTAMP)
+    out = df.select(pl.lit(DATASET).alias("dataset"), pl.lit(scene).alias("scene"), *_CANONICAL)
+    tracks = validate_tracks(conform(out), str(path))
+    stats = {"city": q["city"], "steps": q["steps"], "timestamp0_s": q["t0"], "duplicates_dropped": q["dups"]}
+    return tracks, stats

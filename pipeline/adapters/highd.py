@@ -1,0 +1,272 @@
+"""The highD adapter: one recording triple -> two canonical scenes, ``XX-upper`` and ``XX-lower``.
+
+This module owns the highD raw layout (``XX_tracks.csv``, ``XX_tracksMeta.csv``,
+``XX_recordingMeta.csv``, columns in :file:`data_manifests/highd.json`) and its quirks: positions
+are bounding-box corners in an image-aligned frame whose y grows downwards, the upper carriageway
+(drivingDirection 1) drives towards -x, and the frame rate (25 Hz) lives in the recordingMeta
+file. It turns corners into centres, rotates the upper scene by 180 degrees so that +x is forward
+and +y is the driver's right in both scenes, and keeps every ``step``-th frame of the recording
+for the canonical rate. It does no windowing, splitting or imputation. No real highD rows exist in
+this repository (the license forbids it); the tests use hand-made files in the exact layout.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path, PurePosixPath
+
+import polars as pl
+
+from ...config import ParseConfig
+from ..rawcsv import raise_at_row, read_csv_checked
+from ..schema import InputError, conform, frame_time, validate_tracks
+from . import SceneRef
+
+RATE_HZ = 5.0
+DATASET = "highd"
+SUFFIXES = ("_tracks.csv", "_tracksMeta.csv", "_recordingMeta.csv")  # the order of SceneRef.files
+DIRECTIONS = {1: "upper", 2: "lower"}  # drivingDirection -> scene suffix; 1 drives towards -x
+CLASSES = {"Car": "car", "Truck": "truck"}
+
+_F, _I, _S = pl.Float64(), pl.Int64(), pl.String()
+TRACKS_SCHEMA: dict[str, pl.DataType] = {
+    "frame": _I, "id": _I, "x": _F, "y": _F, "width": _F, "height": _F,
+    "xVelocity": _F, "yVelocity": _F, "xAcceleration": _F, "yAcceleration": _F,
+    "frontSightDistance": _F, "backSightDistance": _F, "dhw": _F, "thw": _F, "ttc": _F,
+    "precedingXVelocity": _F, "precedingId": _I, "followingId": _I, "leftPrecedingId": _I,
+    "leftAlongsideId": _I, "leftFollowingId": _I, "rightPrecedingId": _I, "rightAlongsideId": _I,
+    "rightFollowingId": _I, "laneId": _I,
+}  # fmt: skip
+TRACKS_META_SCHEMA: dict[str, pl.DataType] = {
+    "id": _I, "width": _F, "height": _F, "initialFrame": _I, "finalFrame": _I, "numFrames": _I,
+    "class": _S, "drivingDirection": _I, "traveledDistance": _F, "minXVelocity": _F,
+    "maxXVelocity": _F, "meanXVelocity": _F, "minDHW": _F, "minTHW": _F, "minTTC": _F,
+    "numLaneChanges": _I,
+}  # fmt: skip
+RECORDING_META_SCHEMA: dict[str, pl.DataType] = {
+    "id": _I, "frameRate": _F, "locationId": _I, "speedLimit": _F, "month": _S, "weekDay": _S,
+    "startTime": _S, "duration": _F, "totalDrivenDistance": _F, "totalDrivenTime": _F,
+    "numVehicles": _I, "numCars": _I, "numTrucks": _I, "upperLaneMarkings": _S,
+    "lowerLaneMarkings": _S,
+}  # fmt: skip
+# Labels = manifest title + file role, so that a file given in the wrong place is named right.
+LABELS = ("highD tracks", "highD tracksMeta", "highD recordingMeta")
+
+
+def list_scenes(raw_dir: Path, cfg: ParseConfig) -> list[SceneRef]:
+    """Two scenes per ``XX_tracks.csv`` under ``raw_dir`` (recursive, hidden entries skipped).
+
+    ``XX-upper`` holds the vehicles with drivingDirection 1 and ``XX-lower`` those with 2; both
+    read the recording's three files (``SceneRef.files`` = tracks, tracksMeta, recordingMeta) and
+    select their direction with ``SceneRef.select = (drivingDirection,)``. Reads no file.
+
+    Raises
+    ------
+    InputError
+        a missing or empty folder, no ``*_tracks.csv``, a recording lacking its tracksMeta or
+        recordingMeta file, or two recordings with the same number in different folders.
+    """
+    raw_dir = Path(raw_dir)
+    if not raw_dir.is_dir():
+        raise InputError(f"{raw_dir}: raw folder does not exist")
+    found: dict[str, PurePosixPath] = {}
+    n_files = 0
+    for root, dirs, files in os.walk(raw_dir):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        base = PurePosixPath(Path(root).relative_to(raw_dir).as_posix())
+        names = {f for f in files if not f.startswith(".")}
+        n_files += len(names)
+        for f in sorted(names):
+            if not f.endswith(SUFFIXES[0]):
+                continue
+            rec = f[: -len(SUFFIXES[0])]
+            for suffix in SUFFIXES[1:]:
+                if rec + suffix not in names:
+                    raise InputError(f"{raw_dir / base / f}: recording {rec} has no {rec + suffix} beside it")
+            if rec in found:
+                raise InputError(f"{raw_dir}: recording {rec} is in two folders ({found[rec]} and {base})")
+            found[rec] = base
+    if not found:
+        what = (
+            f"no highD recordings (*_tracks.csv) among {n_files} files" if n_files else "raw folder is empty"
+        )
+        raise InputError(f"{raw_dir}: {what}")
+    refs = [
+        SceneRef(f"{rec}-{name}", tuple((base / (rec + s)).as_posix() for s in SUFFIXES), (direction,))
+        for rec, base in found.items()
+        for direction, name in DIRECTIONS.items()
+    ]
+    return sorted(refs, key=lambda r: r.name)
+
+
+def read_scene(raw_dir: Path, ref: SceneRef, cfg: ParseConfig) -> tuple[pl.DataFrame, dict]:
+    """The scene of ``ref`` as the canonical table, and its stats (see :func:`read_highd`)."""
+    paths = [Path(raw_dir) / f for f in ref.files]
+    return read_highd(*paths, direction=ref.select[0], scene=ref.name, rate_hz=cfg.rate_hz or RATE_HZ)
+
+
+def _recording(path: Path, rate_hz: float) -> dict:
+    """frameRate, the downsampling step and the lane markings of a recordingMeta file."""
+    rec = read_csv_checked(path, RECORDING_META_SCHEMA, LABELS[2])
+    if rec.height != 1:
+        raise InputError(f"{path}: {rec.height} data rows; a highD recordingMeta file has one")
+    fr = rec["frameRate"][0]
+    if not (math.isfinite(fr) and fr > 0):
+        raise InputError(f"{path}: line 2, column frameRate: {fr} is not a positive frame rate")
+    ratio = fr / rate_hz
+    step = round(ratio)
+    # Downsampling keeps whole frames, so the raw rate must be an integer multiple of the target.
+    if step < 1 or abs(ratio - step) > 1e-9:
+        raise InputError(
+            f"{path}: line 2, column frameRate: {fr:g} Hz is not an integer multiple of the canonical rate {rate_hz:g} Hz"
+        )
+    out = {"frame_rate_hz": fr, "step": step, "location_id": rec["locationId"][0]}
+    for col in ("upperLaneMarkings", "lowerLaneMarkings"):
+        text = rec[col][0]
+        try:
+            marks = sorted(float(v) for v in text.split(";"))
+        except ValueError:
+            marks = [math.nan]
+        if not all(math.isfinite(m) for m in marks):
+            raise InputError(
+                f"{path}: line 2, column {col}: {text[:40]!r} is not a ';'-separated list of numbers"
+            )
+        out[col] = marks
+    return out
+
+
+def _meta(path: Path) -> pl.DataFrame:
+    """id, agent_type and drivingDirection of every vehicle of a tracksMeta file, checked."""
+    meta = read_csv_checked(path, TRACKS_META_SCHEMA, LABELS[1])
+    raise_at_row(
+        path,
+        meta,
+        ~pl.col("class").is_in(list(CLASSES)),
+        "class",
+        "unknown class {value!r} (expected Car or Truck)",
+    )
+    raise_at_row(path, meta, ~pl.col("drivingDirection").is_in(list(DIRECTIONS)), "drivingDirection",
+                 "{value} is not a driving direction (1 upper, 2 lower)")  # fmt: skip
+    raise_at_row(path, meta, ~pl.col("id").is_first_distinct(), "id", "id {value} is listed twice")
+    return meta.select(
+        "id", "drivingDirection", agent_type=pl.col("class").replace_strict(CLASSES, return_dtype=pl.String)
+    )
+
+
+def read_highd(
+    tracks_path: Path,
+    meta_path: Path,
+    recording_path: Path,
+    *,
+    direction: int,
+    scene: str,
+    rate_hz: float = RATE_HZ,
+) -> tuple[pl.DataFrame, dict]:
+    """Read one driving direction of a highD recording into the canonical track table.
+
+    Parameters
+    ----------
+    tracks_path, meta_path, recording_path : the recording's ``XX_tracks.csv``,
+        ``XX_tracksMeta.csv`` and ``XX_recordingMeta.csv``.
+    direction : drivingDirection to keep: 1 (upper lanes, raw motion towards -x) or 2 (lower).
+    scene : the name written in the ``scene`` column (``XX-upper`` / ``XX-lower``).
+    rate_hz : canonical rate; ``frameRate / rate_hz`` must be an integer ``step``.
+
+    Returns
+    -------
+    tracks : canonical table (``dataset`` = ``highd``, ``role`` = ``other``). A raw row is kept iff
+        ``(frame - 1) % step == 0`` (highD frames start at 1, so frame 1 is kept); its canonical
+        ``frame`` is ``(frame - 1) // step``, ``t = frame / rate_hz``. Position = bounding-box
+        centre ``(x + width/2, y + height/2)``; the lower scene keeps it, the upper one is turned
+        by 180 degrees: ``x' = x_offset - x``, ``y' = y_offset - y``. ``lane`` = laneId,
+        ``length`` = width, ``width`` = height (m), ``agent_type`` from the class.
+    stats : ``recording``, ``direction``, ``frame_rate_hz``, ``step``, ``flipped``,
+        ``x_offset_m`` (max of x + width over the whole tracks file, upper scene; else 0),
+        ``y_offset_m`` (max of upperLaneMarkings, upper scene; else 0), ``lane_markings_m`` (this
+        direction's markings in the scene's y, ascending), ``location_id`` and
+        ``duplicates_dropped`` (repeated (id, frame) rows of this direction; the first is kept).
+
+    Raises
+    ------
+    InputError
+        one line naming the file and, where it applies, the line and column: wrong headers,
+        non-numeric or empty fields, a truncated line, a frame rate that is not an integer
+        multiple of ``rate_hz``, bad lane markings, an unknown class or drivingDirection, an id
+        missing from tracksMeta, frames < 1, NaN or infinite x/y/width/height, frames of an id
+        that do not increase in file order, a laneId outside int16.
+    """
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction must be 1 (upper) or 2 (lower), not {direction!r}")
+    rec = _recording(recording_path, rate_hz)
+    step = rec["step"]
+    meta = _meta(meta_path)
+    cols = ["frame", "id", "x", "y", "width", "height", "laneId"]
+    tracks = read_csv_checked(tracks_path, TRACKS_SCHEMA, LABELS[0]).select(cols).with_row_index("row")
+    raise_at_row(
+        tracks_path, tracks, pl.col("frame") < 1, "frame", "frame {value} < 1 (highD frames start at 1)"
+    )
+    raise_at_row(
+        tracks_path,
+        tracks,
+        ~pl.col("id").is_in(meta["id"].implode()),
+        "id",
+        f"id {{value}} is not in {meta_path.name}",
+    )
+    raise_at_row(
+        tracks_path,
+        tracks,
+        ~pl.col("laneId").is_between(-(2**15), 2**15 - 1),
+        "laneId",
+        "laneId {value} out of range",
+    )
+
+    ids = meta.filter(pl.col("drivingDirection") == direction)["id"]
+    rows = tracks.filter(pl.col("id").is_in(ids.implode()))
+    for col in ("x", "y", "width", "height"):
+        raise_at_row(tracks_path, rows, ~pl.col(col).is_finite(), col, "{value} is not a finite number")
+    first = pl.struct("id", "frame").is_first_distinct()
+    n_dup = rows.height - rows.select(first.sum()).item()
+    if n_dup:
+        rows = rows.filter(first)  # keep the first of each duplicated (id, frame)
+    raise_at_row(tracks_path, rows, pl.col("frame").diff().over("id") <= 0, "frame",
+                 "frame {value} does not increase over the earlier rows of its id")  # fmt: skip
+    rows = rows.filter((pl.col("frame") - 1) % step == 0)
+
+    flipped = DIRECTIONS[direction] == "upper"
+    # The offsets are fixed per recording (not per scene) and recorded, so the turn is invertible:
+    # x_offset puts every upper centre at x' >= length/2 > 0; y_offset makes y' the distance from
+    # the upper carriageway's median-side marking, growing to the driver's right.
+    x_off = tracks.select((pl.col("x") + pl.col("width")).max()).item() if flipped else 0.0
+    y_off = max(rec["upperLaneMarkings"]) if flipped else 0.0
+    cx = pl.col("x") + pl.col("width") / 2
+    cy = pl.col("y") + pl.col("height") / 2
+    frame = ((pl.col("frame") - 1) // step).cast(pl.Int64)
+    out = rows.join(meta.select("id", "agent_type"), on="id", how="left").select(
+        dataset=pl.lit(DATASET),
+        scene=pl.lit(scene),
+        agent=pl.col("id"),
+        frame=frame,
+        t=frame_time(frame, rate_hz),
+        x=(x_off - cx) if flipped else cx,
+        y=(y_off - cy) if flipped else cy,
+        agent_type=pl.col("agent_type"),
+        role=pl.lit("other"),
+        lane=pl.col("laneId"),
+        length=pl.col("width"),
+        width=pl.col("height"),
+    )
+    marks = rec["upperLaneMarkings" if flipped else "lowerLaneMarkings"]
+    stats = {
+        "recording": tracks_path.name[: -len(SUFFIXES[0])],
+        "direction": DIRECTIONS[direction],
+        "frame_rate_hz": rec["frame_rate_hz"],
+        "step": step,
+        "flipped": flipped,
+        "x_offset_m": x_off,
+        "y_offset_m": y_off,
+        "lane_markings_m": sorted((y_off - m) if flipped else m for m in marks),
+        "location_id": rec["location_id"],
+        "duplicates_dropped": n_dup,
+    }
+    return validate_tracks(conform(out), str(tracks_path)), stats

@@ -1,0 +1,240 @@
+"""``mftraj check``'s library side: data manifests, and run_check collecting every problem of a raw
+folder (missing files, wrong headers, empty files, each adapter InputError) as one line each."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from mftraj.pipeline.check import identify_header, load_manifest, manifest_names, run_check
+
+TESTS = Path(__file__).resolve().parent
+HIGHD = TESTS / "data" / "highd"
+REAL_AV = TESTS.parent.parent / "shared" / "data" / "argoverse1"
+AV_HEADER = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME"
+NGSIM_24 = (
+    "Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y,Global_X,Global_Y,v_length,v_Width,"
+    "v_Class,v_Vel,v_Acc,Lane_ID,O_Zone,D_Zone,Int_ID,Section_ID,Direction,Movement,Preceding,"
+    "Following,Space_Headway,Time_Headway"
+)
+
+
+def av_scenario(steps: int = 20) -> list[str]:
+    """A small Argoverse-shaped scenario: AV, AGENT, one OTHERS, 10 Hz, PIT."""
+    lines = [AV_HEADER]
+    for k in range(steps):
+        t = 315970000.0 + 0.1 * k
+        lines += [
+            f"{t!r},av,AV,{1.0 + k},0.0,PIT",
+            f"{t!r},ag,AGENT,{2.0 + k},3.5,PIT",
+            f"{t!r},o1,OTHERS,5.0,{k * 0.5},PIT",
+        ]
+    return lines
+
+
+def ngsim_rows(location: str | None) -> list[str]:
+    """Two vehicles, 6 frames at 10 Hz, in feet, in the data.transportation.gov CSV layout."""
+    header = NGSIM_24.replace("Time_Headway", "Time_Headway" + (",Location" if location else ""))
+    rows = [header]
+    for vid, lane, x in ((1, 2, 18.0), (2, 3, 30.0)):
+        for f in range(100, 106):
+            y = 50.0 + 4.0 * (f - 100) + 10.0 * vid
+            row = (f"{vid},{f},6,{1118846980000 + 100 * f},{x},{y},6451000.0,1873000.0,15.0,6.0,2,40.0,0.0,{lane},"
+                   f"0,0,0,0,0,0,0,0,0.0,0.0")  # fmt: skip
+            rows.append(row + (f",{location}" if location else ""))
+    return rows
+
+
+def write(path: Path, lines: list[str]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def highd_raw(tmp_path: Path) -> Path:
+    shutil.copytree(HIGHD, tmp_path / "raw")
+    return tmp_path / "raw"
+
+
+# ------------------------------------------------------------------------------ manifests
+
+
+def test_manifests_are_complete() -> None:
+    assert manifest_names() == ["argoverse1", "highd", "mocad", "ngsim"]
+    for name in manifest_names():
+        m = load_manifest(name)
+        assert m["dataset"] == name and m["license"]["name"] and "access" in m["source"]
+        assert (
+            m["raw_rate_hz"] > 0
+            and m["canonical_rate_hz"] > 0
+            and m["protocol"]["rate_hz"] == m["canonical_rate_hz"]
+        )
+        for layout in m["layouts"]:
+            for spec in layout["files"]:
+                assert spec["glob"].startswith("**/") and spec["columns"]
+                assert all({"name", "unit", "type"} <= set(c) for c in spec["columns"]), (name, spec["role"])
+    for name in ("ngsim", "highd", "mocad"):
+        p = load_manifest(name)["protocol"]
+        assert (p["history_s"], p["future_s"], p["history_steps"], p["future_steps"]) == (3.0, 5.0, 16, 25)
+        assert (p["split"]["train_upto"], p["split"]["val_upto"]) == (0.7, 0.8)
+    av = load_manifest("argoverse")  # alias
+    assert (
+        av["protocol"]["observed_steps"],
+        av["protocol"]["predicted_steps"],
+        av["protocol"]["rate_hz"],
+    ) == (20, 30, 10)
+    assert av["protocol"]["split"]["folders"] == {"train": "train", "val": "val", "test": "test_obs"}
+    assert any("8ect-6jqj" in u for u in load_manifest("ngsim")["source"]["urls"])
+    assert any("levelxdata.com" in u for u in load_manifest("highd")["source"]["urls"])
+    assert any("highd-dataset.com" in u for u in load_manifest("highd")["source"]["urls"])
+    assert any("argoverse.org" in u for u in av["source"]["urls"])
+    mocad = load_manifest("mocad")
+    assert (
+        mocad["adapter"] == "ngsim" and mocad["source"]["urls"] == [] and "NOT public" in mocad["description"]
+    )
+    ngsim_csv = load_manifest("ngsim")["layouts"][1]["files"][0]["columns"]
+    assert len(ngsim_csv) == 25 and ngsim_csv[-1]["name"] == "Location"
+
+
+def test_identify_header() -> None:
+    assert identify_header(AV_HEADER.split(",")) == "Argoverse 1 scenario"
+    assert identify_header((NGSIM_24 + ",Location").split(",")) == "NGSIM CSV export"
+    assert identify_header(NGSIM_24.lower().split(",")) == "NGSIM CSV export"  # 24 of 25 columns
+    assert (
+        identify_header((HIGHD / "01_tracksMeta.csv").read_text().splitlines()[0].split(","))
+        == "highD tracksMeta"
+    )
+    assert identify_header(["a", "b"]) is None
+
+
+# ------------------------------------------------------------------------------ highD
+
+
+def test_highd_ok() -> None:
+    assert run_check("highd", HIGHD) == []
+
+
+def test_folder_problems(tmp_path: Path) -> None:
+    assert run_check("highd", tmp_path / "nope") == [f"{tmp_path / 'nope'}: raw folder does not exist"]
+    assert run_check("highd", tmp_path) == [f"{tmp_path}: raw folder is empty"]
+    write(tmp_path / "1.csv", av_scenario())
+    (problem,) = run_check("highd", tmp_path)
+    assert "no highD files (expected **/*_recordingMeta.csv, **/*_tracks.csv, **/*_tracksMeta.csv)" in problem
+
+
+def test_highd_missing_member(highd_raw: Path) -> None:
+    (highd_raw / "01_tracksMeta.csv").unlink()
+    problems = run_check("highd", highd_raw)
+    assert problems[0] == f"{highd_raw}: recording '01' has no *_tracksMeta.csv file"
+    assert "01_tracks.csv: recording 01 has no 01_tracksMeta.csv beside it" in problems[1]
+    assert len(problems) == 2
+
+
+def test_highd_header_and_empty(highd_raw: Path) -> None:
+    meta = highd_raw / "01_tracksMeta.csv"
+    lines = meta.read_text().splitlines()
+    write(meta, [lines[0] + ",colour"] + [ln + ",red" for ln in lines[1:]])
+    (highd_raw / "01_recordingMeta.csv").write_text("")
+    problems = run_check("highd", highd_raw)
+    assert problems == [
+        f"{meta}: line 1: extra columns ['colour'] (the highD tracksMeta header is {lines[0]})",
+        f"{highd_raw / '01_recordingMeta.csv'}: empty file",
+    ]  # and the two scenes reading these files are not read again
+
+
+def test_highd_scene_errors_and_duplicates(highd_raw: Path) -> None:
+    tracks = highd_raw / "01_tracks.csv"
+    lines = tracks.read_text().splitlines()
+    upper = next(i for i, ln in enumerate(lines) if ln.split(",")[1] == "3")
+    bad = lines[upper].split(",")
+    bad[2] = "nan"
+    lines[upper] = ",".join(bad)
+    lines.insert(2, lines[1])  # a duplicated lower row
+    write(tracks, lines)
+    problems = run_check("highd", highd_raw)
+    assert problems == [
+        "01-lower: duplicates dropped: 1",
+        f"{tracks}: line {upper + 2}, column x: nan is not a finite number",
+    ]
+
+
+# ------------------------------------------------------------------------------ Argoverse
+
+
+def test_argoverse_collects_every_file(tmp_path: Path) -> None:
+    write(tmp_path / "good.csv", av_scenario())
+    nan = av_scenario()
+    nan[5] = nan[5].replace(",3.5,", ",nan,")
+    write(tmp_path / "sub" / "nan.csv", nan)
+    write(tmp_path / "noagent.csv", [ln.replace(",AGENT,", ",OTHERS,") for ln in av_scenario()])
+    dup = av_scenario()
+    write(tmp_path / "dup.csv", dup[:3] + dup[2:])
+    write(tmp_path / "cols.csv", [",".join(ln.split(",")[:5]) for ln in av_scenario()])
+    problems = run_check("argoverse", tmp_path)
+    assert problems == [
+        f"{tmp_path / 'cols.csv'}: line 1: missing columns ['CITY_NAME'] (the Argoverse 1 scenario header is {AV_HEADER})",
+        "dup: duplicates dropped: 1",
+        f"{tmp_path / 'sub' / 'nan.csv'}: line 6, column Y: nan is not a finite coordinate",
+        f"{tmp_path / 'noagent.csv'}: 0 AGENT tracks; an Argoverse 1 scenario has exactly one",
+    ]
+
+
+def test_argoverse_real_subset(tmp_path: Path) -> None:
+    """100 of the real files, linked (not copied) into a train/ and a val/ folder."""
+    files = sorted(REAL_AV.glob("*.csv"))[::12]
+    for i, f in enumerate(files):
+        link = tmp_path / ("train" if i % 2 else "val") / "data" / f.name
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.symlink_to(f)
+    assert len(files) == 100
+    assert run_check("argoverse1", tmp_path) == []
+
+
+def test_argoverse_given_ngsim(tmp_path: Path) -> None:
+    write(tmp_path / "ngsim.csv", ngsim_rows("us-101"))
+    (problem,) = run_check("argoverse1", tmp_path)
+    assert problem.startswith(
+        f"{tmp_path / 'ngsim.csv'}: line 1: wrong dataset: the header matches the NGSIM CSV export layout"
+    )
+
+
+# ------------------------------------------------------------------------------ NGSIM, MoCAD
+
+
+def test_ngsim_headers(tmp_path: Path) -> None:
+    txt = tmp_path / "trajectories-0400-0415.txt"
+    txt.write_text("3 613 1153 1113437524500 53.0 64.0 6042842.0 2133408.0 14.3 6.4 2 3.9 0.0 3 0 0 0\n")
+    write(
+        tmp_path / "NGSIM.csv",
+        [ln.replace("Lane_ID", "Lane") for ln in ngsim_rows("i-80")[:1]] + ngsim_rows("i-80")[1:],
+    )
+    problems = run_check("ngsim", tmp_path)
+    assert (
+        problems[0]
+        == f"{txt}: line 1: 17 fields, expected 18 ("
+        + " ".join(load_manifest("ngsim")["layouts"][0]["files"][0]["columns"][i]["name"] for i in range(18))
+        + ")"
+    )
+    assert problems[1].startswith(
+        f"{tmp_path / 'NGSIM.csv'}: line 1: missing columns ['lane_id']; extra columns ['lane']"
+    )
+    # then the adapter's own listing fails on the bad CSV, and says so (naming the file)
+    assert len(problems) == 3 and "NGSIM.csv" in problems[2] and "\n" not in problems[2]
+
+
+def test_ngsim_ok_through_adapter(tmp_path: Path) -> None:
+    pytest.importorskip("mftraj.pipeline.adapters.ngsim")
+    write(tmp_path / "NGSIM.csv", ngsim_rows("us-101"))
+    write(tmp_path / "site" / "veh.csv", ngsim_rows(None))  # 24 columns: Location is optional
+    assert run_check("ngsim", tmp_path) == []
+
+
+def test_mocad_bring_your_own(tmp_path: Path) -> None:
+    pytest.importorskip("mftraj.pipeline.adapters.ngsim")
+    write(tmp_path / "recording-a.csv", ngsim_rows(None))
+    assert run_check("mocad", tmp_path) == []
+    write(tmp_path / "recording-b.csv", ngsim_rows("i-80"))
+    (problem,) = run_check("mocad", tmp_path)
+    assert "recording-b.csv: line 1: extra columns ['location']" in problem
