@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .config import FeaturesConfig, ImputeConfig, ParseConfig, PreprocessConfig
+from .config import FeaturesConfig, ImputeConfig, ParseConfig, PreprocessConfig, SamplesConfig
 
 app = typer.Typer(
     help="MFTraj: map-free, behavior-driven trajectory prediction. Raw data -> cached features -> model.",
@@ -61,10 +61,20 @@ def preprocess(
     eigenvector: Annotated[str, typer.Option(help="textbook (Perron vector) or paper (sum of distances / lambda)")] = FeaturesConfig.eigenvector,
     power: Annotated[str, typer.Option(help="textbook (normalised subgraph centrality) or paper (truncated series)")] = FeaturesConfig.power,
     power_terms: Annotated[int, typer.Option(help="terms of the paper's power series")] = FeaturesConfig.power_terms,
+    windows: Annotated[str, typer.Option(help="protocol (3 s / 5 s highway, 2 s / 3 s Argoverse) or paper (2 s / 4 s highway)")] = "protocol",
+    history_s: Annotated[Optional[float], typer.Option(help="history window including t (s) [default: by --windows]")] = None,
+    future_s: Annotated[Optional[float], typer.Option(help="future window (s) [default: by --windows]")] = None,
+    full_future: Annotated[bool, typer.Option(help="highway: keep only samples with a fully observed future")] = False,
+    split: Annotated[Optional[str], typer.Option(help="vehicle-id (CS-LSTM) or stdan for highway; folder or ordered for Argoverse")] = None,
+    split_counts: Annotated[str, typer.Option(help="--split ordered: N_TRAIN,N_VAL scenes in sorted order")] = "1000,200",
+    neighbours: Annotated[Optional[str], typer.Option(help="grid (CS-LSTM 13x3, highway default) or radius (Argoverse default)")] = None,
+    neighbour_radius_m: Annotated[float, typer.Option(help="radius of --neighbours radius (m)")] = SamplesConfig.radius_m,
+    max_neighbours: Annotated[int, typer.Option(help="neighbours kept per sample, nearest first")] = SamplesConfig.max_neighbours,
     chunk_scenes: Annotated[Optional[int], typer.Option(help="scenes per output file [default: 1 highway, 256 Argoverse]")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
-    """Parse a raw dataset, impute dropped frames and compute behavior features (cached, resumable)."""
+    """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
+    from .pipeline.adapters import canonical_name
     from .pipeline.preprocess import parse_shard, run_preprocess
 
     parse = ParseConfig(
@@ -76,7 +86,21 @@ def preprocess(
         radius_m=radius_m, weighting=weighting, d_min_m=d_min_m, katz_alpha_rel=katz_alpha_rel, degree=degree,
         closeness=closeness, eigenvector=eigenvector, power=power, power_terms=power_terms,
     )
-    cfg = PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s), features=features)
+    if windows not in ("protocol", "paper"):
+        raise ValueError(f"--windows must be protocol or paper, got {windows!r}")
+    paper = windows == "paper" and canonical_name(dataset) != "argoverse1"
+    try:
+        counts = tuple(int(v) for v in split_counts.split(","))
+        assert len(counts) == 2
+    except (ValueError, AssertionError):
+        raise ValueError(f"--split-counts must be N_TRAIN,N_VAL, got {split_counts!r}") from None
+    samples = SamplesConfig(
+        history_s=history_s if history_s is not None else (2.0 if paper else None),
+        future_s=future_s if future_s is not None else (4.0 if paper else None),
+        full_future=full_future, split=split, split_counts=counts, neighbours=neighbours,
+        radius_m=neighbour_radius_m, max_neighbours=max_neighbours,
+    )
+    cfg = PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s), features=features, samples=samples)
     res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),
                          chunk_scenes=chunk_scenes, progress=progress)
     rows = sum(c["rows"] for c in res["chunks"])
@@ -85,6 +109,28 @@ def preprocess(
     typer.echo(f"{scenes} scenes, {rows} track rows in {out_dir} (chunks computed: {done})")
     if res["manifest"] is None:
         typer.echo(f"shard {shard} done; {out_dir}/manifest.json appears when every shard has finished")
+
+
+@app.command()
+@_friendly
+def evaluate(
+    out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
+    baseline: Annotated[Optional[str], typer.Option(help="score only this baseline: cv or linear [default: both]")] = None,
+    split: Annotated[Optional[str], typer.Option(help="train, val or test [default: test, or val when test has no futures]")] = None,
+    name: Annotated[Optional[str], typer.Option(help="report folder under OUT_DIR/eval/ [default: baselines or the baseline]")] = None,
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+) -> None:
+    """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
+    from .model.evaluate import run_evaluate
+
+    if baseline not in (None, "cv", "linear"):
+        raise ValueError(f"--baseline must be cv or linear, got {baseline!r}")
+    baselines = (baseline,) if baseline else ("cv", "linear")
+    res = run_evaluate(out_dir, split=split, name=name or (f"baseline-{baseline}" if baseline else "baselines"),
+                       baselines=baselines, progress=progress)
+    folder = out_dir / "eval" / (name or (f"baseline-{baseline}" if baseline else "baselines"))
+    typer.echo((folder / "metrics.md").read_text())
+    typer.echo(f"written: {folder}/metrics.json, metrics.md, horizon.png ({res['split']} split)")
 
 
 @app.command()

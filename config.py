@@ -71,12 +71,46 @@ class FeaturesConfig:
 
 
 @dataclass(frozen=True)
+class SamplesConfig:
+    """Which (target, prediction time) pairs are samples, their windows, split and neighbours.
+
+    ``None`` means the protocol default of the dataset: CS-LSTM for highway data (3 s history =
+    16 steps at 5 Hz including t, 5 s future, split by vehicle id at 0.7 / 0.8 of the largest id
+    of each recording, neighbours in the 13 x 3 grid), Argoverse's for Argoverse 1 (2 s / 3 s at
+    10 Hz, one sample per scenario with the AGENT as target, split by folder, neighbours within
+    50 m). See ``docs/samples.md``.
+    """
+
+    history_s: float | None = None  # observed window including t (s); 3.0 highway, 2.0 Argoverse
+    future_s: float | None = None  # predicted window (s); 5.0 highway, 3.0 Argoverse
+    full_future: bool = False  # highway: keep only samples whose whole future is observed
+    split: str | None = None  # "vehicle-id" (CS-LSTM), "stdan" (rows, 70/10/20), "folder", "ordered"
+    split_fractions: tuple[float, float] = (0.7, 0.8)  # vehicle-id / stdan cut points
+    split_counts: tuple[int, int] = (1000, 200)  # "ordered": first N scenes train, next M val, rest test
+    neighbours: str | None = None  # "grid" (CS-LSTM, highway default) or "radius" (Argoverse default)
+    grid_half_length_m: float = 27.432  # grid reach along the road, 90 ft (13 cells of 15 ft)
+    radius_m: float = 50.0  # "radius" neighbours: distance at t at most this (m)
+    max_neighbours: int = 38  # cap, nearest first; 38 = the 13 x 3 grid's cells without the target's
+    stride: int = 1  # highway: a sample every `stride` frames of each target
+    seed: int = 0  # for the "stdan" row split
+
+    def __post_init__(self) -> None:
+        if self.split not in (None, "vehicle-id", "stdan", "folder", "ordered"):
+            raise ValueError(f"samples: unknown split {self.split!r}")
+        if self.neighbours not in (None, "grid", "radius"):
+            raise ValueError(f"samples: neighbours must be grid or radius, got {self.neighbours!r}")
+        if self.max_neighbours < 0 or self.stride < 1:
+            raise ValueError("samples: max_neighbours must be >= 0 and stride >= 1")
+
+
+@dataclass(frozen=True)
 class PreprocessConfig:
     """Everything ``mftraj preprocess`` computes, stage by stage."""
 
     parse: ParseConfig = field(default_factory=ParseConfig)
     impute: ImputeConfig = field(default_factory=ImputeConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    samples: SamplesConfig = field(default_factory=SamplesConfig)
 
 
 def to_dict(cfg: Any) -> dict:

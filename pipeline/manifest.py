@@ -11,6 +11,7 @@ single-machine run writes. Later stages read only ``manifest.json``.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from . import store
@@ -52,7 +53,25 @@ def _parts_of(out_dir: Path, plan_key: str, n: int) -> list[dict]:
     return found
 
 
+def feature_stats(chunks: list[dict]) -> dict:
+    """Mean and standard deviation of every feature column over the training split, from chunk sums."""
+    n = sum(c["train_feature_stats"]["n"] for c in chunks)
+    width = len(chunks[0]["train_feature_stats"]["sum"]) if chunks else 0
+    total = [sum(c["train_feature_stats"]["sum"][i] for c in chunks) for i in range(width)]
+    sq = [sum(c["train_feature_stats"]["sumsq"][i] for c in chunks) for i in range(width)]
+    mean = [v / n if n else 0.0 for v in total]
+    var = [max(q / n - m * m, 0.0) if n else 1.0 for q, m in zip(sq, mean)]
+    # a constant column (e.g. all zero) is left unscaled rather than divided by ~0
+    std = [math.sqrt(v) if v > 1e-12 else 1.0 for v in var]
+    return {"n_rows": n, "mean": mean, "std": std}
+
+
 def _finish(out_dir: Path, manifest: dict) -> Path:
+    from .features import FEATURE_COLUMNS
+
+    stats = {"columns": FEATURE_COLUMNS, **feature_stats(manifest["chunks"])}
+    store.atomic_write_json(out_dir / "features" / "stats.json", stats)
+    manifest = {**manifest, "feature_stats": stats}
     path = out_dir / MANIFEST
     store.atomic_write_json(path, manifest)
     collect_garbage(out_dir, manifest)

@@ -18,12 +18,12 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 import polars as pl
-import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from .. import __version__
@@ -32,12 +32,14 @@ from . import store
 from .adapters import SceneRef, canonical_name, get_adapter
 from .features import FEATURE_COLUMNS, KERNEL_VERSION, compute_features
 from .impute import compute_imputed
+from .samples import compute_samples, scene_splits, train_feature_stats
+from .samples import resolve as resolve_protocol
 from .schema import InputError, validate_tracks
 
 log = logging.getLogger(__name__)
 
-STAGES = {"parse": "parsed", "tracks": "tracks", "features": "features"}  # stage -> output folder, in order
-STAGE_VERSION = {"parse": 1, "tracks": 1, "features": KERNEL_VERSION}  # bump when a stage's output changes
+STAGES = {"parse": "parsed", "tracks": "tracks", "features": "features", "samples": "samples"}  # in order
+STAGE_VERSION = {"parse": 1, "tracks": 1, "features": KERNEL_VERSION, "samples": 1}  # bump on output change
 DEFAULT_CHUNK_SCENES = {"ngsim": 1, "highd": 1, "argoverse1": 256}
 
 
@@ -60,9 +62,9 @@ class Chunk:
 def plan_chunks(scenes: list[SceneRef], chunk_scenes: int) -> list[Chunk]:
     """Group the (name-sorted) scenes into chunks of ``chunk_scenes`` consecutive scenes."""
     scenes = sorted(scenes, key=lambda s: s.name)
-    names = [s.name for s in scenes]
-    if len(set(names)) != len(names):
-        dup = sorted({n for n in names if names.count(n) > 1})[0]
+    dups = sorted(n for n, k in Counter(s.name for s in scenes).items() if k > 1)
+    if dups:
+        dup = dups[0]
         raise InputError(f"two raw files give the same scene name {dup!r}; rename one")
     return [Chunk(i, tuple(scenes[j : j + chunk_scenes])) for i, j in enumerate(range(0, len(scenes), chunk_scenes))]
 
@@ -111,13 +113,8 @@ def _output(out_dir: Path, stage: str, chunk: Chunk, key: str) -> Path:
     return out_dir / STAGES[stage] / f"{chunk.name}-{key[:12]}.parquet"
 
 
-def _meta(path: Path) -> dict:
-    import json
-
-    return json.loads((pq.read_schema(path).metadata or {}).get(b"mftraj.meta", b"{}"))
-
-
-def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys: dict, cfg: PreprocessConfig) -> dict:
+def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys: dict, cfg: PreprocessConfig,
+                  splits: dict[str, str] | None = None) -> dict:
     """Bring one chunk's ``parsed``, ``tracks`` and ``features`` files up to date; return its record.
 
     Runs in a worker process. A stage is computed only if its file with the current key is absent,
@@ -127,6 +124,7 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
     """
     adapter = get_adapter(dataset)
     rate_hz = cfg.parse.rate_hz or adapter.RATE_HZ
+    proto = resolve_protocol(cfg.samples, dataset, rate_hz)
     paths = {st: _output(out_dir, st, chunk, keys[st]) for st in STAGES}
     data: dict[str, pl.DataFrame] = {}
     computed: list[str] = []
@@ -144,13 +142,17 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
     def tracks() -> tuple[pl.DataFrame, dict]:
         parsed = get("parse")
         df = validate_tracks(compute_imputed(parsed, cfg.impute, rate_hz), f"tracks of {chunk.name}")
-        return df, {**_meta(paths["parse"]), "imputed": df.height - parsed.height}
+        return df, {**store.parquet_meta(paths["parse"]), "imputed": df.height - parsed.height}
 
     def features() -> tuple[pl.DataFrame, dict]:
         df = compute_features(get("tracks"), cfg.features)
         return df.with_columns(pl.col(FEATURE_COLUMNS).cast(pl.Float32)), {}
 
-    compute = {"parse": parse, "tracks": tracks, "features": features}
+    def samples() -> tuple[pl.DataFrame, dict]:
+        df = compute_samples(get("tracks"), proto, cfg.samples, splits)
+        return df, {"train_feature_stats": train_feature_stats(get("features"), df)}
+
+    compute = {"parse": parse, "tracks": tracks, "features": features, "samples": samples}
 
     def get(stage: str) -> pl.DataFrame:
         if stage not in data:
@@ -166,7 +168,8 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
         if not store.is_current(paths[stage], keys[stage]):
             get(stage)
 
-    meta = _meta(paths["tracks"])
+    meta = store.parquet_meta(paths["tracks"])
+    sample_counts = pl.scan_parquet(paths["samples"]).group_by("split").len().collect()
     counts = pl.scan_parquet(paths["tracks"]).select(
         rows=pl.len(),
         agents=pl.struct("scene", "agent").n_unique(),
@@ -179,6 +182,8 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
         "outputs": {st: str(p.relative_to(out_dir)) for st, p in paths.items()},
         **counts,
         "imputed_rows": meta["imputed"],
+        "samples": {r["split"]: r["len"] for r in sample_counts.sort("split").iter_rows(named=True)},
+        "train_feature_stats": store.parquet_meta(paths["samples"])["train_feature_stats"],
         "computed": computed,  # dropped from the manifest; tells callers (and tests) what ran
     }
 
@@ -234,20 +239,24 @@ def run_preprocess(
     used = sorted({f for c in mine for f in c.files})
     fingerprints = store.fingerprint_files(raw_dir, used, cache_dir / "fingerprints.json")
 
+    proto = resolve_protocol(cfg.samples, dataset, cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ)
+    splits = scene_splits({s.name: list(s.files) for s in scenes}, proto, cfg.samples) if proto.per_scenario else None
     jobs = []
     for c in mine:
         pkey = config_hash("parse", STAGE_VERSION["parse"], dataset, cfg.parse,
                            [dataclasses.asdict(s) for s in c.scenes], {f: fingerprints[f]["sha256"] for f in c.files})
         tkey = config_hash("tracks", STAGE_VERSION["tracks"], pkey, cfg.impute)
         fkey = config_hash("features", STAGE_VERSION["features"], tkey, cfg.features)
-        jobs.append((c, {"parse": pkey, "tracks": tkey, "features": fkey}))
+        c_splits = {s.name: splits[s.name] for s in c.scenes} if splits else None
+        skey = config_hash("samples", STAGE_VERSION["samples"], tkey, fkey, cfg.samples, c_splits)
+        jobs.append((c, {"parse": pkey, "tracks": tkey, "features": fkey, "samples": skey}, c_splits))
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
     records: list[dict] = []
     bar = tqdm(total=len(jobs), desc=f"preprocess {dataset}", unit="chunk", disable=not progress)
     if workers == 1:
-        for c, keys in jobs:
-            records.append(process_chunk(dataset, raw_dir, out_dir, c, keys, cfg))
+        for c, keys, c_splits in jobs:
+            records.append(process_chunk(dataset, raw_dir, out_dir, c, keys, cfg, c_splits))
             bar.update()
     else:
         import multiprocessing as mp
@@ -255,7 +264,8 @@ def run_preprocess(
         threads = max(1, (os.cpu_count() or 1) // workers)
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init, initargs=(threads,)) as pool:
-            futures = [pool.submit(process_chunk, dataset, raw_dir, out_dir, c, keys, cfg) for c, keys in jobs]
+            futures = [pool.submit(process_chunk, dataset, raw_dir, out_dir, c, keys, cfg, c_splits)
+                       for c, keys, c_splits in jobs]
             for fut in as_completed(futures):
                 records.append(fut.result())
                 bar.update()

@@ -16,9 +16,9 @@ import os
 from pathlib import Path
 
 import polars as pl
-import pyarrow.parquet as pq
 
-KEY_FIELD = b"mftraj.key"
+KEY_FIELD = "mftraj.key"
+META_FIELD = "mftraj.meta"
 TMP_MARK = ".tmp-"
 
 
@@ -40,27 +40,33 @@ def atomic_write_json(path: Path, obj: dict) -> None:
 
 def write_parquet(df: pl.DataFrame, path: Path, key: str, meta: dict | None = None) -> None:
     """Write ``df`` to ``path`` atomically with the cache ``key`` (and ``meta``) in its metadata."""
-    table = df.to_arrow()
-    kv = {KEY_FIELD: key.encode()}
+    kv = {KEY_FIELD: key}
     if meta:
-        kv[b"mftraj.meta"] = json.dumps(meta, sort_keys=True).encode()
-    table = table.replace_schema_metadata({**(table.schema.metadata or {}), **kv})
+        kv[META_FIELD] = json.dumps(meta, sort_keys=True)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
-    pq.write_table(table, tmp, compression="zstd")
+    df.write_parquet(tmp, compression="zstd", metadata=kv)
     with open(tmp, "rb") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
+def parquet_metadata(path: Path) -> dict[str, str]:
+    """A Parquet file's key-value metadata; empty if the file is absent or unreadable."""
+    try:
+        return pl.read_parquet_metadata(path)
+    except (OSError, pl.exceptions.PolarsError):
+        return {}
+
+
 def parquet_key(path: Path) -> str | None:
     """The cache key stored in a Parquet file's metadata, or None if absent or unreadable."""
-    try:
-        meta = pq.read_schema(path).metadata or {}
-    except (OSError, ValueError, pq.lib.ArrowException):
-        return None
-    key = meta.get(KEY_FIELD)
-    return key.decode() if key else None
+    return parquet_metadata(path).get(KEY_FIELD)
+
+
+def parquet_meta(path: Path) -> dict:
+    """The stage statistics a file was written with (see :func:`write_parquet`)."""
+    return json.loads(parquet_metadata(path).get(META_FIELD, "{}"))
 
 
 def is_current(path: Path, key: str) -> bool:

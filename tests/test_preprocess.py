@@ -12,11 +12,16 @@ from pathlib import Path
 import polars as pl
 import pytest
 
-from mftraj.config import FeaturesConfig, ImputeConfig, PreprocessConfig
+from mftraj.config import FeaturesConfig, ImputeConfig, PreprocessConfig, SamplesConfig
 from mftraj.pipeline.manifest import read_manifest, verify
 from mftraj.pipeline.preprocess import run_preprocess
 from mftraj.pipeline.schema import TRACK_COLUMNS
 from mftraj.pipeline.synth import PRESETS, run_synth
+
+
+ARGO = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(16, 4)))  # synth folders are flat
+ALL = {"parse": 3, "tracks": 3, "features": 3, "samples": 3}
+NONE = {"parse": 0, "tracks": 0, "features": 0, "samples": 0}
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +54,7 @@ def test_outputs_are_canonical_and_recorded(ngsim_raw, tmp_path):
     assert sorted(m["raw_files"]) == sorted(p.name for p in ngsim_raw.iterdir())
     for fp in m["raw_files"].values():
         assert len(fp["sha256"]) == 64 and fp["size"] > 0
-    assert len(m["chunks"]) == 3 and res["computed"] == {"parse": 3, "tracks": 3, "features": 3}
+    assert len(m["chunks"]) == 3 and res["computed"] == ALL
     for c in m["chunks"]:
         df = pl.read_parquet(tmp_path / c["outputs"]["tracks"])
         assert df.columns == TRACK_COLUMNS and df.height == c["rows"] > 0
@@ -63,7 +68,7 @@ def test_rerun_does_no_work(ngsim_raw, tmp_path):
     before = snapshot(tmp_path)
     mtimes = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")}
     res = run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
-    assert res["computed"] == {"parse": 0, "tracks": 0, "features": 0}
+    assert res["computed"] == NONE
     assert snapshot(tmp_path) == before
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")} == mtimes
 
@@ -73,7 +78,7 @@ def test_changed_option_redoes_only_dependent_stages(ngsim_raw, tmp_path):
     parsed_before = {p.name: p.read_bytes() for p in (tmp_path / "parsed").iterdir()}
     cfg = PreprocessConfig(impute=ImputeConfig(max_gap_s=0.0))
     res = run_preprocess("ngsim", ngsim_raw, tmp_path, cfg, workers=1, progress=False)
-    assert res["computed"] == {"parse": 0, "tracks": 3, "features": 3}
+    assert res["computed"] == {"parse": 0, "tracks": 3, "features": 3, "samples": 3}
     assert {p.name: p.read_bytes() for p in (tmp_path / "parsed").iterdir()} == parsed_before
     m = read_manifest(tmp_path)
     assert m["config"]["impute"]["max_gap_s"] == 0.0
@@ -84,12 +89,12 @@ def test_changed_option_redoes_only_dependent_stages(ngsim_raw, tmp_path):
 def test_changed_radius_or_weighting_redoes_only_features(ngsim_raw, tmp_path):
     run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
     upstream = {p.relative_to(tmp_path): p.read_bytes() for d in ("parsed", "tracks") for p in (tmp_path / d).iterdir()}
-    old = {p.name for p in (tmp_path / "features").iterdir()}
+    old = {p.name for p in (tmp_path / "features").glob("*.parquet")}
     for features in (FeaturesConfig(radius_m=12.0), FeaturesConfig(radius_m=12.0, weighting="binary")):
         res = run_preprocess("ngsim", ngsim_raw, tmp_path, PreprocessConfig(features=features), workers=1, progress=False)
-        assert res["computed"] == {"parse": 0, "tracks": 0, "features": 3}
+        assert res["computed"] == {"parse": 0, "tracks": 0, "features": 3, "samples": 3}
         assert {p.relative_to(tmp_path): p.read_bytes() for d in ("parsed", "tracks") for p in (tmp_path / d).iterdir()} == upstream
-        new = {p.name for p in (tmp_path / "features").iterdir()}
+        new = {p.name for p in (tmp_path / "features").glob("*.parquet")}
         assert len(new) == 3 and not new & old
         old = new
     assert read_manifest(tmp_path)["config"]["features"]["weighting"] == "binary"
@@ -106,26 +111,26 @@ def test_changed_raw_file_redoes_only_its_scene(ngsim_raw, tmp_path):
     lines = victim.read_text().split("\n")
     victim.write_text("\n".join(lines[: len(lines) // 2]))  # drop the second half of one recording
     res = run_preprocess("ngsim", raw, out, workers=1, progress=False)
-    assert res["computed"] == {"parse": 1, "tracks": 1, "features": 1}
+    assert res["computed"] == {"parse": 1, "tracks": 1, "features": 1, "samples": 1}
     assert read_manifest(out)["raw_files"][victim.name]["size"] == victim.stat().st_size
 
 
 def test_output_is_byte_identical_whatever_the_workers(argo_raw, tmp_path):
-    run_preprocess("argoverse1", argo_raw, tmp_path / "w1", workers=1, chunk_scenes=5, progress=False)
-    run_preprocess("argoverse1", argo_raw, tmp_path / "w2", workers=2, chunk_scenes=5, progress=False)
+    run_preprocess("argoverse1", argo_raw, tmp_path / "w1", ARGO, workers=1, chunk_scenes=5, progress=False)
+    run_preprocess("argoverse1", argo_raw, tmp_path / "w2", ARGO, workers=2, chunk_scenes=5, progress=False)
     a, b = snapshot(tmp_path / "w1"), snapshot(tmp_path / "w2")
-    assert len([k for k in a if k.endswith(".parquet")]) == 15 and a == b
+    assert len([k for k in a if k.endswith(".parquet")]) == 20 and a == b
 
 
 def test_shards_union_equals_one_machine(argo_raw, tmp_path):
     one, many = tmp_path / "one", tmp_path / "many"
-    run_preprocess("argoverse1", argo_raw, one, workers=1, chunk_scenes=4, progress=False)
-    r0 = run_preprocess("argoverse1", argo_raw, many, workers=1, chunk_scenes=4, shard=(0, 3), progress=False)
+    run_preprocess("argoverse1", argo_raw, one, ARGO, workers=1, chunk_scenes=4, progress=False)
+    r0 = run_preprocess("argoverse1", argo_raw, many, ARGO, workers=1, chunk_scenes=4, shard=(0, 3), progress=False)
     assert r0["manifest"] is None and not (many / "manifest.json").exists()
     assert "shards 1, 2 of 3 have not finished" in verify(many)[0]
-    run_preprocess("argoverse1", argo_raw, many, workers=1, chunk_scenes=4, shard=(2, 3), progress=False)
+    run_preprocess("argoverse1", argo_raw, many, ARGO, workers=1, chunk_scenes=4, shard=(2, 3), progress=False)
     assert "shards 1 of 3" in verify(many)[0]
-    r1 = run_preprocess("argoverse1", argo_raw, many, workers=1, chunk_scenes=4, shard=(1, 3), progress=False)
+    r1 = run_preprocess("argoverse1", argo_raw, many, ARGO, workers=1, chunk_scenes=4, shard=(1, 3), progress=False)
     assert r1["manifest"] == many / "manifest.json"
     assert snapshot(one) == snapshot(many)
     assert verify(many) == []
@@ -158,9 +163,9 @@ def test_bad_input_leaves_earlier_outputs_intact(ngsim_raw, tmp_path):
 
 def test_sigkill_mid_run_then_resume_equals_uninterrupted(argo_raw, tmp_path):
     ref, out = tmp_path / "ref", tmp_path / "out"
-    run_preprocess("argoverse1", argo_raw, ref, workers=1, chunk_scenes=1, progress=False)
+    run_preprocess("argoverse1", argo_raw, ref, ARGO, workers=1, chunk_scenes=1, progress=False)
     cmd = [sys.executable, "-m", "mftraj.cli", "preprocess", "argoverse1", str(argo_raw), str(out),
-           "--workers", "1", "--chunk-scenes", "1", "--no-progress"]
+           "--workers", "1", "--chunk-scenes", "1", "--no-progress", "--split", "ordered", "--split-counts", "16,4"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline:
@@ -173,7 +178,7 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(argo_raw, tmp_path):
     n_done = len(list((out / "tracks").glob("*.parquet")))
     assert 3 <= n_done < 24, "the kill should land in the middle of the run"
     assert not (out / "manifest.json").exists()
-    res = run_preprocess("argoverse1", argo_raw, out, workers=1, chunk_scenes=1, progress=False)
+    res = run_preprocess("argoverse1", argo_raw, out, ARGO, workers=1, chunk_scenes=1, progress=False)
     assert res["computed"]["tracks"] <= 24 - n_done + 1
     assert snapshot(out) == snapshot(ref)
 

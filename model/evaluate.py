@@ -1,0 +1,149 @@
+"""``mftraj evaluate``: score predictors on a split with the paper's protocol, baselines side by side.
+
+Any predictor is a function ``batch -> [B, K, F, 2]`` (future positions in the target's frame);
+it gets the batch without ``fut``/``fut_mask``, so no ground truth reaches it. Batches come in the
+index's order, none is dropped, the last one is kept. Every report scores constant velocity and
+the ridge linear fit (fit on the training split only) on the same samples.
+Output under ``OUT_DIR/eval/<name>/``: ``metrics.json``, ``metrics.md`` and ``horizon.png``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from ..pipeline import store
+from .baselines import LinearBaseline, predict_cv
+from .metrics import l2_errors, min_ade_fde, rmse_at_seconds, rmse_by_step
+from .reader import ShardReader
+
+Predictor = Callable[[dict], np.ndarray]
+HIDDEN = ("fut", "fut_mask")
+
+
+def fit_linear(reader: ShardReader, batch_size: int = 512, progress: bool = False) -> LinearBaseline:
+    """The linear baseline fit on the training split of ``reader``."""
+    train = reader.indices("train")
+    if len(train) == 0:
+        raise ValueError(f"{reader.out_dir}: no training samples to fit the linear baseline on")
+    lin = LinearBaseline()
+    for b in tqdm(reader.batches(train, batch_size), total=-(-len(train) // batch_size), desc="fit linear",
+                  disable=not progress):
+        lin.partial_fit(b)
+    return lin.finish()
+
+
+def default_split(reader: ShardReader) -> str:
+    """``test`` when its samples have a future to score against, else ``val`` (Argoverse's test has none)."""
+    test = reader.indices("test")
+    if len(test) and np.asarray(reader.a["s_split"]).size:
+        b = reader.batch(test[: min(len(test), 256)])
+        if b["fut_mask"].any():
+            return "test"
+    return "val"
+
+
+def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor], batch_size: int = 256,
+          progress: bool = False) -> dict[str, dict]:
+    """Metrics of every predictor on samples ``idx`` (RMSE by second, minADE, minFDE, MR, counts)."""
+    errs: dict[str, list[np.ndarray]] = {k: [] for k in predictors}
+    masks = []
+    F = reader.protocol.future
+    for b in tqdm(reader.batches(idx, batch_size), total=-(-len(idx) // batch_size), desc="evaluate",
+                  disable=not progress):
+        blind = {k: v for k, v in b.items() if k not in HIDDEN}
+        blind["future_steps"] = F
+        for name, fn in predictors.items():
+            pred = np.asarray(fn(blind))
+            if pred.ndim != 4 or pred.shape[0] != len(b["index"]) or pred.shape[2:] != (F, 2):
+                raise ValueError(f"predictor {name} returned shape {pred.shape}, expected [B, K, {F}, 2]")
+            errs[name].append(l2_errors(pred.astype(np.float64), b["fut"].astype(np.float64)))
+        masks.append(b["fut_mask"])
+    mask = np.concatenate(masks) if masks else np.zeros((0, F), bool)
+    out = {}
+    for name in predictors:
+        e = np.concatenate(errs[name]) if errs[name] else np.zeros((0, 1, F))
+        out[name] = {
+            "rmse": rmse_at_seconds(e, mask, reader.rate_hz),
+            "rmse_by_step": [float(v) for v in rmse_by_step(e, mask)],
+            **min_ade_fde(e, mask),
+            "n_samples": int(len(e)),
+            "k": int(e.shape[1]),
+        }
+    return out
+
+
+def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, split: str | None = None,
+                 name: str = "baselines", baselines: tuple[str, ...] = ("cv", "linear"),
+                 progress: bool = True) -> dict:
+    """Score ``predictors`` (and the baselines) on a split; write metrics.json, metrics.md, horizon.png.
+
+    Returns the metrics dict: each predictor's metrics at the top level when there is exactly one
+    model, and the baselines under ``baseline_cv`` / ``baseline_linear``.
+    """
+    reader = ShardReader(out_dir)
+    split = split or default_split(reader)
+    idx = reader.indices(split)
+    if len(idx) == 0:
+        raise ValueError(f"{out_dir}: no {split} samples to evaluate")
+    preds = dict(predictors or {})
+    if "cv" in baselines:
+        preds["baseline_cv"] = predict_cv
+    if "linear" in baselines:
+        preds["baseline_linear"] = fit_linear(reader, progress=progress).predict
+    scores = score(reader, idx, preds, progress=progress)
+    if scores[next(iter(scores))]["n_scored"] == 0:
+        raise ValueError(f"{out_dir}: the {split} split has no samples with an observed future to score")
+    models = [k for k in scores if not k.startswith("baseline_")]
+    result: dict = {"dataset": reader.dataset, "split": split, "rate_hz": reader.rate_hz}
+    if len(models) == 1:
+        result.update(scores[models[0]])
+        result["model"] = models[0]
+    else:
+        result.update({k: scores[k] for k in models})
+    result.update({k: v for k, v in scores.items() if k.startswith("baseline_")})
+    folder = Path(out_dir) / "eval" / name
+    store.atomic_write_json(folder / "metrics.json", result)
+    store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset).encode())
+    plot_horizon(scores, reader.rate_hz, folder / "horizon.png")
+    return result
+
+
+def markdown_table(scores: dict[str, dict], split: str, dataset: str) -> str:
+    """One row per predictor: RMSE at each second, minADE, minFDE, MR, samples."""
+    secs = max(len(s["rmse"]) for s in scores.values())
+    head = [f"RMSE {k + 1}s (m)" for k in range(secs)] + ["minADE (m)", "minFDE (m)", "MR (%)", "samples"]
+    lines = [f"{dataset}, {split} split", "", "| predictor | " + " | ".join(head) + " |",
+             "|---" * (len(head) + 1) + "|"]
+    for name, s in scores.items():
+        cells = [f"{v:.2f}" for v in s["rmse"]] + [f"{s['minADE']:.2f}", f"{s['minFDE']:.2f}",
+                                                  f"{100 * s['MR']:.1f}", str(s["n_samples"])]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_horizon(scores: dict[str, dict], rate_hz: float, path: Path) -> None:
+    """RMSE against prediction horizon for every predictor (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    for name, s in scores.items():
+        r = np.asarray(s["rmse_by_step"])
+        ax.plot(np.arange(1, len(r) + 1) / rate_hz, r, label=name, marker=".")
+    ax.set_xlabel("prediction horizon (s)")
+    ax.set_ylabel("RMSE (m)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + store.TMP_MARK + "plot.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)

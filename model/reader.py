@@ -1,0 +1,238 @@
+"""The batch reader: sample index + track and feature shards -> padded tensors, by index arithmetic only.
+
+On first use the reader flattens a preprocessed folder's ``tracks``, ``features`` and ``samples``
+shards, chunk by chunk, into a few ``.npy`` arrays under ``OUT_DIR/reader/<key>/`` (written
+atomically, keyed on the manifest's cache keys, so a changed feature option builds a new one).
+It then memory-maps them: a batch is gathered with vectorised lookups through a dense
+(track, frame) -> row table, never with graph code or a Python loop over samples or agents.
+
+A sample sees a row only if ``available <= t`` (the causality rule of the pipeline), and its
+future only where the target was really observed.
+
+Batch (numpy; ``B`` samples, ``A`` agent slots, slot 0 the target; ``H`` history, ``F`` future):
+``hist [B, A, H, 2]`` positions relative to the target at t (Argoverse: rotated so the target's
+last step points along +x; highway data: not rotated), ``disp [B, A, H, 2]`` per-step
+displacements, ``rel [B, A, H, 2]`` position relative to the target at the same step,
+``feat [B, A, H, 18]`` standardised behavior features, ``mask [B, A, H]``, ``agent_mask [B, A]``,
+``fut [B, F, 2]``, ``fut_mask [B, F]``, ``origin [B, 2]`` and ``rotation [B, 2, 2]`` (scene frame
+= ``origin + local @ rotation.T``), ``index [B]``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+from numba import njit, prange
+
+from ..config import PreprocessConfig, config_hash, from_dict
+from ..pipeline import store
+from ..pipeline.features import FEATURE_COLUMNS
+from ..pipeline.manifest import read_manifest
+from ..pipeline.samples import resolve
+
+READER_VERSION = 1
+ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_span", "t_dense", "dense",
+          "s_uid", "s_t", "s_split", "s_nb")
+SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
+
+
+def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
+    """Flatten the shards into arrays (one pass over chunks; memory bounded by one chunk + output)."""
+    tmp = folder.with_name(folder.name + store.TMP_MARK + "build")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS}
+    row0 = uid0 = dense0 = 0
+    for c in manifest["chunks"]:
+        tr = pl.read_parquet(out_dir / c["outputs"]["tracks"], columns=["scene", "agent", "frame", "x", "y", "available", "observed"])
+        fe = pl.read_parquet(out_dir / c["outputs"]["features"], columns=FEATURE_COLUMNS)
+        sa = pl.read_parquet(out_dir / c["outputs"]["samples"])
+        tracks = tr.group_by("scene", "agent", maintain_order=True).agg(
+            f0=pl.col("frame").min(), f1=pl.col("frame").max(), n=pl.len()
+        ).with_row_index("uid", offset=uid0)
+        frame = tr["frame"].to_numpy()
+        n = tracks["n"].to_numpy()
+        base = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+        f0 = tracks["f0"].to_numpy()
+        span = tracks["f1"].to_numpy() - f0 + 1
+        dense_base = np.concatenate([[0], np.cumsum(span)[:-1]]).astype(np.int64)
+        dense = np.full(int(span.sum()), -1, dtype=np.int64)
+        owner = np.repeat(np.arange(len(n)), n)
+        dense[dense_base[owner] + frame - f0[owner]] = np.arange(tr.height) + row0
+        uid_of = tracks.select("scene", "agent", "uid")
+        s = sa.join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
+        nb = (sa.select("scene", pl.col("neighbours").alias("agent")).with_row_index("i").explode("agent")
+              .drop_nulls("agent").join(uid_of, on=["scene", "agent"], how="left", maintain_order="left"))
+        width = max(int(sa["neighbours"].list.len().max() or 0), 1)
+        s_nb = np.full((sa.height, width), -1, dtype=np.int64)
+        if nb.height:
+            i = nb["i"].to_numpy()
+            slot = nb.with_columns(k=pl.int_range(pl.len()).over("i"))["k"].to_numpy()
+            s_nb[i, slot] = nb["uid"].to_numpy()
+        parts["frame"].append(frame.astype(np.int64))
+        parts["xy"].append(tr.select("x", "y").to_numpy().astype(np.float64))
+        parts["available"].append(tr["available"].to_numpy().astype(np.int64))
+        parts["observed"].append(tr["observed"].to_numpy())
+        parts["feat"].append(fe.to_numpy().astype(np.float32))
+        parts["t_base"].append(base + row0)
+        parts["t_f0"].append(f0.astype(np.int64))
+        parts["t_span"].append(span.astype(np.int64))
+        parts["t_dense"].append(dense_base + dense0)
+        parts["dense"].append(dense)
+        parts["s_uid"].append(s["uid"].to_numpy().astype(np.int64))
+        parts["s_t"].append(sa["frame"].to_numpy().astype(np.int64))
+        parts["s_split"].append(sa["split"].replace_strict(SPLIT_CODES, return_dtype=pl.Int8).to_numpy())
+        parts["s_nb"].append(s_nb)
+        row0 += tr.height
+        uid0 += tracks.height
+        dense0 += dense.size
+    width = max((p.shape[1] for p in parts["s_nb"]), default=1)
+    parts["s_nb"] = [np.pad(p, ((0, 0), (0, width - p.shape[1])), constant_values=-1) for p in parts["s_nb"]]
+    for k, v in parts.items():
+        np.save(tmp / f"{k}.npy", np.concatenate(v) if v else np.zeros(0))
+    shutil.rmtree(folder, ignore_errors=True)
+    tmp.rename(folder)
+
+
+@njit(cache=True)
+def _row(uid, frame, t_f0, t_span, t_dense, dense):
+    if uid < 0:
+        return -1
+    off = frame - t_f0[uid]
+    if off < 0 or off >= t_span[uid]:
+        return -1
+    return dense[t_dense[uid] + off]
+
+
+@njit(cache=True, parallel=True)
+def _gather(agents, t, arrays, mean, std, rotate, H, F, hist, disp, rel, feat, mask, fut, fut_mask, origin, rotation):
+    """Fill one batch in place; each sample b writes only its own slices (any thread count)."""
+    frame, xy, available, observed, feats, t_f0, t_span, t_dense, dense = arrays
+    B, A = agents.shape
+    for b in prange(B):
+        tb = t[b]
+        r0 = _row(agents[b, 0], tb, t_f0, t_span, t_dense, dense)  # the target at t: always a row
+        ox, oy = xy[r0, 0], xy[r0, 1]
+        c, s = 1.0, 0.0
+        if rotate:
+            r1 = _row(agents[b, 0], tb - 1, t_f0, t_span, t_dense, dense)
+            if r1 >= 0 and available[r1] <= tb:
+                dx, dy = ox - xy[r1, 0], oy - xy[r1, 1]
+                n = np.sqrt(dx * dx + dy * dy)
+                if n > 1e-3:
+                    c, s = dx / n, dy / n
+        origin[b, 0], origin[b, 1] = ox, oy
+        rotation[b, 0, 0], rotation[b, 0, 1], rotation[b, 1, 0], rotation[b, 1, 1] = c, -s, s, c
+        for ai in range(A):
+            for h in range(H):
+                r = _row(agents[b, ai], tb - H + 1 + h, t_f0, t_span, t_dense, dense)
+                if r < 0 or available[r] > tb:
+                    continue
+                mask[b, ai, h] = True
+                px, py = xy[r, 0] - ox, xy[r, 1] - oy
+                hist[b, ai, h, 0] = px * c + py * s  # (p - o) @ [[c, -s], [s, c]]
+                hist[b, ai, h, 1] = -px * s + py * c
+                for k in range(feats.shape[1]):
+                    feat[b, ai, h, k] = (feats[r, k] - mean[k]) / std[k]
+                if h > 0 and mask[b, ai, h - 1]:
+                    disp[b, ai, h, 0] = hist[b, ai, h, 0] - hist[b, ai, h - 1, 0]
+                    disp[b, ai, h, 1] = hist[b, ai, h, 1] - hist[b, ai, h - 1, 1]
+        for ai in range(A):
+            for h in range(H):
+                if mask[b, ai, h] and mask[b, 0, h]:
+                    rel[b, ai, h, 0] = hist[b, ai, h, 0] - hist[b, 0, h, 0]
+                    rel[b, ai, h, 1] = hist[b, ai, h, 1] - hist[b, 0, h, 1]
+        for f in range(F):
+            r = _row(agents[b, 0], tb + 1 + f, t_f0, t_span, t_dense, dense)
+            if r >= 0 and observed[r]:
+                fut_mask[b, f] = True
+                px, py = xy[r, 0] - ox, xy[r, 1] - oy
+                fut[b, f, 0] = px * c + py * s
+                fut[b, f, 1] = -px * s + py * c
+
+
+class ShardReader:
+    """Memory-mapped access to one preprocessed folder's samples, with vectorised batch gathering.
+
+    Parameters
+    ----------
+    out_dir : a folder written by ``mftraj preprocess`` (its ``manifest.json`` must be complete).
+    """
+
+    def __init__(self, out_dir: Path):
+        self.out_dir = Path(out_dir)
+        m = read_manifest(self.out_dir)
+        if not m["chunks"]:
+            raise ValueError(f"{self.out_dir}: the manifest lists no chunks")
+        self.manifest = m
+        self.dataset = m["dataset"]
+        self.rate_hz = m["rate_hz"]
+        cfg = from_dict(PreprocessConfig, m["config"])
+        self.protocol = resolve(cfg.samples, self.dataset, self.rate_hz)
+        self.rotate = self.protocol.per_scenario  # Argoverse is rotated into the target's heading
+        for c in m["chunks"]:
+            for st in ("tracks", "features", "samples"):
+                if store.parquet_key(self.out_dir / c["outputs"][st]) != c["keys"][st]:
+                    raise ValueError(f"{self.out_dir / c['outputs'][st]}: missing or not the one the manifest "
+                                     f"lists; rerun mftraj preprocess (mftraj verify {self.out_dir} tells more)")
+        key = config_hash("reader", READER_VERSION, [[c["keys"][s] for s in ("tracks", "features", "samples")] for c in m["chunks"]])
+        folder = self.out_dir / "reader" / key
+        if not (folder / "s_nb.npy").exists():
+            _build(self.out_dir, m, folder)
+        a = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in ARRAYS}
+        self.a = a
+        self._arrays = tuple(np.asarray(a[k]) for k in ("frame", "xy", "available", "observed", "feat",
+                                                        "t_f0", "t_span", "t_dense", "dense"))
+        stats = m["feature_stats"]
+        self.mean = np.asarray(stats["mean"], dtype=np.float32)
+        self.std = np.asarray(stats["std"], dtype=np.float32)
+        self.n_samples = len(a["s_uid"])
+
+    def indices(self, split: str) -> np.ndarray:
+        """Sample indices of a split, in the index's deterministic order (scene, target, t)."""
+        if split not in SPLIT_CODES:
+            raise ValueError(f"unknown split {split!r}; choose train, val or test")
+        return np.flatnonzero(np.asarray(self.a["s_split"]) == SPLIT_CODES[split])
+
+    def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """The padded arrays of samples ``idx`` (see the module docstring for the layout)."""
+        a, H, F = self.a, self.protocol.history, self.protocol.future
+        idx = np.asarray(idx, dtype=np.int64)
+        agents = np.concatenate([a["s_uid"][idx][:, None], a["s_nb"][idx]], axis=1)
+        width = max(1, int((agents >= 0).sum(1).max()))
+        agents = np.ascontiguousarray(agents[:, :width])  # [B, A]
+        B, A = agents.shape
+        out = {
+            "hist": np.zeros((B, A, H, 2), np.float32), "disp": np.zeros((B, A, H, 2), np.float32),
+            "rel": np.zeros((B, A, H, 2), np.float32), "feat": np.zeros((B, A, H, len(self.mean)), np.float32),
+            "mask": np.zeros((B, A, H), np.bool_), "fut": np.zeros((B, F, 2), np.float32),
+            "fut_mask": np.zeros((B, F), np.bool_), "origin": np.zeros((B, 2)), "rotation": np.zeros((B, 2, 2)),
+        }
+        _gather(agents, a["s_t"][idx], self._arrays, self.mean, self.std, self.rotate, H, F,
+                out["hist"], out["disp"], out["rel"], out["feat"], out["mask"], out["fut"], out["fut_mask"],
+                out["origin"], out["rotation"])
+        out["agent_mask"] = agents >= 0
+        out["index"] = idx
+        return out
+
+    def batches(self, idx: np.ndarray, batch_size: int, shuffle: bool = False, seed: int = 0):
+        """Yield batches over ``idx``; in order unless ``shuffle`` (seeded); the last batch is kept."""
+        idx = np.asarray(idx)
+        if shuffle:
+            idx = idx[np.random.default_rng(seed).permutation(len(idx))]
+        for i in range(0, len(idx), batch_size):
+            yield self.batch(idx[i : i + batch_size])
+
+
+def describe(out_dir: Path) -> dict:
+    """Counts of samples per split (for messages and ``mftraj info``)."""
+    m = json.loads((Path(out_dir) / "manifest.json").read_text())
+    out: dict[str, int] = {}
+    for c in m["chunks"]:
+        for k, v in c.get("samples", {}).items():
+            out[k] = out.get(k, 0) + v
+    return out

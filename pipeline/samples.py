@@ -1,0 +1,214 @@
+"""Tracks -> the sample index: one row per (scene, target agent, prediction frame t), its split and neighbours.
+
+The protocols (``docs/samples.md``):
+
+* highway data (NGSIM, highD, MoCAD-like), CS-LSTM by default: every frame t at which the target
+  is observed and has ``history`` steps of its current track segment up to t (3 s = 16 steps at
+  5 Hz, t included) is a sample; its future is the next ``future`` steps (5 s = 25), of which at
+  least one must be observed (all with ``full_future``). Split by vehicle id within each recording:
+  id <= round(0.7 max id) train, <= round(0.8 max id) val, the rest test, so no vehicle is in two
+  splits. Neighbours: the agents observed at t in the target's lane or an adjacent one within
+  90 ft along the road (the 13 x 3 grid), nearest first.
+* Argoverse 1: one sample per scenario, target = the AGENT, t = the last observed step (19),
+  future = the 30 steps after it; neighbours = the actors seen at some step <= t whose last
+  position seen by t is within 50 m of the target at t. Split = the folder of the scenario file
+  (train / val / test), or ``ordered`` counts.
+
+Only rows with ``available <= t`` are ever looked at for a sample at t, so imputed values that
+depend on later observations never enter (the rule of :mod:`mftraj.pipeline.impute`).
+This module is pure (tables and arrays in, a table out).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from ..config import SamplesConfig
+from .neighbours import GRID, RADIUS, compute_neighbours
+
+SPLITS = ("train", "val", "test")
+SAMPLE_SCHEMA = {
+    "scene": pl.String(), "agent": pl.Int64(), "frame": pl.Int64(), "split": pl.String(),
+    "n_future": pl.Int32(), "neighbours": pl.List(pl.Int64()),
+}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A :class:`SamplesConfig` resolved for one dataset and rate (steps instead of seconds)."""
+
+    per_scenario: bool  # Argoverse: one sample per scenario at a fixed t
+    history: int  # steps of history including t
+    future: int  # steps of future
+    split: str
+    neighbours: str
+    full_future: bool
+
+
+def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
+    """The protocol for ``dataset``: the config's values where given, the dataset's defaults elsewhere."""
+    argo = dataset == "argoverse1"
+    history_s = cfg.history_s if cfg.history_s is not None else (2.0 if argo else 3.0)
+    future_s = cfg.future_s if cfg.future_s is not None else (3.0 if argo else 5.0)
+    # CS-LSTM counts t on top of 3 s (16 steps); Argoverse's 2 s are 20 steps including t.
+    history = round(history_s * rate_hz) + (0 if argo else 1)
+    future = round(future_s * rate_hz)
+    split = cfg.split or ("folder" if argo else "vehicle-id")
+    if argo and split in ("vehicle-id", "stdan"):
+        raise ValueError(f"samples: split {split!r} is for highway recordings; Argoverse takes folder or ordered")
+    if not argo and split in ("folder", "ordered"):
+        raise ValueError(f"samples: split {split!r} is for Argoverse; highway data takes vehicle-id or stdan")
+    if history < 2 or future < 1:
+        raise ValueError("samples: need at least 2 history steps and 1 future step")
+    return Protocol(argo, history, future, split, cfg.neighbours or ("radius" if argo else "grid"), cfg.full_future)
+
+
+def scene_splits(scenes: dict[str, list[str]], proto: Protocol, cfg: SamplesConfig) -> dict[str, str]:
+    """Scene-level splits (Argoverse): by the folder of each scene's file, or by sorted order."""
+    names = sorted(scenes)
+    if proto.split == "ordered":
+        n_train, n_val = cfg.split_counts
+        return {s: "train" if i < n_train else "val" if i < n_train + n_val else "test" for i, s in enumerate(names)}
+    out = {}
+    for s in names:
+        parts = [p.lower() for p in scenes[s][0].replace("\\", "/").split("/")[:-1]]
+        found = [sp for p in parts for sp in SPLITS if p == sp or p.startswith(sp + "_")]
+        if not found:
+            raise ValueError(
+                f"samples: cannot tell the split of scenario {scenes[s][0]} from its folder (expected a "
+                "train/, val/ or test/ folder); pass --split ordered --split-counts N_TRAIN,N_VAL"
+            )
+        out[s] = found[-1]
+    return out
+
+
+def _round_half_up(v: float) -> int:
+    return int(math.floor(v + 0.5))
+
+
+def _vehicle_id_split(tracks: pl.DataFrame, fractions: tuple[float, float]) -> pl.Expr:
+    cuts = tracks.group_by("scene").agg(pl.col("agent").max().alias("max_id"))
+    lo = {r["scene"]: _round_half_up(fractions[0] * r["max_id"]) for r in cuts.iter_rows(named=True)}
+    hi = {r["scene"]: _round_half_up(fractions[1] * r["max_id"]) for r in cuts.iter_rows(named=True)}
+    scene = pl.col("scene")
+    return (
+        pl.when(pl.col("agent") <= scene.replace_strict(lo, return_dtype=pl.Int64)).then(pl.lit("train"))
+        .when(pl.col("agent") <= scene.replace_strict(hi, return_dtype=pl.Int64)).then(pl.lit("val"))
+        .otherwise(pl.lit("test"))
+    )
+
+
+def _future_counts(tracks: pl.DataFrame, cand: pl.DataFrame, future: int) -> np.ndarray:
+    """Observed rows of each candidate's agent in frames t+1 .. t+future (vectorised search)."""
+    obs = tracks.filter(pl.col("observed")).select("scene", "agent", "frame")
+    codes = pl.concat([obs["scene"], cand["scene"]]).cast(pl.Categorical).to_physical().to_numpy().astype(np.int64)
+    ids = pl.concat([obs["agent"], cand["agent"]]).to_numpy()
+    # one sortable int64 key per (scene, agent, frame): scene and agent ranks in the high bits
+    uid = np.unique(np.stack([codes, ids], 1), axis=0, return_inverse=True)[1].ravel().astype(np.int64)
+    key_obs = (uid[: obs.height] << 32) + obs["frame"].to_numpy()
+    key_c = (uid[obs.height:] << 32) + cand["frame"].to_numpy()
+    order = np.sort(key_obs)
+    return np.searchsorted(order, key_c + future, side="right") - np.searchsorted(order, key_c, side="right")
+
+
+def compute_samples(tracks: pl.DataFrame, proto: Protocol, cfg: SamplesConfig, splits: dict[str, str] | None = None) -> pl.DataFrame:
+    """The sample index of one chunk of tracks.
+
+    Parameters
+    ----------
+    tracks : canonical table (imputed rows included), sorted by (scene, agent, frame).
+    proto : the resolved protocol; cfg : the config it came from (cut points, reach, cap, seed).
+    splits : scene -> split, for scene-level splits (Argoverse).
+
+    Returns
+    -------
+    Columns ``SAMPLE_SCHEMA``: scene, agent (the target), frame (t), split, n_future (observed
+    future steps), neighbours (agent ids, nearest first), sorted by (scene, agent, frame).
+    """
+    if tracks.height == 0:
+        return pl.DataFrame(schema=SAMPLE_SCHEMA)
+    seg_start = pl.col("frame").min().over("scene", "agent", "segment")
+    if proto.per_scenario:
+        t_of = tracks.group_by("scene").agg(pl.col("frame").min().alias("f0"))
+        cand = (
+            tracks.join(t_of, on="scene")
+            .filter((pl.col("role") == "agent") & (pl.col("frame") == pl.col("f0") + proto.history - 1) & pl.col("observed"))
+            .select("scene", "agent", "frame")
+        )
+    else:
+        cand = tracks.filter(
+            pl.col("observed") & (pl.col("frame") - seg_start >= proto.history - 1) & (pl.col("frame") % cfg.stride == 0)
+        ).select("scene", "agent", "frame")
+    n_future = _future_counts(tracks, cand, proto.future)
+    cand = cand.with_columns(n_future=pl.Series(n_future, dtype=pl.Int32))
+    if not proto.per_scenario:
+        cand = cand.filter(pl.col("n_future") >= (proto.future if proto.full_future else 1))
+
+    # splits
+    if proto.split == "vehicle-id":
+        cand = cand.with_columns(split=_vehicle_id_split(tracks, cfg.split_fractions))
+    elif proto.split == "stdan":
+        # STDAN/BAT style: rows shuffled and cut 70/10/20; vehicles leak between splits (comparison only)
+        u = np.random.default_rng(cfg.seed).random(cand.height)
+        lo, hi = cfg.split_fractions
+        cand = cand.with_columns(split=pl.Series(np.where(u < lo, "train", np.where(u < hi, "val", "test"))))
+    else:
+        cand = cand.with_columns(split=pl.col("scene").replace_strict(splits, return_dtype=pl.String))
+
+    return cand.with_columns(neighbours=_neighbours(tracks, cand, proto, cfg)).select(list(SAMPLE_SCHEMA)).sort(
+        ["scene", "agent", "frame"]
+    )
+
+
+def _neighbours(tracks: pl.DataFrame, cand: pl.DataFrame, proto: Protocol, cfg: SamplesConfig) -> pl.Series:
+    if proto.per_scenario:
+        # the last position of every actor seen by t (available <= t), one "frame" per scenario
+        t_of = cand.select("scene", t_pred="frame")
+        seen = (
+            tracks.join(t_of, on="scene").filter(pl.col("available") <= pl.col("t_pred"))
+            .group_by("scene", "agent", maintain_order=True)
+            .agg(pl.col("x").last(), pl.col("y").last(), pl.col("lane").last(), pl.col("t_pred").first())
+            .rename({"t_pred": "frame"})
+        )
+    else:
+        seen = tracks.filter(pl.col("observed")).select("scene", "agent", "frame", "x", "y", "lane")
+    seen = seen.sort(["scene", "frame", "agent"]).with_row_index("_row")
+    frame_key = seen.select(pl.struct("scene", "frame").rank("dense").alias("g") - 1)["g"].to_numpy().astype(np.int64)
+    offsets = np.append(np.flatnonzero(np.diff(frame_key, prepend=-1)), seen.height).astype(np.int64)
+    rows = cand.select("scene", "agent", "frame").join(seen.select("scene", "agent", "frame", "_row"),
+                                                        on=["scene", "agent", "frame"], how="left", maintain_order="left")
+    target_row = rows["_row"].to_numpy().astype(np.int64)
+    mode, reach = (GRID, cfg.grid_half_length_m) if proto.neighbours == "grid" else (RADIUS, cfg.radius_m)
+    nb, counts = compute_neighbours(
+        offsets, target_row, frame_key[target_row], seen["x"].to_numpy(), seen["y"].to_numpy(),
+        seen["lane"].fill_null(-1).to_numpy(), mode, reach, cfg.max_neighbours,
+    )
+    agents = seen["agent"].to_numpy()
+    flat = agents[nb[nb >= 0]] if nb.size else np.zeros(0, dtype=np.int64)
+    offs = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    lists = pa.ListArray.from_arrays(pa.array(offs), pa.array(flat, type=pa.int64()))
+    return pl.Series("neighbours", pl.from_arrow(lists), dtype=pl.List(pl.Int64))
+
+
+def train_feature_stats(features: pl.DataFrame, samples: pl.DataFrame) -> dict:
+    """Sums for standardising features, over the feature rows of agents in training samples.
+
+    The agents are the targets and neighbours of the chunk's training samples: what the model is
+    fed while it trains. Returned as count, sum and sum of squares per column (float64), so
+    chunks and shards add up exactly in a fixed order; the manifest turns them into mean / std.
+    """
+    from .features import FEATURE_COLUMNS
+
+    train = samples.filter(pl.col("split") == "train")
+    agents = pl.concat([
+        train.select("scene", "agent"),
+        train.select("scene", pl.col("neighbours").alias("agent")).explode("agent").drop_nulls(),
+    ]).unique()
+    rows = features.join(agents, on=["scene", "agent"], how="semi").select(FEATURE_COLUMNS)
+    x = rows.to_numpy().astype(np.float64)
+    return {"n": int(x.shape[0]), "sum": x.sum(0).tolist(), "sumsq": (x * x).sum(0).tolist()}

@@ -1,0 +1,217 @@
+"""Reader, metrics, baselines and `mftraj evaluate`: hand-checked values, causality, real Argoverse."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import polars as pl
+import pytest
+
+from mftraj.config import FeaturesConfig, PreprocessConfig
+from mftraj.model.baselines import LinearBaseline, predict_cv
+from mftraj.model.evaluate import run_evaluate, score
+from mftraj.model.metrics import l2_errors, min_ade_fde, rmse_at_seconds, rmse_by_step
+from mftraj.model.reader import ShardReader
+from mftraj.pipeline.preprocess import run_preprocess
+from mftraj.pipeline.synth import PRESETS, run_synth
+
+from conftest import ARGO_REAL, ARGO_SPLIT
+
+
+def test_metrics_by_hand():
+    # two samples, two steps; errors 3-4-5 triangles
+    pred = np.zeros((2, 1, 2, 2))
+    fut = np.array([[[3.0, 4.0], [6.0, 8.0]], [[0.0, 1.0], [0.0, 2.0]]])
+    err = l2_errors(pred, fut)  # [[5, 10], [1, 2]]
+    np.testing.assert_allclose(err[:, 0], [[5, 10], [1, 2]])
+    mask = np.array([[True, True], [True, False]])
+    # step 1: sqrt((25 + 1) / 2); step 2: only sample 0 -> 10
+    np.testing.assert_allclose(rmse_by_step(err, mask), [np.sqrt(13.0), 10.0])
+    assert rmse_at_seconds(err, mask, rate_hz=1.0) == pytest.approx([np.sqrt(13.0), 10.0])
+    m = min_ade_fde(err, mask)  # sample 1's last step is unobserved: only sample 0 is scored
+    assert m == {"minADE": 7.5, "minFDE": 10.0, "MR": 1.0, "n_scored": 1}
+
+
+def test_min_over_guesses_chooses_by_fde():
+    fut = np.zeros((1, 3, 2))
+    pred = np.zeros((1, 2, 3, 2))
+    pred[0, 0, :, 0] = [0.1, 0.1, 3.0]  # good ADE, bad FDE
+    pred[0, 1, :, 0] = [2.0, 2.0, 1.0]  # worse ADE, best FDE
+    m = min_ade_fde(l2_errors(pred, fut), np.ones((1, 3), bool))
+    assert m["minFDE"] == pytest.approx(1.0) and m["minADE"] == pytest.approx(5.0 / 3) and m["MR"] == 0.0
+
+
+def test_baselines_on_straight_lines():
+    H, F = 5, 4
+    t = np.arange(-H + 1, 1, dtype=float)
+    hist = np.zeros((3, 1, H, 2))
+    hist[:, 0, :, 0] = t[None] * np.array([1.0, 2.0, 0.5])[:, None]
+    fut = np.arange(1, F + 1)[None, :, None] * np.array([1.0, 2.0, 0.5])[:, None, None] * np.array([1.0, 0.0])
+    batch = {"hist": hist, "mask": np.ones((3, 1, H), bool), "fut": fut, "fut_mask": np.ones((3, F), bool)}
+    np.testing.assert_allclose(predict_cv(batch)[:, 0], fut, atol=1e-6)
+    lin = LinearBaseline(ridge=1e-9)
+    lin.partial_fit(batch)
+    np.testing.assert_allclose(lin.finish().predict(batch)[:, 0], fut, atol=1e-4)
+
+
+def reference_batch(tracks: pl.DataFrame, feats: pl.DataFrame, sample: dict, H: int, F: int, stats: dict):
+    """The inputs of one sample, gathered the slow, obvious way from the tables (highway: no rotation)."""
+    t = sample["frame"]
+    agents = [sample["agent"]] + list(sample["neighbours"])
+    sc = tracks.filter(pl.col("scene") == sample["scene"]).join(feats, on=["scene", "agent", "frame", "available"])
+    me = sc.filter((pl.col("agent") == sample["agent"]) & (pl.col("frame") == t)).row(0, named=True)
+    hist = np.zeros((len(agents), H, 2))
+    mask = np.zeros((len(agents), H), bool)
+    feat = np.zeros((len(agents), H, 18))
+    cols = [c for c in feats.columns if c[:4] in ("bmi_", "bti_", "bci_")]
+    for i, a in enumerate(agents):
+        for h, f in enumerate(range(t - H + 1, t + 1)):
+            r = sc.filter((pl.col("agent") == a) & (pl.col("frame") == f) & (pl.col("available") <= t))
+            if r.height:
+                mask[i, h] = True
+                hist[i, h] = [r["x"][0] - me["x"], r["y"][0] - me["y"]]
+                feat[i, h] = (r.select(cols).to_numpy()[0] - stats["mean"]) / stats["std"]
+    fut = np.zeros((F, 2))
+    fmask = np.zeros(F, bool)
+    for k, f in enumerate(range(t + 1, t + F + 1)):
+        r = sc.filter((pl.col("agent") == sample["agent"]) & (pl.col("frame") == f) & pl.col("observed"))
+        if r.height:
+            fmask[k] = True
+            fut[k] = [r["x"][0] - me["x"], r["y"][0] - me["y"]]
+    return hist, mask, feat, fut, fmask
+
+
+@pytest.fixture(scope="module")
+def ngsim_out(tmp_path_factory):
+    raw = tmp_path_factory.mktemp("ngsim-raw")
+    run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], n_recordings=1, duration_s=40.0, seed=2))
+    # drop some rows so that imputed rows and gaps are exercised
+    f = next(raw.iterdir())
+    lines = f.read_text().split("\n")
+    rng = np.random.default_rng(0)
+    f.write_text("\n".join(l for l in lines if rng.random() > 0.05))
+    out = tmp_path_factory.mktemp("ngsim-out")
+    run_preprocess("ngsim", raw, out, workers=1, progress=False)
+    return raw, out
+
+
+def test_reader_matches_the_obvious_gather(ngsim_out):
+    _, out = ngsim_out
+    r = ShardReader(out)
+    m = json.loads((out / "manifest.json").read_text())
+    c = m["chunks"][0]
+    tracks = pl.read_parquet(out / c["outputs"]["tracks"])
+    feats = pl.read_parquet(out / c["outputs"]["features"])
+    samples = pl.read_parquet(out / c["outputs"]["samples"])
+    assert (~tracks["observed"]).sum() > 0
+    stats = m["feature_stats"]
+    pick = np.random.default_rng(1).choice(samples.height, 12, replace=False)
+    b = r.batch(pick)
+    for j, i in enumerate(pick):
+        hist, mask, feat, fut, fmask = reference_batch(tracks, feats, samples.row(int(i), named=True),
+                                                       r.protocol.history, r.protocol.future, stats)
+        n = len(hist)
+        np.testing.assert_array_equal(b["mask"][j, :n], mask)
+        assert not b["mask"][j, n:].any() and not b["agent_mask"][j, n:].any() and b["agent_mask"][j, :n].all()
+        np.testing.assert_allclose(b["hist"][j, :n], hist, atol=1e-4)
+        np.testing.assert_allclose(b["feat"][j, :n], feat, rtol=1e-4, atol=1e-4)
+        np.testing.assert_array_equal(b["fut_mask"][j], fmask)
+        np.testing.assert_allclose(b["fut"][j], fut, atol=1e-4)
+
+
+def test_perturbing_every_observation_after_t_changes_no_input(ngsim_out, tmp_path):
+    raw, out = ngsim_out
+    r = ShardReader(out)
+    samples = pl.read_parquet(next((out / "samples").glob("*.parquet")))
+    t = int(samples["frame"].median())
+    raw2 = tmp_path / "raw"
+    shutil.copytree(raw, raw2)
+    f = next(raw2.iterdir())
+    rng = np.random.default_rng(5)
+    lines = []
+    for line in f.read_text().split("\n"):
+        v = line.split()
+        if int(v[1]) // 2 > t:  # Frame_ID at 10 Hz -> canonical frame at 5 Hz
+            v[4] = f"{float(v[4]) + rng.normal(0, 3):.3f}"
+            v[5] = f"{float(v[5]) + rng.normal(0, 10):.3f}"
+        lines.append("  ".join(v))
+    f.write_text("\n".join(lines))
+    out2 = tmp_path / "out"
+    run_preprocess("ngsim", raw2, out2, workers=1, progress=False)
+    r2 = ShardReader(out2)
+    s2 = pl.read_parquet(next((out2 / "samples").glob("*.parquet")))
+    at_t = samples.with_row_index("i").filter(pl.col("frame") == t)
+    at_t2 = s2.with_row_index("i").filter(pl.col("frame") == t)
+    assert at_t.drop("i", "n_future").equals(at_t2.drop("i", "n_future")) and at_t.height > 0
+    # the standardisation statistics sum over the whole training split (later frames too): they
+    # are dataset constants, not inputs of one sample; use the same ones for both
+    r2.mean, r2.std = r.mean, r.std
+    b1, b2 = r.batch(at_t["i"].to_numpy()), r2.batch(at_t2["i"].to_numpy())
+    for k in ("hist", "disp", "rel", "feat", "mask", "agent_mask"):
+        np.testing.assert_array_equal(b1[k], b2[k], err_msg=k)
+    assert not np.array_equal(b1["fut"], b2["fut"])  # the futures did change
+
+
+def test_test_order_is_deterministic_and_nothing_dropped(ngsim_out):
+    _, out = ngsim_out
+    r = ShardReader(out)
+    idx = r.indices("test")
+    seen = np.concatenate([b["index"] for b in r.batches(idx, 7)])
+    np.testing.assert_array_equal(seen, idx)
+    res = score(r, idx, {"cv": predict_cv}, batch_size=7)
+    assert res["cv"]["n_samples"] == len(idx)
+
+
+def test_predictors_never_see_the_future(ngsim_out):
+    _, out = ngsim_out
+
+    def spy(batch):
+        assert "fut" not in batch and "fut_mask" not in batch
+        return predict_cv(batch)
+
+    score(ShardReader(out), ShardReader(out).indices("test"), {"spy": spy})
+
+
+def test_evaluate_writes_reports(ngsim_out):
+    _, out = ngsim_out
+    res = run_evaluate(out, progress=False)
+    assert res["split"] == "test" and len(res["baseline_cv"]["rmse"]) == 5
+    for k in ("baseline_cv", "baseline_linear"):
+        assert {"rmse", "minADE", "minFDE", "MR", "n_samples"} <= set(res[k])
+        assert all(np.isfinite(res[k]["rmse"]))
+    folder = out / "eval" / "baselines"
+    assert (folder / "metrics.json").exists() and (folder / "horizon.png").stat().st_size > 1000
+    assert "baseline_linear" in (folder / "metrics.md").read_text()
+
+
+def test_constant_velocity_on_real_argoverse_is_plausible(argo_out):
+    res = run_evaluate(argo_out, split="val", progress=False)
+    cv, lin = res["baseline_cv"], res["baseline_linear"]
+    assert cv["n_samples"] == 200 and cv["n_scored"] == 200
+    # the paper lists CV at minADE 3.55 / minFDE 7.89 / MR 75% on the full test set
+    assert 2.5 < cv["minADE"] < 6.0 and 5.5 < cv["minFDE"] < 12.0 and 0.6 < cv["MR"] < 0.95
+    assert lin["minFDE"] < cv["minFDE"]
+
+
+def test_bad_inputs_are_one_line_errors(ngsim_out, tmp_path, argo_out):
+    _, out = ngsim_out
+    with pytest.raises(ValueError, match="no complete manifest"):
+        ShardReader(tmp_path)
+    with pytest.raises(ValueError, match="no test samples"):
+        run_evaluate(argo_out, split="test", progress=False)
+    # a feature shard from other options than the sample index
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    m = json.loads((copy / "manifest.json").read_text())
+    other = tmp_path / "other"
+    run_preprocess("ngsim", ngsim_out[0], other, PreprocessConfig(features=FeaturesConfig(radius_m=10.0)),
+                   workers=1, progress=False)
+    mo = json.loads((other / "manifest.json").read_text())
+    shutil.copy(other / mo["chunks"][0]["outputs"]["features"], copy / m["chunks"][0]["outputs"]["features"])
+    shutil.rmtree(copy / "reader", ignore_errors=True)
+    with pytest.raises(ValueError, match="not the one the manifest lists"):
+        ShardReader(copy)
+    (copy / m["chunks"][0]["outputs"]["samples"]).unlink()
+    with pytest.raises(ValueError, match="missing"):
+        ShardReader(copy)
