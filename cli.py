@@ -6,6 +6,12 @@ a short summary. Bad input is reported as one line ``error: ...`` and exit statu
 
 from __future__ import annotations
 
+import os
+
+# LAPACK's own threads fight numba's for the cores (the feature kernels call eigvalsh per frame):
+# one BLAS thread per process, set before numpy loads. An explicit user setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import functools
 import logging
 from pathlib import Path

@@ -1,12 +1,16 @@
 """Shared fixtures: the real data folders (read from ../shared/data, never copied) and one
 preprocessed copy of the real Argoverse scenarios that several test files read."""
 
-from pathlib import Path
+import os
 
-import pytest
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does: BLAS threads fight numba's
 
-from mftraj.config import PreprocessConfig, SamplesConfig
-from mftraj.pipeline.preprocess import run_preprocess
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+from mftraj.config import PreprocessConfig, SamplesConfig  # noqa: E402
+from mftraj.pipeline.preprocess import run_preprocess  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 ARGO_REAL = SHARED / "argoverse1"

@@ -1,0 +1,172 @@
+"""Speed of the centrality kernels against a straightforward networkx implementation.
+
+Both compute the same six textbook centralities (docs/features.md) of the same highway frames in one
+process; the script checks that they agree, prints frames/s for each and the ratio (the kernels'
+batch call runs parallel over frames on all cores, networkx on one). Frames come from a small
+periodic traffic simulation built here (6 lanes x 3.7 m on a 640 m segment, ~200 vehicles with car
+spacing, 5 Hz), so the script depends on nothing but the kernels.
+
+    python bench/features.py --quick   # < 1 min: 300 kernel frames, 3 networkx frames
+    python bench/features.py           # 1,000 kernel frames, 10 networkx frames
+    python bench/features.py --full    # kernels on 4,500 frames (one NGSIM recording at 5 Hz),
+                                       # wall time and peak RSS, then the ratio on 5 frames
+
+The last line is always ``ratio vs networkx: N``.
+"""
+
+import os
+
+# LAPACK (OpenBLAS) threads inside numba's parallel threads oversubscribe the cores and can make
+# the parallel kernel slower than a serial one; this must be set before numpy/scipy load OpenBLAS.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import math
+import resource
+import time
+
+import networkx as nx
+import numpy as np
+import scipy.linalg
+
+from mftraj.pipeline import kernels as K
+
+ROAD_M = 640.0
+LANES = 6
+LANE_M = 3.7
+RATE_HZ = 5.0
+
+
+def simulate_frames(n_frames: int, n_agents: int, seed: int):
+    """Positions (n_frames * n_agents, 2) in metres, frame offsets, and each row's vehicle id.
+
+    Vehicles keep their lane; a lane's vehicles share a speed (8-30 m/s) plus a slow longitudinal
+    oscillation of +-2 m each, wrapping around the 640 m segment. Initial gaps are 6 m (a car and a
+    margin) plus an exponential share of the lane's free space, so headways look like traffic.
+    """
+    rng = np.random.default_rng(seed)
+    lane = np.sort(rng.integers(0, LANES, size=n_agents))
+    x0 = np.empty(n_agents)
+    for k in range(LANES):
+        idx = np.flatnonzero(lane == k)
+        gaps = rng.exponential(1.0, size=len(idx))
+        gaps = 6.0 + gaps / gaps.sum() * max(ROAD_M - 6.0 * len(idx), 0.0)
+        x0[idx] = (np.cumsum(gaps) + rng.uniform(0, ROAD_M)) % ROAD_M
+    speed = rng.uniform(8.0, 30.0, size=LANES)[lane]
+    phase = rng.uniform(0, 2 * math.pi, size=n_agents)
+    y = (lane + 0.5) * LANE_M + rng.normal(0.0, 0.25, size=n_agents)
+    t = np.arange(n_frames)[:, None] / RATE_HZ
+    x = (x0 + speed * t + 2.0 * np.sin(0.3 * t + phase)) % ROAD_M
+    positions = np.stack([x, np.broadcast_to(y, x.shape)], axis=-1).reshape(-1, 2)
+    offsets = np.arange(n_frames + 1, dtype=np.int64) * n_agents
+    vehicle = np.tile(np.arange(n_agents), n_frames)
+    return np.ascontiguousarray(positions), offsets, vehicle
+
+
+def networkx_frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel):
+    """The six textbook centralities of one frame with networkx (+ numpy/scipy where it has none)."""
+    n = len(pos)
+    graph = nx.Graph()
+    graph.add_nodes_from(range(n))
+    for i in range(n):
+        d = np.sqrt(((pos[i + 1:] - pos[i]) ** 2).sum(axis=1))
+        for j in np.flatnonzero(d <= radius_m):
+            dd = max(float(d[j]), d_min_m)
+            weight = {K.DISTANCE: dd, K.INVERSE: 1.0 / dd, K.BINARY: 1.0}[weighting]
+            graph.add_edge(i, i + 1 + int(j), weight=weight, length=1.0 if weighting == K.BINARY else dd)
+    out = np.zeros((n, 6))
+    out[:, 0] = [graph.degree(i) for i in range(n)]
+    closeness = nx.closeness_centrality(graph, distance="length", wf_improved=False)
+    out[:, 1] = [closeness[i] for i in range(n)]
+    for comp in nx.connected_components(graph):
+        comp = sorted(comp)
+        if len(comp) == 2:
+            out[comp, 2] = 1.0 / math.sqrt(2.0)
+        elif len(comp) > 2:
+            eig = nx.eigenvector_centrality_numpy(graph.subgraph(comp), weight="weight")
+            out[comp, 2] = [eig[i] for i in comp]
+    betweenness = nx.betweenness_centrality(graph, weight="length", normalized=False)
+    out[:, 3] = [betweenness[i] for i in range(n)]
+    adj = nx.to_numpy_array(graph, nodelist=range(n), weight="weight")
+    strength = adj.sum(axis=1)
+    inv_sqrt = np.where(strength > 0, 1.0 / np.sqrt(np.maximum(strength, 1e-300)), 0.0)
+    out[:, 4] = np.diag(scipy.linalg.expm(inv_sqrt[:, None] * adj * inv_sqrt[None, :]))
+    lam_max = np.linalg.eigvalsh(adj)[-1]
+    alpha = katz_alpha_rel / lam_max if lam_max > 0 else 0.0
+    katz = nx.katz_centrality_numpy(graph, alpha=alpha, beta=1.0, normalized=False, weight="weight")
+    out[:, 5] = [katz[i] for i in range(n)]
+    return out
+
+
+def time_kernels(positions, offsets, args):
+    """Centralities of all frames in one batch call; returns (out, wall s, process CPU s)."""
+    start, cpu = time.perf_counter(), time.process_time()
+    out = K.compute_frame_centralities(positions, offsets, args.radius, args.weighting, args.d_min)
+    return out, time.perf_counter() - start, time.process_time() - cpu
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="finish in under a minute")
+    mode.add_argument("--full", action="store_true", help="kernels on 4,500 frames: wall time, peak RSS")
+    parser.add_argument("--agents", type=int, default=200)
+    parser.add_argument("--radius", type=float, default=K.DEFAULT_RADIUS_M)
+    parser.add_argument("--weighting", type=int, default=K.DISTANCE, choices=(K.DISTANCE, K.INVERSE, K.BINARY))
+    parser.add_argument("--d-min", type=float, default=K.DEFAULT_D_MIN_M)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    kernel_frames, nx_frames = (300, 3) if args.quick else (4500, 5) if args.full else (1000, 10)
+
+    positions, offsets, vehicle = simulate_frames(kernel_frames, args.agents, args.seed)
+    threads = K.get_threads()
+    print(f"frames: {kernel_frames} x {args.agents} agents, r = {args.radius} m, "
+          f"weighting = {K.WEIGHTING_NAMES[args.weighting]}, numba threads = {threads}, "
+          f"OPENBLAS_NUM_THREADS = {os.environ.get('OPENBLAS_NUM_THREADS')}")
+    _, first, _ = time_kernels(positions[: offsets[1]], offsets[:2], args)  # JIT compile or cache load
+    print(f"kernels first call (compile or cache load): {first:.2f} s")
+    degree = K.compute_frame_centralities(positions[: offsets[10]], offsets[:11], args.radius)[:, 0]
+    print(f"mean degree {degree.mean():.1f}")
+
+    out, wall, cpu = time_kernels(positions, offsets, args)
+    kernel_rate = kernel_frames / wall
+    print(f"kernels ({threads} threads): {kernel_frames} frames in {wall:.2f} s = {kernel_rate:.1f} frames/s "
+          f"(CPU {cpu:.2f} s over all threads = {1e3 * cpu / kernel_frames:.2f} ms per frame)")
+    if args.full:
+        order = np.lexsort((np.repeat(np.arange(kernel_frames), args.agents), vehicle))
+        track_offsets = np.arange(args.agents + 1, dtype=np.int64) * kernel_frames
+        times = np.repeat(np.arange(kernel_frames) / RATE_HZ, args.agents)[order]
+        start = time.perf_counter()
+        K.compute_behavior_criteria(out[order], times, track_offsets, cumulative_degree=False)
+        crit = time.perf_counter() - start
+        rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"full recording: centralities {wall:.2f} s + criteria {crit:.2f} s = {wall + crit:.2f} s wall, "
+              f"peak RSS {rss_mb:.0f} MB")
+    previous = K.set_threads(1)
+    serial_frames = min(kernel_frames, 300)
+    _, serial, _ = time_kernels(positions[: offsets[serial_frames]], offsets[: serial_frames + 1], args)
+    K.set_threads(previous)
+    serial_rate = serial_frames / serial
+    print(f"kernels (1 thread): {serial_frames} frames in {serial:.2f} s = {serial_rate:.1f} frames/s")
+
+    start, nx_cpu = time.perf_counter(), time.process_time()
+    worst = 0.0
+    for k in range(nx_frames):
+        ref = networkx_frame(positions[offsets[k]:offsets[k + 1]], args.radius, args.weighting, args.d_min,
+                             K.DEFAULT_KATZ_ALPHA_REL)
+        ours = out[offsets[k]:offsets[k + 1]]
+        worst = max(worst, float(np.max(np.abs(ours - ref) / np.maximum(np.abs(ref), 1.0))))
+    nx_wall, nx_cpu = time.perf_counter() - start, time.process_time() - nx_cpu
+    nx_rate = nx_frames / nx_wall
+    print(f"networkx (1 thread): {nx_frames} frames in {nx_wall:.2f} s = {nx_rate:.3f} frames/s "
+          f"(CPU {nx_cpu:.2f} s)")
+    cpu_ratio = (nx_cpu / nx_frames) / (cpu / kernel_frames)
+    print(f"CPU-time ratio (networkx CPU per frame / kernel CPU per frame; insensitive to other load): "
+          f"{cpu_ratio:.0f}, x {threads} threads = {cpu_ratio * threads:.0f} with perfect scaling")
+    print(f"largest difference kernels vs networkx (relative, floor 1): {worst:.1e}")
+    print(f"ratio vs networkx, 1 kernel thread: {serial_rate / nx_rate:.0f}")
+    print(f"ratio vs networkx: {kernel_rate / nx_rate:.0f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,321 @@
+"""The MFTraj network (paper section 3) in plain PyTorch: behavior, position, interaction, decoder.
+
+Owns the network and its training loss only; it reads one batch dict of tensors (the layout of
+``mftraj.model.reader``) and never the files, the metrics or the future (``fut`` is read by
+:meth:`MFTraj.loss` alone). Absent agents (``agent_mask`` false) and hidden steps (``mask`` false)
+never reach a result: their inputs are zeroed, recurrent states skip them, sums leave them out.
+
+Usage::
+
+    model = MFTraj(ModelConfig())
+    out = model(batch)                    # {"pred": [B, K, F, 2], "kl": [], "recon": []}
+    loss, parts = model.loss(batch, out)  # smooth-L1 + kl_weight * kl + recon_weight * recon
+
+Choices the paper leaves open, as decided here (each a field of :class:`ModelConfig` where it can
+vary): the VRNN's outputs fed to the GRU are ``phi_z(z_t) || h_t``; its ELBO (KL plus a unit-variance
+Gaussian reconstruction of the 18 features) is per agent, summed over visible steps and averaged over
+present agents, and enters the loss with small weights; p_ij is the difference of the two agents'
+positions in the target frame (``hist``) at each one's last visible step, which at t equals
+``rel_i - rel_j``; each GCN layer is followed by a LayerNorm (as CGCNN follows its gated
+convolution by a BatchNorm; ``gcn_norm``); the Linformer layer is a standard post-norm block
+(attention from the target, then a feed-forward), with its agent-axis projections sized by
+``max_agents``; the decoder adds its input back, ``O + F(F(O))``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+ABLATIONS = ("A", "B", "C", "D", "E", "F")  # paper Table 4; "F" is the full model
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes and switches of :class:`MFTraj`; the defaults give ~1,961K parameters (paper Table 3)."""
+
+    feat_dim: int = 18  # behavior features per agent and step (BMI, BTI, BCI of six centralities)
+    future_steps: int = 30  # F, predicted steps (30 Argoverse at 10 Hz, 25 highway at 5 Hz)
+    n_modes: int = 1  # K, predicted trajectories (the paper reports K = 1)
+    d_behavior: int = 128  # width of O_behavior (the GRU after the VRNN)
+    d_position: int = 128  # width of O_position (the two-layer LSTM)
+    vrnn_hidden: int = 96  # VRNN recurrent state h_t and feature/latent embeddings
+    vrnn_latent: int = 16  # VRNN latent z_t
+    gcn_layers: int = 3  # adaptive structure-aware GCN layers (paper: k in [1, 3])
+    gcn_norm: bool = True  # LayerNorm after each GCN layer (not in the paper's equation; for stability)
+    n_heads: int = 4  # Linformer attention heads
+    lin_k: int = 16  # Linformer projection length over the agent axis
+    max_agents: int = 64  # agent slots the Linformer projections cover (A must not exceed it)
+    d_ff: int = 512  # Linformer feed-forward width
+    gn_groups: int = 8  # GroupNorm groups in the residual decoder
+    kl_weight: float = 1e-3  # weight of the VRNN KL term in the loss
+    recon_weight: float = 1e-3  # weight of the VRNN feature reconstruction term (0 = KL only)
+    ablation: str = "F"  # one of ABLATIONS: A no behavior, B absolute positions, C no GCN/Linformer,
+    #                      D no Linformer, E standard GCN, F full
+
+    def __post_init__(self) -> None:
+        if self.ablation not in ABLATIONS:
+            raise ValueError(f"model: ablation must be one of {ABLATIONS}, got {self.ablation!r}")
+        if self.n_modes < 1 or self.future_steps < 1 or self.gcn_layers < 1:
+            raise ValueError("model: n_modes, future_steps and gcn_layers must be >= 1")
+        if self.node_dim % self.n_heads or self.node_dim % self.gn_groups:
+            raise ValueError(f"model: node width {self.node_dim} must divide by n_heads and gn_groups")
+
+    @property
+    def node_dim(self) -> int:
+        """Width of z^(0) = O_behavior || O_position (O_position alone without the behavior module)."""
+        return self.d_position + (0 if self.ablation == "A" else self.d_behavior)
+
+
+def _masked_step(new: torch.Tensor, old: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Take ``new`` where the step is visible (m [N, 1]), else keep ``old``."""
+    return torch.where(m, new, old.to(new.dtype))
+
+
+class VRNN(nn.Module):
+    """Variational RNN (Chung et al. 2015) over one agent's behavior features."""
+
+    def __init__(self, x_dim: int, h_dim: int, z_dim: int):
+        super().__init__()
+        self.h_dim = h_dim
+        self.phi_x = nn.Sequential(nn.Linear(x_dim, h_dim), nn.ReLU(), nn.Linear(h_dim, h_dim), nn.ReLU())
+        self.phi_z = nn.Sequential(nn.Linear(z_dim, h_dim), nn.ReLU())
+        self.prior = nn.Sequential(nn.Linear(h_dim, h_dim), nn.ReLU())
+        self.prior_mean, self.prior_std = nn.Linear(h_dim, z_dim), nn.Linear(h_dim, z_dim)
+        self.enc = nn.Sequential(nn.Linear(2 * h_dim, h_dim), nn.ReLU())
+        self.enc_mean, self.enc_std = nn.Linear(h_dim, z_dim), nn.Linear(h_dim, z_dim)
+        self.dec = nn.Sequential(nn.Linear(2 * h_dim, h_dim), nn.ReLU(), nn.Linear(h_dim, x_dim))
+        self.rnn = nn.GRUCell(2 * h_dim, h_dim)
+
+    def forward(self, x: torch.Tensor, m: torch.Tensor):
+        """x [N, H, X], m bool [N, H] -> outputs [N, H, 2h], KL [N], reconstruction NLL [N]."""
+        n, steps, _ = x.shape
+        h = x.new_zeros(n, self.h_dim)
+        kl, nll, outs = x.new_zeros(n), x.new_zeros(n), []
+        for t in range(steps):
+            mt = m[:, t, None]  # [N, 1]
+            px = self.phi_x(x[:, t])
+            pr = self.prior(h)
+            p_mu, p_sd = self.prior_mean(pr), F.softplus(self.prior_std(pr)) + 1e-4
+            en = self.enc(torch.cat([px, h], -1))
+            q_mu, q_sd = self.enc_mean(en), F.softplus(self.enc_std(en)) + 1e-4
+            # reparameterised sample in training; the posterior mean in eval (x_t is an input there too)
+            z = q_mu + q_sd * torch.randn_like(q_sd) if self.training else q_mu
+            pz = self.phi_z(z)
+            x_hat = self.dec(torch.cat([pz, h], -1))
+            q_mu, q_sd, p_mu, p_sd = q_mu.float(), q_sd.float(), p_mu.float(), p_sd.float()
+            kl_t = (torch.log(p_sd / q_sd) + (q_sd**2 + (q_mu - p_mu) ** 2) / (2 * p_sd**2) - 0.5).sum(-1)
+            nll_t = 0.5 * ((x_hat.float() - x[:, t].float()) ** 2).sum(-1)
+            kl = kl + torch.where(mt[:, 0], kl_t, 0.0)
+            nll = nll + torch.where(mt[:, 0], nll_t, 0.0)
+            h = _masked_step(self.rnn(torch.cat([px, pz], -1), h), h, mt)
+            outs.append(torch.cat([pz, h.to(pz.dtype)], -1))
+        return torch.stack(outs, 1), kl, nll
+
+
+class BehaviorEncoder(nn.Module):
+    """O_behavior = GRU(VRNN(features)), one vector per agent."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.vrnn = VRNN(cfg.feat_dim, cfg.vrnn_hidden, cfg.vrnn_latent)
+        self.gru = nn.GRUCell(2 * cfg.vrnn_hidden, cfg.d_behavior)
+        self.d = cfg.d_behavior
+
+    def forward(self, feat: torch.Tensor, m: torch.Tensor):
+        """feat [N, H, X], m bool [N, H] -> O_behavior [N, D], KL [N], reconstruction NLL [N]."""
+        o, kl, nll = self.vrnn(feat, m)  # [N, H, 2h]
+        h = feat.new_zeros(feat.shape[0], self.d)
+        for t in range(feat.shape[1]):
+            h = _masked_step(self.gru(o[:, t], h), h, m[:, t, None])
+        return h, kl, nll
+
+
+class PositionEncoder(nn.Module):
+    """O_position: a two-layer LSTM shared by all agents over per-step position vectors."""
+
+    def __init__(self, in_dim: int, d: int):
+        super().__init__()
+        self.lstm = nn.LSTM(in_dim, d, num_layers=2)
+        self.d = d
+
+    def forward(self, x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """x [N, H, C], m bool [N, H] -> last top-layer state [N, D]; hidden steps leave it unchanged."""
+        n = x.shape[0]
+        h = c = x.new_zeros(2, n, self.d)
+        for t in range(x.shape[1]):
+            _, (h1, c1) = self.lstm(x[None, :, t], (h, c))  # one step; padding never updates
+            mt = m[None, :, t, None]  # [1, N, 1]
+            h, c = _masked_step(h1, h, mt), _masked_step(c1, c, mt)
+        return h[-1]
+
+
+class AdaptiveGCNLayer(nn.Module):
+    """z_i += sum_{j != i present} sigmoid(r_ij W_g + b_g) * softplus(r_ij W_h + b_h), r_ij = z_i||z_j||p_ij."""
+
+    def __init__(self, d: int, norm: bool):
+        super().__init__()
+        self.lin = nn.Linear(2 * d + 2, 2 * d)  # W_g and W_h stacked along the output
+        self.norm = nn.LayerNorm(d) if norm else nn.Identity()
+        self.d = d
+
+    def forward(self, z: torch.Tensor, p: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        """z [B, A, D], p [B, A, A, 2] (p_ij), adj [B, A, A] (1 where j != i, both present) -> [B, A, D]."""
+        # r_ij W = z_i W_i + z_j W_j + p_ij W_p: no [B, A, A, 2D+2] concatenation is built
+        w, d = self.lin.weight, self.d
+        zi = F.linear(z, w[:, :d], self.lin.bias)  # [B, A, 2D]
+        zj = F.linear(z, w[:, d : 2 * d])  # [B, A, 2D]
+        e = zi[:, :, None] + zj[:, None] + F.linear(p.to(z.dtype), w[:, 2 * d :])  # [B, A, A, 2D]
+        g, h = e.split(d, -1)
+        msg = torch.sigmoid(g) * F.softplus(h) * adj[..., None].to(z.dtype)  # [B, A, A, D]
+        return self.norm(z + msg.sum(2))
+
+
+class MeanGCNLayer(nn.Module):
+    """Ablation E, a standard GCN layer: z_i += ReLU(W mean_{j present} z_j + b), no gate, no edges."""
+
+    def __init__(self, d: int, norm: bool):
+        super().__init__()
+        self.lin = nn.Linear(d, d)
+        self.norm = nn.LayerNorm(d) if norm else nn.Identity()
+
+    def forward(self, z: torch.Tensor, p: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        """As :class:`AdaptiveGCNLayer`; the mean runs over the present agents, i itself included (A + I)."""
+        a = adj + torch.eye(adj.shape[-1], device=adj.device, dtype=adj.dtype)  # A + I over present agents
+        a = a / a.sum(-1, keepdim=True)  # row mean, fixed weights (no gate, no p_ij)
+        return self.norm(z + F.relu(self.lin(torch.einsum("bij,bjd->bid", a.to(z.dtype), z))))
+
+
+class LinformerLayer(nn.Module):
+    """Linformer attention (Wang et al. 2020) from the target to all agents, then a feed-forward."""
+
+    def __init__(self, d: int, n_heads: int, k: int, max_agents: int, d_ff: int):
+        super().__init__()
+        self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
+        self.proj_k = nn.Linear(max_agents, k, bias=False)  # E: agents -> k
+        self.proj_v = nn.Linear(max_agents, k, bias=False)  # F: agents -> k
+        self.ff = nn.Sequential(nn.Linear(d, d_ff), nn.ReLU(), nn.Linear(d_ff, d))
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.h, self.n = n_heads, max_agents
+
+    def forward(self, z: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+        """z [B, A, D] (slot 0 the target), agent_mask [B, A] -> context of the target [B, D]."""
+        b, a, d = z.shape
+        if a > self.n:
+            raise ValueError(f"model: {a} agent slots exceed max_agents={self.n}")
+        kv = self.kv(z) * agent_mask[..., None].to(z.dtype)  # padding agents out before the projection
+        kv = F.pad(kv, (0, 0, 0, self.n - a))  # [B, n, 2D], fixed length so A never changes the sums
+        k, v = kv.split(d, -1)
+        k = self.proj_k(k.transpose(1, 2)).transpose(1, 2)  # [B, k, D]
+        v = self.proj_v(v.transpose(1, 2)).transpose(1, 2)  # [B, k, D]
+        q = self.q(z[:, :1]).view(b, 1, self.h, -1).transpose(1, 2)  # [B, h, 1, dh]
+        k = k.reshape(b, -1, self.h, d // self.h).transpose(1, 2)  # [B, h, k, dh]
+        v = v.reshape(b, -1, self.h, d // self.h).transpose(1, 2)
+        att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(d // self.h), -1)  # [B, h, 1, k]
+        x = self.norm1(z[:, 0] + self.out((att @ v).transpose(1, 2).reshape(b, d)))  # [B, D]
+        return self.norm2(x + self.ff(x))
+
+
+class ResidualDecoder(nn.Module):
+    """Y = Linear(O + F(F(O))), F = ReLU(GroupNorm(Linear)); K * F * 2 future positions."""
+
+    def __init__(self, d: int, groups: int, n_modes: int, future_steps: int):
+        super().__init__()
+        self.f = nn.Sequential(
+            nn.Linear(d, d),
+            nn.GroupNorm(groups, d),
+            nn.ReLU(),
+            nn.Linear(d, d),
+            nn.GroupNorm(groups, d),
+            nn.ReLU(),
+        )
+        self.proj = nn.Linear(d, n_modes * future_steps * 2)
+        self.k, self.t = n_modes, future_steps
+
+    def forward(self, o: torch.Tensor) -> torch.Tensor:
+        """o [B, D] -> pred [B, K, F, 2]."""
+        return self.proj(o + self.f(o)).view(o.shape[0], self.k, self.t, 2)
+
+
+class MFTraj(nn.Module):
+    """Map-free, behavior-driven trajectory prediction of the target (agent slot 0)."""
+
+    def __init__(self, cfg: ModelConfig = ModelConfig()):
+        super().__init__()
+        self.cfg, ab, d = cfg, cfg.ablation, cfg.node_dim
+        self.behavior = None if ab == "A" else BehaviorEncoder(cfg)
+        self.position = PositionEncoder(2 if ab == "B" else 4, cfg.d_position)
+        layer = MeanGCNLayer if ab == "E" else AdaptiveGCNLayer
+        self.interaction = (
+            None if ab == "C" else nn.ModuleList(layer(d, cfg.gcn_norm) for _ in range(cfg.gcn_layers))
+        )
+        self.linformer = (
+            None if ab in "CD" else LinformerLayer(d, cfg.n_heads, cfg.lin_k, cfg.max_agents, cfg.d_ff)
+        )
+        self.decoder = ResidualDecoder(d, cfg.gn_groups, cfg.n_modes, cfg.future_steps)
+
+    def forward(self, batch: dict) -> dict:
+        """batch of tensors (``fut`` never read) -> {"pred" [B, K, F, 2], "kl" [], "recon" []}."""
+        dev = self.decoder.proj.weight.device
+        get = lambda k, dt=torch.float32: torch.as_tensor(batch[k], device=dev).to(dt)
+        am = get("agent_mask", torch.bool)  # [B, A]
+        m = get("mask", torch.bool) & am[..., None]  # [B, A, H], nothing visible in an absent agent
+        b, a, steps = m.shape
+        clean = lambda x: torch.where(m[..., None], x, 0.0)  # garbage (even NaN) -> 0
+        hist = clean(get("hist"))  # [B, A, H, 2]
+        mf = m.reshape(b * a, steps)
+
+        # position encoder: disp || rel (relative), or hist (ablation B, absolute)
+        x = hist if self.cfg.ablation == "B" else torch.cat([clean(get("disp")), clean(get("rel"))], -1)
+        nodes = [self.position(x.reshape(b * a, steps, -1), mf).view(b, a, -1)]  # [B, A, Dp]
+        kl = recon = hist.new_zeros(())
+        if self.behavior is not None:
+            ob, kl_a, nll_a = self.behavior(clean(get("feat")).reshape(b * a, steps, -1), mf)
+            nodes.insert(0, ob.view(b, a, -1))  # [B, A, Db]
+            w = am.reshape(-1).float()
+            kl, recon = (kl_a * w).sum() / w.sum(), (nll_a * w).sum() / w.sum()
+        z = torch.cat(nodes, -1)  # z^(0) [B, A, D]
+
+        if self.interaction is not None:
+            # p_ij from each agent's last visible position in the target frame (= rel_i - rel_j at t)
+            last = torch.where(m, torch.arange(steps, device=dev), -1).amax(-1)  # [B, A], -1 if never seen
+            pos = hist.gather(2, last.clamp(min=0)[..., None, None].expand(b, a, 1, 2))[:, :, 0]  # [B, A, 2]
+            p = pos[:, :, None] - pos[:, None]  # [B, A, A, 2], p_ij = p_i - p_j
+            adj = (am[:, :, None] & am[:, None] & ~torch.eye(a, dtype=torch.bool, device=dev)).float()
+            for layer in self.interaction:
+                z = layer(z, p, adj)
+        ctx = z[:, 0] if self.linformer is None else self.linformer(z, am)  # [B, D]
+        return {"pred": self.decoder(ctx), "kl": kl, "recon": recon}
+
+    def loss(self, batch: dict, out: dict) -> tuple[torch.Tensor, dict]:
+        """Masked smooth-L1 on the future (best of K by masked FDE) + kl_weight * kl + recon_weight * recon."""
+        pred = out["pred"].float()  # [B, K, F, 2]
+        fm = torch.as_tensor(batch["fut_mask"], device=pred.device).bool()  # [B, F]
+        fut = torch.where(fm[..., None], torch.as_tensor(batch["fut"], device=pred.device).float(), 0.0)
+        b, k, steps, _ = pred.shape
+        if k > 1:  # the mode closest at the last observed future step
+            last = torch.where(fm, torch.arange(steps, device=fm.device), 0).amax(-1)  # [B]
+            i = torch.arange(b, device=fm.device)
+            fde = (pred[i, :, last] - fut[i, last][:, None]).norm(dim=-1)  # [B, K]
+            pred = pred[i, fde.argmin(-1)]  # [B, F, 2]
+        else:
+            pred = pred[:, 0]
+        err = F.smooth_l1_loss(pred, fut, reduction="none").sum(-1)  # [B, F]
+        traj = (err * fm).sum() / fm.sum().clamp(min=1)
+        loss = traj + self.cfg.kl_weight * out["kl"] + self.cfg.recon_weight * out["recon"]
+        return loss, {"traj": traj.detach(), "kl": out["kl"].detach(), "recon": out["recon"].detach()}
+
+
+def param_counts(model: MFTraj) -> dict[str, int]:
+    """Trainable parameters per top-level module (0 where ablated) and ``"total"``."""
+    names = ("behavior", "position", "interaction", "linformer", "decoder")
+    counts = {
+        n: sum(p.numel() for p in getattr(model, n).parameters()) if getattr(model, n) is not None else 0
+        for n in names
+    }
+    counts["total"] = sum(p.numel() for p in model.parameters())
+    return counts

@@ -1,0 +1,828 @@
+"""Numba kernels for MFTraj's behaviour features: graph centralities per frame, criteria per track.
+
+This module owns the arithmetic of the behaviour-aware module (paper section 3.2): the dynamic
+geometric graph of each frame, its six centralities, and the magnitude / tendency / curvature
+indices (BMI, BTI, BCI) along each track. It is pure: arrays in, arrays out, no I/O, no logging,
+no global state; it imports only numpy and numba (plus ``math`` and ``warnings`` from the standard
+library). Batching uses CSR offsets: frame ``k`` is rows ``frame_offsets[k]:frame_offsets[k+1]``,
+track ``k`` is rows ``track_offsets[k]:track_offsets[k+1]``. The batch kernels are
+``parallel=True`` with ``prange`` over frames (tracks); each iteration writes only its own rows, so
+the output is bit-identical for any thread count. Definitions, options and every deviation from the
+paper are in ``docs/features.md``. Set ``OPENBLAS_NUM_THREADS=1`` before numpy/scipy load: LAPACK
+threads inside the prange threads oversubscribe the cores.
+
+Without numba the same code runs as plain Python (one warning at import, orders of magnitude
+slower).
+"""
+
+import math
+import warnings
+
+import numpy as np
+
+try:
+    import numba
+    from numba import njit, prange
+except ImportError:  # pragma: no cover - exercised by a subprocess test
+    numba = None
+    prange = range
+
+    def njit(*args, **kwargs):
+        """Stand-in for ``numba.njit``: return the function unchanged."""
+        if len(args) == 1 and callable(args[0]) and not kwargs:
+            return args[0]
+        return lambda f: f
+
+    warnings.warn(
+        "numba is not installed: feature kernels run in pure Python, orders of magnitude slower; "
+        "pip install numba",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+
+__all__ = [
+    "BINARY",
+    "CENTRALITY_COLUMNS",
+    "CRITERIA_COLUMNS",
+    "DEFAULT_D_MIN_M",
+    "DEFAULT_KATZ_ALPHA_REL",
+    "DEFAULT_POWER_TERMS",
+    "DEFAULT_RADIUS_M",
+    "DISTANCE",
+    "INVERSE",
+    "TAYLOR_TERMS",
+    "TIE_RTOL",
+    "WEIGHTING_NAMES",
+    "compute_behavior_criteria",
+    "compute_frame_centralities",
+    "get_threads",
+    "set_threads",
+]
+
+# Edge weighting codes (A_ij for an edge, d_ij <= r, i != j; d = max(d_ij, d_min)).
+DISTANCE = 0  # A_ij = d, the paper's eq. (5); edge length d
+INVERSE = 1  # A_ij = 1 / d; edge length d
+BINARY = 2  # A_ij = 1; edge length 1 (hops)
+WEIGHTING_NAMES = ("distance", "inverse", "binary")  # index = code
+
+CENTRALITY_COLUMNS = ("degree", "closeness", "eigenvector", "betweenness", "power", "katz")
+CRITERIA_COLUMNS = tuple(f"{index}_{name}" for index in ("bmi", "bti", "bci") for name in CENTRALITY_COLUMNS)
+
+DEFAULT_RADIUS_M = 30.0  # proximity threshold r (~100 ft, HLTP's choice)
+DEFAULT_D_MIN_M = 1.0  # distances below this are read as d_min (weights and lengths)
+DEFAULT_KATZ_ALPHA_REL = 0.5  # Katz alpha = katz_alpha_rel / lambda_max(A of the frame)
+DEFAULT_POWER_TERMS = 20  # K of the paper-literal power series (even: the sum is positive)
+TIE_RTOL = 1e-12  # two path lengths within this relative gap are equally short
+TAYLOR_TERMS = 18  # terms of exp(A_hat); truncation error < sum_{k>18} 1/k! < 1e-17
+
+_DBL_MAX = 1.7976931348623157e308
+
+
+# ----------------------------------------------------------------------------------- graph helpers
+@njit(cache=True)
+def _build_graph(pos, radius_m, weighting, d_min_m):
+    """Neighbour lists of one frame (CSR, ascending neighbour index) with weights and lengths."""
+    n = pos.shape[0]
+    count = np.zeros(n, np.int64)
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = pos[j, 0] - pos[i, 0]
+            dy = pos[j, 1] - pos[i, 1]
+            if math.sqrt(dx * dx + dy * dy) <= radius_m:
+                count[i] += 1
+                count[j] += 1
+    indptr = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        indptr[i + 1] = indptr[i] + count[i]
+    nbr = np.empty(indptr[n], np.int64)
+    weight = np.empty(indptr[n], np.float64)
+    length = np.empty(indptr[n], np.float64)
+    fill = indptr[:n].copy()
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = pos[j, 0] - pos[i, 0]
+            dy = pos[j, 1] - pos[i, 1]
+            d = math.sqrt(dx * dx + dy * dy)
+            if d <= radius_m:
+                d = max(d, d_min_m)
+                if weighting == DISTANCE:
+                    w, ell = d, d
+                elif weighting == INVERSE:
+                    w, ell = 1.0 / d, d
+                else:
+                    w, ell = 1.0, 1.0
+                for a, b in ((i, j), (j, i)):
+                    nbr[fill[a]] = b
+                    weight[fill[a]] = w
+                    length[fill[a]] = ell
+                    fill[a] += 1
+    return indptr, nbr, weight, length
+
+
+@njit(cache=True)
+def _components(indptr, nbr):
+    """Connected components: ``members`` grouped by component (ascending inside), ``comp_ptr``."""
+    n = indptr.shape[0] - 1
+    label = np.full(n, -1, np.int64)
+    queue = np.empty(n, np.int64)
+    ncomp = 0
+    for s in range(n):
+        if label[s] >= 0:
+            continue
+        label[s] = ncomp
+        queue[0] = s
+        head, tail = 0, 1
+        while head < tail:
+            v = queue[head]
+            head += 1
+            for e in range(indptr[v], indptr[v + 1]):
+                w = nbr[e]
+                if label[w] < 0:
+                    label[w] = ncomp
+                    queue[tail] = w
+                    tail += 1
+        ncomp += 1
+    comp_ptr = np.zeros(ncomp + 1, np.int64)
+    for v in range(n):
+        comp_ptr[label[v] + 1] += 1
+    for c in range(ncomp):
+        comp_ptr[c + 1] += comp_ptr[c]
+    members = np.empty(n, np.int64)
+    fill = comp_ptr[:ncomp].copy()
+    for v in range(n):
+        members[fill[label[v]]] = v
+        fill[label[v]] += 1
+    return members, comp_ptr
+
+
+@njit(cache=True)
+def _heap_push(key, node, size, k, v):
+    """Push (k, v) on a binary min-heap stored in ``key``/``node``; return the new size."""
+    i = size
+    while i > 0:
+        parent = (i - 1) // 2
+        if key[parent] < k or (key[parent] == k and node[parent] < v):
+            break
+        key[i] = key[parent]
+        node[i] = node[parent]
+        i = parent
+    key[i] = k
+    node[i] = v
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(key, node, size):
+    """Pop the minimum of the heap; return (key, node, new size)."""
+    top_k, top_v = key[0], node[0]
+    size -= 1
+    k, v = key[size], node[size]
+    i = 0
+    while True:
+        child = 2 * i + 1
+        if child >= size:
+            break
+        if child + 1 < size and (
+            key[child + 1] < key[child] or (key[child + 1] == key[child] and node[child + 1] < node[child])
+        ):
+            child += 1
+        if k < key[child] or (k == key[child] and v < node[child]):
+            break
+        key[i] = key[child]
+        node[i] = node[child]
+        i = child
+    if size > 0:
+        key[i] = k
+        node[i] = v
+    return top_k, top_v, size
+
+
+@njit(cache=True)
+def _paths(members, indptr, nbr, length, closeness, betweenness):
+    """Closeness and Brandes betweenness of one component (size >= 2), written at global rows.
+
+    Dijkstra from every source s. Relaxing the edge v -> u from a settled v, a length within
+    ``TIE_RTOL`` of u's best so far makes v one more shortest-path predecessor of u (sigma_u +=
+    sigma_v); a strictly shorter one makes v the only one. Only settled nodes relax, so the
+    predecessor graph is acyclic whatever the lengths; then Brandes' backward pass accumulates
+    delta_s(v) = sum_{w: v in P(w)} sigma_v / sigma_w (1 + delta_s(w)), and closeness is
+    (n_c - 1) / sum_t dist(s, t).
+
+    The queue is a bucket queue (Dial) of width w = l_min / 2: a node in the lowest non-empty bucket
+    has its final distance, since any other path to it leaves a node of that bucket or later by an
+    edge >= l_min > w, and each of its predecessors lies >= l_min (1 - tiny) closer, in an earlier
+    bucket. A push costs O(1) where a binary heap (the fallback, when the buckets would be too many
+    or too narrow for the tie tolerance) costs O(log m).
+    """
+    n = indptr.shape[0] - 1
+    nc = members.shape[0]
+    lmin = np.inf
+    lmax = 0.0
+    mc = 0
+    for v in members:
+        mc += indptr[v + 1] - indptr[v]
+        for e in range(indptr[v], indptr[v + 1]):
+            lmin = min(lmin, length[e])
+            lmax = max(lmax, length[e])
+    width = 0.5 * lmin
+    bound = nc * lmax  # any tentative distance: a shortest path (< nc edges) plus one edge
+    use_buckets = TIE_RTOL * bound < 0.25 * lmin and bound / width < 8.0 * mc + 1024.0
+    nb = int(bound / width) + 2 if use_buckets else 1
+    head = np.full(nb, -1, np.int64)  # bucket b: entries head[b], link[head[b]], ... (-1 ends)
+    link = np.empty(mc + 1, np.int64)
+    qnode = np.empty(mc + 1, np.int64)
+    qkey = np.empty(mc + 1, np.float64)
+    dist = np.full(n, np.inf)
+    sigma = np.zeros(n)
+    delta = np.zeros(n)
+    settled = np.zeros(n, np.bool_)
+    order = np.empty(nc, np.int64)  # settle order
+    npred = np.zeros(n, np.int64)  # predecessors of v: preds[indptr[v]:indptr[v] + npred[v]]
+    preds = np.empty(indptr[n], np.int64)
+    for s in members:
+        for v in members:
+            dist[v] = np.inf
+            delta[v] = 0.0
+            sigma[v] = 0.0
+            npred[v] = 0
+            settled[v] = False
+        dist[s] = 0.0
+        sigma[s] = 1.0
+        nset = 0
+        if use_buckets:
+            qnode[0] = s
+            link[0] = -1
+            head[0] = 0
+            used = 1
+            cur = 0
+            top = 0
+        else:
+            used = _heap_push(qkey, qnode, 0, 0.0, s)
+        while nset < nc:
+            if use_buckets:
+                while head[cur] < 0:
+                    cur += 1
+                entry = head[cur]
+                head[cur] = link[entry]
+                v = qnode[entry]
+            else:
+                if used == 0:
+                    break
+                _, v, used = _heap_pop(qkey, qnode, used)
+            if settled[v]:
+                continue  # stale entry: v was settled from a shorter one
+            settled[v] = True
+            order[nset] = v
+            nset += 1
+            dv = dist[v]
+            sv = sigma[v]
+            for e in range(indptr[v], indptr[v + 1]):
+                u = nbr[e]
+                nd = dv + length[e]
+                du = dist[u]
+                if nd <= du + TIE_RTOL * du:  # as short as the best so far, or shorter
+                    if settled[u]:
+                        continue  # (only with lengths below the tie tolerance: heap mode)
+                    if du == np.inf or nd < du - TIE_RTOL * du:  # strictly shorter: a new best
+                        npred[u] = 0
+                        sigma[u] = 0.0
+                    if nd < du:
+                        dist[u] = nd
+                        if use_buckets:
+                            b = int(nd / width)
+                            qnode[used] = u
+                            link[used] = head[b]
+                            head[b] = used
+                            used += 1
+                            top = max(top, b)
+                        else:
+                            used = _heap_push(qkey, qnode, used, nd, u)
+                    preds[indptr[u] + npred[u]] = v
+                    npred[u] += 1
+                    sigma[u] += sv
+        if use_buckets:
+            head[: top + 1] = -1  # drop stale entries
+        total_dist = 0.0
+        for k in range(nset):
+            total_dist += dist[order[k]]
+        closeness[s] = (nset - 1) / total_dist
+        for k in range(nset - 1, 0, -1):
+            w = order[k]
+            coeff = (1.0 + delta[w]) / sigma[w]
+            for p in range(indptr[w], indptr[w] + npred[w]):
+                u = preds[p]
+                delta[u] += sigma[u] * coeff
+            betweenness[w] += 0.5 * delta[w]  # undirected: each unordered pair counted once
+
+
+@njit(cache=True)
+def _power_taylor(members, local, indptr, nbr, weight, power):
+    """diag(expm(A_hat)), A_hat = D^-1/2 A D^-1/2, of one component by a truncated Taylor series.
+
+    With X_q = A_hat^q (dense, symmetric; built by sparse row products) and
+    (A_hat^(2q))_ii = sum_j X_q[i, j]^2, (A_hat^(2q-1))_ii = sum_j X_q[i, j] X_(q-1)[i, j], the
+    TAYLOR_TERMS / 2 - 1 products give every term k <= TAYLOR_TERMS. The spectral radius of A_hat
+    is <= 1, so |(A_hat^k)_ii| <= 1 and the truncation error is < sum_{k > K} 1/k! (< 1e-17 at
+    K = 18) against a value >= 1/e.
+    """
+    nc = members.shape[0]
+    strength = np.zeros(nc)
+    for a in range(nc):
+        for e in range(indptr[members[a]], indptr[members[a] + 1]):
+            strength[a] += weight[e]
+    base = indptr[members[0]]  # the component's slots are contiguous only per node: index by e - base
+    ahat = np.empty(indptr[members[nc - 1] + 1] - base)
+    for a in range(nc):
+        for e in range(indptr[members[a]], indptr[members[a] + 1]):
+            ahat[e - base] = weight[e] / math.sqrt(strength[a] * strength[local[nbr[e]]])
+    prev = np.eye(nc)
+    cur = np.zeros((nc, nc))
+    nxt = np.empty((nc, nc))  # three buffers rotate: no allocation (and page faults) per product
+    for a in range(nc):
+        for e in range(indptr[members[a]], indptr[members[a] + 1]):
+            cur[a, local[nbr[e]]] = ahat[e - base]
+    acc = np.ones(nc)  # k = 0
+    fact = 1.0
+    for q in range(1, TAYLOR_TERMS // 2 + 1):
+        if q > 1:
+            nxt[:, :] = 0.0
+            for a in range(nc):
+                for e in range(indptr[members[a]], indptr[members[a] + 1]):
+                    b = local[nbr[e]]
+                    coef = ahat[e - base]
+                    for c in range(nc):  # whole rows: faster than the symmetric half here
+                        nxt[a, c] += coef * cur[b, c]
+            prev, cur, nxt = cur, nxt, prev
+        fact_odd = fact * (2 * q - 1)
+        fact = fact_odd * (2 * q)
+        for a in range(nc):
+            odd = 0.0
+            even = 0.0
+            for c in range(nc):
+                odd += cur[a, c] * prev[a, c]
+                even += cur[a, c] * cur[a, c]
+            acc[a] += odd / fact_odd + even / fact
+    for a in range(nc):
+        power[members[a]] = acc[a]
+
+
+@njit(cache=True)
+def _cholesky_solve(chol, b):
+    """Solve L L^T x = b for a lower-triangular Cholesky factor L."""
+    n = b.shape[0]
+    y = np.empty(n)
+    for i in range(n):  # L y = b
+        total = b[i]
+        for j in range(i):
+            total -= chol[i, j] * y[j]
+        y[i] = total / chol[i, i]
+    for i in range(n - 1, -1, -1):  # L^T x = y, column-oriented, in place
+        y[i] /= chol[i, i]
+        for j in range(i):
+            y[j] -= chol[i, j] * y[i]
+    return y
+
+
+@njit(cache=True)
+def _perron(adj, lam1, lam2):
+    """Perron vector of an irreducible non-negative symmetric ``adj`` by inverse iteration.
+
+    Shift sigma = lam1 (1 + 1e-8): sigma I - adj is positive definite with margin 1e-8 lam1, far
+    above LAPACK's eigenvalue error (~n eps lam1), so one Cholesky factorisation serves every step.
+    Each step shrinks the other eigen-directions by rho = (sigma - lam1) / (sigma - lam2); the
+    caller guarantees lam1 - lam2 >= 1e-6 lam1 (rho < 0.01), and the steps run until
+    rho^k < 1e-18 with one more for the start vector (uniform, so never orthogonal to the positive
+    Perron vector). All iterates stay positive: (sigma I - adj)^-1 is a positive matrix.
+    """
+    nc = adj.shape[0]
+    delta = 1e-8 * lam1
+    rho = delta / (lam1 - lam2 + delta)
+    steps = 2 + math.ceil(math.log(1e-18) / math.log(rho))
+    shifted = -adj
+    for a in range(nc):
+        shifted[a, a] += lam1 + delta
+    chol = np.linalg.cholesky(shifted)
+    x = np.full(nc, 1.0 / math.sqrt(nc))
+    for _ in range(steps):
+        y = _cholesky_solve(chol, x)
+        norm = 0.0
+        for i in range(nc):
+            norm += y[i] * y[i]
+        norm = math.sqrt(norm)
+        for i in range(nc):
+            x[i] = y[i] / norm
+    return x
+
+
+@njit(cache=True)
+def _katz(members, local, indptr, nbr, weight, alpha, rho, katz):
+    """Katz x = sum_k (alpha A)^k 1 = (I - alpha A)^-1 1 of one component.
+
+    rho = alpha lambda_1 of the component (<= katz_alpha_rel < 1). Up to rho = 0.9 the Neumann
+    series on the sparse A (all terms >= 0, no cancellation): ||(alpha A)^j t|| <= rho^j ||t||, so
+    stopping once ||t|| rho / (1 - rho) <= 1e-17 ||x|| bounds the tail's 2-norm by 1e-17 ||x||
+    (<= 390 products). Above, a Cholesky solve: I - alpha A is positive definite with eigenvalues
+    in [1 - rho, 1 + rho].
+    """
+    nc = members.shape[0]
+    if rho > 0.9:
+        system = np.eye(nc)
+        for a in range(nc):
+            for e in range(indptr[members[a]], indptr[members[a] + 1]):
+                system[a, local[nbr[e]]] -= alpha * weight[e]
+        x = _cholesky_solve(np.linalg.cholesky(system), np.ones(nc))
+        for a in range(nc):
+            katz[members[a]] = x[a]
+        return
+    x = np.ones(nc)
+    term = np.ones(nc)
+    nxt = np.empty(nc)
+    xnorm = math.sqrt(nc)
+    tnorm = xnorm
+    while tnorm * rho > 1e-17 * (1.0 - rho) * xnorm:
+        tnorm = 0.0
+        for a in range(nc):
+            total = 0.0
+            for e in range(indptr[members[a]], indptr[members[a] + 1]):
+                total += weight[e] * term[local[nbr[e]]]
+            nxt[a] = alpha * total
+            tnorm += nxt[a] * nxt[a]
+        tnorm = math.sqrt(tnorm)
+        xnorm = 0.0
+        for a in range(nc):
+            term[a] = nxt[a]
+            x[a] += nxt[a]
+            xnorm += x[a] * x[a]
+        xnorm = math.sqrt(xnorm)
+    for a in range(nc):
+        katz[members[a]] = x[a]
+
+
+@njit(cache=True)
+def _truncated_exp(x, terms):
+    """sum_{k=0..terms} x^k / k!, each partial sum clipped to +-DBL_MAX (never inf or NaN)."""
+    total = 1.0
+    term = 1.0
+    for k in range(1, terms + 1):
+        term = min(max(term * (x / k), -_DBL_MAX), _DBL_MAX)
+        total = min(max(total + term, -_DBL_MAX), _DBL_MAX)
+    return total
+
+
+@njit(cache=True)
+def _frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness, paper_eigenvector,
+           paper_power, power_terms, out):
+    """All six centralities of one frame into ``out`` (n, 6); see compute_frame_centralities."""
+    n = pos.shape[0]
+    if n == 0:
+        return
+    indptr, nbr, weight, length = _build_graph(pos, radius_m, weighting, d_min_m)
+    members, comp_ptr = _components(indptr, nbr)
+    ncomp = comp_ptr.shape[0] - 1
+    local = np.empty(n, np.int64)
+    for c in range(ncomp):
+        for a in range(comp_ptr[c + 1] - comp_ptr[c]):
+            local[members[comp_ptr[c] + a]] = a
+    closeness = np.zeros(n)
+    betweenness = np.zeros(n)
+    power = np.ones(n)  # isolated node: exp(0) = 1
+    katz = np.ones(n)  # isolated node: (1 - alpha 0)^-1 1 = 1
+    lam1s = np.zeros(ncomp)  # largest eigenvalue of each component's A
+    for i in range(n):
+        out[i, 0] = indptr[i + 1] - indptr[i]
+        out[i, 2] = 0.0
+    for c in range(ncomp):
+        mem = members[comp_ptr[c]:comp_ptr[c + 1]]
+        nc = mem.shape[0]
+        if nc == 1:
+            continue
+        adj = np.zeros((nc, nc))
+        for a in range(nc):
+            for e in range(indptr[mem[a]], indptr[mem[a] + 1]):
+                adj[a, local[nbr[e]]] = weight[e]
+        # weights > 0 on a connected component: lam[-1] is simple, its eigenvector positive
+        if paper_power:
+            lam, vec = np.linalg.eigh(adj)
+            v1 = vec[:, nc - 1].copy()
+            for a in range(nc):
+                total = 0.0
+                for b in range(nc):
+                    total += vec[a, b] * vec[a, b] * _truncated_exp(lam[b], power_terms)
+                power[mem[a]] = min(max(total, -_DBL_MAX), _DBL_MAX)
+        else:
+            lam = np.linalg.eigvalsh(adj)
+            if lam[nc - 1] - lam[nc - 2] >= 1e-6 * lam[nc - 1]:
+                v1 = _perron(adj, lam[nc - 1], lam[nc - 2])
+            else:  # nearly degenerate: inverse iteration would crawl
+                lam, vec = np.linalg.eigh(adj)
+                v1 = vec[:, nc - 1].copy()
+            _power_taylor(mem, local, indptr, nbr, weight, power)
+        lam1s[c] = lam[nc - 1]
+        if paper_eigenvector:
+            for a in range(nc):
+                strength = 0.0
+                for e in range(indptr[mem[a]], indptr[mem[a] + 1]):
+                    strength += weight[e]
+                out[mem[a], 2] = strength / lam1s[c]
+        else:
+            total = 0.0
+            norm = 0.0
+            for a in range(nc):
+                total += v1[a]
+                norm += v1[a] * v1[a]
+            scale = 1.0 / math.sqrt(norm)
+            if total < 0.0:
+                scale = -scale
+            for a in range(nc):
+                out[mem[a], 2] = v1[a] * scale
+        _paths(mem, indptr, nbr, length, closeness, betweenness)
+        if paper_closeness:
+            for a in range(nc):
+                v = mem[a]
+                total = 0.0
+                for e in range(indptr[v], indptr[v + 1]):
+                    total += length[e]
+                closeness[v] = (indptr[v + 1] - indptr[v] - 1) / total
+    lam_frame = 0.0
+    for c in range(ncomp):
+        lam_frame = max(lam_frame, lam1s[c])
+    alpha = katz_alpha_rel / lam_frame if lam_frame > 0.0 else 0.0
+    for c in range(ncomp):
+        if comp_ptr[c + 1] - comp_ptr[c] > 1:
+            _katz(members[comp_ptr[c]:comp_ptr[c + 1]], local, indptr, nbr, weight, alpha,
+                  alpha * lam1s[c], katz)
+    for i in range(n):
+        out[i, 1] = closeness[i]
+        out[i, 3] = betweenness[i]
+        out[i, 4] = power[i]
+        out[i, 5] = katz[i]
+
+
+@njit(cache=True, parallel=True)
+def _frames(positions, frame_offsets, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness,
+            paper_eigenvector, paper_power, power_terms, out):
+    """Batch driver: one prange iteration per frame, each writing only its own rows of ``out``."""
+    for k in prange(frame_offsets.shape[0] - 1):
+        a = frame_offsets[k]
+        b = frame_offsets[k + 1]
+        _frame(positions[a:b], radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness,
+               paper_eigenvector, paper_power, power_terms, out[a:b])
+
+
+@njit(cache=True, parallel=True)
+def _criteria(values, times_s, track_offsets, cumulative_degree, out):
+    """Batch driver of compute_behavior_criteria: one prange iteration per track."""
+    ncol = values.shape[1]
+    for k in prange(track_offsets.shape[0] - 1):
+        start = track_offsets[k]
+        stop = track_offsets[k + 1]
+        for c in range(ncol):
+            cumulative = 0.0
+            j_prev = 0.0
+            g_prev = 0.0
+            for t in range(start, stop):
+                j = values[t, c]
+                if c == 0 and cumulative_degree:
+                    cumulative += j
+                    j = cumulative
+                out[t, c] = abs(j)
+                if t > start:
+                    h1 = times_s[t] - times_s[t - 1]
+                    g = (j - j_prev) / h1
+                    out[t, ncol + c] = abs(g)
+                    if t > start + 1:
+                        h2 = times_s[t - 1] - times_s[t - 2]
+                        out[t, 2 * ncol + c] = abs(2.0 * (g - g_prev) / (h1 + h2))
+                    g_prev = g
+                j_prev = j
+
+
+# ------------------------------------------------------------------------------------- public API
+def _offsets(offsets, n_rows, name):
+    """Validate CSR offsets: int64, (K+1,), offsets[0] == 0, non-decreasing, offsets[-1] == n_rows."""
+    arr = np.asarray(offsets)
+    if arr.ndim != 1 or arr.shape[0] < 1:
+        raise ValueError(f"{name} must be a 1-D array of K+1 >= 1 offsets, got shape {arr.shape}")
+    if arr.shape[0] > 1 and not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name} must hold integers, got dtype {arr.dtype}")
+    arr = np.ascontiguousarray(arr, dtype=np.int64)
+    if arr[0] != 0 or arr[-1] != n_rows or np.any(np.diff(arr) < 0):
+        raise ValueError(f"{name} must start at 0, never decrease and end at the row count {n_rows}")
+    return arr
+
+
+def compute_frame_centralities(
+    positions,
+    frame_offsets,
+    radius_m=DEFAULT_RADIUS_M,
+    weighting=DISTANCE,
+    d_min_m=DEFAULT_D_MIN_M,
+    katz_alpha_rel=DEFAULT_KATZ_ALPHA_REL,
+    paper_closeness=False,
+    paper_eigenvector=False,
+    paper_power=False,
+    power_terms=DEFAULT_POWER_TERMS,
+):
+    r"""Six centralities of every agent in the dynamic geometric graph of its frame.
+
+    The graph of a frame has one node per row of the frame and an edge (i, j), i != j, wherever
+    the Euclidean distance :math:`d_{ij} \le r` (paper eqs. 3-5); no self-loops. Every distance
+    below ``d_min_m`` is read as ``d_min_m``: :math:`\tilde d_{ij} = \max(d_{ij}, d_{min})`.
+    Weights :math:`A_{ij}` are :math:`\tilde d_{ij}` (``DISTANCE``, the paper's eq. 5),
+    :math:`1/\tilde d_{ij}` (``INVERSE``) or 1 (``BINARY``); path lengths :math:`\ell_{ij}` are
+    :math:`\tilde d_{ij}` for ``DISTANCE`` and ``INVERSE``, 1 (hops) for ``BINARY``. The floor
+    keeps coincident agents (duplicates, a glitch; real vehicle centres are never < 1 m apart) from
+    giving zero-length paths or zero weights, so every quantity below stays finite and unique.
+
+    Columns (textbook definitions, per connected component where it matters):
+
+    0. degree :math:`|N_i|` (the paper's cumulative sum over time is ``compute_behavior_criteria``'s
+       ``cumulative_degree``).
+    1. closeness :math:`(n_c - 1) / \sum_j \mathrm{dist}(i, j)` over the :math:`n_c - 1` nodes of
+       i's component, shortest-path distances with lengths :math:`\ell`; 0 for an isolated node
+       (networkx ``closeness_centrality(G, distance=..., wf_improved=False)``).
+       With ``paper_closeness``: the paper's :math:`(|N_i| - 1) / \sum_{j \in N_i} \ell_{ij}`
+       over direct neighbours only, 0 when :math:`N_i` is empty.
+    2. eigenvector: the Perron eigenvector of the component's A, sign made positive, unit L2 norm
+       per component; 0 for an isolated node (networkx ``eigenvector_centrality_numpy`` on the
+       component). With ``paper_eigenvector``: the paper's
+       :math:`\sum_{j \in N_i} A_{ij} / \lambda_1`, :math:`\lambda_1` the largest eigenvalue of
+       the component's A (the paper leaves which eigenvalue open); 0 for an isolated node.
+       Computed from ``eigvalsh`` (:math:`\lambda_1, \lambda_2`) and inverse iteration with one
+       Cholesky factorisation (``_perron``); ``eigh`` when :math:`\lambda_1 - \lambda_2 <
+       10^{-6} \lambda_1`, where inverse iteration would crawl.
+    3. betweenness: Brandes, lengths :math:`\ell`, unnormalised, each unordered pair (s, t) counted
+       once: :math:`\sum_{s<t} \sigma_{st}(i) / \sigma_{st}` (networkx
+       ``betweenness_centrality(G, weight=..., normalized=False)``). Two path lengths within a
+       relative ``TIE_RTOL`` = 1e-12 count as equally short, so mathematically equal paths
+       (collinear agents, symmetric detours) tie although their float sums differ in the last bit;
+       sums of <= 300 float lengths err by < 4e-14 relative.
+    4. power (subgraph centrality of the normalised graph): :math:`\mathrm{diag}(\exp \hat A)`,
+       :math:`\hat A = D^{-1/2} A D^{-1/2}`, D the weighted degrees. Its eigenvalues lie in
+       [-1, 1], so the value lies in [1/e, e] and never overflows; isolated node exp(0) = 1.
+       Computed by the Taylor series to k = ``TAYLOR_TERMS`` = 18 with sparse products (error
+       < 1e-17, see ``_power_taylor``; cheaper than a second eigendecomposition, of
+       :math:`\hat A \ne A`). With ``paper_power``: the paper's :math:`\sum_{k=0}^{K} (A^k)_{ii}/k!`
+       with the raw A truncated at K = ``power_terms``, evaluated as
+       :math:`\sum_m V_{im}^2 e_K(\lambda_m)` from the eigendecomposition of A. Finiteness: all
+       :math:`|\lambda_m| \le \lambda_1 \le (n-1) \max A_{ij}`, which is <= 299 * 100 = 29,900 for
+       300 agents and r <= 100 m (DISTANCE; INVERSE and BINARY: <= 299 / d_min and 299); for
+       :math:`|x| \ge K`, :math:`|e_K(x)| \le (K+1) |x|^K / K!` (the terms grow up to k = |x|),
+       i.e. < 3e72 at K = 20 and |x| <= 29,900, and :math:`|e_K(x)| \le e^K` below; since
+       :math:`\sum_m V_{im}^2 = 1` the sum obeys the same bound (finite up to |x| ~ 1e16). For even K, :math:`e_K(x) > 0` for
+       every real x, so no cancellation occurs. Outside these bounds each partial sum is clipped
+       to +-1.797e308 (no inf, no NaN).
+    5. Katz: :math:`x = (I - \alpha A)^{-1} \beta \mathbf 1`, :math:`\beta = 1`,
+       :math:`\alpha` = ``katz_alpha_rel`` / :math:`\lambda_{max}` (A of the whole frame), so
+       :math:`\alpha \lambda_{max} < 1` always and :math:`1 \le x_i \le \sqrt{n_c}/(1-rel)`
+       (finite); isolated node 1 (networkx ``katz_centrality_numpy(G, alpha, beta=1,
+       normalized=False)``). The paper's series :math:`\sum_k \sum_j \alpha^k A^k_{ij}` is the
+       same quantity summed in closed form; its :math:`\beta^k` is read as :math:`\beta = 1`.
+       Summed as its Neumann series on the sparse A (all terms >= 0), or solved by Cholesky when
+       :math:`\alpha\lambda_1 > 0.9` (see ``_katz``).
+
+    Per component one symmetric eigenvalue computation of A (``eigvalsh``, or ``eigh`` for paper
+    power) serves eigenvector, Katz's :math:`\lambda_{max}` and paper power; one Dijkstra per
+    source (a bucket queue) serves closeness and betweenness.
+
+    Threads: the batch runs ``prange`` over frames. LAPACK's own threads (OpenBLAS) inside those
+    threads oversubscribe the cores (measured: 2 numba threads slower than 1); run with
+    ``OPENBLAS_NUM_THREADS=1`` set before numpy/scipy are first imported.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (M, 2), float64
+        Agent positions in metres, rows grouped by frame. Must be finite.
+    frame_offsets : ndarray, shape (F + 1,), int64
+        Frame k is rows ``frame_offsets[k]:frame_offsets[k+1]``; ``frame_offsets[0] == 0``,
+        ``frame_offsets[-1] == M``. Empty frames (equal offsets) and F = 0 are allowed.
+    radius_m : float
+        Proximity threshold r in metres, > 0 and finite (edge iff d <= r).
+    weighting : int
+        ``DISTANCE`` (0), ``INVERSE`` (1) or ``BINARY`` (2).
+    d_min_m : float
+        Distance floor d_min in metres, > 0 and finite.
+    katz_alpha_rel : float
+        Katz decay relative to 1 / lambda_max of the frame, in [0, 1).
+    paper_closeness, paper_eigenvector, paper_power : bool
+        Use the paper-literal formula for that column instead of the textbook one.
+    power_terms : int
+        K of the paper-literal power series, >= 0 (even K keeps it positive).
+
+    Returns
+    -------
+    ndarray, shape (M, 6), float64
+        Columns ``CENTRALITY_COLUMNS``, row-aligned with ``positions``. Finite for any finite
+        input. A one-agent frame gives (0, 0, 0, 0, 1, 1).
+
+    Raises
+    ------
+    ValueError
+        On a wrong shape, non-finite positions, inconsistent offsets or an out-of-range option.
+    """
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 2:
+        raise ValueError(f"positions must have shape (M, 2), got {pos.shape}")
+    if not np.all(np.isfinite(pos)):
+        raise ValueError("positions must be finite (impute or drop NaN rows before the kernels)")
+    offsets = _offsets(frame_offsets, pos.shape[0], "frame_offsets")
+    if not (math.isfinite(radius_m) and radius_m > 0.0):
+        raise ValueError(f"radius_m must be finite and > 0, got {radius_m}")
+    if not (math.isfinite(d_min_m) and d_min_m > 0.0):
+        raise ValueError(f"d_min_m must be finite and > 0, got {d_min_m}")
+    if weighting not in (DISTANCE, INVERSE, BINARY):
+        raise ValueError(f"weighting must be DISTANCE (0), INVERSE (1) or BINARY (2), got {weighting}")
+    if not 0.0 <= katz_alpha_rel < 1.0:
+        raise ValueError(f"katz_alpha_rel must lie in [0, 1), got {katz_alpha_rel}")
+    if int(power_terms) != power_terms or power_terms < 0:
+        raise ValueError(f"power_terms must be an integer >= 0, got {power_terms}")
+    out = np.zeros((pos.shape[0], len(CENTRALITY_COLUMNS)), np.float64)
+    _frames(pos, offsets, float(radius_m), int(weighting), float(d_min_m), float(katz_alpha_rel),
+            bool(paper_closeness), bool(paper_eigenvector), bool(paper_power), int(power_terms), out)
+    return out
+
+
+def compute_behavior_criteria(values, times_s, track_offsets, cumulative_degree=False):
+    r"""Behaviour magnitude, tendency and curvature indices (BMI, BTI, BCI) along each track.
+
+    For each track and each of the six centrality columns J, with backward differences over the
+    real steps :math:`h_1 = t_i - t_{i-1}`, :math:`h_2 = t_{i-1} - t_{i-2}`:
+
+    .. math::
+
+        \mathrm{BMI} = |J_i|, \quad
+        \mathrm{BTI} = \left|\frac{J_i - J_{i-1}}{h_1}\right|, \quad
+        \mathrm{BCI} = \left|\frac{2}{h_1 + h_2}\left(\frac{J_i - J_{i-1}}{h_1}
+                       - \frac{J_{i-1} - J_{i-2}}{h_2}\right)\right|
+
+    (paper eqs. 12-14, whose second-derivative formula has a typo). Only the current and earlier
+    rows enter, so no output depends on the future. At a track's start BTI = 0 on its first row and
+    BCI = 0 on its first two rows. With ``cumulative_degree`` column 0 is first replaced by the
+    paper's :math:`J_t(D) = |N_t| + J_{t-1}(D)` (a running sum from the track's first row).
+
+    Parameters
+    ----------
+    values : ndarray, shape (M, 6), float64
+        Centralities (``compute_frame_centralities`` output re-ordered by track, then time).
+    times_s : ndarray, shape (M,), float64
+        Time of each row in seconds, strictly increasing inside each track.
+    track_offsets : ndarray, shape (T + 1,), int64
+        Track k (one continuous segment) is rows ``track_offsets[k]:track_offsets[k+1]``.
+    cumulative_degree : bool
+        Use the paper's cumulative degree for column 0.
+
+    Returns
+    -------
+    ndarray, shape (M, 18), float64
+        Columns ``CRITERIA_COLUMNS``: BMI (6), BTI (6), BCI (6), in ``CENTRALITY_COLUMNS`` order.
+
+    Raises
+    ------
+    ValueError
+        On a wrong shape, non-finite values or times, inconsistent offsets, or a time step <= 0
+        inside a track.
+    """
+    vals = np.ascontiguousarray(values, dtype=np.float64)
+    if vals.ndim != 2 or vals.shape[1] != len(CENTRALITY_COLUMNS):
+        raise ValueError(f"values must have shape (M, {len(CENTRALITY_COLUMNS)}), got {vals.shape}")
+    times = np.ascontiguousarray(times_s, dtype=np.float64)
+    if times.shape != (vals.shape[0],):
+        raise ValueError(f"times_s must have shape ({vals.shape[0]},), got {times.shape}")
+    if not (np.all(np.isfinite(vals)) and np.all(np.isfinite(times))):
+        raise ValueError("values and times_s must be finite")
+    offsets = _offsets(track_offsets, vals.shape[0], "track_offsets")
+    inside = np.ones(max(vals.shape[0] - 1, 0), np.bool_)  # step i -> i+1 lies inside a track
+    starts = offsets[1:-1]
+    inside[starts[(starts > 0) & (starts < vals.shape[0])] - 1] = False
+    if np.any(np.diff(times)[inside] <= 0.0):
+        raise ValueError("times_s must be strictly increasing inside each track")
+    out = np.zeros((vals.shape[0], len(CRITERIA_COLUMNS)), np.float64)
+    _criteria(vals, times, offsets, bool(cumulative_degree), out)
+    return out
+
+
+def set_threads(n):
+    """Set the number of threads of the parallel kernels (``numba.set_num_threads``).
+
+    Parameters
+    ----------
+    n : int
+        Between 1 and ``numba.config.NUMBA_NUM_THREADS``.
+
+    Returns
+    -------
+    int
+        The previous thread count (1 without numba, where this is a no-op).
+    """
+    if numba is None:
+        return 1
+    if not 1 <= int(n) <= numba.config.NUMBA_NUM_THREADS:
+        raise ValueError(f"threads must lie in [1, {numba.config.NUMBA_NUM_THREADS}], got {n}")
+    previous = numba.get_num_threads()
+    numba.set_num_threads(int(n))
+    return previous
+
+
+def get_threads():
+    """Number of threads the parallel kernels use now (1 without numba)."""
+    return 1 if numba is None else numba.get_num_threads()

@@ -1,0 +1,88 @@
+"""The features stage: causality (nothing after t reaches a feature visible at t), imputed rows, real data."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig
+from mftraj.pipeline.adapters import get_adapter
+from mftraj.pipeline.features import FEATURE_COLUMNS, compute_centralities, compute_features
+from mftraj.pipeline.impute import compute_imputed
+from mftraj.pipeline.synth import PRESETS, run_synth
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.fixture(scope="module")
+def ngsim_tracks(tmp_path_factory) -> pl.DataFrame:
+    raw = tmp_path_factory.mktemp("ngsim")
+    run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], n_recordings=1, duration_s=30.0, seed=11))
+    ad = get_adapter("ngsim")
+    cfg = ParseConfig(dataset="ngsim")
+    (ref,) = ad.list_scenes(raw, cfg)
+    df, _ = ad.read_scene(raw, ref, cfg)
+    # drop a few observed rows at random so that imputation and segments are exercised
+    rng = np.random.default_rng(0)
+    keep = rng.random(df.height) > 0.08
+    return df.filter(pl.Series(keep))
+
+
+@pytest.mark.parametrize("weighting", ["distance", "inverse", "binary"])
+def test_perturbing_the_future_changes_no_visible_feature(ngsim_tracks, weighting):
+    cfg = FeaturesConfig(weighting=weighting, degree="paper")
+    imp = ImputeConfig(max_gap_s=1.0)
+    base = compute_imputed(ngsim_tracks, imp, 5.0)
+    feats = compute_features(base, cfg)
+    frames = ngsim_tracks["frame"]
+    rng = np.random.default_rng(1)
+    for t in np.quantile(frames.to_numpy(), [0.3, 0.6]).astype(int):
+        moved = ngsim_tracks.with_columns(
+            x=pl.when(pl.col("frame") > t).then(pl.col("x") + pl.Series(rng.normal(0, 5, ngsim_tracks.height))).otherwise(pl.col("x")),
+            y=pl.when(pl.col("frame") > t).then(pl.col("y") + pl.Series(rng.normal(0, 2, ngsim_tracks.height))).otherwise(pl.col("y")),
+        )
+        feats2 = compute_features(compute_imputed(moved, imp, 5.0), cfg)
+        vis, vis2 = feats.filter(pl.col("available") <= t), feats2.filter(pl.col("available") <= t)
+        assert vis.height > 100 and vis.equals(vis2)  # bit-identical
+        later = feats.filter(pl.col("frame") > t).select(FEATURE_COLUMNS)
+        assert not later.equals(feats2.filter(pl.col("frame") > t).select(FEATURE_COLUMNS))
+
+
+def test_imputed_agents_are_not_graph_nodes_and_are_interpolated(ngsim_tracks):
+    tracks = compute_imputed(ngsim_tracks, ImputeConfig(max_gap_s=1.0), 5.0)
+    assert (~tracks["observed"]).sum() > 0
+    cfg = FeaturesConfig()
+    feats = compute_features(tracks, cfg)
+    assert feats.height == tracks.height
+    assert feats.select("scene", "agent", "frame", "available").equals(tracks.select("scene", "agent", "frame", "available"))
+    # observed rows: the magnitude equals the centrality of the graph of observed agents only
+    obs = tracks.filter(pl.col("observed")).sort(["scene", "frame", "agent"])
+    cent = compute_centralities(obs, cfg)
+    got = obs.select("scene", "agent", "frame").join(feats, on=["scene", "agent", "frame"], how="left")
+    np.testing.assert_allclose(got.select(FEATURE_COLUMNS[:6]).to_numpy(), np.abs(cent), rtol=1e-6)
+    # an imputed row lies between its anchors
+    row = tracks.with_row_index().filter(~pl.col("observed")).row(0, named=True)
+    i = row["index"]
+    a = tracks[:i].filter(pl.col("observed") & (pl.col("agent") == row["agent"]))["frame"][-1]
+    b = row["available"]
+    fa, fb, fi = (feats.filter((pl.col("agent") == row["agent"]) & (pl.col("frame") == f))["bmi_closeness"][0]
+                  for f in (a, b, row["frame"]))
+    assert min(fa, fb) - 1e-6 <= fi <= max(fa, fb) + 1e-6
+
+
+def test_real_argoverse_scenarios_have_finite_features():
+    folder = SHARED / "argoverse1"
+    ad = get_adapter("argoverse1")
+    cfg = ParseConfig(dataset="argoverse1")
+    refs = ad.list_scenes(folder, cfg)
+    assert len(refs) == 1200
+    tracks = pl.concat([ad.read_scene(folder, r, cfg)[0] for r in refs])
+    tracks = compute_imputed(tracks, ImputeConfig(), 10.0)
+    for fc in (FeaturesConfig(), FeaturesConfig(weighting="inverse", closeness="paper", eigenvector="paper",
+                                                power="paper", degree="paper", radius_m=100.0)):
+        feats = compute_features(tracks, fc)
+        values = feats.select(FEATURE_COLUMNS).to_numpy()
+        assert np.isfinite(values).all() and (values >= 0).all()
+        assert values[:, 0].max() > 0  # somebody has a neighbour

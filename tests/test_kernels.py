@@ -1,0 +1,611 @@
+"""Centrality and criteria kernels against independent oracles (networkx, numpy, scipy).
+
+Oracle soundness for betweenness: the kernels treat path lengths within TIE_RTOL (1e-12) as
+equally short, networkx only bit-equal float sums. So networkx gets ``Length`` objects: on lattice
+frames (integer coordinates, where collinear agents and symmetric detours give mathematically equal
+paths whose float sums differ in the last bits) an exact representation compared exactly; on
+continuous frames (random floats, where equal lengths come only from coincident agents and are
+bit-equal) the float itself. BINARY lengths are the integer 1. An example where two distinct path
+lengths come within 1e-10 relative (near-collinear agents: the oracle's own order there would be
+rounding noise) is rejected rather than compared.
+"""
+
+import os
+
+# LAPACK's own threads (OpenBLAS) fight numba's prange threads and the oracles' BLAS calls on a
+# small machine; this only takes effect if OpenBLAS is not loaded yet (see docs/features.md).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import networkx as nx
+import numba
+import numpy as np
+import pytest
+import scipy.linalg
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from mftraj.pipeline import kernels as K
+
+KERNELS_PY = Path(K.__file__)
+WEIGHTINGS = (K.DISTANCE, K.INVERSE, K.BINARY)
+RTOL = 1e-9
+
+
+# ------------------------------------------------------------------------------- exact lengths
+class NearTie(Exception):
+    """Two distinct path lengths closer than an oracle can order safely (1e-10 relative)."""
+
+
+_BASIS: dict[int, int] = {}  # square-free m -> bit offset of its coefficient in Length.key
+
+
+def _squarefree(n: int) -> tuple[int, int]:
+    """n = s^2 * m with m square-free; returns (s, m)."""
+    s, m, p = 1, n, 2
+    while p * p <= m:
+        while m % (p * p) == 0:
+            m //= p * p
+            s *= p
+        p += 1
+    return s, m
+
+
+class Length:
+    """A path length for networkx's Dijkstra: a float ``value`` and, on lattices, an exact ``key``.
+
+    On integer positions every length is an integer multiple of sqrt(m), m square-free, and a path
+    length is a vector of non-negative integer coefficients over those sqrt(m), packed into the int
+    ``key`` (20 bits per coefficient, so sums never carry). Square roots of distinct square-free
+    integers are linearly independent over the rationals, so equal keys <=> mathematically equal
+    lengths. Without a key (continuous positions) only bit-equal values are equal. Distinct lengths
+    within 1e-10 relative raise NearTie: the kernels' tie tolerance is 1e-12, float error ~1e-15.
+    """
+
+    __slots__ = ("key", "value")
+
+    def __init__(self, value: float, key):
+        self.value = value
+        self.key = key
+
+    @classmethod
+    def lattice(cls, n: int, scale: int = 1) -> "Length":
+        """scale * sqrt(n) for an integer n >= 1."""
+        s, m = _squarefree(n)
+        offset = _BASIS.setdefault(m, 20 * len(_BASIS))
+        return cls(scale * s * math.sqrt(m), (scale * s) << offset)
+
+    def _coerce(self, other) -> "Length":
+        if isinstance(other, Length):
+            return other
+        assert other == 0  # networkx's Dijkstra starts from the integer 0
+        return Length(0.0, None if self.key is None else 0)
+
+    def __add__(self, other):
+        other = self._coerce(other)
+        return Length(self.value + other.value, None if self.key is None else self.key + other.key)
+
+    __radd__ = __add__
+
+    def _cmp(self, other) -> int:
+        other = self._coerce(other)
+        if (self.key == other.key) if self.key is not None else (self.value == other.value):
+            return 0
+        gap = self.value - other.value
+        if abs(gap) > 1e-10 * max(abs(self.value), abs(other.value)):
+            return 1 if gap > 0 else -1
+        raise NearTie
+
+    def __lt__(self, other):
+        return self._cmp(other) < 0
+
+    def __gt__(self, other):
+        return self._cmp(other) > 0
+
+    def __le__(self, other):
+        return self._cmp(other) <= 0
+
+    def __ge__(self, other):
+        return self._cmp(other) >= 0
+
+    def __eq__(self, other):
+        return self._cmp(other) == 0
+
+    def __hash__(self):
+        return hash(self.value)
+
+
+# ------------------------------------------------------------------------------------- oracles
+def oracle_graph(pos, radius_m, weighting, d_min_m, lattice):
+    """networkx graph of a frame, built from the positions independently of the kernels."""
+    n = len(pos)
+    graph = nx.Graph()
+    graph.add_nodes_from(range(n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx, dy = pos[j] - pos[i]
+            d = math.sqrt(dx * dx + dy * dy)
+            if d > radius_m:
+                continue
+            dd = max(d, d_min_m)
+            weight = {K.DISTANCE: dd, K.INVERSE: 1.0 / dd, K.BINARY: 1.0}[weighting]
+            if weighting == K.BINARY:
+                exact_length = 1
+            elif lattice:
+                floored = d * d < d_min_m * d_min_m
+                exact_length = Length.lattice(1, int(d_min_m)) if floored else Length.lattice(int(dx * dx + dy * dy))
+            else:
+                exact_length = Length(dd, None)
+            graph.add_edge(i, j, weight=weight, length=1.0 if weighting == K.BINARY else dd, exact=exact_length)
+    return graph
+
+
+def oracle_centralities(pos, radius_m, weighting, d_min_m, katz_alpha_rel, lattice):
+    """(n, 6) textbook centralities from networkx, numpy and scipy."""
+    n = len(pos)
+    graph = oracle_graph(pos, radius_m, weighting, d_min_m, lattice)
+    adj = nx.to_numpy_array(graph, nodelist=range(n), weight="weight")
+    out = np.zeros((n, 6))
+    if n == 0:
+        return out, graph, np.zeros(0)
+    out[:, 0] = [graph.degree(i) for i in range(n)]
+    closeness = nx.closeness_centrality(graph, distance="length", wf_improved=False)
+    out[:, 1] = [closeness[i] for i in range(n)]
+    eig_atol = np.zeros(n)  # perturbation bound of the eigenvector: ~ eps * lambda_1 / spectral gap
+    for comp in nx.connected_components(graph):
+        comp = sorted(comp)
+        if len(comp) == 2:
+            out[comp, 2] = 1.0 / math.sqrt(2.0)
+        elif len(comp) > 2:
+            eig = nx.eigenvector_centrality_numpy(graph.subgraph(comp), weight="weight")
+            out[comp, 2] = [eig[i] for i in comp]
+            lam = np.linalg.eigvalsh(adj[np.ix_(comp, comp)])
+            eig_atol[comp] = 1e3 * np.finfo(float).eps * lam[-1] / (lam[-1] - lam[-2])
+    betweenness = nx.betweenness_centrality(graph, weight="exact", normalized=False)
+    out[:, 3] = [betweenness[i] for i in range(n)]
+    strength = adj.sum(axis=1)
+    inv_sqrt = np.where(strength > 0, 1.0 / np.sqrt(np.where(strength > 0, strength, 1.0)), 0.0)
+    out[:, 4] = np.diag(scipy.linalg.expm(inv_sqrt[:, None] * adj * inv_sqrt[None, :]))
+    lam_max = np.linalg.eigvalsh(adj)[-1] if n else 0.0
+    alpha = katz_alpha_rel / lam_max if lam_max > 0 else 0.0
+    if n > 1:  # networkx's squeeze() breaks on one node
+        katz = nx.katz_centrality_numpy(graph, alpha=alpha, beta=1.0, normalized=False, weight="weight")
+        out[:, 5] = [katz[i] for i in range(n)]
+    else:
+        out[:, 5] = 1.0
+    np.testing.assert_allclose(out[:, 5], np.linalg.solve(np.eye(n) - alpha * adj, np.ones(n)), rtol=1e-12)
+    return out, graph, eig_atol
+
+
+def assert_matches_oracle(ours, ref, eig_atol):
+    np.testing.assert_array_equal(ours[:, 0], ref[:, 0])
+    for col in (1, 3, 4, 5):
+        scale = max(1.0, float(np.abs(ref[:, col]).max(initial=0.0)))
+        np.testing.assert_allclose(ours[:, col], ref[:, col], rtol=RTOL, atol=RTOL * scale,
+                                   err_msg=K.CENTRALITY_COLUMNS[col])
+    # eigenvector: either side is only accurate to ~eps * lambda_1 / gap (a weakly split component)
+    assert np.all(np.abs(ours[:, 2] - ref[:, 2]) <= RTOL * np.abs(ref[:, 2]) + 1e-13 + eig_atol), "eigenvector"
+
+
+# ---------------------------------------------------------------------------------- strategies
+@st.composite
+def lattice_frame(draw):
+    """Integer positions: collinear runs, coincident agents and symmetric detours are common."""
+    n = draw(st.integers(0, 25))
+    side = draw(st.integers(0, 12))
+    kind = draw(st.sampled_from(["box", "line", "box"]))
+    if kind == "line":
+        direction = np.array(draw(st.sampled_from([(1, 0), (0, 1), (3, 4), (1, 1)])))
+        steps = draw(st.lists(st.integers(0, side), min_size=n, max_size=n))
+        pos = np.array(steps, dtype=np.int64)[:, None] * direction[None, :]
+    else:
+        coords = draw(st.lists(st.tuples(st.integers(0, side), st.integers(0, side)), min_size=n, max_size=n))
+        pos = np.array(coords, dtype=np.int64).reshape(n, 2)
+    radius = draw(st.sampled_from([0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0, 100.0]))
+    d_min = draw(st.sampled_from([1.0, 1.0, 2.0]))  # integers: exact lengths stay integer multiples
+    return pos.astype(np.float64), radius, d_min, True
+
+
+@st.composite
+def continuous_frame(draw):
+    """Random float positions, some rows duplicated (coincident agents)."""
+    n = draw(st.integers(0, 25))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    side = draw(st.sampled_from([1.0, 10.0, 40.0, 200.0]))
+    pos = rng.uniform(0.0, side, size=(n, 2))
+    if n > 1:
+        dup = rng.random(n) < draw(st.sampled_from([0.0, 0.2, 0.5]))
+        pos[dup] = pos[rng.integers(0, n, size=n)][dup]
+    radius = draw(st.sampled_from([0.3, 3.0, 10.0, 30.0, 1e4])) * side / 10.0
+    d_min = draw(st.sampled_from([1.0, 0.1, 1e-3]))
+    return pos, radius, d_min, False
+
+
+def batch(frames):
+    counts = [len(f[0]) for f in frames]
+    positions = np.concatenate([f[0] for f in frames]) if frames else np.zeros((0, 2))
+    return positions.reshape(-1, 2), np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+
+def check_against_oracle(frames_group, weighting, katz_alpha_rel):
+    """One kernel call per (radius, d_min) group of frames; each frame checked on its own."""
+    for radius, d_min in {(f[1], f[2]) for f in frames_group}:
+        frames = [f for f in frames_group if (f[1], f[2]) == (radius, d_min)]
+        positions, offsets = batch(frames)
+        ours = K.compute_frame_centralities(positions, offsets, radius, weighting, d_min, katz_alpha_rel)
+        assert ours.shape == (len(positions), 6) and np.all(np.isfinite(ours))
+        for k, (pos, _, _, lattice) in enumerate(frames):
+            try:
+                ref, _, eig_atol = oracle_centralities(pos, radius, weighting, d_min, katz_alpha_rel, lattice)
+            except NearTie:
+                assume(False)
+            assert_matches_oracle(ours[offsets[k]:offsets[k + 1]], ref, eig_atol)
+
+
+ORACLE = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@ORACLE
+@given(frames=st.lists(lattice_frame(), min_size=1, max_size=4), katz=st.sampled_from([0.5, 0.1, 0.95]))
+def test_lattice_frames_match_networkx(weighting, frames, katz):
+    check_against_oracle(frames, weighting, katz)
+
+
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@ORACLE
+@given(frames=st.lists(continuous_frame(), min_size=1, max_size=4), katz=st.sampled_from([0.5, 0.1, 0.95, 0.0]))
+def test_continuous_frames_match_networkx(weighting, frames, katz):
+    check_against_oracle(frames, weighting, katz)
+
+
+def test_tiny_d_min_heap_fallback_matches_networkx():
+    """Coincident agents with d_min = 1e-7: the bucket queue would be too narrow, the heap is used."""
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        pos = rng.uniform(0, 20, size=(20, 2))
+        pos[5:8] = pos[0]
+        ref, _, eig_atol = oracle_centralities(pos, 8.0, K.DISTANCE, 1e-7, 0.5, lattice=False)
+        ours = K.compute_frame_centralities(pos, [0, 20], 8.0, K.DISTANCE, 1e-7)
+        assert_matches_oracle(ours, ref, eig_atol)
+
+
+def test_nearly_degenerate_perron_root_falls_back_to_eigh():
+    # two tight pairs (INVERSE weight 1e6) 20 m apart (cross weights 0.05): lambda_1 - lambda_2 ~
+    # 1e-7 lambda_1, below the inverse-iteration threshold; both sides are then ill-conditioned
+    pos = np.array([[0.0, 0.0], [0.0, 1e-6], [20.0, 0.0], [20.0, 1e-6], [10.0, 5.0]])
+    lam = np.linalg.eigvalsh(nx.to_numpy_array(oracle_graph(pos, 20.0, K.INVERSE, 1e-6, False)))
+    assert lam[-1] - lam[-2] < 1e-6 * lam[-1]
+    ref, _, eig_atol = oracle_centralities(pos, 20.0, K.INVERSE, 1e-6, 0.5, lattice=False)
+    assert_matches_oracle(K.compute_frame_centralities(pos, [0, 5], 20.0, K.INVERSE, 1e-6), ref, eig_atol)
+
+
+# ------------------------------------------------------------------------- paper-literal variants
+def oracle_paper(pos, radius_m, weighting, d_min_m, power_terms):
+    """(n, 3) paper closeness, paper eigenvector, paper power (numpy matrix powers)."""
+    graph = oracle_graph(pos, radius_m, weighting, d_min_m, lattice=False)
+    n = len(pos)
+    adj = nx.to_numpy_array(graph, nodelist=range(n), weight="weight")
+    lengths = nx.to_numpy_array(graph, nodelist=range(n), weight="length")
+    deg = (adj > 0).sum(axis=1)
+    out = np.zeros((n, 3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[:, 0] = np.where(deg > 0, (deg - 1) / lengths.sum(axis=1), 0.0)
+    for comp in nx.connected_components(graph):
+        comp = sorted(comp)
+        if len(comp) > 1:
+            sub = adj[np.ix_(comp, comp)]
+            out[comp, 1] = sub.sum(axis=1) / np.linalg.eigvalsh(sub)[-1]
+    term = np.eye(n)
+    total = np.eye(n)
+    for k in range(1, power_terms + 1):
+        term = term @ adj / k
+        total = total + term
+    out[:, 2] = np.diag(total)
+    return out
+
+
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@settings(max_examples=100, deadline=None)
+@given(frame=st.one_of(lattice_frame(), continuous_frame()), terms=st.sampled_from([20, 4, 0, 7]))
+def test_paper_variants_match_numpy(weighting, frame, terms):
+    pos, radius, d_min, _ = frame
+    ours = K.compute_frame_centralities(pos, [0, len(pos)], radius, weighting, d_min, 0.5,
+                                        paper_closeness=True, paper_eigenvector=True, paper_power=True,
+                                        power_terms=terms)
+    ref = oracle_paper(pos, radius, weighting, d_min, terms)
+    np.testing.assert_allclose(ours[:, 1], ref[:, 0], rtol=RTOL, atol=1e-12)
+    np.testing.assert_allclose(ours[:, 2], ref[:, 1], rtol=RTOL, atol=1e-12)
+    # from eigenpairs vs from matrix powers: odd K may cancel, so compare against the term scale
+    scale = np.abs(np.linalg.eigvalsh(nx.to_numpy_array(oracle_graph(pos, radius, weighting, d_min, False))))
+    bound = sum(float(scale.max(initial=0.0)) ** k / math.factorial(k) for k in range(terms + 1))
+    np.testing.assert_allclose(ours[:, 4], ref[:, 2], rtol=1e-8, atol=1e-12 * bound)
+    textbook = K.compute_frame_centralities(pos, [0, len(pos)], radius, weighting, d_min)
+    np.testing.assert_array_equal(ours[:, [0, 3]], textbook[:, [0, 3]])
+    np.testing.assert_allclose(ours[:, 5], textbook[:, 5], rtol=1e-12)  # lambda_1 via eigh, not eigvalsh
+
+
+# ------------------------------------------------------------------------------ hand-checked cases
+def test_path_of_four():
+    # 0 - 1 - 2 - 3 on a line, 10 m apart, r = 10 m: only consecutive agents are neighbours.
+    pos = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 0.0]])
+    out = K.compute_frame_centralities(pos, [0, 4], radius_m=10.0, weighting=K.DISTANCE)
+    # degree 1, 2, 2, 1; closeness end 3 / (10 + 20 + 30) = 0.05, middle 3 / (10 + 10 + 20) = 0.075
+    np.testing.assert_allclose(out[:, 0], [1, 2, 2, 1])
+    np.testing.assert_allclose(out[:, 1], [0.05, 0.075, 0.075, 0.05], rtol=1e-12)
+    # betweenness: 1 lies on 0-2 and 0-3, 2 on 1-3 and 0-3
+    np.testing.assert_allclose(out[:, 3], [0, 2, 2, 0], atol=1e-12)
+    # eigenvector of P4 (any uniform weight): sin(k pi / 5) / sqrt(2.5) = 0.371748, 0.601501
+    s1, s2 = math.sin(math.pi / 5), math.sin(2 * math.pi / 5)
+    np.testing.assert_allclose(out[:, 2], np.array([s1, s2, s2, s1]) / math.sqrt(2.5), rtol=1e-12)
+    # power: A_hat has a = 10/sqrt(10*20) = 1/sqrt2 on the end edges, b = 1/2 in the middle;
+    # eigenvalues 1, -1/2 (symmetric), 1/2, -1 (antisymmetric) with squared end components
+    # 1/6, 1/3, 1/3, 1/6 and middle 1/3, 1/6, 1/6, 1/3, so
+    # end = cosh(1)/3 + 2 cosh(1/2)/3 = 1.266111, middle = 2 cosh(1)/3 + cosh(1/2)/3 = 1.404596
+    end = math.cosh(1) / 3 + 2 * math.cosh(0.5) / 3
+    middle = 2 * math.cosh(1) / 3 + math.cosh(0.5) / 3
+    np.testing.assert_allclose(out[:, 4], [end, middle, middle, end], rtol=1e-12)
+    # Katz: lambda_max = 10 phi, alpha A = c P4 with c = 0.5 / phi; by symmetry
+    # x2 = (1 + c) / (1 - c - c^2) = 2.198214, x1 = 1 + c x2 = 1.679285
+    c = 0.5 / ((1 + math.sqrt(5)) / 2)
+    x2 = (1 + c) / (1 - c - c * c)
+    np.testing.assert_allclose(out[:, 5], [1 + c * x2, x2, x2, 1 + c * x2], rtol=1e-12)
+    # BINARY: hops instead of metres; the spectral columns are the same (uniform weights)
+    hops = K.compute_frame_centralities(pos, [0, 4], radius_m=10.0, weighting=K.BINARY)
+    np.testing.assert_allclose(hops[:, 1], [3 / 6, 3 / 4, 3 / 4, 3 / 6], rtol=1e-12)
+    np.testing.assert_allclose(hops[:, 2:], out[:, 2:], rtol=1e-12, atol=1e-12)
+
+
+def test_star():
+    # centre 0 with four leaves 10 m away (N, E, S, W), r = 10 m: leaves are 14.1 m or 20 m apart.
+    pos = np.array([[0.0, 0.0], [0.0, 10.0], [10.0, 0.0], [0.0, -10.0], [-10.0, 0.0]])
+    out = K.compute_frame_centralities(pos, [0, 5], radius_m=10.0, weighting=K.DISTANCE)
+    np.testing.assert_allclose(out[:, 0], [4, 1, 1, 1, 1])
+    # closeness: centre 4 / 40 = 0.1; leaf 4 / (10 + 3 * 20) = 4 / 70
+    np.testing.assert_allclose(out[:, 1], [0.1] + [4 / 70] * 4, rtol=1e-12)
+    # betweenness: the centre lies on all C(4, 2) = 6 leaf-leaf paths
+    np.testing.assert_allclose(out[:, 3], [6, 0, 0, 0, 0], atol=1e-12)
+    # eigenvector: lambda = 10 * sqrt(4) = 20, leaf = centre * 10 / 20, centre^2 + 4 leaf^2 = 1
+    np.testing.assert_allclose(out[:, 2], [1 / math.sqrt(2)] + [1 / math.sqrt(8)] * 4, rtol=1e-12)
+    # Katz: alpha = 0.5 / 20, alpha A = 0.25 on each edge: x_c = 1 + x_l, x_l = 1 + x_c / 4,
+    # so x_c = 8/3, x_l = 5/3
+    np.testing.assert_allclose(out[:, 5], [8 / 3] + [5 / 3] * 4, rtol=1e-12)
+    # power: A_hat = 10 / sqrt(40 * 10) = 1/2 on each edge, eigenvalues +-1 (centre weight 1/2 each,
+    # leaf 1/8 each) and 0 (leaf weight 3/4): centre cosh(1), leaf cosh(1)/4 + 3/4
+    np.testing.assert_allclose(out[:, 4], [math.cosh(1)] + [math.cosh(1) / 4 + 0.75] * 4, rtol=1e-12)
+
+
+def test_two_triangles_joined_by_a_bridge():
+    # triangles {0, 1, 2} and {3, 4, 5}, bridge 2 - 3, r = 1.2 m, BINARY (hops)
+    pos = np.array([[0.0, 0.0], [0.0, 1.0], [1.0, 0.5], [2.0, 0.5], [3.0, 0.0], [3.0, 1.0]])
+    out = K.compute_frame_centralities(pos, [0, 6], radius_m=1.2, weighting=K.BINARY)
+    np.testing.assert_allclose(out[:, 0], [2, 2, 3, 3, 2, 2])
+    # closeness: node 0 reaches 1, 2, 3, 4, 5 in 1, 1, 2, 3, 3 hops: 5 / 10; node 2: 5 / 7
+    np.testing.assert_allclose(out[:, 1], [0.5, 0.5, 5 / 7, 5 / 7, 0.5, 0.5], rtol=1e-12)
+    # betweenness: each bridge node lies on all 2 * 3 paths between its triangle's others and the
+    # far triangle
+    np.testing.assert_allclose(out[:, 3], [0, 0, 6, 6, 0, 0], atol=1e-12)
+    # eigenvector (a, a, b, b, a, a): lambda a = a + b, lambda b = 2a + b -> lambda^2 - 2 lambda - 1 = 0,
+    # lambda = 1 + sqrt2, b = sqrt2 a, 8 a^2 = 1
+    a = 1 / math.sqrt(8)
+    np.testing.assert_allclose(out[:, 2], [a, a, 0.5, 0.5, a, a], rtol=1e-12)
+    # Katz: alpha = 0.5 / (1 + sqrt2) = (sqrt2 - 1) / 2; x_a = 1 + alpha (x_a + x_b),
+    # x_b = 1 + alpha (2 x_a + x_b) -> x_a = 4 / (5 - 2 sqrt2) = (20 + 8 sqrt2) / 17 = 1.841984,
+    # x_b = ((1 - alpha) x_a - 1) / alpha = 2.223425
+    alpha = (math.sqrt(2) - 1) / 2
+    xa = (20 + 8 * math.sqrt(2)) / 17
+    xb = ((1 - alpha) * xa - 1) / alpha
+    np.testing.assert_allclose(out[:, 5], [xa, xa, xb, xb, xa, xa], rtol=1e-12)
+
+
+def test_isolated_and_pair():
+    # agents 0 and 1 are 5 m apart, 2 is alone; r = 10 m, DISTANCE, frame lambda_max = 5
+    pos = np.array([[0.0, 0.0], [5.0, 0.0], [100.0, 0.0]])
+    out = K.compute_frame_centralities(pos, [0, 3], radius_m=10.0)
+    # pair: closeness 1/5, eigenvector 1/sqrt2, power cosh(1), Katz 1 / (1 - 0.5) = 2
+    pair = [1, 0.2, 1 / math.sqrt(2), 0, math.cosh(1), 2.0]
+    np.testing.assert_allclose(out, [pair, pair, [0, 0, 0, 0, 1, 1]], rtol=1e-12, atol=1e-15)
+    alone = K.compute_frame_centralities(pos[2:], [0, 1], radius_m=10.0, paper_closeness=True,
+                                         paper_eigenvector=True, paper_power=True)
+    np.testing.assert_array_equal(alone, [[0, 0, 0, 0, 1, 1]])
+
+
+def test_coincident_agents_use_the_floor():
+    # two agents at the same spot: distance read as d_min = 1 m (weight 1, length 1)
+    out = K.compute_frame_centralities(np.zeros((2, 2)), [0, 2], radius_m=30.0)
+    np.testing.assert_allclose(out, [[1, 1.0, 1 / math.sqrt(2), 0, math.cosh(1), 2.0]] * 2, rtol=1e-12)
+
+
+# ------------------------------------------------------------------------------------- no NaN/inf
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@pytest.mark.parametrize("paper", [False, True])
+def test_finite_for_extreme_radii_and_floors(weighting, paper):
+    rng = np.random.default_rng(3)
+    frames = [
+        rng.uniform(0, 60, size=(60, 2)),
+        np.zeros((40, 2)),  # all coincident
+        rng.uniform(-1e12, 1e12, size=(30, 2)),  # huge coordinates
+        np.repeat(rng.uniform(0, 10, size=(10, 2)), 4, axis=0),  # coincident quadruples
+        np.array([[0.0, 0.0], [0.0, 1e-300], [0.0, 2e-300]]),  # sub-normal separations
+        np.zeros((1, 2)),
+        np.zeros((0, 2)),
+    ]
+    positions, offsets = batch([(f,) for f in frames])
+    for radius in (1e-300, 1e-12, 0.5, 100.0, 1e13, 1e300):
+        for d_min in (1.0, 1e-9, 1e3):
+            out = K.compute_frame_centralities(positions, offsets, radius, weighting, d_min,
+                                               paper_closeness=paper, paper_eigenvector=paper,
+                                               paper_power=paper)
+            assert np.all(np.isfinite(out)), (radius, d_min)
+            crit = K.compute_behavior_criteria(out, np.arange(len(out), dtype=float), [0, len(out)], True)
+            assert np.all(np.isfinite(crit))
+
+
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+def test_finite_for_dense_300_agent_frames(weighting):
+    # 300 agents in a 60 m square with r = 100 m: the complete graph K300 (and K300 of coincident
+    # agents); paper power there reaches ~e_20(299 * 85) ~ 1e70 with DISTANCE, still finite
+    rng = np.random.default_rng(11)
+    pos = np.concatenate([rng.uniform(0, 60, size=(300, 2)), np.full((300, 2), 7.0)])
+    offsets = [0, 300, 600]
+    out = K.compute_frame_centralities(pos, offsets, 100.0, weighting)
+    np.testing.assert_array_equal(out[:, 0], 299)
+    assert np.all(np.isfinite(out))
+    assert np.all((out[:, 4] >= 1 / math.e) & (out[:, 4] <= math.e))
+    np.testing.assert_allclose(np.linalg.norm(out[:300, 2]), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(out[300:, [1, 2, 3]], [[1.0, 300**-0.5, 0.0]] * 300, rtol=1e-9, atol=1e-9)
+    paper = K.compute_frame_centralities(pos, offsets, 100.0, weighting, paper_closeness=True,
+                                         paper_eigenvector=True, paper_power=True)
+    assert np.all(np.isfinite(paper)) and np.all(paper[:, 4] >= 1.0)
+
+
+# --------------------------------------------------------------------------------------- criteria
+def random_tracks(rng, n_tracks, max_len):
+    lengths = rng.integers(0, max_len + 1, size=n_tracks)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    times = np.concatenate([np.zeros(0)] + [np.cumsum(rng.uniform(0.05, 0.6, size=n)) + rng.uniform(-5, 5)
+                                            for n in lengths])
+    values = rng.normal(0, 3, size=(offsets[-1], 6))
+    values[:, 0] = rng.integers(0, 9, size=offsets[-1])
+    return values, times, offsets
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), cumulative=st.booleans())
+def test_criteria_equal_numpy_backward_differences(seed, cumulative):
+    rng = np.random.default_rng(seed)
+    values, times, offsets = random_tracks(rng, int(rng.integers(0, 6)), 12)
+    out = K.compute_behavior_criteria(values, times, offsets, cumulative)
+    assert out.shape == (len(values), 18)
+    for k in range(len(offsets) - 1):
+        a, b = offsets[k], offsets[k + 1]
+        j = values[a:b].copy()
+        if cumulative:
+            j[:, 0] = np.cumsum(j[:, 0])
+        h = np.diff(times[a:b])[:, None]
+        g = np.diff(j, axis=0) / h
+        curv = 2 * (g[1:] - g[:-1]) / (h[1:] + h[:-1])
+        expected = np.zeros((b - a, 18))
+        expected[:, :6] = np.abs(j)
+        expected[1:, 6:12] = np.abs(g)
+        expected[2:, 12:] = np.abs(curv)
+        np.testing.assert_allclose(out[a:b], expected, rtol=1e-12, atol=1e-12)
+
+
+def test_criteria_never_look_ahead():
+    rng = np.random.default_rng(5)
+    values, times, offsets = random_tracks(rng, 8, 20)
+    base = K.compute_behavior_criteria(values, times, offsets, True)
+    for k in range(len(offsets) - 1):
+        for t in range(offsets[k], offsets[k + 1]):
+            changed = values.copy()
+            changed[t] += rng.normal(0, 10, size=6)
+            later = times.copy()
+            later[t:offsets[k + 1]] += 0.7  # a later row's time moves too
+            for v, ts in ((changed, times), (values, later), (changed, later)):
+                out = K.compute_behavior_criteria(v, ts, offsets, True)
+                np.testing.assert_array_equal(out[: t], base[: t])
+                np.testing.assert_array_equal(out[offsets[k + 1]:], base[offsets[k + 1]:])
+
+
+def test_criteria_track_starts_are_zero():
+    values = np.arange(30, dtype=float).reshape(5, 6)
+    out = K.compute_behavior_criteria(values, [0.0, 0.2, 0.4, 0.0, 0.2], [0, 3, 5])
+    np.testing.assert_array_equal(out[[0, 3], 6:], 0.0)
+    np.testing.assert_array_equal(out[[1, 4], 12:], 0.0)
+    np.testing.assert_allclose(out[1, 6:12], 6 / 0.2)
+
+
+def test_criteria_reject_bad_times():
+    with pytest.raises(ValueError, match="strictly increasing"):
+        K.compute_behavior_criteria(np.zeros((3, 6)), [0.0, 0.2, 0.2], [0, 3])
+    # a step back across a track boundary is fine
+    K.compute_behavior_criteria(np.zeros((3, 6)), [0.0, 0.2, 0.1], [0, 2, 3])
+
+
+# --------------------------------------------------------------------------------- threads, empty
+def test_thread_count_independence():
+    rng = np.random.default_rng(9)
+    frames = [(rng.uniform(0, rng.uniform(20, 400), size=(int(rng.integers(0, 120)), 2)),) for _ in range(40)]
+    positions, offsets = batch(frames)
+    values, times, track_offsets = random_tracks(rng, 200, 30)
+    most = min(2, numba.config.NUMBA_NUM_THREADS)
+    if most < 2:
+        pytest.skip("numba runs with a single thread here")
+    results = []
+    previous = K.get_threads()
+    try:
+        for threads in (1, most):
+            K.set_threads(threads)
+            results.append((
+                K.compute_frame_centralities(positions, offsets, 30.0, K.DISTANCE),
+                K.compute_frame_centralities(positions, offsets, 30.0, K.BINARY, paper_power=True),
+                K.compute_behavior_criteria(values, times, track_offsets, True),
+            ))
+    finally:
+        K.set_threads(previous)
+    for one, two in zip(*results):
+        np.testing.assert_array_equal(one, two)
+
+
+def test_empty_inputs():
+    none = np.zeros((0, 2))
+    assert K.compute_frame_centralities(none, [0]).shape == (0, 6)
+    assert K.compute_frame_centralities(none, [0, 0, 0]).shape == (0, 6)
+    out = K.compute_frame_centralities(np.array([[0.0, 0.0], [1.0, 0.0]]), [0, 0, 2, 2])
+    np.testing.assert_allclose(out[:, 0], [1, 1])
+    assert K.compute_behavior_criteria(np.zeros((0, 6)), np.zeros(0), [0]).shape == (0, 18)
+    assert K.compute_behavior_criteria(np.zeros((0, 6)), np.zeros(0), [0, 0, 0]).shape == (0, 18)
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"positions": np.zeros((3, 3))},
+    {"positions": np.array([[0.0, np.nan]])},
+    {"frame_offsets": [0, 2]},
+    {"frame_offsets": [1, 1]},
+    {"frame_offsets": []},
+    {"radius_m": 0.0},
+    {"radius_m": math.inf},
+    {"d_min_m": 0.0},
+    {"weighting": 3},
+    {"katz_alpha_rel": 1.0},
+    {"power_terms": -1},
+])
+def test_bad_arguments_raise(kwargs):
+    args = {"positions": np.zeros((1, 2)), "frame_offsets": [0, 1]} | kwargs
+    with pytest.raises(ValueError):
+        K.compute_frame_centralities(**args)
+
+
+# ------------------------------------------------------------------------------- without numba
+def test_pure_python_fallback_matches_and_warns(tmp_path):
+    script = f"""
+import importlib.util, sys, warnings
+import numpy as np
+sys.modules["numba"] = None  # import numba -> ImportError
+spec = importlib.util.spec_from_file_location("kernels_no_numba", {str(KERNELS_PY)!r})
+module = importlib.util.module_from_spec(spec)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    spec.loader.exec_module(module)
+assert len(caught) == 1 and "numba is not installed" in str(caught[0].message), caught
+pos = np.load({str(tmp_path / "pos.npy")!r})
+np.save({str(tmp_path / "out.npy")!r}, module.compute_frame_centralities(pos, [0, 12, 12, 20], 6.0))
+np.save({str(tmp_path / "crit.npy")!r}, module.compute_behavior_criteria(np.load({str(tmp_path / "val.npy")!r}),
+        np.arange(20.0), [0, 7, 20], True))
+"""
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(0, 20, size=(20, 2))
+    pos[3] = pos[4]
+    values = rng.normal(size=(20, 6))
+    np.save(tmp_path / "pos.npy", pos)
+    np.save(tmp_path / "val.npy", values)
+    subprocess.run([sys.executable, "-c", script], check=True, env=os.environ | {"PYTHONWARNINGS": ""})
+    np.testing.assert_allclose(np.load(tmp_path / "out.npy"),
+                               K.compute_frame_centralities(pos, [0, 12, 12, 20], 6.0), rtol=1e-12, atol=1e-14)
+    np.testing.assert_array_equal(np.load(tmp_path / "crit.npy"),
+                                  K.compute_behavior_criteria(values, np.arange(20.0), [0, 7, 20], True))

@@ -1,0 +1,261 @@
+"""The MFTraj network: shapes, masks, ablations, one optimiser step, save/load, no access to the future."""
+
+import io
+
+import pytest
+import torch
+from mftraj.model.model import ABLATIONS, MFTraj, ModelConfig, param_counts
+
+H, FUT, X = 20, 30, 18
+
+
+def make_batch(b: int = 3, a: int = 4, seed: int = 0, drop: float = 0.2) -> dict:
+    """A seeded batch in the reader's layout, hidden steps and absent agents zeroed as the reader does."""
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.rand(b, a, H, generator=g) > drop
+    mask[:, 0, -1] = True  # the target is seen at t
+    agent_mask = torch.ones(b, a, dtype=torch.bool)
+    if a > 2:
+        agent_mask[0, -1] = False
+    mask &= agent_mask[..., None]
+    hist = torch.cumsum(torch.randn(b, a, H, 2, generator=g), 2) * mask[..., None]
+    disp = torch.zeros_like(hist)
+    both = mask[:, :, 1:] & mask[:, :, :-1]
+    disp[:, :, 1:] = (hist[:, :, 1:] - hist[:, :, :-1]) * both[..., None]
+    rel = (hist - hist[:, :1]) * (mask & mask[:, :1])[..., None]
+    feat = torch.randn(b, a, H, X, generator=g) * mask[..., None]
+    fut = torch.cumsum(torch.randn(b, FUT, 2, generator=g), 1)
+    fut_mask = torch.ones(b, FUT, dtype=torch.bool)
+    fut_mask[0, 20:] = False
+    return {
+        "hist": hist,
+        "disp": disp,
+        "rel": rel,
+        "feat": feat,
+        "mask": mask,
+        "agent_mask": agent_mask,
+        "fut": fut,
+        "fut_mask": fut_mask,
+    }
+
+
+def build(seed: int = 0, **kw) -> MFTraj:
+    torch.manual_seed(seed)
+    return MFTraj(ModelConfig(**kw))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny tensors: intra-op threads only spin, and badly so on a loaded machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def models(one_thread) -> dict:
+    return {ab: build(ablation=ab).eval() for ab in ABLATIONS}
+
+
+@pytest.mark.parametrize("a", [1, 3, 17])
+@pytest.mark.parametrize("k", [1, 3])
+def test_shapes(a, k):
+    model = build(n_modes=k)
+    batch = make_batch(b=2, a=a)
+    out = model(batch)
+    assert out["pred"].shape == (2, k, FUT, 2)
+    assert out["kl"].shape == () and out["kl"] > 0
+    loss, parts = model.loss(batch, out)
+    assert loss.shape == () and torch.isfinite(loss) and set(parts) == {"traj", "kl", "recon"}
+
+
+def test_future_never_read(models):
+    batch = make_batch()
+    no_fut = {k: v for k, v in batch.items() if not k.startswith("fut")}
+    for model in models.values():
+        with torch.no_grad():
+            torch.testing.assert_close(model(no_fut)["pred"], model(batch)["pred"], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("ab", ABLATIONS)
+def test_absent_agents_change_nothing(models, ab):
+    model, batch = models[ab], make_batch(b=3, a=3)
+    g = torch.Generator().manual_seed(1)
+    extra, padded = 5, {}
+    for k, v in batch.items():
+        if k in ("fut", "fut_mask"):
+            padded[k] = v
+        elif v.dtype == torch.bool:  # garbage masks too: agent_mask alone must rule them out
+            junk = torch.rand(v.shape[0], extra, *v.shape[2:], generator=g) > 0.5
+            padded[k] = torch.cat([v, junk if k != "agent_mask" else torch.zeros_like(junk)], 1)
+        else:
+            junk = torch.randn(v.shape[0], extra, *v.shape[2:], generator=g) * 1e3
+            junk[0, 0] = float("nan")
+            padded[k] = torch.cat([v, junk], 1)
+    with torch.no_grad():
+        torch.testing.assert_close(model(padded)["pred"], model(batch)["pred"], rtol=0, atol=1e-6)
+        torch.testing.assert_close(model(padded)["kl"], model(batch)["kl"], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("ab", ABLATIONS)
+def test_hidden_steps_change_nothing(models, ab):
+    model, batch = models[ab], make_batch(b=3, a=5, drop=0.4)
+    g = torch.Generator().manual_seed(2)
+    dirty = dict(batch)
+    hidden = ~batch["mask"]
+    for k in ("hist", "disp", "rel", "feat"):
+        junk = torch.randn(batch[k].shape, generator=g) * 1e3
+        junk[hidden & (torch.rand(hidden.shape, generator=g) < 0.1)] = float("nan")
+        dirty[k] = torch.where(hidden[..., None], junk, batch[k])
+    with torch.no_grad():
+        torch.testing.assert_close(model(dirty)["pred"], model(batch)["pred"], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("ab", ABLATIONS)
+def test_padding_never_updates_the_state(models, ab):
+    """Five hidden leading steps give what the last fifteen steps alone give."""
+    batch = make_batch(b=3, a=4)
+    batch["mask"][:, :, :5] = False
+    for k in ("hist", "disp", "rel", "feat"):
+        batch[k][:, :, :5] = 0.0
+    batch["disp"][:, :, 5] = 0.0  # its previous step is now hidden
+    short = {k: v[:, :, 5:] if k in ("hist", "disp", "rel", "feat", "mask") else v for k, v in batch.items()}
+    with torch.no_grad():
+        torch.testing.assert_close(models[ab](batch)["pred"], models[ab](short)["pred"], rtol=0, atol=1e-6)
+        torch.testing.assert_close(models[ab](batch)["kl"], models[ab](short)["kl"], rtol=0, atol=1e-6)
+
+
+def test_vrnn_kl_is_gaussian_kl_over_visible_steps(models):
+    vrnn = models["F"].behavior.vrnn
+    x = torch.randn(3, 6, X)
+    m = torch.zeros(3, 6, dtype=torch.bool)
+    m[1, 0] = True
+    with torch.no_grad():
+        _, kl, nll = vrnn(x, m)
+        h = torch.zeros(3, vrnn.h_dim)  # the state before step 0
+        pr, en = vrnn.prior(h), vrnn.enc(torch.cat([vrnn.phi_x(x[:, 0]), h], -1))
+        p = torch.distributions.Normal(
+            vrnn.prior_mean(pr), torch.nn.functional.softplus(vrnn.prior_std(pr)) + 1e-4
+        )
+        q = torch.distributions.Normal(
+            vrnn.enc_mean(en), torch.nn.functional.softplus(vrnn.enc_std(en)) + 1e-4
+        )
+        ref = torch.distributions.kl_divergence(q, p).sum(-1)
+    torch.testing.assert_close(kl, torch.stack([kl.new_zeros(()), ref[1], kl.new_zeros(())]))
+    assert nll[0] == 0 and nll[2] == 0 and nll[1] > 0
+
+
+def test_default_param_count():
+    counts = param_counts(build())
+    assert abs(counts["total"] - 1_961_000) <= 0.05 * 1_961_000, counts
+    assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
+
+
+def test_ablations_change_the_network(models):
+    c = {ab: param_counts(m) for ab, m in models.items()}
+    assert c["A"]["behavior"] == 0 and all(c[ab]["behavior"] > 0 for ab in "BCDEF")
+    assert c["C"]["interaction"] == 0 and c["C"]["linformer"] == 0
+    assert c["D"]["linformer"] == 0 and c["D"]["interaction"] == c["F"]["interaction"]
+    assert 0 < c["E"]["interaction"] != c["F"]["interaction"]
+    assert models["A"](make_batch())["kl"] == 0
+    batch = make_batch()
+    with torch.no_grad():
+        preds = {ab: m(batch)["pred"] for ab, m in models.items()}
+    for ab in "ABCDE":  # same seed, same batch: every ablation is a different function
+        assert not torch.allclose(preds[ab], preds["F"]), ab
+
+
+def test_b_reads_absolute_positions(models):
+    """B reads hist and ignores disp/rel; F the other way round."""
+    batch = make_batch()
+    moved = dict(batch, disp=batch["disp"] * 2, rel=batch["rel"] * 2)
+    with torch.no_grad():
+        torch.testing.assert_close(models["B"](moved)["pred"], models["B"](batch)["pred"], rtol=0, atol=0)
+        assert not torch.allclose(models["F"](moved)["pred"], models["F"](batch)["pred"])
+
+
+def test_adam_step_lowers_loss():
+    model, batch = build().train(), make_batch(b=4, a=5)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(2):
+        torch.manual_seed(3)  # the same VRNN samples in both passes
+        loss, _ = model.loss(batch, model(batch))
+        losses.append(loss.item())
+        opt.zero_grad()
+        loss.backward()
+        assert all(p.grad is not None for p in model.parameters())  # no dead module
+        opt.step()
+    assert losses[1] < losses[0]
+
+
+def test_deterministic_on_cpu():
+    batch = make_batch()
+    outs = []
+    for _ in range(2):
+        model = build(seed=5).train()
+        torch.manual_seed(6)
+        outs.append(model(batch))
+    torch.testing.assert_close(outs[0]["pred"], outs[1]["pred"], rtol=0, atol=0)
+    torch.testing.assert_close(outs[0]["kl"], outs[1]["kl"], rtol=0, atol=0)
+
+
+def test_state_dict_round_trip(models):
+    buf = io.BytesIO()
+    torch.save(models["F"].state_dict(), buf)
+    other = build(seed=9).eval()
+    other.load_state_dict(torch.load(io.BytesIO(buf.getvalue())))
+    batch = make_batch()
+    with torch.no_grad():
+        torch.testing.assert_close(other(batch)["pred"], models["F"](batch)["pred"], rtol=0, atol=0)
+
+
+def test_best_of_k_loss():
+    model, batch = build(n_modes=3), make_batch(b=2, a=2)
+    fut = batch["fut"]
+    pred = torch.stack([fut + 5, fut, fut - 5], 1)  # mode 1 is exact
+    zero = torch.zeros(())
+    loss, parts = model.loss(batch, {"pred": pred, "kl": zero, "recon": zero})
+    assert loss.item() == 0.0 and parts["traj"].item() == 0.0
+    # masked future steps never count
+    far = pred.clone()
+    far[0, :, 20:] = 1e6
+    assert model.loss(batch, {"pred": far, "kl": zero, "recon": zero})[0].item() == 0.0
+
+
+def test_bad_config_and_too_many_agents():
+    with pytest.raises(ValueError):
+        ModelConfig(ablation="G")
+    model = build(max_agents=4).eval()
+    with pytest.raises(ValueError, match="max_agents"):
+        model(make_batch(a=5))
+
+
+def test_numpy_batch(models):
+    """The reader's numpy arrays work as they are."""
+    batch = make_batch()
+    with torch.no_grad():
+        ref = models["F"](batch)["pred"]
+        got = models["F"]({k: v.numpy() for k, v in batch.items()})["pred"]
+    torch.testing.assert_close(got, ref, rtol=0, atol=0)
+
+
+def test_cpu_autocast():
+    model, batch = build(n_modes=2), make_batch(b=4, a=6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(batch)
+        loss, _ = model.loss(batch, out)
+    loss.backward()
+    assert torch.isfinite(loss) and out["pred"].shape == (4, 2, FUT, 2)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_autocast():
+    model = build().cuda()
+    batch = {k: v.cuda() for k, v in make_batch(b=4, a=6).items()}
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        out = model(batch)
+        loss, _ = model.loss(batch, out)
+    loss.backward()
+    assert torch.isfinite(loss) and out["pred"].shape == (4, 1, FUT, 2)
