@@ -15,11 +15,19 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import functools
 import logging
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from .config import FeaturesConfig, ImputeConfig, ParseConfig, PreprocessConfig, SamplesConfig
+from .config import (
+    FeaturesConfig,
+    ImputeConfig,
+    ModelConfig,
+    ParseConfig,
+    PreprocessConfig,
+    SamplesConfig,
+    TrainConfig,
+)
 
 app = typer.Typer(
     help="MFTraj: map-free, behavior-driven trajectory prediction. Raw data -> cached features -> model.",
@@ -52,10 +60,10 @@ def preprocess(
     dataset: Dataset,
     raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
     out_dir: Annotated[Path, typer.Argument(help="output folder (created; reused as a cache)")],
-    workers: Annotated[Optional[int], typer.Option(help="processes working at once [default: all cores]")] = None,
+    workers: Annotated[int | None, typer.Option(help="processes working at once [default: all cores]")] = None,
     shard: Annotated[str, typer.Option(help="I/N: process only the I-th of N parts of the scenes")] = "0/1",
-    location: Annotated[Optional[list[str]], typer.Option(help="NGSIM CSV: Location to keep (repeatable) [default: us-101, i-80]")] = None,
-    rate_hz: Annotated[Optional[float], typer.Option(help="canonical rate [default: 5 highway, 10 Argoverse]")] = None,
+    location: Annotated[list[str] | None, typer.Option(help="NGSIM CSV: Location to keep (repeatable) [default: us-101, i-80]")] = None,
+    rate_hz: Annotated[float | None, typer.Option(help="canonical rate [default: 5 highway, 10 Argoverse]")] = None,
     merge_lanes_from: Annotated[int, typer.Option(help="US-101: merge Lane_ID >= this (0 = off)")] = ParseConfig.ngsim_merge_lanes_from,
     max_gap_s: Annotated[float, typer.Option(help="longest gap bridged by linear imputation (s); longer gaps split the track")] = ImputeConfig.max_gap_s,
     radius_m: Annotated[float, typer.Option(help="graph edge where agents are at most this far apart (m)")] = FeaturesConfig.radius_m,
@@ -68,15 +76,15 @@ def preprocess(
     power: Annotated[str, typer.Option(help="textbook (normalised subgraph centrality) or paper (truncated series)")] = FeaturesConfig.power,
     power_terms: Annotated[int, typer.Option(help="terms of the paper's power series")] = FeaturesConfig.power_terms,
     windows: Annotated[str, typer.Option(help="protocol (3 s / 5 s highway, 2 s / 3 s Argoverse) or paper (2 s / 4 s highway)")] = "protocol",
-    history_s: Annotated[Optional[float], typer.Option(help="history window including t (s) [default: by --windows]")] = None,
-    future_s: Annotated[Optional[float], typer.Option(help="future window (s) [default: by --windows]")] = None,
+    history_s: Annotated[float | None, typer.Option(help="history window including t (s) [default: by --windows]")] = None,
+    future_s: Annotated[float | None, typer.Option(help="future window (s) [default: by --windows]")] = None,
     full_future: Annotated[bool, typer.Option(help="highway: keep only samples with a fully observed future")] = False,
-    split: Annotated[Optional[str], typer.Option(help="vehicle-id (CS-LSTM) or stdan for highway; folder or ordered for Argoverse")] = None,
+    split: Annotated[str | None, typer.Option(help="vehicle-id (CS-LSTM) or stdan for highway; folder or ordered for Argoverse")] = None,
     split_counts: Annotated[str, typer.Option(help="--split ordered: N_TRAIN,N_VAL scenes in sorted order")] = "1000,200",
-    neighbours: Annotated[Optional[str], typer.Option(help="grid (CS-LSTM 13x3, highway default) or radius (Argoverse default)")] = None,
+    neighbours: Annotated[str | None, typer.Option(help="grid (CS-LSTM 13x3, highway default) or radius (Argoverse default)")] = None,
     neighbour_radius_m: Annotated[float, typer.Option(help="radius of --neighbours radius (m)")] = SamplesConfig.radius_m,
     max_neighbours: Annotated[int, typer.Option(help="neighbours kept per sample, nearest first")] = SamplesConfig.max_neighbours,
-    chunk_scenes: Annotated[Optional[int], typer.Option(help="scenes per output file [default: 1 highway, 256 Argoverse]")] = None,
+    chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file [default: 1 highway, 256 Argoverse]")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
@@ -119,11 +127,51 @@ def preprocess(
 
 @app.command()
 @_friendly
+def train(
+    out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
+    run: Annotated[str | None, typer.Option(help="run name under OUT_DIR/runs/ [default: a timestamp]")] = None,
+    epochs: Annotated[int, typer.Option(help="passes over the training split")] = TrainConfig.epochs,
+    batch_size: Annotated[int, typer.Option(help="samples per step (per process under torchrun)")] = TrainConfig.batch_size,
+    lr: Annotated[float, typer.Option(help="first learning rate")] = TrainConfig.lr,
+    lr_final: Annotated[float, typer.Option(help="second learning rate")] = TrainConfig.lr_final,
+    schedule: Annotated[str, typer.Option(help="step (lr, then lr-final after lr-drop-at of the epochs) or constant")] = TrainConfig.schedule,
+    lr_drop_at: Annotated[float, typer.Option(help="fraction of the epochs after which lr-final applies")] = TrainConfig.lr_drop_at,
+    seed: Annotated[int, typer.Option(help="random seed")] = TrainConfig.seed,
+    max_minutes: Annotated[float, typer.Option(help="stop after the epoch that crosses this wall time (0 = no limit)")] = 0.0,
+    ablation: Annotated[str, typer.Option(help="paper Table 4: A no behavior, B absolute positions, C no GCN/Linformer, D no Linformer, E standard GCN, F full")] = "F",
+    modes: Annotated[int, typer.Option(help="predicted trajectories K")] = 1,
+    resume: Annotated[bool, typer.Option(help="continue the run from its last checkpoint")] = False,
+    device: Annotated[str, typer.Option(help="auto (GPU if there is one), cpu or cuda")] = "auto",
+    print_model: Annotated[bool, typer.Option(help="print the parameter count per module and exit")] = False,
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+) -> None:
+    """Train MFTraj on a preprocessed folder (plain PyTorch; torchrun for several GPUs/processes)."""
+    from .model.train import describe_model, run_train
+
+    model_cfg = ModelConfig(ablation=ablation, n_modes=modes)
+    if print_model:
+        from .model.reader import ShardReader
+
+        model_cfg = ModelConfig(ablation=ablation, n_modes=modes, future_steps=ShardReader(out_dir).protocol.future)
+        typer.echo(describe_model(model_cfg))
+        return
+    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, lr_final=lr_final, schedule=schedule,
+                      lr_drop_at=lr_drop_at, seed=seed, max_minutes=max_minutes)
+    res = run_train(out_dir, model_cfg, cfg, run=run, resume=resume, device=device, progress=progress)
+    if res["epochs"]:
+        last = res["epochs"][-1]
+        typer.echo(f"run {res['run']}: {len(res['epochs'])} epochs, last train loss {last['train_loss']:.3f}, "
+                   f"best val minFDE {res['best']['val_minFDE']:.3f} (epoch {res['best']['epoch']}) in {res['folder']}")
+
+
+@app.command()
+@_friendly
 def evaluate(
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
-    baseline: Annotated[Optional[str], typer.Option(help="score only this baseline: cv or linear [default: both]")] = None,
-    split: Annotated[Optional[str], typer.Option(help="train, val or test [default: test, or val when test has no futures]")] = None,
-    name: Annotated[Optional[str], typer.Option(help="report folder under OUT_DIR/eval/ [default: baselines or the baseline]")] = None,
+    run: Annotated[str | None, typer.Option(help="score this trained run's best checkpoint beside the baselines")] = None,
+    baseline: Annotated[str | None, typer.Option(help="score only this baseline: cv or linear [default: both]")] = None,
+    split: Annotated[str | None, typer.Option(help="train, val or test [default: test, or val when test has no futures]")] = None,
+    name: Annotated[str | None, typer.Option(help="report folder under OUT_DIR/eval/ [default: baselines or the baseline]")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
@@ -132,9 +180,17 @@ def evaluate(
     if baseline not in (None, "cv", "linear"):
         raise ValueError(f"--baseline must be cv or linear, got {baseline!r}")
     baselines = (baseline,) if baseline else ("cv", "linear")
-    res = run_evaluate(out_dir, split=split, name=name or (f"baseline-{baseline}" if baseline else "baselines"),
-                       baselines=baselines, progress=progress)
-    folder = out_dir / "eval" / (name or (f"baseline-{baseline}" if baseline else "baselines"))
+    predictors = None
+    if run:
+        if baseline:
+            raise ValueError("--run and --baseline: give one of them")
+        from .model.train import load_run, model_predictor
+
+        model, _ = load_run(out_dir, run)
+        predictors = {f"mftraj:{run}": model_predictor(model, next(model.parameters()).device)}
+    name = name or (run if run else f"baseline-{baseline}" if baseline else "baselines")
+    res = run_evaluate(out_dir, predictors, split=split, name=name, baselines=baselines, progress=progress)
+    folder = out_dir / "eval" / name
     typer.echo((folder / "metrics.md").read_text())
     typer.echo(f"written: {folder}/metrics.json, metrics.md, horizon.png ({res['split']} split)")
 
@@ -177,9 +233,9 @@ def synth(
     out_dir: Annotated[Path, typer.Argument(help="folder to write raw files into")],
     preset: Annotated[str, typer.Option(help="small or full (full NGSIM scale)")] = "small",
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
-    recordings: Annotated[Optional[int], typer.Option(help="recordings to write [default: the preset's]")] = None,
-    duration_s: Annotated[Optional[float], typer.Option(help="length of each recording (s) [default: the preset's]")] = None,
-    scenarios: Annotated[Optional[int], typer.Option(help="Argoverse: scenarios to write [default: the preset's]")] = None,
+    recordings: Annotated[int | None, typer.Option(help="recordings to write [default: the preset's]")] = None,
+    duration_s: Annotated[float | None, typer.Option(help="length of each recording (s) [default: the preset's]")] = None,
+    scenarios: Annotated[int | None, typer.Option(help="Argoverse: scenarios to write [default: the preset's]")] = None,
     layout: Annotated[str, typer.Option(help="NGSIM: txt (original files) or csv (data.transportation.gov export)")] = "txt",
 ) -> None:
     """Generate a seeded highway microsimulation (IDM + MOBIL) in a dataset's exact raw layout."""

@@ -47,7 +47,7 @@ class LinearBaseline:
         self.xtx += np.einsum("bf,bi,bj->fij", m, x, x)
         self.xty += np.einsum("bf,bi,bfk->fik", m, x, y)
 
-    def finish(self) -> "LinearBaseline":
+    def finish(self) -> LinearBaseline:
         if self.xtx is None:
             raise ValueError("linear baseline: no training samples to fit on")
         D = self.xtx.shape[1]

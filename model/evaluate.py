@@ -9,9 +9,8 @@ Output under ``OUT_DIR/eval/<name>/``: ``metrics.json``, ``metrics.md`` and ``ho
 
 from __future__ import annotations
 
-import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -71,7 +70,7 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
             "rmse": rmse_at_seconds(e, mask, reader.rate_hz),
             "rmse_by_step": [float(v) for v in rmse_by_step(e, mask)],
             **min_ade_fde(e, mask),
-            "n_samples": int(len(e)),
+            "n_samples": len(e),
             "k": int(e.shape[1]),
         }
     return out

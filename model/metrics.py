@@ -49,4 +49,4 @@ def min_ade_fde(err: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     ade = (np.where(m, e[rows, best], 0.0)).sum(1) / m.sum(1)
     min_fde = fde[rows, best]
     return {"minADE": float(ade.mean()), "minFDE": float(min_fde.mean()),
-            "MR": float((min_fde > MISS_THRESHOLD_M).mean()), "n_scored": int(len(e))}
+            "MR": float((min_fde > MISS_THRESHOLD_M).mean()), "n_scored": len(e)}

@@ -25,50 +25,12 @@ convolution by a BatchNorm; ``gcn_norm``); the Linformer layer is a standard pos
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-ABLATIONS = ("A", "B", "C", "D", "E", "F")  # paper Table 4; "F" is the full model
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Sizes and switches of :class:`MFTraj`; the defaults give ~1,961K parameters (paper Table 3)."""
-
-    feat_dim: int = 18  # behavior features per agent and step (BMI, BTI, BCI of six centralities)
-    future_steps: int = 30  # F, predicted steps (30 Argoverse at 10 Hz, 25 highway at 5 Hz)
-    n_modes: int = 1  # K, predicted trajectories (the paper reports K = 1)
-    d_behavior: int = 128  # width of O_behavior (the GRU after the VRNN)
-    d_position: int = 128  # width of O_position (the two-layer LSTM)
-    vrnn_hidden: int = 96  # VRNN recurrent state h_t and feature/latent embeddings
-    vrnn_latent: int = 16  # VRNN latent z_t
-    gcn_layers: int = 3  # adaptive structure-aware GCN layers (paper: k in [1, 3])
-    gcn_norm: bool = True  # LayerNorm after each GCN layer (not in the paper's equation; for stability)
-    n_heads: int = 4  # Linformer attention heads
-    lin_k: int = 16  # Linformer projection length over the agent axis
-    max_agents: int = 64  # agent slots the Linformer projections cover (A must not exceed it)
-    d_ff: int = 512  # Linformer feed-forward width
-    gn_groups: int = 8  # GroupNorm groups in the residual decoder
-    kl_weight: float = 1e-3  # weight of the VRNN KL term in the loss
-    recon_weight: float = 1e-3  # weight of the VRNN feature reconstruction term (0 = KL only)
-    ablation: str = "F"  # one of ABLATIONS: A no behavior, B absolute positions, C no GCN/Linformer,
-    #                      D no Linformer, E standard GCN, F full
-
-    def __post_init__(self) -> None:
-        if self.ablation not in ABLATIONS:
-            raise ValueError(f"model: ablation must be one of {ABLATIONS}, got {self.ablation!r}")
-        if self.n_modes < 1 or self.future_steps < 1 or self.gcn_layers < 1:
-            raise ValueError("model: n_modes, future_steps and gcn_layers must be >= 1")
-        if self.node_dim % self.n_heads or self.node_dim % self.gn_groups:
-            raise ValueError(f"model: node width {self.node_dim} must divide by n_heads and gn_groups")
-
-    @property
-    def node_dim(self) -> int:
-        """Width of z^(0) = O_behavior || O_position (O_position alone without the behavior module)."""
-        return self.d_position + (0 if self.ablation == "A" else self.d_behavior)
+from ..config import ABLATIONS, ModelConfig  # noqa: F401  (re-exported: the network and its config)
 
 
 def _masked_step(new: torch.Tensor, old: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
@@ -244,8 +206,9 @@ class ResidualDecoder(nn.Module):
 class MFTraj(nn.Module):
     """Map-free, behavior-driven trajectory prediction of the target (agent slot 0)."""
 
-    def __init__(self, cfg: ModelConfig = ModelConfig()):
+    def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
+        cfg = cfg or ModelConfig()
         self.cfg, ab, d = cfg, cfg.ablation, cfg.node_dim
         self.behavior = None if ab == "A" else BehaviorEncoder(cfg)
         self.position = PositionEncoder(2 if ab == "B" else 4, cfg.d_position)

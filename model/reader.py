@@ -111,7 +111,7 @@ def _row(uid, frame, t_f0, t_span, t_dense, dense):
 @njit(cache=True, parallel=True)
 def _gather(agents, t, arrays, mean, std, rotate, H, F, hist, disp, rel, feat, mask, fut, fut_mask, origin, rotation):
     """Fill one batch in place; each sample b writes only its own slices (any thread count)."""
-    frame, xy, available, observed, feats, t_f0, t_span, t_dense, dense = arrays
+    _, xy, available, observed, feats, t_f0, t_span, t_dense, dense = arrays
     B, A = agents.shape
     for b in prange(B):
         tb = t[b]

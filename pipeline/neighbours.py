@@ -33,9 +33,8 @@ def _count_and_fill(frame_offsets, sample_row, sample_group, x, y, lane, mode, r
                 continue
             dx = x[j] - x[i]
             dy = y[j] - y[i]
-            if mode == GRID:
-                if abs(dx) >= reach_m or lane[i] < 0 or lane[j] < 0 or abs(lane[j] - lane[i]) > 1:
-                    continue
+            if mode == GRID and (abs(dx) >= reach_m or lane[i] < 0 or lane[j] < 0 or abs(lane[j] - lane[i]) > 1):
+                continue
             d = np.sqrt(dx * dx + dy * dy)
             if mode == RADIUS and d > reach_m:
                 continue

@@ -102,7 +102,21 @@ def conform(df: pl.DataFrame) -> pl.DataFrame:
     if missing:
         df = df.with_columns(**missing)
     df = df.select(pl.col(c).cast(dt) for c, dt in TRACK_SCHEMA.items())
-    return df.sort(SORT_KEY)
+    return df if is_strictly_sorted(df) else df.sort(SORT_KEY)
+
+
+def is_strictly_sorted(df: pl.DataFrame) -> bool:
+    """True if (scene, agent, frame) strictly increases row by row: sorted *and* unique.
+
+    One pass of comparisons with the previous row, no hashing and no sort, so validating an
+    adapter's (already sorted) output costs little time and memory.
+    """
+    if df.height < 2:
+        return True
+    s, a, f = pl.col("scene"), pl.col("agent"), pl.col("frame")
+    ps, pa, pf = s.shift(1), a.shift(1), f.shift(1)
+    step_up = (s > ps) | ((s == ps) & ((a > pa) | ((a == pa) & (f > pf))))
+    return bool(df.select(step_up.slice(1).all()).item())
 
 
 def validate_tracks(df: pl.DataFrame, source: str = "tracks") -> pl.DataFrame:
@@ -123,7 +137,6 @@ def validate_tracks(df: pl.DataFrame, source: str = "tracks") -> pl.DataFrame:
         nulls=pl.any_horizontal(pl.col(["scene", "agent", "frame", "t", "x", "y"]).is_null()).any(),
         types=(~pl.col("agent_type").is_in(AGENT_TYPES)).any(),
         roles=(~pl.col("role").is_in(ROLES)).any(),
-        dup=pl.struct(SORT_KEY).is_duplicated().any(),
         early=(pl.col("available") < pl.col("frame")).any(),
     ).row(0, named=True)
     if bad["nulls"]:
@@ -132,11 +145,11 @@ def validate_tracks(df: pl.DataFrame, source: str = "tracks") -> pl.DataFrame:
         raise InputError(f"{source}: NaN or infinite x, y or t")
     if bad["types"] or bad["roles"]:
         raise InputError(f"{source}: agent_type/role outside {AGENT_TYPES}/{ROLES}")
-    if bad["dup"]:
-        raise InputError(f"{source}: duplicated (scene, agent, frame) rows")
     if bad["early"]:
         raise InputError(f"{source}: a row is available before its own frame")
-    key = df.select(SORT_KEY)
-    if not key.equals(key.sort(SORT_KEY)):
+    if not is_strictly_sorted(df):
+        key = df.select(SORT_KEY)
+        if key.is_duplicated().any():
+            raise InputError(f"{source}: duplicated (scene, agent, frame) rows")
         raise InputError(f"{source}: rows are not sorted by {SORT_KEY}")
     return df

@@ -5,12 +5,11 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does: BLAS threads fight numba's
 
-from pathlib import Path  # noqa: E402
+from pathlib import Path
 
-import pytest  # noqa: E402
-
-from mftraj.config import PreprocessConfig, SamplesConfig  # noqa: E402
-from mftraj.pipeline.preprocess import run_preprocess  # noqa: E402
+import pytest
+from mftraj.config import PreprocessConfig, SamplesConfig
+from mftraj.pipeline.preprocess import run_preprocess
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 ARGO_REAL = SHARED / "argoverse1"

@@ -7,7 +7,6 @@ import shutil
 import numpy as np
 import polars as pl
 import pytest
-
 from mftraj.config import FeaturesConfig, PreprocessConfig
 from mftraj.model.baselines import LinearBaseline, predict_cv
 from mftraj.model.evaluate import run_evaluate, score
@@ -15,8 +14,6 @@ from mftraj.model.metrics import l2_errors, min_ade_fde, rmse_at_seconds, rmse_b
 from mftraj.model.reader import ShardReader
 from mftraj.pipeline.preprocess import run_preprocess
 from mftraj.pipeline.synth import PRESETS, run_synth
-
-from conftest import ARGO_REAL, ARGO_SPLIT
 
 
 def test_metrics_by_hand():

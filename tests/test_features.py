@@ -6,7 +6,6 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
-
 from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig
 from mftraj.pipeline.adapters import get_adapter
 from mftraj.pipeline.features import FEATURE_COLUMNS, compute_centralities, compute_features

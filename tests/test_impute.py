@@ -4,7 +4,6 @@ import numpy as np
 import polars as pl
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from mftraj.config import ImputeConfig
 from mftraj.pipeline.impute import compute_imputed, max_gap_frames
 from mftraj.pipeline.schema import conform, validate_tracks

@@ -28,7 +28,6 @@ import pytest
 import scipy.linalg
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
-
 from mftraj.pipeline import kernels as K
 
 KERNELS_PY = Path(K.__file__)

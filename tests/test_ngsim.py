@@ -232,7 +232,7 @@ def test_txt_kernel_is_bit_identical_to_float(tmp_path, monkeypatch, threads):
     for i in range(0, len(tokens), 9):
         chunk = (tokens[i : i + 9] + ["1"] * 9)[:9]
         f = ["0"] * 18
-        for slot, c in enumerate(ngsim_txt.KEPT_COLUMNS):
+        for c in ngsim_txt.KEPT_COLUMNS:
             f[ngsim_txt.TXT_COLUMNS.index(c)] = chunk[slot]
         f[1] = "2"  # a plain Frame_ID, so that the row is kept
         lines.append(" " * (i % 4) + "\t ".join(f) + " " * (i % 3))
@@ -243,7 +243,7 @@ def test_txt_kernel_is_bit_identical_to_float(tmp_path, monkeypatch, threads):
     monkeypatch.setattr(ngsim_txt, "MIN_RANGE_BYTES", 5000)  # byte ranges on several threads
     cols, n_lines = ngsim_txt.read_txt_columns(path, 1, threads=threads)
     assert n_lines == len(lines) and cols["line"].tolist() == list(range(1, len(lines) + 1))
-    for slot, c in enumerate(ngsim_txt.KEPT_COLUMNS):
+    for c in ngsim_txt.KEPT_COLUMNS:
         want = np.array([float(ln.split()[ngsim_txt.TXT_COLUMNS.index(c)]) for ln in lines])
         assert np.array_equal(cols[c].view(np.int64), want.view(np.int64)), c
 

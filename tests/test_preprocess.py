@@ -11,13 +11,11 @@ from pathlib import Path
 
 import polars as pl
 import pytest
-
 from mftraj.config import FeaturesConfig, ImputeConfig, PreprocessConfig, SamplesConfig
 from mftraj.pipeline.manifest import read_manifest, verify
 from mftraj.pipeline.preprocess import run_preprocess
 from mftraj.pipeline.schema import TRACK_COLUMNS
 from mftraj.pipeline.synth import PRESETS, run_synth
-
 
 ARGO = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(16, 4)))  # synth folders are flat
 ALL = {"parse": 3, "tracks": 3, "features": 3, "samples": 3}

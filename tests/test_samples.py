@@ -2,7 +2,6 @@
 
 import polars as pl
 import pytest
-
 from mftraj.config import SamplesConfig
 from mftraj.pipeline.samples import compute_samples, resolve, scene_splits
 from mftraj.pipeline.schema import conform
@@ -30,7 +29,7 @@ def test_protocol_defaults():
 
 
 def test_cs_lstm_split_by_vehicle_id_no_vehicle_in_two_splits():
-    tr = recording({a: (range(0, 40), 10.0 * a, 1.0, 1 + a % 3) for a in range(1, 11)})
+    tr = recording({a: (range(40), 10.0 * a, 1.0, 1 + a % 3) for a in range(1, 11)})
     s = compute_samples(tr, resolve(SamplesConfig(), "ngsim", RATE), SamplesConfig())
     per_vehicle = s.group_by("agent").agg(pl.col("split").unique())
     assert per_vehicle["split"].list.len().max() == 1
@@ -40,7 +39,7 @@ def test_cs_lstm_split_by_vehicle_id_no_vehicle_in_two_splits():
 
 
 def test_history_and_future_windows():
-    tr = recording({1: (range(0, 20), 0.0, 1.0, 2), 2: (range(0, 15), 50.0, 1.0, 2), 3: (range(0, 60), 200.0, 1.0, 2)})
+    tr = recording({1: (range(20), 0.0, 1.0, 2), 2: (range(15), 50.0, 1.0, 2), 3: (range(60), 200.0, 1.0, 2)})
     s = compute_samples(tr, resolve(SamplesConfig(), "ngsim", RATE), SamplesConfig())
     a1 = s.filter(pl.col("agent") == 1)
     # 16 steps of history including t: the first sample is at frame 15; the last needs one future step
@@ -53,7 +52,7 @@ def test_history_and_future_windows():
 
 
 def test_history_must_be_one_segment():
-    tr = recording({1: (list(range(0, 10)) + list(range(20, 45)), 0.0, 1.0, 2)})
+    tr = recording({1: (list(range(10)) + list(range(20, 45)), 0.0, 1.0, 2)})
     tr = tr.with_columns(segment=pl.when(pl.col("frame") >= 20).then(1).otherwise(0).cast(pl.Int32))
     s = compute_samples(tr, resolve(SamplesConfig(), "ngsim", RATE), SamplesConfig())
     assert s["frame"].min() == 35  # 16 steps of the second segment: frames 20..35
@@ -62,12 +61,12 @@ def test_history_must_be_one_segment():
 def test_grid_neighbours():
     # target agent 1 in lane 2 at x = 100 + f; neighbours placed relative to it
     tr = recording({
-        1: (range(0, 30), 100.0, 1.0, 2),
-        2: (range(0, 30), 120.0, 1.0, 2),   # same lane, 20 m ahead: in
-        3: (range(0, 30), 130.0, 1.0, 2),   # same lane, 30 m ahead (> 90 ft): out
-        4: (range(0, 30), 90.0, 1.0, 3),    # right lane, 10 m behind: in
-        5: (range(0, 30), 105.0, 1.0, 4),   # two lanes away: out
-        6: (range(0, 30), 75.0, 1.0, 1),    # left lane, 25 m behind: in
+        1: (range(30), 100.0, 1.0, 2),
+        2: (range(30), 120.0, 1.0, 2),   # same lane, 20 m ahead: in
+        3: (range(30), 130.0, 1.0, 2),   # same lane, 30 m ahead (> 90 ft): out
+        4: (range(30), 90.0, 1.0, 3),    # right lane, 10 m behind: in
+        5: (range(30), 105.0, 1.0, 4),   # two lanes away: out
+        6: (range(30), 75.0, 1.0, 1),    # left lane, 25 m behind: in
     })
     cfg = SamplesConfig(split_fractions=(1.0, 1.0))
     s = compute_samples(tr, resolve(cfg, "ngsim", RATE), cfg).filter(pl.col("agent") == 1)
@@ -81,7 +80,7 @@ def test_grid_neighbours():
 
 
 def test_stdan_split_is_by_row_and_seeded():
-    tr = recording({a: (range(0, 40), 10.0 * a, 1.0, 2) for a in range(1, 6)})
+    tr = recording({a: (range(40), 10.0 * a, 1.0, 2) for a in range(1, 6)})
     cfg = SamplesConfig(split="stdan", seed=3)
     a = compute_samples(tr, resolve(cfg, "ngsim", RATE), cfg)
     b = compute_samples(tr, resolve(cfg, "ngsim", RATE), cfg)

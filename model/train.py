@@ -1,0 +1,215 @@
+"""``mftraj train``: a plain PyTorch loop over the cached shards, with checkpoints, resume and DDP.
+
+Seed, build, loop over epochs, validate, checkpoint: nothing hidden. The run folder
+``OUT_DIR/runs/NAME/`` holds ``config.json`` (model, training and data configuration, and the
+manifest key of the data it was trained on), ``metrics.jsonl`` (one JSON line per epoch: train
+loss, learning rate, throughput, validation metrics), ``last.pt`` and ``best.pt`` (best validation
+minFDE). Every file is written atomically. ``resume`` continues from ``last.pt`` to the same
+weights an uninterrupted run reaches: the shuffle of epoch e is seeded by (seed, e) and the torch
+RNG state is saved with the weights.
+
+Under ``torchrun --nproc-per-node N`` (the ``RANK``/``WORLD_SIZE`` variables) the model is wrapped
+in DistributedDataParallel (gloo on CPU, NCCL on GPU), each rank takes every N-th sample of the
+epoch's shuffle, and only rank 0 validates and writes. On a GPU the forward runs under automatic
+mixed precision (bfloat16).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..config import ModelConfig, TrainConfig, config_hash, from_dict, to_dict
+from ..pipeline import store
+from .evaluate import score
+from .model import MFTraj, param_counts
+from .reader import ShardReader
+
+
+def lr_at(cfg: TrainConfig, epoch: int) -> float:
+    """Learning rate of epoch ``epoch`` (0-based)."""
+    if cfg.schedule == "step" and epoch >= math.ceil(cfg.lr_drop_at * cfg.epochs):
+        return cfg.lr_final
+    return cfg.lr
+
+
+def to_torch(batch: dict, device: torch.device) -> dict:
+    """The reader's numpy batch as tensors on ``device`` (int/bool kept, floats float32)."""
+    out = {}
+    for k, v in batch.items():
+        t = torch.from_numpy(np.ascontiguousarray(v))
+        out[k] = (t.float() if t.is_floating_point() else t).to(device, non_blocking=True)
+    return out
+
+
+def model_predictor(model: MFTraj, device: torch.device, amp: bool = False):
+    """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`."""
+
+    @torch.no_grad()
+    def predict(batch: dict) -> np.ndarray:
+        model.eval()
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+            out = model(to_torch({k: v for k, v in batch.items() if isinstance(v, np.ndarray)}, device))
+        return out["pred"].float().cpu().numpy()
+
+    return predict
+
+
+def _save(path: Path, obj: dict) -> None:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    store.atomic_write_bytes(path, buf.getvalue())
+
+
+def load_run(out_dir: Path, run: str, which: str = "best", device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
+    """The model of a run (``best`` or ``last`` checkpoint) rebuilt from the checkpoint alone."""
+    path = Path(out_dir) / "runs" / run / f"{which}.pt"
+    if not path.exists():
+        raise ValueError(f"{path}: no such checkpoint (runs: {', '.join(list_runs(out_dir)) or 'none'})")
+    ck = torch.load(path, map_location=device, weights_only=False)
+    model = MFTraj(from_dict(ModelConfig, ck["model_config"]))
+    model.load_state_dict(ck["model"])
+    return model.to(device), ck
+
+
+def list_runs(out_dir: Path) -> list[str]:
+    runs = Path(out_dir) / "runs"
+    return sorted(p.name for p in runs.iterdir() if (p / "config.json").exists()) if runs.exists() else []
+
+
+def data_key(reader: ShardReader) -> str:
+    """The cache keys of the shards a run trains on: a run never resumes on other data."""
+    return config_hash([c["keys"] for c in reader.manifest["chunks"]])
+
+
+def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainConfig | None = None,
+              run: str | None = None, resume: bool = False, device: str = "auto", progress: bool = True) -> dict:
+    """Train one model on ``OUT_DIR``'s training split, validating on its val split each epoch.
+
+    Returns ``{"run": name, "folder": path, "epochs": [...metrics lines...], "best": {...}}``.
+    """
+    cfg = cfg or TrainConfig()
+    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
+                       ("cpu" if device == "auto" else device))
+    if world > 1:
+        import torch.distributed as dist
+
+        if dev.type == "cuda":
+            dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(dev)
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    amp = dev.type == "cuda"
+
+    reader = ShardReader(out_dir)
+    train_idx, val_idx = reader.indices("train"), reader.indices("val")
+    if len(train_idx) == 0:
+        raise ValueError(f"{out_dir}: no training samples")
+    model_cfg = dataclasses.replace(model_cfg or ModelConfig(), future_steps=reader.protocol.future)
+    run = run or time.strftime("%Y%m%d-%H%M%S")
+    folder = Path(out_dir) / "runs" / run
+    record = {"model_config": to_dict(model_cfg), "train_config": to_dict(cfg), "data_key": data_key(reader),
+              "dataset": reader.dataset, "protocol": dataclasses.asdict(reader.protocol), "world_size": world}
+
+    torch.manual_seed(cfg.seed)
+    model = MFTraj(model_cfg).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start, history, best = 0, [], {"epoch": -1, "val_minFDE": float("inf")}
+    if resume:
+        if not (folder / "last.pt").exists():
+            raise ValueError(f"{folder}: nothing to resume (no last.pt)")
+        ck = torch.load(folder / "last.pt", map_location=dev, weights_only=False)
+        if ck["data_key"] != record["data_key"] or ck["model_config"] != record["model_config"]:
+            raise ValueError(f"{folder}: the checkpoint was made with other data or model options")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        torch.set_rng_state(ck["rng"])
+        start, history, best = ck["epoch"] + 1, ck["history"], ck["best"]
+    elif rank == 0:
+        if (folder / "last.pt").exists():
+            raise ValueError(f"{folder}: run exists; pass --resume to continue it or choose another --run")
+        store.atomic_write_json(folder / "config.json", record)
+    ddp = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        ddp = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+
+    t_begin = time.time()
+    for epoch in range(start, cfg.epochs):
+        for g in opt.param_groups:
+            g["lr"] = lr_at(cfg, epoch)
+        perm = train_idx[np.random.default_rng([cfg.seed, epoch]).permutation(len(train_idx))]
+        steps = -(-len(perm) // (cfg.batch_size * world))
+        perm = np.resize(perm, steps * cfg.batch_size * world)[rank::world]  # equal steps on every rank
+        model.train()
+        t0, total, n, wait = time.time(), 0.0, 0, 0.0
+        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0)
+        for s in bar:
+            tw = time.perf_counter()
+            batch = to_torch(reader.batch(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]), dev)
+            wait += time.perf_counter() - tw
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
+                out = ddp(batch)
+            loss, _ = model.loss(batch, out)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            total += float(loss.detach()) * len(batch["index"])
+            n += len(batch["index"])
+            bar.set_postfix(loss=f"{total / n:.3f}", samples_s=f"{n / (time.time() - t0):.0f}")
+        line = {"epoch": epoch + 1, "lr": lr_at(cfg, epoch), "train_loss": total / n,
+                "samples_per_s": n * world / (time.time() - t0), "data_wait_share": wait / (time.time() - t0)}
+        if world > 1:
+            line["ranks_agree"] = _ranks_agree(model)
+        if rank == 0:
+            if len(val_idx):
+                v = score(reader, val_idx, {"model": model_predictor(model, dev, amp)})["model"]
+                line.update({f"val_{k}": v[k] for k in ("minADE", "minFDE", "MR")}, val_rmse=v["rmse"])
+            history.append(line)
+            state = {**record, "model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
+                     "rng": torch.get_rng_state(), "history": history, "best": best}
+            if line.get("val_minFDE", -epoch) <= best["val_minFDE"] or not len(val_idx):
+                best = {"epoch": epoch + 1, "val_minFDE": line.get("val_minFDE", float("nan"))}
+                state["best"] = best
+                _save(folder / "best.pt", state)
+            # the checkpoint first: a run killed between the two writes resumes from last.pt, whose
+            # history rewrites the log at the next epoch
+            _save(folder / "last.pt", state)
+            store.atomic_write_bytes(folder / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history).encode())
+        if world > 1:
+            torch.distributed.barrier()
+        if cfg.max_minutes and (time.time() - t_begin) / 60 > cfg.max_minutes:
+            break
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return {"run": run, "folder": folder, "epochs": history, "best": best}
+
+
+def _ranks_agree(model: torch.nn.Module) -> bool:
+    """True if every rank holds bit-identical weights (DDP keeps them in sync)."""
+    import torch.distributed as dist
+
+    flat = torch.cat([p.detach().float().reshape(-1).cpu() for p in model.parameters()])
+    mine = torch.tensor([float(flat.double().sum()), float((flat.double() ** 2).sum())])
+    every = [torch.zeros_like(mine) for _ in range(dist.get_world_size())]
+    dist.all_gather(every, mine)
+    return all(torch.equal(every[0], e) for e in every)
+
+
+def describe_model(model_cfg: ModelConfig) -> str:
+    """Parameter count per module and a last line ``total parameters: N``."""
+    counts = param_counts(MFTraj(model_cfg))
+    lines = [f"{k:<12} {v:>10,}" for k, v in counts.items() if k != "total"]
+    return "\n".join(lines + [f"total parameters: {counts['total']}"])

@@ -1,0 +1,115 @@
+"""The trainer: resume after SIGKILL equals an uninterrupted run, DDP over two CPU processes, evaluate --run."""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+import torch
+from mftraj.config import ModelConfig, TrainConfig
+from mftraj.model.evaluate import run_evaluate
+from mftraj.model.train import load_run, model_predictor, run_train
+from mftraj.pipeline.preprocess import run_preprocess
+from mftraj.pipeline.synth import PRESETS, run_synth
+
+SMALL = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
+                    gn_groups=4)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    raw = tmp_path_factory.mktemp("raw")
+    run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], n_recordings=1, duration_s=30.0, seed=4))
+    out = tmp_path_factory.mktemp("out")
+    from mftraj.config import PreprocessConfig, SamplesConfig
+
+    # a sample every 5 frames keeps the epochs short
+    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=5)), workers=1, progress=False)
+    return out
+
+
+def script(out, run, epochs, extra=""):
+    return textwrap.dedent(f"""
+        import torch
+        torch.set_num_threads(1)
+        from mftraj.config import ModelConfig, TrainConfig
+        from mftraj.model.train import run_train
+        model = ModelConfig(**{dataclasses.asdict(SMALL)!r})
+        run_train({str(out)!r}, model, TrainConfig(epochs={epochs}, batch_size=16), run={run!r},
+                  progress=False{extra})
+    """)
+
+
+def weights(out, run, which="last"):
+    return torch.load(out / "runs" / run / f"{which}.pt", weights_only=False)["model"]
+
+
+def test_resume_after_sigkill_equals_uninterrupted(data):
+    torch.set_num_threads(1)
+    run_train(data, SMALL, TrainConfig(epochs=4, batch_size=16), run="straight", progress=False)
+    proc = subprocess.Popen([sys.executable, "-c", script(data, "killed", 4)], stderr=subprocess.DEVNULL)
+    log = data / "runs" / "killed" / "metrics.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (log.exists() and log.read_text().count("\n") >= 1):
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = log.read_text().count("\n")
+    assert 1 <= done < 4, "the kill should land mid-run"
+    res = run_train(data, SMALL, TrainConfig(epochs=4, batch_size=16), run="killed", resume=True, progress=False)
+    assert [e["epoch"] for e in res["epochs"]] == [1, 2, 3, 4]
+    a, b = weights(data, "straight"), weights(data, "killed")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    la = [json.loads(x) for x in (data / "runs" / "straight" / "metrics.jsonl").read_text().splitlines()]
+    lb = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [x["train_loss"] for x in la] == [x["train_loss"] for x in lb]
+    assert [x["val_minFDE"] for x in la] == [x["val_minFDE"] for x in lb]
+
+
+def test_run_refuses_to_overwrite_and_records_config(data):
+    with pytest.raises(ValueError, match="run exists"):
+        run_train(data, SMALL, TrainConfig(epochs=1), run="straight", progress=False)
+    cfg = json.loads((data / "runs" / "straight" / "config.json").read_text())
+    assert cfg["model_config"]["d_behavior"] == 16 and cfg["train_config"]["epochs"] == 4 and cfg["data_key"]
+
+
+def test_one_step_lowers_the_loss_and_evaluate_scores_the_run(data):
+    model, ck = load_run(data, "straight")
+    hist = [json.loads(x) for x in (data / "runs" / "straight" / "metrics.jsonl").read_text().splitlines()]
+    assert hist[-1]["train_loss"] < hist[0]["train_loss"]
+    res = run_evaluate(data, {"mftraj": model_predictor(model, torch.device("cpu"))}, name="straight", progress=False)
+    assert res["model"] == "mftraj" and res["n_samples"] == res["baseline_cv"]["n_samples"] > 0
+    assert len(res["rmse"]) == 5 and (data / "eval" / "straight" / "horizon.png").exists()
+
+
+def test_ddp_two_cpu_processes_agree_and_only_rank0_writes(data, tmp_path):
+    path = tmp_path / "ddp.py"
+    path.write_text(script(data, "ddp", 2))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--standalone",
+                          str(path)], capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    folder = data / "runs" / "ddp"
+    assert sorted(p.name for p in folder.iterdir()) == ["best.pt", "config.json", "last.pt", "metrics.jsonl"]
+    lines = [json.loads(x) for x in (folder / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [1, 2]  # one writer: no duplicated lines
+    assert all(x["ranks_agree"] for x in lines)
+    assert json.loads((folder / "config.json").read_text())["world_size"] == 2
+
+
+def test_print_model_lists_modules_and_total(data):
+    out = subprocess.run([sys.executable, "-m", "mftraj.cli", "train", str(data), "--print-model"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    last = out.stdout.strip().splitlines()[-1]
+    assert last.startswith("total parameters: ") and abs(int(last.split()[-1]) - 1_961_000) < 0.05 * 1_961_000
+    for name in ("behavior", "position", "interaction", "linformer", "decoder"):
+        assert name in out.stdout
+    out_c = subprocess.run([sys.executable, "-m", "mftraj.cli", "train", str(data), "--print-model", "--ablation", "C"],
+                           capture_output=True, text=True)
+    assert int(out_c.stdout.strip().splitlines()[-1].split()[-1]) < int(last.split()[-1])
