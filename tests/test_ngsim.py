@@ -232,7 +232,7 @@ def test_txt_kernel_is_bit_identical_to_float(tmp_path, monkeypatch, threads):
     for i in range(0, len(tokens), 9):
         chunk = (tokens[i : i + 9] + ["1"] * 9)[:9]
         f = ["0"] * 18
-        for c in ngsim_txt.KEPT_COLUMNS:
+        for slot, c in enumerate(ngsim_txt.KEPT_COLUMNS):
             f[ngsim_txt.TXT_COLUMNS.index(c)] = chunk[slot]
         f[1] = "2"  # a plain Frame_ID, so that the row is kept
         lines.append(" " * (i % 4) + "\t ".join(f) + " " * (i % 3))
