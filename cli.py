@@ -200,11 +200,15 @@ def evaluate(
 def check(
     dataset: Dataset,
     raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
+    location: Annotated[list[str] | None, typer.Option(help="NGSIM CSV: Location to keep (repeatable) [default: us-101, i-80]")] = None,
 ) -> None:
     """Validate a raw folder against the dataset's data manifest and print what is missing or wrong."""
+    from .pipeline.adapters import canonical_name
     from .pipeline.check import run_check
 
-    problems = run_check(dataset, raw_dir)
+    cfg = ParseConfig(dataset=canonical_name(dataset),
+                      ngsim_locations=tuple(location) if location else ParseConfig.ngsim_locations)
+    problems = run_check(dataset, raw_dir, cfg)
     for p in problems:
         typer.echo(p)
     if problems:

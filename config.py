@@ -167,6 +167,7 @@ class TrainConfig:
     grad_clip: float = 5.0  # max global gradient norm (0 = off)
     seed: int = 0  # weights, shuffles and the VRNN's sampling
     max_minutes: float = 0.0  # stop after the epoch that crosses this wall time (0 = no limit)
+    bucket: bool = True  # batch samples of similar agent counts together (less padding), see epoch_order
 
     def __post_init__(self) -> None:
         if self.schedule not in ("step", "constant"):

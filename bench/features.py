@@ -6,7 +6,7 @@ batch call runs parallel over frames on all cores, networkx on one). Frames come
 periodic traffic simulation built here (6 lanes x 3.7 m on a 640 m segment, ~200 vehicles with car
 spacing, 5 Hz), so the script depends on nothing but the kernels.
 
-    python bench/features.py --quick   # < 1 min: 300 kernel frames, 3 networkx frames
+    python bench/features.py --quick   # < 1 min: 300 kernel frames, 12 networkx frames
     python bench/features.py           # 1,000 kernel frames, 10 networkx frames
     python bench/features.py --full    # kernels on 4,500 frames (one NGSIM recording at 5 Hz),
                                        # wall time and peak RSS, then the ratio on 5 frames
@@ -28,7 +28,6 @@ import time
 import networkx as nx
 import numpy as np
 import scipy.linalg
-
 from mftraj.pipeline import kernels as K
 
 ROAD_M = 640.0
@@ -116,7 +115,7 @@ def main():
     parser.add_argument("--d-min", type=float, default=K.DEFAULT_D_MIN_M)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    kernel_frames, nx_frames = (300, 3) if args.quick else (4500, 5) if args.full else (1000, 10)
+    kernel_frames, nx_frames = (300, 12) if args.quick else (4500, 12) if args.full else (1000, 20)
 
     positions, offsets, vehicle = simulate_frames(kernel_frames, args.agents, args.seed)
     threads = K.get_threads()

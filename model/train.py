@@ -42,6 +42,29 @@ def lr_at(cfg: TrainConfig, epoch: int) -> float:
     return cfg.lr
 
 
+def epoch_order(idx: np.ndarray, n_agents: np.ndarray, cfg: TrainConfig, epoch: int, world: int) -> np.ndarray:
+    """The samples of one epoch in step order, the same on every rank (rank r takes every world-th).
+
+    Shuffled with a generator seeded by (seed, epoch). With ``bucket``, each run of 32 batches
+    is sorted by agent count before the batches are shuffled again, so a batch pads to similar
+    agent counts (the cost of the interaction module grows with the square of the padded count).
+    Repeats samples at the end so that every rank gets the same whole number of batches.
+    """
+    rng = np.random.default_rng([cfg.seed, epoch])
+    perm = rng.permutation(len(idx))
+    step = cfg.batch_size * world
+    n = -(-len(perm) // step) * step
+    perm = np.resize(perm, n)
+    if cfg.bucket:
+        group = 32 * step
+        for g in range(0, n, group):
+            part = perm[g : g + group]
+            perm[g : g + group] = part[np.argsort(n_agents[part], kind="stable")]
+        batches = perm.reshape(-1, step)
+        perm = batches[rng.permutation(len(batches))].reshape(-1)
+    return idx[perm]
+
+
 def to_torch(batch: dict, device: torch.device) -> dict:
     """The reader's numpy batch as tensors on ``device`` (int/bool kept, floats float32)."""
     out = {}
@@ -144,13 +167,13 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
 
         ddp = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
+    n_agents = 1 + (np.asarray(reader.a["s_nb"]) >= 0).sum(1)
     t_begin = time.time()
     for epoch in range(start, cfg.epochs):
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, epoch)
-        perm = train_idx[np.random.default_rng([cfg.seed, epoch]).permutation(len(train_idx))]
-        steps = -(-len(perm) // (cfg.batch_size * world))
-        perm = np.resize(perm, steps * cfg.batch_size * world)[rank::world]  # equal steps on every rank
+        perm = epoch_order(train_idx, n_agents[train_idx], cfg, epoch, world)[rank::world]
+        steps = len(perm) // cfg.batch_size
         model.train()
         t0, total, n, wait = time.time(), 0.0, 0, 0.0
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0)

@@ -43,6 +43,7 @@ except ImportError:  # pragma: no cover - exercised by a subprocess test
 __all__ = [
     "BINARY",
     "CENTRALITY_COLUMNS",
+    "CHEB_DEGREE",
     "CRITERIA_COLUMNS",
     "DEFAULT_D_MIN_M",
     "DEFAULT_KATZ_ALPHA_REL",
@@ -50,7 +51,6 @@ __all__ = [
     "DEFAULT_RADIUS_M",
     "DISTANCE",
     "INVERSE",
-    "TAYLOR_TERMS",
     "TIE_RTOL",
     "WEIGHTING_NAMES",
     "compute_behavior_criteria",
@@ -73,7 +73,7 @@ DEFAULT_D_MIN_M = 1.0  # distances below this are read as d_min (weights and len
 DEFAULT_KATZ_ALPHA_REL = 0.5  # Katz alpha = katz_alpha_rel / lambda_max(A of the frame)
 DEFAULT_POWER_TERMS = 20  # K of the paper-literal power series (even: the sum is positive)
 TIE_RTOL = 1e-12  # two path lengths within this relative gap are equally short
-TAYLOR_TERMS = 18  # terms of exp(A_hat); truncation error < sum_{k>18} 1/k! < 1e-17
+CHEB_DEGREE = 14  # Chebyshev degree of exp(A_hat); truncation < sum_{k>14} 2 I_k(1) < 5e-17
 
 _DBL_MAX = 1.7976931348623157e308
 
@@ -316,57 +316,6 @@ def _paths(members, indptr, nbr, length, closeness, betweenness):
 
 
 @njit(cache=True)
-def _power_taylor(members, local, indptr, nbr, weight, power):
-    """diag(expm(A_hat)), A_hat = D^-1/2 A D^-1/2, of one component by a truncated Taylor series.
-
-    With X_q = A_hat^q (dense, symmetric; built by sparse row products) and
-    (A_hat^(2q))_ii = sum_j X_q[i, j]^2, (A_hat^(2q-1))_ii = sum_j X_q[i, j] X_(q-1)[i, j], the
-    TAYLOR_TERMS / 2 - 1 products give every term k <= TAYLOR_TERMS. The spectral radius of A_hat
-    is <= 1, so |(A_hat^k)_ii| <= 1 and the truncation error is < sum_{k > K} 1/k! (< 1e-17 at
-    K = 18) against a value >= 1/e.
-    """
-    nc = members.shape[0]
-    strength = np.zeros(nc)
-    for a in range(nc):
-        for e in range(indptr[members[a]], indptr[members[a] + 1]):
-            strength[a] += weight[e]
-    base = indptr[members[0]]  # the component's slots are contiguous only per node: index by e - base
-    ahat = np.empty(indptr[members[nc - 1] + 1] - base)
-    for a in range(nc):
-        for e in range(indptr[members[a]], indptr[members[a] + 1]):
-            ahat[e - base] = weight[e] / math.sqrt(strength[a] * strength[local[nbr[e]]])
-    prev = np.eye(nc)
-    cur = np.zeros((nc, nc))
-    nxt = np.empty((nc, nc))  # three buffers rotate: no allocation (and page faults) per product
-    for a in range(nc):
-        for e in range(indptr[members[a]], indptr[members[a] + 1]):
-            cur[a, local[nbr[e]]] = ahat[e - base]
-    acc = np.ones(nc)  # k = 0
-    fact = 1.0
-    for q in range(1, TAYLOR_TERMS // 2 + 1):
-        if q > 1:
-            nxt[:, :] = 0.0
-            for a in range(nc):
-                for e in range(indptr[members[a]], indptr[members[a] + 1]):
-                    b = local[nbr[e]]
-                    coef = ahat[e - base]
-                    for c in range(nc):  # whole rows: faster than the symmetric half here
-                        nxt[a, c] += coef * cur[b, c]
-            prev, cur, nxt = cur, nxt, prev
-        fact_odd = fact * (2 * q - 1)
-        fact = fact_odd * (2 * q)
-        for a in range(nc):
-            odd = 0.0
-            even = 0.0
-            for c in range(nc):
-                odd += cur[a, c] * prev[a, c]
-                even += cur[a, c] * cur[a, c]
-            acc[a] += odd / fact_odd + even / fact
-    for a in range(nc):
-        power[members[a]] = acc[a]
-
-
-@njit(cache=True)
 def _cholesky_solve(chol, b):
     """Solve L L^T x = b for a lower-triangular Cholesky factor L."""
     n = b.shape[0]
@@ -414,38 +363,364 @@ def _perron(adj, lam1, lam2):
     return x
 
 
-@njit(cache=True)
-def _katz(members, local, indptr, nbr, weight, alpha, rho, katz):
-    """Katz x = sum_k (alpha A)^k 1 = (I - alpha A)^-1 1 of one component.
+# ----------------------------------------------------------------- sparse / envelope linear algebra
+def _bessel_i(k, x):
+    """Modified Bessel function I_k(x) by its power series (import time only, plain Python)."""
+    total = 0.0
+    term = (0.5 * x) ** k / math.factorial(k)
+    j = 0
+    while term > 1e-40 * total or j < 5:
+        total += term
+        j += 1
+        term *= (0.25 * x * x) / (j * (j + k))
+    return total
 
-    rho = alpha lambda_1 of the component (<= katz_alpha_rel < 1). Up to rho = 0.9 the Neumann
-    series on the sparse A (all terms >= 0, no cancellation): ||(alpha A)^j t|| <= rho^j ||t||, so
-    stopping once ||t|| rho / (1 - rho) <= 1e-17 ||x|| bounds the tail's 2-norm by 1e-17 ||x||
-    (<= 390 products). Above, a Cholesky solve: I - alpha A is positive definite with eigenvalues
-    in [1 - rho, 1 + rho].
-    """
+
+# exp(x) = I_0(1) + 2 sum_k I_k(1) T_k(x) on [-1, 1]: coefficients of T_0..T_CHEB_DEGREE
+_CHEB_EXP = tuple((1.0 if k == 0 else 2.0) * _bessel_i(k, 1.0) for k in range(CHEB_DEGREE + 1))
+
+
+@njit(cache=True)
+def _local_graph(members, local, indptr, nbr, weight):
+    """The component's A as a local CSR (local indices) and its envelope: first[a] = min(a, N(a))."""
     nc = members.shape[0]
-    if rho > 0.9:
-        system = np.eye(nc)
+    lptr = np.empty(nc + 1, np.int64)
+    lptr[0] = 0
+    for a in range(nc):
+        lptr[a + 1] = lptr[a] + indptr[members[a] + 1] - indptr[members[a]]
+    lnbr = np.empty(lptr[nc], np.int64)
+    lw = np.empty(lptr[nc], np.float64)
+    first = np.empty(nc, np.int64)
+    for a in range(nc):
+        f = a
+        p = lptr[a]
+        for e in range(indptr[members[a]], indptr[members[a] + 1]):
+            b = local[nbr[e]]
+            lnbr[p] = b
+            lw[p] = weight[e]
+            p += 1
+            f = min(f, b)
+        first[a] = f
+    return lptr, lnbr, lw, first
+
+
+@njit(cache=True)
+def _env_cholesky(mat, first):
+    """In-place Cholesky L L^T of the lower envelope of ``mat`` (row a: columns first[a]..a).
+
+    The factor keeps the envelope (no fill before first[a]); cost sum_a (a - first[a])^2 / 2, i.e.
+    n b^2 / 2 for half-bandwidth b, and n^3 / 6 when the envelope is full. Returns False at a
+    pivot <= 0 (not positive definite) or a non-finite one.
+    """
+    n = first.shape[0]
+    for i in range(n):
+        fi = first[i]
+        for j in range(fi, i + 1):
+            k0 = max(fi, first[j])
+            total = mat[i, j]
+            for k in range(k0, j):
+                total -= mat[i, k] * mat[j, k]
+            if j < i:
+                mat[i, j] = total / mat[j, j]
+            else:
+                if not total > 0.0 or not math.isfinite(total):
+                    return False
+                mat[i, i] = math.sqrt(total)
+    return True
+
+
+@njit(cache=True)
+def _env_solve(chol, first, x):
+    """Solve L L^T y = x in place for an envelope Cholesky factor from ``_env_cholesky``."""
+    n = first.shape[0]
+    for i in range(n):  # L y = x
+        total = x[i]
+        for k in range(first[i], i):
+            total -= chol[i, k] * x[k]
+        x[i] = total / chol[i, i]
+    for i in range(n - 1, -1, -1):  # L^T y = x, column-oriented
+        x[i] /= chol[i, i]
+        xi = x[i]
+        for k in range(first[i], i):
+            x[k] -= chol[i, k] * xi
+
+
+@njit(cache=True)
+def _matvec(lptr, lnbr, lw, x, y):
+    """y = A x on the local CSR."""
+    for a in range(lptr.shape[0] - 1):
+        total = 0.0
+        for p in range(lptr[a], lptr[a + 1]):
+            total += lw[p] * x[lnbr[p]]
+        y[a] = total
+
+
+@njit(cache=True)
+def _perron_sparse(lptr, lnbr, lw, first, work):
+    """Perron pair (ok, lambda_1, v) of a component's A by Lanczos, then shifted inverse iteration.
+
+    Lanczos (full reorthogonalisation, uniform start, up to 48 steps) gives Ritz values
+    theta_1 >= theta_2 and the Ritz vector; theta_1 <= lambda_1 (Ritz values lie inside the
+    spectrum). If theta_1 - theta_2 < 1e-6 theta_1 the root may be nearly degenerate: ok = False
+    and the caller takes the dense path. Otherwise sigma = theta_1 + margin with margin >= 1e-8
+    theta_1 (four times the Ritz error estimate r^2 / gap): the envelope Cholesky of sigma I - A
+    succeeds only if sigma > lambda_1 (else the margin grows tenfold, at most 6 times). Inverse
+    iteration from the Ritz vector then shrinks the other eigen-directions by rho = (sigma -
+    lambda_1) / (sigma - lambda_2) per step; it stops one step after the change of the (unit)
+    iterate fell below 1e-13 and below 0.05 times the previous change (so rho < 0.05 and the error
+    < 1e-13 * 0.05^2), else after 40 steps with ok = False. lambda_1 is the Rayleigh quotient of
+    the result (error ~ the square of the vector's). ``work`` is an (n, n) scratch matrix; only the
+    envelope is touched.
+    """
+    nc = first.shape[0]
+    msteps = min(nc, 48)
+    basis = np.empty((msteps + 1, nc))
+    alpha = np.zeros(msteps)
+    beta = np.zeros(msteps)
+    w = np.empty(nc)
+    for i in range(nc):
+        basis[0, i] = 1.0 / math.sqrt(nc)
+    k = 0
+    theta1 = 0.0
+    theta2 = -np.inf
+    resid = np.inf
+    ritz = np.empty(nc)
+    scale = 0.0
+    for p in range(lw.shape[0]):
+        scale = max(scale, lw[p])
+    while True:
+        _matvec(lptr, lnbr, lw, basis[k], w)
+        a_k = 0.0
+        for i in range(nc):
+            a_k += basis[k, i] * w[i]
+        alpha[k] = a_k
+        for _ in range(2):  # classical Gram-Schmidt twice against every Lanczos vector
+            for j in range(k + 1):
+                dot = 0.0
+                for i in range(nc):
+                    dot += basis[j, i] * w[i]
+                for i in range(nc):
+                    w[i] -= dot * basis[j, i]
+        b_k = 0.0
+        for i in range(nc):
+            b_k += w[i] * w[i]
+        b_k = math.sqrt(b_k)
+        beta[k] = b_k
+        k += 1
+        breakdown = b_k <= 1e-12 * scale * nc
+        if breakdown or k == msteps or k % 8 == 0:
+            tri = np.zeros((k, k))
+            for j in range(k):
+                tri[j, j] = alpha[j]
+                if j + 1 < k:
+                    tri[j, j + 1] = beta[j]
+                    tri[j + 1, j] = beta[j]
+            lam, vec = np.linalg.eigh(tri)
+            theta1 = lam[k - 1]
+            theta2 = lam[k - 2] if k > 1 else -np.inf
+            resid = 0.0 if breakdown else b_k * abs(vec[k - 1, k - 1])
+            if breakdown or k == msteps or resid <= 1e-4 * theta1:
+                for i in range(nc):
+                    total = 0.0
+                    for j in range(k):
+                        total += basis[j, i] * vec[j, k - 1]
+                    ritz[i] = total
+                break
+        for i in range(nc):
+            basis[k, i] = w[i] / b_k
+    if not theta1 > 0.0:
+        return False, 0.0, ritz
+    gap = theta1 - theta2
+    if k > 1 and gap < 1e-6 * theta1:
+        return False, 0.0, ritz
+    margin = 1e-8 * theta1
+    if k > 1:
+        margin = max(margin, 4.0 * resid * resid / gap)
+    ok = False
+    for _ in range(7):
+        sigma = theta1 + margin
         for a in range(nc):
-            for e in range(indptr[members[a]], indptr[members[a] + 1]):
-                system[a, local[nbr[e]]] -= alpha * weight[e]
-        x = _cholesky_solve(np.linalg.cholesky(system), np.ones(nc))
+            for b in range(first[a], a + 1):
+                work[a, b] = 0.0
+            work[a, a] = sigma
+            for p in range(lptr[a], lptr[a + 1]):
+                b = lnbr[p]
+                if b < a:
+                    work[a, b] = -lw[p]
+        if _env_cholesky(work, first):
+            ok = True
+            break
+        margin *= 10.0
+    if not ok:
+        return False, 0.0, ritz
+    x = ritz
+    total = 0.0
+    norm = 0.0
+    for i in range(nc):
+        total += x[i]
+        norm += x[i] * x[i]
+    norm = math.sqrt(norm)
+    if total < 0.0:
+        norm = -norm
+    for i in range(nc):
+        x[i] /= norm
+    y = np.empty(nc)
+    prev_change = np.inf
+    done = False
+    for _ in range(40):
+        for i in range(nc):
+            y[i] = x[i]
+        _env_solve(work, first, y)
+        norm = 0.0
+        for i in range(nc):
+            norm += y[i] * y[i]
+        norm = math.sqrt(norm)
+        change = 0.0
+        for i in range(nc):
+            y[i] /= norm
+            change += (y[i] - x[i]) * (y[i] - x[i])
+            x[i] = y[i]
+        change = math.sqrt(change)
+        if done:
+            break
+        done = change <= 1e-13 and change <= 0.05 * prev_change
+        prev_change = change
+    if not done:
+        return False, 0.0, x
+    _matvec(lptr, lnbr, lw, x, y)
+    lam1 = 0.0
+    for i in range(nc):
+        lam1 += x[i] * y[i]
+    return True, lam1, x
+
+
+@njit(cache=True)
+def _power_cheb(lptr, lnbr, lw, out):
+    """diag(expm(A_hat)), A_hat = D^-1/2 A D^-1/2, of one component by a Chebyshev series.
+
+    exp(x) = I_0(1) + 2 sum_k I_k(1) T_k(x) on [-1, 1] (A_hat's spectrum), truncated at degree
+    CHEB_DEGREE = 14: error < sum_{k>14} 2 I_k(1) < 5e-17 (|T_k(A_hat)_ii| <= 1) against a value
+    >= 1/e. With T_j (dense, symmetric, by the recurrence T_(j+1) = 2 A_hat T_j - T_(j-1) on the
+    sparse A_hat), diag T_(2j) = 2 sum_c T_j[i, c]^2 - 1 and diag T_(2j-1) = 2 sum_c T_(j-1)[i, c]
+    T_j[i, c] - A_hat_ii (= 0: no self-loops), so T_1..T_7 (6 products) give every degree <= 14.
+    Row i of T_j lives in columns lo_j[i]..hi_j[i] (the index range reached in <= j hops, widened to
+    contain that of T_(j-1)); only those are computed, so a banded A_hat (agents sorted by x) costs
+    O(n b j) per product instead of O(n^2 deg).
+    """
+    nc = lptr.shape[0] - 1
+    half = CHEB_DEGREE // 2
+    strength = np.zeros(nc)
+    for a in range(nc):
+        for p in range(lptr[a], lptr[a + 1]):
+            strength[a] += lw[p]
+    ahat = np.empty(lw.shape[0])
+    for a in range(nc):
+        for p in range(lptr[a], lptr[a + 1]):
+            ahat[p] = lw[p] / math.sqrt(strength[a] * strength[lnbr[p]])
+    lo = np.empty((half + 1, nc), np.int64)
+    hi = np.empty((half + 1, nc), np.int64)
+    for a in range(nc):
+        lo[0, a] = a
+        hi[0, a] = a
+    for j in range(half):
         for a in range(nc):
-            katz[members[a]] = x[a]
-        return
+            low = lo[j, a]
+            high = hi[j, a]
+            for p in range(lptr[a], lptr[a + 1]):
+                b = lnbr[p]
+                low = min(low, lo[j, b])
+                high = max(high, hi[j, b])
+            lo[j + 1, a] = low
+            hi[j + 1, a] = high
+    prev = np.empty((nc, nc))
+    cur = np.empty((nc, nc))
+    nxt = np.empty((nc, nc))  # three buffers rotate; only each row's [lo, hi] is ever read or written
+    for a in range(nc):  # prev = T_0 = I, cur = T_1 = A_hat
+        prev[a, a] = 1.0
+        for c in range(lo[1, a], hi[1, a] + 1):
+            cur[a, c] = 0.0
+        for p in range(lptr[a], lptr[a + 1]):
+            cur[a, lnbr[p]] = ahat[p]
+    acc = np.empty(nc)
+    for a in range(nc):  # degrees 0, 1 (diag T_1 = 0), 2
+        even = 0.0
+        for c in range(lo[1, a], hi[1, a] + 1):
+            even += cur[a, c] * cur[a, c]
+        acc[a] = _CHEB_EXP[0] + _CHEB_EXP[2] * (2.0 * even - 1.0)
+    for j in range(2, half + 1):  # nxt = T_j = 2 A_hat T_(j-1) - T_(j-2); then degrees 2j - 1, 2j
+        for a in range(nc):
+            # row slices (views) with 0-based loops: no negative-index wraparound, so LLVM vectorises
+            row = nxt[a, lo[j, a]:hi[j, a] + 1]
+            for c in range(row.shape[0]):
+                row[c] = 0.0
+            two_back = prev[a, lo[j - 2, a]:hi[j - 2, a] + 1]
+            dst = nxt[a, lo[j - 2, a]:hi[j - 2, a] + 1]
+            for c in range(dst.shape[0]):
+                dst[c] = -two_back[c]
+            for p in range(lptr[a], lptr[a + 1]):
+                b = lnbr[p]
+                coef = 2.0 * ahat[p]
+                src = cur[b, lo[j - 1, b]:hi[j - 1, b] + 1]
+                dst = nxt[a, lo[j - 1, b]:hi[j - 1, b] + 1]
+                for c in range(src.shape[0]):
+                    dst[c] += coef * src[c]
+            odd = 0.0
+            one_back = cur[a, lo[j - 1, a]:hi[j - 1, a] + 1]
+            dst = nxt[a, lo[j - 1, a]:hi[j - 1, a] + 1]
+            for c in range(dst.shape[0]):
+                odd += one_back[c] * dst[c]
+            even = 0.0
+            for c in range(row.shape[0]):
+                even += row[c] * row[c]
+            acc[a] += _CHEB_EXP[2 * j - 1] * (2.0 * odd) + _CHEB_EXP[2 * j] * (2.0 * even - 1.0)
+        prev, cur, nxt = cur, nxt, prev
+    for a in range(nc):
+        out[a] = acc[a]
+
+
+@njit(cache=True)
+def _katz_sparse(lptr, lnbr, lw, first, alpha, rho, work, out):
+    """Katz x = sum_k (alpha A)^k 1 = (I - alpha A)^-1 1 of one component into ``out``.
+
+    rho = alpha lambda_1 of the component (<= katz_alpha_rel < 1). I - alpha A is positive
+    definite with eigenvalues in [1 - rho, 1 + rho]; it is solved by the envelope Cholesky
+    (``work`` an (n, n) scratch matrix) when that is cheaper than the Neumann series, and always
+    above rho = 0.9. The Neumann series on the sparse A has all terms >= 0 (no cancellation):
+    ||(alpha A)^j t|| <= rho^j ||t||, so stopping once ||t|| rho / (1 - rho) <= 1e-17 ||x|| bounds
+    the tail's 2-norm by 1e-17 ||x||.
+    """
+    nc = first.shape[0]
+    nnz = lptr[nc]
+    chol_cost = 0.0
+    for a in range(nc):
+        width = a - first[a] + 1.0
+        chol_cost += 0.5 * width * width + 2.0 * width
+    neumann_cost = 2.0 * nnz * (2.0 + math.log(1e-17 * (1.0 - rho)) / math.log(max(rho, 1e-300)))
+    if rho > 0.9 or chol_cost < neumann_cost:
+        for a in range(nc):
+            for b in range(first[a], a + 1):
+                work[a, b] = 0.0
+            work[a, a] = 1.0
+            for p in range(lptr[a], lptr[a + 1]):
+                b = lnbr[p]
+                if b < a:
+                    work[a, b] = -alpha * lw[p]
+        x = np.ones(nc)
+        if _env_cholesky(work, first):  # always, in exact arithmetic (eigenvalues >= 1 - rho)
+            _env_solve(work, first, x)
+            for a in range(nc):
+                out[a] = x[a]
+            return
     x = np.ones(nc)
     term = np.ones(nc)
     nxt = np.empty(nc)
     xnorm = math.sqrt(nc)
     tnorm = xnorm
     while tnorm * rho > 1e-17 * (1.0 - rho) * xnorm:
+        _matvec(lptr, lnbr, lw, term, nxt)
         tnorm = 0.0
         for a in range(nc):
-            total = 0.0
-            for e in range(indptr[members[a]], indptr[members[a] + 1]):
-                total += weight[e] * term[local[nbr[e]]]
-            nxt[a] = alpha * total
+            nxt[a] *= alpha
             tnorm += nxt[a] * nxt[a]
         tnorm = math.sqrt(tnorm)
         xnorm = 0.0
@@ -455,7 +730,7 @@ def _katz(members, local, indptr, nbr, weight, alpha, rho, katz):
             xnorm += x[a] * x[a]
         xnorm = math.sqrt(xnorm)
     for a in range(nc):
-        katz[members[a]] = x[a]
+        out[a] = x[a]
 
 
 @njit(cache=True)
@@ -472,11 +747,21 @@ def _truncated_exp(x, terms):
 @njit(cache=True)
 def _frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness, paper_eigenvector,
            paper_power, power_terms, out):
-    """All six centralities of one frame into ``out`` (n, 6); see compute_frame_centralities."""
+    """All six centralities of one frame into ``out`` (n, 6); see compute_frame_centralities.
+
+    The agents are first ordered by x (a stable sort; results go back to the input rows): along a
+    road the adjacency is then banded, which the envelope Cholesky and the banded power series
+    exploit, and neighbours sit close in memory.
+    """
     n = pos.shape[0]
     if n == 0:
         return
-    indptr, nbr, weight, length = _build_graph(pos, radius_m, weighting, d_min_m)
+    order = np.argsort(pos[:, 0], kind="mergesort")
+    spos = np.empty((n, 2))
+    for i in range(n):
+        spos[i, 0] = pos[order[i], 0]
+        spos[i, 1] = pos[order[i], 1]
+    indptr, nbr, weight, length = _build_graph(spos, radius_m, weighting, d_min_m)
     members, comp_ptr = _components(indptr, nbr)
     ncomp = comp_ptr.shape[0] - 1
     local = np.empty(n, np.int64)
@@ -485,45 +770,57 @@ def _frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness, p
             local[members[comp_ptr[c] + a]] = a
     closeness = np.zeros(n)
     betweenness = np.zeros(n)
+    eigen = np.zeros(n)
     power = np.ones(n)  # isolated node: exp(0) = 1
     katz = np.ones(n)  # isolated node: (1 - alpha 0)^-1 1 = 1
     lam1s = np.zeros(ncomp)  # largest eigenvalue of each component's A
-    for i in range(n):
-        out[i, 0] = indptr[i + 1] - indptr[i]
-        out[i, 2] = 0.0
     for c in range(ncomp):
         mem = members[comp_ptr[c]:comp_ptr[c + 1]]
         nc = mem.shape[0]
         if nc == 1:
             continue
-        adj = np.zeros((nc, nc))
-        for a in range(nc):
-            for e in range(indptr[mem[a]], indptr[mem[a] + 1]):
-                adj[a, local[nbr[e]]] = weight[e]
-        # weights > 0 on a connected component: lam[-1] is simple, its eigenvector positive
+        lptr, lnbr, lw, first = _local_graph(mem, local, indptr, nbr, weight)
+        # weights > 0 on a connected component: lambda_1 is simple, its eigenvector positive
         if paper_power:
+            adj = np.zeros((nc, nc))
+            for a in range(nc):
+                for p in range(lptr[a], lptr[a + 1]):
+                    adj[a, lnbr[p]] = lw[p]
             lam, vec = np.linalg.eigh(adj)
             v1 = vec[:, nc - 1].copy()
+            lam1s[c] = lam[nc - 1]
             for a in range(nc):
                 total = 0.0
                 for b in range(nc):
                     total += vec[a, b] * vec[a, b] * _truncated_exp(lam[b], power_terms)
                 power[mem[a]] = min(max(total, -_DBL_MAX), _DBL_MAX)
         else:
-            lam = np.linalg.eigvalsh(adj)
-            if lam[nc - 1] - lam[nc - 2] >= 1e-6 * lam[nc - 1]:
-                v1 = _perron(adj, lam[nc - 1], lam[nc - 2])
-            else:  # nearly degenerate: inverse iteration would crawl
-                lam, vec = np.linalg.eigh(adj)
-                v1 = vec[:, nc - 1].copy()
-            _power_taylor(mem, local, indptr, nbr, weight, power)
-        lam1s[c] = lam[nc - 1]
+            work = np.empty((nc, nc))
+            ok, lam1, v1 = _perron_sparse(lptr, lnbr, lw, first, work)
+            if ok:
+                lam1s[c] = lam1
+            else:  # dense path (nearly degenerate root, or the sparse iteration did not settle)
+                adj = np.zeros((nc, nc))
+                for a in range(nc):
+                    for p in range(lptr[a], lptr[a + 1]):
+                        adj[a, lnbr[p]] = lw[p]
+                lam = np.linalg.eigvalsh(adj)
+                if lam[nc - 1] - lam[nc - 2] >= 1e-6 * lam[nc - 1]:
+                    v1 = _perron(adj, lam[nc - 1], lam[nc - 2])
+                else:  # nearly degenerate: inverse iteration would crawl
+                    lam, vec = np.linalg.eigh(adj)
+                    v1 = vec[:, nc - 1].copy()
+                lam1s[c] = lam[nc - 1]
+            pw = np.empty(nc)
+            _power_cheb(lptr, lnbr, lw, pw)
+            for a in range(nc):
+                power[mem[a]] = pw[a]
         if paper_eigenvector:
             for a in range(nc):
                 strength = 0.0
-                for e in range(indptr[mem[a]], indptr[mem[a] + 1]):
-                    strength += weight[e]
-                out[mem[a], 2] = strength / lam1s[c]
+                for p in range(lptr[a], lptr[a + 1]):
+                    strength += lw[p]
+                eigen[mem[a]] = strength / lam1s[c]
         else:
             total = 0.0
             norm = 0.0
@@ -534,7 +831,7 @@ def _frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness, p
             if total < 0.0:
                 scale = -scale
             for a in range(nc):
-                out[mem[a], 2] = v1[a] * scale
+                eigen[mem[a]] = v1[a] * scale
         _paths(mem, indptr, nbr, length, closeness, betweenness)
         if paper_closeness:
             for a in range(nc):
@@ -548,14 +845,22 @@ def _frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness, p
         lam_frame = max(lam_frame, lam1s[c])
     alpha = katz_alpha_rel / lam_frame if lam_frame > 0.0 else 0.0
     for c in range(ncomp):
-        if comp_ptr[c + 1] - comp_ptr[c] > 1:
-            _katz(members[comp_ptr[c]:comp_ptr[c + 1]], local, indptr, nbr, weight, alpha,
-                  alpha * lam1s[c], katz)
+        mem = members[comp_ptr[c]:comp_ptr[c + 1]]
+        nc = mem.shape[0]
+        if nc > 1:
+            lptr, lnbr, lw, first = _local_graph(mem, local, indptr, nbr, weight)
+            kz = np.empty(nc)
+            _katz_sparse(lptr, lnbr, lw, first, alpha, alpha * lam1s[c], np.empty((nc, nc)), kz)
+            for a in range(nc):
+                katz[mem[a]] = kz[a]
     for i in range(n):
-        out[i, 1] = closeness[i]
-        out[i, 3] = betweenness[i]
-        out[i, 4] = power[i]
-        out[i, 5] = katz[i]
+        r = order[i]
+        out[r, 0] = indptr[i + 1] - indptr[i]
+        out[r, 1] = closeness[i]
+        out[r, 2] = eigen[i]
+        out[r, 3] = betweenness[i]
+        out[r, 4] = power[i]
+        out[r, 5] = katz[i]
 
 
 @njit(cache=True, parallel=True)
@@ -648,9 +953,11 @@ def compute_frame_centralities(
        component). With ``paper_eigenvector``: the paper's
        :math:`\sum_{j \in N_i} A_{ij} / \lambda_1`, :math:`\lambda_1` the largest eigenvalue of
        the component's A (the paper leaves which eigenvalue open); 0 for an isolated node.
-       Computed from ``eigvalsh`` (:math:`\lambda_1, \lambda_2`) and inverse iteration with one
-       Cholesky factorisation (``_perron``); ``eigh`` when :math:`\lambda_1 - \lambda_2 <
-       10^{-6} \lambda_1`, where inverse iteration would crawl.
+       Computed by Lanczos on the sparse A (Ritz values :math:`\theta_1, \theta_2`), then
+       inverse iteration with one envelope Cholesky factorisation of :math:`\sigma I - A`,
+       :math:`\sigma > \lambda_1` (``_perron_sparse``); the dense path (``eigvalsh`` and
+       ``_perron``, or ``eigh`` when :math:`\lambda_1 - \lambda_2 < 10^{-6} \lambda_1`) when
+       :math:`\theta_1 - \theta_2 < 10^{-6} \theta_1` or the iteration does not settle.
     3. betweenness: Brandes, lengths :math:`\ell`, unnormalised, each unordered pair (s, t) counted
        once: :math:`\sum_{s<t} \sigma_{st}(i) / \sigma_{st}` (networkx
        ``betweenness_centrality(G, weight=..., normalized=False)``). Two path lengths within a
@@ -660,8 +967,8 @@ def compute_frame_centralities(
     4. power (subgraph centrality of the normalised graph): :math:`\mathrm{diag}(\exp \hat A)`,
        :math:`\hat A = D^{-1/2} A D^{-1/2}`, D the weighted degrees. Its eigenvalues lie in
        [-1, 1], so the value lies in [1/e, e] and never overflows; isolated node exp(0) = 1.
-       Computed by the Taylor series to k = ``TAYLOR_TERMS`` = 18 with sparse products (error
-       < 1e-17, see ``_power_taylor``; cheaper than a second eigendecomposition, of
+       Computed by the Chebyshev series of exp to degree ``CHEB_DEGREE`` = 14 with banded sparse
+       products (error < 5e-17, see ``_power_cheb``; cheaper than a second eigendecomposition, of
        :math:`\hat A \ne A`). With ``paper_power``: the paper's :math:`\sum_{k=0}^{K} (A^k)_{ii}/k!`
        with the raw A truncated at K = ``power_terms``, evaluated as
        :math:`\sum_m V_{im}^2 e_K(\lambda_m)` from the eigendecomposition of A. Finiteness: all
@@ -678,12 +985,14 @@ def compute_frame_centralities(
        (finite); isolated node 1 (networkx ``katz_centrality_numpy(G, alpha, beta=1,
        normalized=False)``). The paper's series :math:`\sum_k \sum_j \alpha^k A^k_{ij}` is the
        same quantity summed in closed form; its :math:`\beta^k` is read as :math:`\beta = 1`.
-       Summed as its Neumann series on the sparse A (all terms >= 0), or solved by Cholesky when
-       :math:`\alpha\lambda_1 > 0.9` (see ``_katz``).
+       Solved by the envelope Cholesky of :math:`I - \alpha A` or summed as its Neumann series
+       on the sparse A (all terms >= 0), whichever is cheaper; Cholesky always when
+       :math:`\alpha\lambda_1 > 0.9` (see ``_katz_sparse``).
 
-    Per component one symmetric eigenvalue computation of A (``eigvalsh``, or ``eigh`` for paper
-    power) serves eigenvector, Katz's :math:`\lambda_{max}` and paper power; one Dijkstra per
-    source (a bucket queue) serves closeness and betweenness.
+    Per component one Perron pair of A (``_perron_sparse``; ``eigh`` for paper power) serves
+    eigenvector, Katz's :math:`\lambda_{max}` and paper power; one Dijkstra per source (a bucket
+    queue) serves closeness and betweenness. Agents are ordered by x inside each frame first, so
+    a road's adjacency is banded (outputs come back in the input's row order).
 
     Threads: the batch runs ``prange`` over frames. LAPACK's own threads (OpenBLAS) inside those
     threads oversubscribe the cores (measured: 2 numba threads slower than 1); run with

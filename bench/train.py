@@ -1,0 +1,85 @@
+"""Training throughput of MFTraj and the share of step time spent waiting for data.
+
+    python bench/train.py                # the real Argoverse scenarios in ../shared/data
+    python bench/train.py --out OUT_DIR  # any preprocessed folder
+    python bench/train.py --quick        # fewer steps
+
+For batch 32 and 128: samples/s of full training steps (reader + forward + backward + Adam) and
+the share of each step spent in the batch reader. On a GPU the forward runs under bfloat16
+autocast, as in ``mftraj train``. The naive alternative for the data side is a per-sample gather
+with table filters (bench/loader.py); here the comparison is the model's step time against the
+reader's, the last line ``data wait share: N`` (target under 0.05).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--device", default="auto")
+    args = ap.parse_args()
+    from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
+    from mftraj.model.model import MFTraj
+    from mftraj.model.reader import ShardReader
+    from mftraj.model.train import epoch_order, to_torch
+    from mftraj.pipeline.preprocess import run_preprocess
+
+    out = args.out
+    if out is None:
+        out = Path(tempfile.gettempdir()) / "mftraj-bench-loader"
+        cfg = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(1000, 200)))
+        run_preprocess("argoverse1", ROOT.parent / "shared" / "data" / "argoverse1", out, cfg, progress=False)
+    dev = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                       ("cpu" if args.device == "auto" else args.device))
+    amp = dev.type == "cuda"
+    reader = ShardReader(out)
+    idx = reader.indices("train")
+    n_agents = 1 + (np.asarray(reader.a["s_nb"]) >= 0).sum(1)
+    print(f"{out}: {reader.dataset}, {len(idx)} training samples; device {dev}"
+          f"{' (bf16 autocast)' if amp else ''}; torch threads {torch.get_num_threads()}")
+    shares = []
+    for bs in (32, 128):
+        torch.manual_seed(0)
+        model = MFTraj(ModelConfig(future_steps=reader.protocol.future)).to(dev)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        order = epoch_order(idx, n_agents[idx], TrainConfig(batch_size=bs), 0, 1)
+        steps = min(len(order) // bs, 4 if args.quick else 12)
+        wait = total = 0.0
+        n = 0
+        for s in range(steps + 1):  # step 0 warms up and is not counted
+            t0 = time.perf_counter()
+            batch = to_torch(reader.batch(order[s * bs:(s + 1) * bs]), dev)
+            t1 = time.perf_counter()
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
+                out_ = model(batch)
+            loss, _ = model.loss(batch, out_)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            t2 = time.perf_counter()
+            if s:
+                wait += t1 - t0
+                total += t2 - t0
+                n += len(batch["index"])
+        shares.append(wait / total)
+        print(f"batch {bs:>3}: {n / total:8.1f} samples/s, {1e3 * total / steps:7.1f} ms/step, "
+              f"data wait {100 * wait / total:.2f}% of step time")
+    print(f"data wait share: {max(shares):.4f}")
+
+
+if __name__ == "__main__":
+    main()
