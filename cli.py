@@ -152,7 +152,8 @@ def train(
     if print_model:
         from .model.reader import ShardReader
 
-        model_cfg = ModelConfig(ablation=ablation, n_modes=modes, future_steps=ShardReader(out_dir).protocol.future)
+        proto = ShardReader(out_dir).protocol
+        model_cfg = ModelConfig(ablation=ablation, n_modes=modes, future_steps=proto.future, history_steps=proto.history)
         typer.echo(describe_model(model_cfg))
         return
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, lr_final=lr_final, schedule=schedule,

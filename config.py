@@ -122,6 +122,9 @@ class ModelConfig:
 
     feat_dim: int = 18  # behavior features per agent and step (BMI, BTI, BCI of six centralities)
     future_steps: int = 30  # F, predicted steps (30 Argoverse at 10 Hz, 25 highway at 5 Hz)
+    history_steps: int = 20  # H, observed steps including t (20 Argoverse, 16 highway); set by the trainer
+    linear_residual: bool = True  # the decoder's "linear residual": a linear map from the target's own
+    #                               observed history to its future, added to the projection (our reading)
     n_modes: int = 1  # K, predicted trajectories (the paper reports K = 1)
     d_behavior: int = 128  # width of O_behavior (the GRU after the VRNN)
     d_position: int = 128  # width of O_position (the two-layer LSTM)

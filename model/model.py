@@ -220,6 +220,11 @@ class MFTraj(nn.Module):
             None if ab in "CD" else LinformerLayer(d, cfg.n_heads, cfg.lin_k, cfg.max_agents, cfg.d_ff)
         )
         self.decoder = ResidualDecoder(d, cfg.gn_groups, cfg.n_modes, cfg.future_steps)
+        # The paper's residual decoder "comprises a linear residual and projection layer": we read the
+        # linear residual as a linear path from the target's observed history (positions, mask) to its
+        # future, so the network learns the scene's correction to a kinematic fit, not the fit itself.
+        steps_in = 3 * cfg.history_steps
+        self.residual = nn.Linear(steps_in, cfg.n_modes * cfg.future_steps * 2) if cfg.linear_residual else None
 
     def forward(self, batch: dict) -> dict:
         """batch of tensors (``fut`` never read) -> {"pred" [B, K, F, 2], "kl" [], "recon" []}."""
@@ -252,7 +257,13 @@ class MFTraj(nn.Module):
             for layer in self.interaction:
                 z = layer(z, p, adj)
         ctx = z[:, 0] if self.linformer is None else self.linformer(z, am)  # [B, D]
-        return {"pred": self.decoder(ctx), "kl": kl, "recon": recon}
+        pred = self.decoder(ctx)  # [B, K, F, 2]
+        if self.residual is not None:
+            if steps != self.cfg.history_steps:
+                raise ValueError(f"model: built for {self.cfg.history_steps} history steps, batch has {steps}")
+            own = torch.cat([hist[:, 0].reshape(b, -1), m[:, 0].float()], -1)  # [B, 3H]
+            pred = pred + self.residual(own).view_as(pred)
+        return {"pred": pred, "kl": kl, "recon": recon}
 
     def loss(self, batch: dict, out: dict) -> tuple[torch.Tensor, dict]:
         """Masked smooth-L1 on the future (best of K by masked FDE) + kl_weight * kl + recon_weight * recon."""
@@ -275,7 +286,7 @@ class MFTraj(nn.Module):
 
 def param_counts(model: MFTraj) -> dict[str, int]:
     """Trainable parameters per top-level module (0 where ablated) and ``"total"``."""
-    names = ("behavior", "position", "interaction", "linformer", "decoder")
+    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual")
     counts = {
         n: sum(p.numel() for p in getattr(model, n).parameters()) if getattr(model, n) is not None else 0
         for n in names

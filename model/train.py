@@ -137,7 +137,8 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     train_idx, val_idx = reader.indices("train"), reader.indices("val")
     if len(train_idx) == 0:
         raise ValueError(f"{out_dir}: no training samples")
-    model_cfg = dataclasses.replace(model_cfg or ModelConfig(), future_steps=reader.protocol.future)
+    model_cfg = dataclasses.replace(model_cfg or ModelConfig(), future_steps=reader.protocol.future,
+                                    history_steps=reader.protocol.history)
     run = run or time.strftime("%Y%m%d-%H%M%S")
     folder = Path(out_dir) / "runs" / run
     record = {"model_config": to_dict(model_cfg), "train_config": to_dict(cfg), "data_key": data_key(reader),

@@ -114,7 +114,9 @@ def test_hidden_steps_change_nothing(models, ab):
 
 @pytest.mark.parametrize("ab", ABLATIONS)
 def test_padding_never_updates_the_state(models, ab):
-    """Five hidden leading steps give what the last fifteen steps alone give."""
+    """Five hidden leading steps give what the last fifteen steps alone give (encoders and GCN;
+    the linear residual reads a fixed number of steps, so it is off here and tested below)."""
+    model = build(ablation=ab, linear_residual=False).eval()
     batch = make_batch(b=3, a=4)
     batch["mask"][:, :, :5] = False
     for k in ("hist", "disp", "rel", "feat"):
@@ -122,8 +124,8 @@ def test_padding_never_updates_the_state(models, ab):
     batch["disp"][:, :, 5] = 0.0  # its previous step is now hidden
     short = {k: v[:, :, 5:] if k in ("hist", "disp", "rel", "feat", "mask") else v for k, v in batch.items()}
     with torch.no_grad():
-        torch.testing.assert_close(models[ab](batch)["pred"], models[ab](short)["pred"], rtol=0, atol=1e-6)
-        torch.testing.assert_close(models[ab](batch)["kl"], models[ab](short)["kl"], rtol=0, atol=1e-6)
+        torch.testing.assert_close(model(batch)["pred"], model(short)["pred"], rtol=0, atol=1e-6)
+        torch.testing.assert_close(model(batch)["kl"], model(short)["kl"], rtol=0, atol=1e-6)
 
 
 def test_vrnn_kl_is_gaussian_kl_over_visible_steps(models):
@@ -259,3 +261,18 @@ def test_cuda_autocast():
         loss, _ = model.loss(batch, out)
     loss.backward()
     assert torch.isfinite(loss) and out["pred"].shape == (4, 1, FUT, 2)
+
+
+def test_linear_residual_is_a_linear_map_of_the_target_history():
+    """With the network's own output held fixed, the prediction moves linearly with the residual path."""
+    model = build().eval()
+    off = build(linear_residual=False).eval()
+    off.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("residual.")})
+    batch = make_batch(b=2, a=3)
+    with torch.no_grad():
+        hist = torch.where(torch.as_tensor(batch["mask"])[..., None], torch.as_tensor(batch["hist"]), 0.0)
+        own = torch.cat([hist[:, 0].reshape(2, -1), torch.as_tensor(batch["mask"])[:, 0].float()], -1)
+        want = off(batch)["pred"] + model.residual(own).view(2, 1, -1, 2)
+        torch.testing.assert_close(model(batch)["pred"], want, rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="history steps"):
+        model({k: v[:, :, 1:] if k in ("hist", "disp", "rel", "feat", "mask") else v for k, v in batch.items()})

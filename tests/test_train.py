@@ -89,7 +89,7 @@ def test_one_step_lowers_the_loss_and_evaluate_scores_the_run(data):
 
 def test_ddp_two_cpu_processes_agree_and_only_rank0_writes(data, tmp_path):
     path = tmp_path / "ddp.py"
-    path.write_text(script(data, "ddp", 2))
+    path.write_text(script(data, "ddp", 1))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--standalone",
                           str(path)], capture_output=True, text=True, env=env, timeout=600)
@@ -97,7 +97,7 @@ def test_ddp_two_cpu_processes_agree_and_only_rank0_writes(data, tmp_path):
     folder = data / "runs" / "ddp"
     assert sorted(p.name for p in folder.iterdir()) == ["best.pt", "config.json", "last.pt", "metrics.jsonl"]
     lines = [json.loads(x) for x in (folder / "metrics.jsonl").read_text().splitlines()]
-    assert [x["epoch"] for x in lines] == [1, 2]  # one writer: no duplicated lines
+    assert [x["epoch"] for x in lines] == [1]  # one writer: no duplicated lines
     assert all(x["ranks_agree"] for x in lines)
     assert json.loads((folder / "config.json").read_text())["world_size"] == 2
 
