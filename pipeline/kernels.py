@@ -341,9 +341,7 @@ def _paths(members, indptr, nbr, length, closeness, betweenness):
             nring *= 2
         _paths_dial(members, indptr, nbr, length, width, nring, closeness, betweenness)
         return
-    nb = int(bound / width) + 2 if use_buckets else 1
-    head = np.full(nb, -1, np.int64)  # bucket b: entries head[b], link[head[b]], ... (-1 ends)
-    link = np.empty(mc + 1, np.int64)
+    # heap fallback: lengths too short or too spread for the bucket width
     qnode = np.empty(mc + 1, np.int64)
     qkey = np.empty(mc + 1, np.float64)
     dist = np.full(n, np.inf)
@@ -363,26 +361,9 @@ def _paths(members, indptr, nbr, length, closeness, betweenness):
         dist[s] = 0.0
         sigma[s] = 1.0
         nset = 0
-        if use_buckets:
-            qnode[0] = s
-            link[0] = -1
-            head[0] = 0
-            used = 1
-            cur = 0
-            top = 0
-        else:
-            used = _heap_push(qkey, qnode, 0, 0.0, s)
-        while nset < nc:
-            if use_buckets:
-                while head[cur] < 0:
-                    cur += 1
-                entry = head[cur]
-                head[cur] = link[entry]
-                v = qnode[entry]
-            else:
-                if used == 0:
-                    break
-                _, v, used = _heap_pop(qkey, qnode, used)
+        used = _heap_push(qkey, qnode, 0, 0.0, s)
+        while nset < nc and used > 0:
+            _, v, used = _heap_pop(qkey, qnode, used)
             if settled[v]:
                 continue  # stale entry: v was settled from a shorter one
             settled[v] = True
@@ -396,26 +377,16 @@ def _paths(members, indptr, nbr, length, closeness, betweenness):
                 du = dist[u]
                 if nd <= du + TIE_RTOL * du:  # as short as the best so far, or shorter
                     if settled[u]:
-                        continue  # (only with lengths below the tie tolerance: heap mode)
+                        continue  # (only with lengths below the tie tolerance)
                     if du == np.inf or nd < du - TIE_RTOL * du:  # strictly shorter: a new best
                         npred[u] = 0
                         sigma[u] = 0.0
                     if nd < du:
                         dist[u] = nd
-                        if use_buckets:
-                            b = int(nd / width)
-                            qnode[used] = u
-                            link[used] = head[b]
-                            head[b] = used
-                            used += 1
-                            top = max(top, b)
-                        else:
-                            used = _heap_push(qkey, qnode, used, nd, u)
+                        used = _heap_push(qkey, qnode, used, nd, u)
                     preds[indptr[u] + npred[u]] = v
                     npred[u] += 1
                     sigma[u] += sv
-        if use_buckets:
-            head[: top + 1] = -1  # drop stale entries
         total_dist = 0.0
         for k in range(nset):
             total_dist += dist[order[k]]
