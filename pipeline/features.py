@@ -21,7 +21,7 @@ import polars as pl
 from ..config import WEIGHTINGS, FeaturesConfig
 from . import kernels
 
-KERNEL_VERSION = 1  # bump when a kernel's output changes
+KERNEL_VERSION = 2  # bump when a kernel's output changes (2: sparse Lanczos/Chebyshev spectral paths)
 FEATURE_COLUMNS: list[str] = list(kernels.CRITERIA_COLUMNS)
 KEY_COLUMNS = ["scene", "agent", "frame", "available"]
 
