@@ -84,6 +84,7 @@ def preprocess(
     neighbours: Annotated[str | None, typer.Option(help="grid (CS-LSTM 13x3, highway default) or radius (Argoverse default)")] = None,
     neighbour_radius_m: Annotated[float, typer.Option(help="radius of --neighbours radius (m)")] = SamplesConfig.radius_m,
     max_neighbours: Annotated[int, typer.Option(help="neighbours kept per sample, nearest first")] = SamplesConfig.max_neighbours,
+    train_targets: Annotated[str, typer.Option(help="Argoverse training scenes: agent, or moving (also every other complete, moving actor)")] = SamplesConfig.train_targets,
     chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file [default: 1 highway, 256 Argoverse]")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
@@ -112,7 +113,7 @@ def preprocess(
         history_s=history_s if history_s is not None else (2.0 if paper else None),
         future_s=future_s if future_s is not None else (4.0 if paper else None),
         full_future=full_future, split=split, split_counts=counts, neighbours=neighbours,
-        radius_m=neighbour_radius_m, max_neighbours=max_neighbours,
+        radius_m=neighbour_radius_m, max_neighbours=max_neighbours, train_targets=train_targets,
     )
     cfg = PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s), features=features, samples=samples)
     res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),

@@ -92,6 +92,9 @@ class SamplesConfig:
     radius_m: float = 50.0  # "radius" neighbours: distance at t at most this (m)
     max_neighbours: int = 38  # cap, nearest first; 38 = the 13 x 3 grid's cells without the target's
     stride: int = 1  # highway: a sample every `stride` frames of each target
+    train_targets: str = "agent"  # Argoverse training scenes: "agent" (the AGENT only) or "moving": also
+    #                               every other actor seen at all steps that travels > min_travel_m
+    min_travel_m: float = 2.0  # "moving": net displacement over the scenario (m); parked cars teach nothing
     seed: int = 0  # for the "stdan" row split
 
     def __post_init__(self) -> None:
@@ -99,6 +102,8 @@ class SamplesConfig:
             raise ValueError(f"samples: unknown split {self.split!r}")
         if self.neighbours not in (None, "grid", "radius"):
             raise ValueError(f"samples: neighbours must be grid or radius, got {self.neighbours!r}")
+        if self.train_targets not in ("agent", "moving"):
+            raise ValueError(f"samples: train_targets must be agent or moving, got {self.train_targets!r}")
         if self.max_neighbours < 0 or self.stride < 1:
             raise ValueError("samples: max_neighbours must be >= 0 and stride >= 1")
 

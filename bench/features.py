@@ -109,12 +109,16 @@ def main():
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true", help="finish in under a minute")
     mode.add_argument("--full", action="store_true", help="kernels on 4,500 frames: wall time, peak RSS")
+    mode.add_argument("--recording", action="store_true",
+                      help="the features stage on one generated full-scale NGSIM recording (mftraj synth)")
     parser.add_argument("--agents", type=int, default=200)
     parser.add_argument("--radius", type=float, default=K.DEFAULT_RADIUS_M)
     parser.add_argument("--weighting", type=int, default=K.DISTANCE, choices=(K.DISTANCE, K.INVERSE, K.BINARY))
     parser.add_argument("--d-min", type=float, default=K.DEFAULT_D_MIN_M)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.recording:
+        return bench_recording()
     kernel_frames, nx_frames = (300, 12) if args.quick else (4500, 12) if args.full else (1000, 20)
 
     positions, offsets, vehicle = simulate_frames(kernel_frames, args.agents, args.seed)
@@ -165,6 +169,36 @@ def main():
     print(f"largest difference kernels vs networkx (relative, floor 1): {worst:.1e}")
     print(f"ratio vs networkx, 1 kernel thread: {serial_rate / nx_rate:.0f}")
     print(f"ratio vs networkx: {kernel_rate / nx_rate:.0f}")
+
+
+def bench_recording():
+    """Parse, impute and compute the features of one 15-minute full-scale generated recording."""
+    import dataclasses
+    import tempfile
+    from pathlib import Path
+
+    from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig
+    from mftraj.pipeline.adapters import get_adapter
+    from mftraj.pipeline.features import compute_features
+    from mftraj.pipeline.impute import compute_imputed
+    from mftraj.pipeline.synth import PRESETS, run_synth
+
+    raw = Path(tempfile.gettempdir()) / "mftraj-bench-recording"
+    if not any(raw.glob("*.txt")):
+        run_synth("ngsim", raw, dataclasses.replace(PRESETS["full"], n_recordings=1), layout="txt")
+    ad, cfg = get_adapter("ngsim"), ParseConfig(dataset="ngsim")
+    (ref,) = ad.list_scenes(raw, cfg)
+    tracks = compute_imputed(ad.read_scene(raw, ref, cfg)[0], ImputeConfig(), 5.0)
+    frames = tracks["frame"].n_unique()
+    per_frame = tracks.group_by("frame").len()["len"]
+    print(f"recording {ref.name}: {frames} frames at 5 Hz, {per_frame.mean():.0f} agents per frame "
+          f"(min {per_frame.min()}, max {per_frame.max()}), {tracks.height} rows; numba threads {K.get_threads()}")
+    compute_features(tracks.head(2000), FeaturesConfig())  # compile or cache load
+    start, cpu = time.perf_counter(), time.process_time()
+    feats = compute_features(tracks, FeaturesConfig())
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"features stage: {wall:.2f} s wall ({cpu:.2f} s CPU) for {feats.height} rows, peak RSS {rss_mb:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -55,7 +55,7 @@ def main() -> None:
         model = MFTraj(ModelConfig(future_steps=reader.protocol.future)).to(dev)
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         order = epoch_order(idx, n_agents[idx], TrainConfig(batch_size=bs), 0, 1)
-        steps = min(len(order) // bs, 4 if args.quick else 12)
+        steps = min(len(order) // bs - 1, 4 if args.quick else 12)  # + 1 warm-up step
         wait = total = 0.0
         n = 0
         for s in range(steps + 1):  # step 0 warms up and is not counted

@@ -135,11 +135,12 @@ def compute_samples(tracks: pl.DataFrame, proto: Protocol, cfg: SamplesConfig, s
     seg_start = pl.col("frame").min().over("scene", "agent", "segment")
     if proto.per_scenario:
         t_of = tracks.group_by("scene").agg(pl.col("frame").min().alias("f0"))
-        cand = (
-            tracks.join(t_of, on="scene")
-            .filter((pl.col("role") == "agent") & (pl.col("frame") == pl.col("f0") + proto.history - 1) & pl.col("observed"))
-            .select("scene", "agent", "frame")
+        at_t = tracks.join(t_of, on="scene").filter(
+            (pl.col("frame") == pl.col("f0") + proto.history - 1) & pl.col("observed")
         )
+        cand = at_t.filter(pl.col("role") == "agent").select("scene", "agent", "frame")
+        if cfg.train_targets == "moving" and splits:
+            cand = pl.concat([cand, _moving_targets(tracks, at_t, proto, cfg, splits)]).sort("scene", "agent")
     else:
         cand = tracks.filter(
             pl.col("observed") & (pl.col("frame") - seg_start >= proto.history - 1) & (pl.col("frame") % cfg.stride == 0)
@@ -165,10 +166,26 @@ def compute_samples(tracks: pl.DataFrame, proto: Protocol, cfg: SamplesConfig, s
     )
 
 
+def _moving_targets(tracks: pl.DataFrame, at_t: pl.DataFrame, proto: Protocol, cfg: SamplesConfig,
+                    splits: dict[str, str]) -> pl.DataFrame:
+    """Extra training targets (Argoverse, training scenes only): the other actors observed at every
+    step of the scenario whose net displacement exceeds ``min_travel_m``."""
+    train = [s for s, sp in splits.items() if sp == "train"]
+    full = (
+        tracks.filter(pl.col("observed") & pl.col("scene").is_in(train))
+        .group_by("scene", "agent")
+        .agg(n=pl.len(), dx=pl.col("x").last() - pl.col("x").first(), dy=pl.col("y").last() - pl.col("y").first())
+        .filter((pl.col("n") == proto.history + proto.future)
+                & ((pl.col("dx") ** 2 + pl.col("dy") ** 2).sqrt() > cfg.min_travel_m))
+    )
+    return (at_t.filter(pl.col("role") != "agent").join(full.select("scene", "agent"), on=["scene", "agent"])
+            .select("scene", "agent", "frame"))
+
+
 def _neighbours(tracks: pl.DataFrame, cand: pl.DataFrame, proto: Protocol, cfg: SamplesConfig) -> pl.Series:
     if proto.per_scenario:
         # the last position of every actor seen by t (available <= t), one "frame" per scenario
-        t_of = cand.select("scene", t_pred="frame")
+        t_of = cand.select("scene", t_pred="frame").unique()  # one t per scenario
         seen = (
             tracks.join(t_of, on="scene").filter(pl.col("available") <= pl.col("t_pred"))
             .group_by("scene", "agent", maintain_order=True)

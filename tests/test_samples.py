@@ -117,3 +117,24 @@ def test_real_argoverse_index(argo_out):
     assert row["neighbours"] == near["agent"].to_list()[:38]
     assert row["agent"] not in row["neighbours"]
     assert s["neighbours"].list.len().max() <= 38
+
+
+def test_moving_training_targets_on_real_argoverse(argo_out):
+    """--train-targets moving: extra targets only in training scenes, each complete and moving."""
+    tracks = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "tracks").glob("*.parquet"))])
+    scenes = sorted(tracks["scene"].unique())
+    cfg = SamplesConfig(split="ordered", split_counts=(1000, 200), train_targets="moving")
+    proto = resolve(cfg, "argoverse1", 10.0)
+    splits = scene_splits({s: [f"{s}.csv"] for s in scenes}, proto, cfg)
+    s = compute_samples(tracks, proto, cfg, splits)
+    roles = s.join(tracks.select("scene", "agent", "frame", "role"), on=["scene", "agent", "frame"])
+    assert (roles.filter(pl.col("split") != "train")["role"] == "agent").all()
+    assert roles.filter(pl.col("split") != "train").height == 200
+    extra = roles.filter(pl.col("role") != "agent")
+    assert extra.height > 2000 and (extra["split"] == "train").all() and (extra["n_future"] == 30).all()
+    assert (s["frame"] == 19).all() and s.select("scene", "agent").is_unique().all()
+    one = extra.row(0, named=True)
+    own = tracks.filter((pl.col("scene") == one["scene"]) & (pl.col("agent") == one["agent"]) & pl.col("observed"))
+    assert own.height == 50
+    assert ((own["x"][-1] - own["x"][0]) ** 2 + (own["y"][-1] - own["y"][0]) ** 2) ** 0.5 > 2.0
+    assert one["agent"] not in one["neighbours"]
