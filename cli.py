@@ -170,7 +170,8 @@ def train(
 @_friendly
 def evaluate(
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
-    run: Annotated[str | None, typer.Option(help="score this trained run's best checkpoint beside the baselines")] = None,
+    run: Annotated[str | None, typer.Option(help="score this trained run beside the baselines")] = None,
+    checkpoint: Annotated[str, typer.Option(help="--run: best (lowest val minFDE) or last")] = "best",
     baseline: Annotated[str | None, typer.Option(help="score only this baseline: cv or linear [default: both]")] = None,
     split: Annotated[str | None, typer.Option(help="train, val or test [default: test, or val when test has no futures]")] = None,
     name: Annotated[str | None, typer.Option(help="report folder under OUT_DIR/eval/ [default: baselines or the baseline]")] = None,
@@ -188,9 +189,11 @@ def evaluate(
             raise ValueError("--run and --baseline: give one of them")
         from .model.train import load_run, model_predictor
 
-        model, _ = load_run(out_dir, run)
-        predictors = {f"mftraj:{run}": model_predictor(model, next(model.parameters()).device)}
-    name = name or (run if run else f"baseline-{baseline}" if baseline else "baselines")
+        if checkpoint not in ("best", "last"):
+            raise ValueError(f"--checkpoint must be best or last, got {checkpoint!r}")
+        model, _ = load_run(out_dir, run, checkpoint)
+        predictors = {f"mftraj:{run}:{checkpoint}": model_predictor(model, next(model.parameters()).device)}
+    name = name or (f"{run}-{checkpoint}" if run else f"baseline-{baseline}" if baseline else "baselines")
     res = run_evaluate(out_dir, predictors, split=split, name=name, baselines=baselines, progress=progress)
     folder = out_dir / "eval" / name
     typer.echo((folder / "metrics.md").read_text())

@@ -1,12 +1,13 @@
-"""``mftraj preprocess``: a raw folder -> ``parsed/`` -> ``tracks/``, chunk by chunk, cached and shardable.
+"""``mftraj preprocess``: raw -> ``parsed/`` -> ``tracks/`` -> ``features/`` -> ``samples/``, chunk by chunk.
 
 Scenes are independent, so the unit of work is a *chunk*: a fixed, deterministic group of
 consecutive scenes (one scene for highway recordings, a few hundred Argoverse scenarios). Each
 chunk's output of each stage is one Parquet file whose name and metadata carry a cache key:
 the hash of the stage's config, its code version and the key of its input (for ``parse``: the
 chunk's scenes and the SHA-256 of their raw files). A run recomputes a stage of a chunk only when
-that key changed, so a rerun does no work, a changed imputation option redoes ``tracks`` but not
-``parse``, and an edited raw file redoes only its chunk.
+that key changed, so a rerun does no work, a changed imputation option redoes ``tracks`` and what
+follows but not ``parse``, a new radius redoes ``features`` and ``samples`` only, and an edited raw
+file redoes only its chunk.
 
 ``--shard I/N`` keeps the chunks whose index is I modulo N, so a job array spreads a dataset over
 machines into the same folder. Each shard writes ``manifest.d/shard-I-of-N.json``; whichever
@@ -16,6 +17,7 @@ shard completes the set assembles ``manifest.json``. Memory is bounded by one ch
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 from collections import Counter
@@ -99,8 +101,6 @@ def list_scenes_cached(dataset: str, raw_dir: Path, cfg: PreprocessConfig, cache
     key = config_hash("scenes", dataset, cfg.parse, stamps)
     cache = cache_dir / f"scenes-{key}.json"
     if cache.exists():
-        import json
-
         return [SceneRef(s["name"], tuple(s["files"]), tuple(s["select"])) for s in json.loads(cache.read_text())]
     scenes = get_adapter(dataset).list_scenes(raw_dir, cfg.parse)
     if not scenes:
@@ -115,7 +115,7 @@ def _output(out_dir: Path, stage: str, chunk: Chunk, key: str) -> Path:
 
 def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys: dict, cfg: PreprocessConfig,
                   splits: dict[str, str] | None = None) -> dict:
-    """Bring one chunk's ``parsed``, ``tracks`` and ``features`` files up to date; return its record.
+    """Bring one chunk's ``parsed``, ``tracks``, ``features`` and ``samples`` files up to date; return its record.
 
     Runs in a worker process. A stage is computed only if its file with the current key is absent,
     and its input is read from disk when that is current. The record is the same whether the files

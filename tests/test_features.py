@@ -1,7 +1,6 @@
 """The features stage: causality (nothing after t reaches a feature visible at t), imputed rows, real data."""
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -11,8 +10,6 @@ from mftraj.pipeline.adapters import get_adapter
 from mftraj.pipeline.features import FEATURE_COLUMNS, compute_centralities, compute_features
 from mftraj.pipeline.impute import compute_imputed
 from mftraj.pipeline.synth import PRESETS, run_synth
-
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 @pytest.fixture(scope="module")
@@ -71,17 +68,16 @@ def test_imputed_agents_are_not_graph_nodes_and_are_interpolated(ngsim_tracks):
     assert min(fa, fb) - 1e-6 <= fi <= max(fa, fb) + 1e-6
 
 
-def test_real_argoverse_scenarios_have_finite_features():
-    folder = SHARED / "argoverse1"
-    ad = get_adapter("argoverse1")
-    cfg = ParseConfig(dataset="argoverse1")
-    refs = ad.list_scenes(folder, cfg)
-    assert len(refs) == 1200
-    tracks = pl.concat([ad.read_scene(folder, r, cfg)[0] for r in refs])
-    tracks = compute_imputed(tracks, ImputeConfig(), 10.0)
-    for fc in (FeaturesConfig(), FeaturesConfig(weighting="inverse", closeness="paper", eigenvector="paper",
-                                                power="paper", degree="paper", radius_m=100.0)):
-        feats = compute_features(tracks, fc)
+def test_real_argoverse_scenarios_have_finite_features(argo_out):
+    """All 1,200 real scenarios: the default features (from the preprocessed folder) and the
+    paper-literal variants at the largest radius are finite and non-negative."""
+    tracks = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "tracks").glob("*.parquet"))])
+    assert tracks["scene"].n_unique() == 1200
+    default = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "features").glob("*.parquet"))])
+    variants = compute_features(tracks, FeaturesConfig(weighting="inverse", closeness="paper", eigenvector="paper",
+                                                       power="paper", degree="paper", radius_m=100.0))
+    for feats in (default, variants):
+        assert feats.height == tracks.height
         values = feats.select(FEATURE_COLUMNS).to_numpy()
         assert np.isfinite(values).all() and (values >= 0).all()
         assert values[:, 0].max() > 0  # somebody has a neighbour
