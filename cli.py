@@ -130,7 +130,7 @@ def preprocess(
 @_friendly
 def train(
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
-    run: Annotated[str | None, typer.Option(help="run name under OUT_DIR/runs/ [default: a timestamp]")] = None,
+    run: Annotated[str | None, typer.Option("--run", "--run-name", help="run name under OUT_DIR/runs/ [default: a timestamp]; under torchrun write --run-name (torchrun takes --run for its own --run-path)")] = None,
     epochs: Annotated[int, typer.Option(help="passes over the training split")] = TrainConfig.epochs,
     batch_size: Annotated[int, typer.Option(help="samples per step (per process under torchrun)")] = TrainConfig.batch_size,
     lr: Annotated[float, typer.Option(help="first learning rate")] = TrainConfig.lr,

@@ -21,6 +21,7 @@ displacements, ``rel [B, A, H, 2]`` position relative to the target at the same 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -42,7 +43,8 @@ SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 
 def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
     """Flatten the shards into arrays (one pass over chunks; memory bounded by one chunk + output)."""
-    tmp = folder.with_name(folder.name + store.TMP_MARK + "build")
+    # a private temporary folder per process: DDP ranks (or two jobs) may build at the same moment
+    tmp = folder.with_name(f"{folder.name}{store.TMP_MARK}{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS}
@@ -94,8 +96,12 @@ def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
     parts["s_nb"] = [np.pad(p, ((0, 0), (0, width - p.shape[1])), constant_values=-1) for p in parts["s_nb"]]
     for k, v in parts.items():
         np.save(tmp / f"{k}.npy", np.concatenate(v) if v else np.zeros(0))
-    shutil.rmtree(folder, ignore_errors=True)
-    tmp.rename(folder)
+    try:
+        tmp.rename(folder)  # atomic; fails if another process has put its (identical) build there
+    except OSError:
+        if not (folder / "s_nb.npy").exists():
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @njit(cache=True)

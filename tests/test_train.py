@@ -113,3 +113,18 @@ def test_print_model_lists_modules_and_total(data):
     out_c = subprocess.run([sys.executable, "-m", "mftraj.cli", "train", str(data), "--print-model", "--ablation", "C"],
                            capture_output=True, text=True)
     assert int(out_c.stdout.strip().splitlines()[-1].split()[-1]) < int(last.split()[-1])
+
+
+def test_reader_builds_at_the_same_moment_do_not_collide(data, tmp_path):
+    """DDP ranks open the reader at the same time: concurrent first builds must all succeed."""
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(data, copy, ignore=shutil.ignore_patterns("reader", "runs", "eval"))
+    code = f"from mftraj.model.reader import ShardReader; print(ShardReader({str(copy)!r}).n_samples)"
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(3)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
+    assert len({o[0] for o in outs}) == 1
+    assert len(list((copy / "reader").iterdir())) == 1  # one build, no temporaries left
