@@ -39,10 +39,8 @@ def fit_linear(reader: ShardReader, batch_size: int = 512, progress: bool = Fals
 def default_split(reader: ShardReader) -> str:
     """``test`` when its samples have a future to score against, else ``val`` (Argoverse's test has none)."""
     test = reader.indices("test")
-    if len(test) and np.asarray(reader.a["s_split"]).size:
-        b = reader.batch(test[: min(len(test), 256)])
-        if b["fut_mask"].any():
-            return "test"
+    if len(test) and reader.batch(test[:256])["fut_mask"].any():
+        return "test"
     return "val"
 
 

@@ -20,7 +20,6 @@ displacements, ``rel [B, A, H, 2]`` position relative to the target at the same 
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from pathlib import Path
@@ -236,7 +235,7 @@ class ShardReader:
 
 def describe(out_dir: Path) -> dict:
     """Counts of samples per split (for messages and ``mftraj info``)."""
-    m = json.loads((Path(out_dir) / "manifest.json").read_text())
+    m = read_manifest(Path(out_dir))
     out: dict[str, int] = {}
     for c in m["chunks"]:
         for k, v in c.get("samples", {}).items():

@@ -35,7 +35,7 @@ def write_shard_manifest(out_dir: Path, part: dict, shard: tuple[int, int]) -> P
     parts = _parts_of(out_dir, part["plan_key"], shard[1])
     if len(parts) < shard[1]:
         return None
-    merged = {k: v for k, v in part.items()}
+    merged = dict(part)
     merged["chunks"] = sorted((c for p in parts for c in p["chunks"]), key=lambda c: c["name"])
     merged["raw_files"] = {f: fp for p in parts for f, fp in p["raw_files"].items()}
     merged["raw_files"] = dict(sorted(merged["raw_files"].items()))

@@ -97,7 +97,8 @@ def list_scenes_cached(dataset: str, raw_dir: Path, cfg: PreprocessConfig, cache
     files = _list_files(raw_dir)
     if not files:
         raise InputError(f"{raw_dir}: raw folder is empty")
-    stamps = [[f, (raw_dir / f).stat().st_size, (raw_dir / f).stat().st_mtime_ns] for f in files]
+    stats = [(raw_dir / f).stat() for f in files]
+    stamps = [[f, st.st_size, st.st_mtime_ns] for f, st in zip(files, stats)]
     key = config_hash("scenes", dataset, cfg.parse, stamps)
     cache = cache_dir / f"scenes-{key}.json"
     if cache.exists():

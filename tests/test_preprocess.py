@@ -36,6 +36,14 @@ def argo_raw(tmp_path_factory) -> Path:
     return raw
 
 
+def copy_folder(src: Path, dst: Path) -> Path:
+    """A private copy of a raw folder that a test may edit."""
+    dst.mkdir()
+    for p in src.iterdir():
+        (dst / p.name).write_bytes(p.read_bytes())
+    return dst
+
+
 def snapshot(out: Path) -> dict[str, bytes]:
     """Every output file's bytes, by relative path (caches and shard records excluded)."""
     return {
@@ -99,10 +107,7 @@ def test_changed_radius_or_weighting_redoes_only_features(ngsim_raw, tmp_path):
 
 
 def test_changed_raw_file_redoes_only_its_scene(ngsim_raw, tmp_path):
-    raw = tmp_path / "raw"
-    raw.mkdir()
-    for p in ngsim_raw.iterdir():
-        (raw / p.name).write_bytes(p.read_bytes())
+    raw = copy_folder(ngsim_raw, tmp_path / "raw")
     out = tmp_path / "out"
     run_preprocess("ngsim", raw, out, workers=1, progress=False)
     victim = sorted(raw.iterdir())[1]
@@ -138,10 +143,7 @@ def test_shards_union_equals_one_machine(argo_raw, tmp_path):
 
 
 def test_bad_input_leaves_earlier_outputs_intact(ngsim_raw, tmp_path):
-    raw = tmp_path / "raw"
-    raw.mkdir()
-    for p in ngsim_raw.iterdir():
-        (raw / p.name).write_bytes(p.read_bytes())
+    raw = copy_folder(ngsim_raw, tmp_path / "raw")
     out = tmp_path / "out"
     run_preprocess("ngsim", raw, out, workers=1, progress=False)
     before = snapshot(out)
