@@ -118,6 +118,31 @@ class PreprocessConfig:
     samples: SamplesConfig = field(default_factory=SamplesConfig)
 
 
+@dataclass(frozen=True)
+class MissingConfig:
+    """``mftraj make-missing``: the paper's missing-frame protocol (``docs/missing.md``)."""
+
+    drop: int  # K, observed steps removed from every agent in every window
+    pattern: str = "random"  # random: K steps anywhere; burst: one contiguous run of K
+    seed: int = 0  # the drop choice is a hash of (seed, scene, t, agent[, frame])
+    splits: tuple[str, ...] = ("train", "val", "test")  # the samples (and windows) to derive
+
+    def __post_init__(self) -> None:
+        if self.drop < 0:
+            raise ValueError(f"make-missing: --drop must be >= 0, got {self.drop}")
+        if self.pattern not in ("random", "burst"):
+            raise ValueError(f"make-missing: --pattern must be random or burst, got {self.pattern!r}")
+        bad = [s for s in self.splits if s not in ("train", "val", "test")]
+        if bad or not self.splits:
+            raise ValueError(f"make-missing: --splits takes train, val, test; got {','.join(self.splits)!r}")
+
+    @property
+    def folder(self) -> str:
+        """The derived set's folder name inside the preprocessed one."""
+        splits = "" if set(self.splits) == {"train", "val", "test"} else "-" + "+".join(sorted(self.splits))
+        return f"missing-drop{self.drop}-{self.pattern}-seed{self.seed}{splits}"
+
+
 ABLATIONS = ("A", "B", "C", "D", "E", "F")  # paper Table 4; "F" is the full model
 
 
@@ -176,6 +201,7 @@ class TrainConfig:
     seed: int = 0  # weights, shuffles and the VRNN's sampling
     max_minutes: float = 0.0  # stop after the epoch that crosses this wall time (0 = no limit)
     bucket: bool = True  # batch samples of similar agent counts together (less padding), see epoch_order
+    mirror: bool = False  # reflect a random half of each batch across the target's heading axis (y -> -y)
 
     def __post_init__(self) -> None:
         if self.schedule not in ("step", "constant"):

@@ -74,6 +74,25 @@ def to_torch(batch: dict, device: torch.device) -> dict:
     return out
 
 
+MIRRORED = ("hist", "disp", "rel", "fut")  # the batch entries holding local (x, y) positions
+
+
+def mirror_batch(batch: dict, flip: torch.Tensor) -> dict:
+    """Reflect the samples where ``flip`` [B] is true across the local x axis (y -> -y).
+
+    A reflection keeps every distance, so the behavior features (centralities of distance
+    graphs and their derivatives) are unchanged; only the positions flip.
+    """
+    sign = torch.where(flip, -1.0, 1.0).to(batch["fut"].dtype)
+    out = dict(batch)
+    for k in MIRRORED:
+        v = batch[k].clone()
+        shape = (-1,) + (1,) * (v.dim() - 2)
+        v[..., 1] *= sign.view(shape)
+        out[k] = v
+    return out
+
+
 def model_predictor(model: MFTraj, device: torch.device, amp: bool = False):
     """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`."""
 
@@ -181,6 +200,9 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
         for s in bar:
             tw = time.perf_counter()
             batch = to_torch(reader.batch(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]), dev)
+            if cfg.mirror:  # drawn from (seed, epoch, step): a resumed run flips the same samples
+                flip = np.random.default_rng([cfg.seed, epoch, s, rank]).random(len(batch["index"])) < 0.5
+                batch = mirror_batch(batch, torch.from_numpy(flip).to(dev))
             wait += time.perf_counter() - tw
             with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
                 out = ddp(batch)

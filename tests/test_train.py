@@ -128,3 +128,17 @@ def test_reader_builds_at_the_same_moment_do_not_collide(data, tmp_path):
     assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
     assert len({o[0] for o in outs}) == 1
     assert len(list((copy / "reader").iterdir())) == 1  # one build, no temporaries left
+
+
+def test_mirror_reflects_only_the_flipped_samples(data):
+    from mftraj.model.reader import ShardReader
+    from mftraj.model.train import MIRRORED, mirror_batch, to_torch
+
+    reader = ShardReader(data)
+    b = to_torch(reader.batch(reader.indices("train")[:8]), torch.device("cpu"))
+    flip = torch.tensor([True, False] * 4)
+    m = mirror_batch(b, flip)
+    for k in MIRRORED:
+        assert torch.equal(m[k][flip][..., 1], -b[k][flip][..., 1]) and torch.equal(m[k][..., 0], b[k][..., 0])
+        assert torch.equal(m[k][~flip], b[k][~flip])
+    assert torch.equal(m["feat"], b["feat"])  # distances, hence the behavior features, do not change
