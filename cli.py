@@ -60,10 +60,10 @@ def preprocess(
     dataset: Dataset,
     raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
     out_dir: Annotated[Path, typer.Argument(help="output folder (created; reused as a cache)")],
-    workers: Annotated[int | None, typer.Option(help="processes working at once [default: all cores]")] = None,
+    workers: Annotated[int | None, typer.Option(help="processes working at once (default: all cores)")] = None,
     shard: Annotated[str, typer.Option(help="I/N: process only the I-th of N parts of the scenes")] = "0/1",
-    location: Annotated[list[str] | None, typer.Option(help="NGSIM CSV: Location to keep (repeatable) [default: us-101, i-80]")] = None,
-    rate_hz: Annotated[float | None, typer.Option(help="canonical rate [default: 5 highway, 10 Argoverse]")] = None,
+    location: Annotated[list[str] | None, typer.Option(help="NGSIM CSV: Location to keep (repeatable) (default: us-101, i-80)")] = None,
+    rate_hz: Annotated[float | None, typer.Option(help="canonical rate (default: 5 highway, 10 Argoverse)")] = None,
     merge_lanes_from: Annotated[int, typer.Option(help="US-101: merge Lane_ID >= this (0 = off)")] = ParseConfig.ngsim_merge_lanes_from,
     max_gap_s: Annotated[float, typer.Option(help="longest gap bridged by linear imputation (s); longer gaps split the track")] = ImputeConfig.max_gap_s,
     radius_m: Annotated[float, typer.Option(help="graph edge where agents are at most this far apart (m)")] = FeaturesConfig.radius_m,
@@ -76,8 +76,8 @@ def preprocess(
     power: Annotated[str, typer.Option(help="textbook (normalised subgraph centrality) or paper (truncated series)")] = FeaturesConfig.power,
     power_terms: Annotated[int, typer.Option(help="terms of the paper's power series")] = FeaturesConfig.power_terms,
     windows: Annotated[str, typer.Option(help="protocol (3 s / 5 s highway, 2 s / 3 s Argoverse) or paper (2 s / 4 s highway)")] = "protocol",
-    history_s: Annotated[float | None, typer.Option(help="history window including t (s) [default: by --windows]")] = None,
-    future_s: Annotated[float | None, typer.Option(help="future window (s) [default: by --windows]")] = None,
+    history_s: Annotated[float | None, typer.Option(help="history window including t (s) (default: by --windows)")] = None,
+    future_s: Annotated[float | None, typer.Option(help="future window (s) (default: by --windows)")] = None,
     full_future: Annotated[bool, typer.Option(help="highway: keep only samples with a fully observed future")] = False,
     split: Annotated[str | None, typer.Option(help="vehicle-id (CS-LSTM) or stdan for highway; folder or ordered for Argoverse")] = None,
     split_counts: Annotated[str, typer.Option(help="--split ordered: N_TRAIN,N_VAL scenes in sorted order")] = "1000,200",
@@ -85,7 +85,7 @@ def preprocess(
     neighbour_radius_m: Annotated[float, typer.Option(help="radius of --neighbours radius (m)")] = SamplesConfig.radius_m,
     max_neighbours: Annotated[int, typer.Option(help="neighbours kept per sample, nearest first")] = SamplesConfig.max_neighbours,
     train_targets: Annotated[str, typer.Option(help="Argoverse training scenes: agent, or moving (also every other complete, moving actor)")] = SamplesConfig.train_targets,
-    chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file [default: 1 highway, 256 Argoverse]")] = None,
+    chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file (default: 1 highway, 256 Argoverse)")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
@@ -130,7 +130,7 @@ def preprocess(
 @_friendly
 def train(
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
-    run: Annotated[str | None, typer.Option("--run", "--run-name", help="run name under OUT_DIR/runs/ [default: a timestamp]; under torchrun write --run-name (torchrun takes --run for its own --run-path)")] = None,
+    run: Annotated[str | None, typer.Option("--run", "--run-name", help="run name under OUT_DIR/runs/ (default: a timestamp); under torchrun write --run-name (torchrun takes --run for its own --run-path)")] = None,
     epochs: Annotated[int, typer.Option(help="passes over the training split")] = TrainConfig.epochs,
     batch_size: Annotated[int, typer.Option(help="samples per step (per process under torchrun)")] = TrainConfig.batch_size,
     lr: Annotated[float, typer.Option(help="first learning rate")] = TrainConfig.lr,
@@ -139,6 +139,8 @@ def train(
     lr_drop_at: Annotated[float, typer.Option(help="fraction of the epochs after which lr-final applies")] = TrainConfig.lr_drop_at,
     seed: Annotated[int, typer.Option(help="random seed")] = TrainConfig.seed,
     max_minutes: Annotated[float, typer.Option(help="stop after the epoch that crosses this wall time (0 = no limit)")] = 0.0,
+    weight_decay: Annotated[float, typer.Option(help="Adam's L2 penalty")] = TrainConfig.weight_decay,
+    mirror: Annotated[bool, typer.Option(help="augment: reflect a random half of each batch across the target's heading (y -> -y)")] = TrainConfig.mirror,
     ablation: Annotated[str, typer.Option(help="paper Table 4: A no behavior, B absolute positions, C no GCN/Linformer, D no Linformer, E standard GCN, F full")] = "F",
     modes: Annotated[int, typer.Option(help="predicted trajectories K")] = 1,
     resume: Annotated[bool, typer.Option(help="continue the run from its last checkpoint")] = False,
@@ -158,7 +160,8 @@ def train(
         typer.echo(describe_model(model_cfg))
         return
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, lr_final=lr_final, schedule=schedule,
-                      lr_drop_at=lr_drop_at, seed=seed, max_minutes=max_minutes)
+                      lr_drop_at=lr_drop_at, seed=seed, max_minutes=max_minutes,
+                      weight_decay=weight_decay, mirror=mirror)
     res = run_train(out_dir, model_cfg, cfg, run=run, resume=resume, device=device, progress=progress)
     if res["epochs"]:
         last = res["epochs"][-1]
@@ -172,9 +175,9 @@ def evaluate(
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
     run: Annotated[str | None, typer.Option(help="score this trained run beside the baselines")] = None,
     checkpoint: Annotated[str, typer.Option(help="--run: best (lowest val minFDE) or last")] = "best",
-    baseline: Annotated[str | None, typer.Option(help="score only this baseline: cv or linear [default: both]")] = None,
-    split: Annotated[str | None, typer.Option(help="train, val or test [default: test, or val when test has no futures]")] = None,
-    name: Annotated[str | None, typer.Option(help="report folder under OUT_DIR/eval/ [default: baselines or the baseline]")] = None,
+    baseline: Annotated[str | None, typer.Option(help="score only this baseline: cv or linear (default: both)")] = None,
+    split: Annotated[str | None, typer.Option(help="train, val or test (default: test, or val when test has no futures)")] = None,
+    name: Annotated[str | None, typer.Option(help="report folder under OUT_DIR/eval/ (default: baselines or the baseline)")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
@@ -200,12 +203,66 @@ def evaluate(
     typer.echo(f"written: {folder}/metrics.json, metrics.md, horizon.png ({res['split']} split)")
 
 
+def _ints(text: str, option: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"{option} takes comma-separated integers, got {text!r}") from None
+
+
+@app.command("make-missing")
+@_friendly
+def make_missing(
+    out_dir: Annotated[Path | None, typer.Argument(help="a preprocessed folder (default: ./out if it holds one, else .)")] = None,
+    drop: Annotated[int, typer.Option(help="K: observed steps removed from every agent in every sample's window")] = ...,
+    seed: Annotated[int, typer.Option(help="seed of the drop choice")] = 0,
+    pattern: Annotated[str, typer.Option(help="random (K steps anywhere) or burst (one contiguous run of K)")] = "random",
+    splits: Annotated[str, typer.Option(help="comma-separated splits whose samples to derive")] = "train,val,test",
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+) -> None:
+    """Derive the missing-frame variant of a feature set: drop K steps per window, refill, recompute features."""
+    from .config import MissingConfig
+    from .pipeline.make_missing import find_out_dir, run_make_missing, summary
+
+    cfg = MissingConfig(drop=drop, pattern=pattern, seed=seed, splits=tuple(s.strip() for s in splits.split(",") if s.strip()))
+    res = run_make_missing(find_out_dir(out_dir), cfg, progress=progress)
+    typer.echo(summary(res["manifest"]))
+    typer.echo(f"written: {res['folder']} ({res['computed']} chunks computed, {res['seconds']:.1f} s); "
+               f"train or evaluate it like any preprocessed folder")
+
+
+@app.command()
+@_friendly
+def robustness(
+    out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")],
+    run: Annotated[str, typer.Option(help="the trained run to score (OUT_DIR/runs/RUN)")] = ...,
+    drops: Annotated[str, typer.Option(help="comma-separated K values (0 = the preprocessed set)")] = "0,3,5,8,10",
+    pattern: Annotated[str, typer.Option(help="random or burst")] = "random",
+    seed: Annotated[int, typer.Option(help="seed of the drop choice")] = 0,
+    split: Annotated[str | None, typer.Option(help="train, val or test (default: test, or val when test has no futures)")] = None,
+    checkpoint: Annotated[str, typer.Option(help="best or last")] = "best",
+    train_per_level: Annotated[bool, typer.Option(help="train one model per level (named RUN inside each level's folder) instead of scoring one")] = False,
+    epochs: Annotated[int, typer.Option(help="--train-per-level: epochs per model")] = TrainConfig.epochs,
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+) -> None:
+    """Score one model and the baselines across missing-frame levels: a table and a plot (paper Table 1)."""
+    from .model.robustness import run_robustness
+
+    if checkpoint not in ("best", "last"):
+        raise ValueError(f"--checkpoint must be best or last, got {checkpoint!r}")
+    res = run_robustness(out_dir, run, _ints(drops, "--drops"), pattern=pattern, seed=seed, split=split,
+                         checkpoint=checkpoint, train_per_level=train_per_level,
+                         train_cfg=TrainConfig(epochs=epochs), progress=progress)
+    typer.echo((res["folder"] / "robustness.md").read_text())
+    typer.echo(f"written: {res['folder']}/robustness.json, robustness.md, robustness.png")
+
+
 @app.command()
 @_friendly
 def check(
     dataset: Dataset,
     raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
-    location: Annotated[list[str] | None, typer.Option(help="NGSIM CSV: Location to keep (repeatable) [default: us-101, i-80]")] = None,
+    location: Annotated[list[str] | None, typer.Option(help="NGSIM CSV: Location to keep (repeatable) (default: us-101, i-80)")] = None,
 ) -> None:
     """Validate a raw folder against the dataset's data manifest and print what is missing or wrong."""
     from .pipeline.adapters import canonical_name
@@ -242,9 +299,9 @@ def synth(
     out_dir: Annotated[Path, typer.Argument(help="folder to write raw files into")],
     preset: Annotated[str, typer.Option(help="small or full (full NGSIM scale)")] = "small",
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
-    recordings: Annotated[int | None, typer.Option(help="recordings to write [default: the preset's]")] = None,
-    duration_s: Annotated[float | None, typer.Option(help="length of each recording (s) [default: the preset's]")] = None,
-    scenarios: Annotated[int | None, typer.Option(help="Argoverse: scenarios to write [default: the preset's]")] = None,
+    recordings: Annotated[int | None, typer.Option(help="recordings to write (default: the preset's)")] = None,
+    duration_s: Annotated[float | None, typer.Option(help="length of each recording (s) (default: the preset's)")] = None,
+    scenarios: Annotated[int | None, typer.Option(help="Argoverse: scenarios to write (default: the preset's)")] = None,
     layout: Annotated[str, typer.Option(help="NGSIM: txt (original files) or csv (data.transportation.gov export)")] = "txt",
 ) -> None:
     """Generate a seeded highway microsimulation (IDM + MOBIL) in a dataset's exact raw layout."""

@@ -34,7 +34,7 @@ from ..pipeline.features import FEATURE_COLUMNS
 from ..pipeline.manifest import read_manifest
 from ..pipeline.samples import resolve
 
-READER_VERSION = 1
+READER_VERSION = 2
 ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_span", "t_dense", "dense",
           "s_uid", "s_t", "s_split", "s_nb")
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
@@ -67,7 +67,9 @@ def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
         uid_of = tracks.select("scene", "agent", "uid")
         s = sa.join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
         nb = (sa.select("scene", pl.col("neighbours").alias("agent")).with_row_index("i").explode("agent")
-              .drop_nulls("agent").join(uid_of, on=["scene", "agent"], how="left", maintain_order="left"))
+              .drop_nulls("agent").join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
+              # a neighbour may have no rows (every step of a missing-frame window dropped): no slot
+              .drop_nulls("uid"))
         width = max(int(sa["neighbours"].list.len().max() or 0), 1)
         s_nb = np.full((sa.height, width), -1, dtype=np.int64)
         if nb.height:

@@ -51,6 +51,45 @@ def write_parquet(df: pl.DataFrame, path: Path, key: str, meta: dict | None = No
     os.replace(tmp, path)
 
 
+class ParquetStream:
+    """A Parquet file written block by block that appears under its name only when closed.
+
+    For outputs larger than memory should hold at once (the derived missing-frame sets of
+    highway recordings). Every block is cast to the first block's schema. Use as a context
+    manager: an exception leaves only a temporary file, which :func:`remove_temporaries` deletes.
+    """
+
+    def __init__(self, path: Path, key: str, meta: dict | None = None):
+        self.path = Path(path)
+        self.kv = {KEY_FIELD: key, **({META_FIELD: json.dumps(meta, sort_keys=True)} if meta else {})}
+        self.tmp = self.path.with_name(f"{self.path.name}{TMP_MARK}{os.getpid()}")
+        self.writer = None
+        self.rows = 0
+
+    def write(self, df: pl.DataFrame) -> None:
+        import pyarrow.parquet as pq
+
+        table = df.to_arrow()
+        if self.writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = pq.ParquetWriter(self.tmp, table.schema.with_metadata(self.kv), compression="zstd")
+        self.writer.write_table(table.cast(self.writer.schema))
+        self.rows += df.height
+
+    def __enter__(self) -> ParquetStream:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        if exc_type is None:
+            if self.writer is None:
+                raise ValueError(f"{self.path}: nothing was written")
+            with open(self.tmp, "rb") as f:
+                os.fsync(f.fileno())
+            os.replace(self.tmp, self.path)
+
+
 def parquet_metadata(path: Path) -> dict[str, str]:
     """A Parquet file's key-value metadata; empty if the file is absent or unreadable."""
     try:

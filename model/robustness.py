@@ -1,0 +1,111 @@
+"""``mftraj robustness``: one trained model (and the baselines) across missing-frame levels.
+
+The shape of the paper's Table 1 "missing" rows: for each K in ``drops``, the derived set of
+``mftraj make-missing --drop K`` (K = 0 is the preprocessed folder itself) is scored on the same
+samples with the same checkpoint. Constant velocity sees the same refilled positions; the linear
+fit is fit once on the complete training split and applied to every level, like the model.
+With ``train_per_level`` a model is instead trained on each level's own training windows
+(``<level folder>/runs/<run>``, reused when it already exists).
+
+Output under ``OUT_DIR/robustness/<run>-<pattern>-seed<S>/``: ``robustness.json``, ``.md``, ``.png``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import MissingConfig, ModelConfig, TrainConfig
+from ..pipeline import store
+from ..pipeline.make_missing import run_make_missing
+from .baselines import predict_cv
+from .evaluate import default_split, fit_linear, score
+from .reader import ShardReader
+from .train import load_run, model_predictor, run_train
+
+METRICS = ("minADE", "minFDE", "MR")
+
+
+def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8, 10), pattern: str = "random",
+                   seed: int = 0, split: str | None = None, checkpoint: str = "best", train_per_level: bool = False,
+                   model_cfg: ModelConfig | None = None, train_cfg: TrainConfig | None = None,
+                   progress: bool = True) -> dict:
+    """Score ``run`` (or one model per level) and the baselines at every drop level; write the table and plot."""
+    out_dir = Path(out_dir)
+    base = ShardReader(out_dir)
+    split = split or default_split(base)
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    linear = fit_linear(base, progress=progress).predict
+    model = None
+    if not train_per_level:
+        model, _ = load_run(out_dir, run, checkpoint, dev)
+    rows = []
+    for k in drops:
+        if k == 0:
+            folder = out_dir
+        else:
+            splits = ("train", "val", "test") if train_per_level else (split,)
+            folder = run_make_missing(out_dir, MissingConfig(drop=k, pattern=pattern, seed=seed, splits=splits),
+                                      progress=progress)["folder"]
+        if train_per_level:
+            if not (folder / "runs" / run / f"{checkpoint}.pt").exists():
+                run_train(folder, model_cfg, train_cfg, run=run, resume=(folder / "runs" / run / "last.pt").exists(),
+                          progress=progress)
+            model, _ = load_run(folder, run, checkpoint, dev)
+        reader = ShardReader(folder)
+        s = score(reader, reader.indices(split), {"model": model_predictor(model, dev, dev.type == "cuda"),
+                                                  "cv": predict_cv, "linear": linear}, progress=progress)
+        rows.append({"drop": k, "folder": str(folder.relative_to(out_dir)) if folder != out_dir else ".",
+                     **{f"{p}_{m}": s[p][m] for p in s for m in METRICS},
+                     **{f"{p}_rmse": s[p]["rmse"] for p in s}, "n_samples": s["model"]["n_samples"]})
+    result = {"dataset": base.dataset, "split": split, "run": run, "checkpoint": checkpoint, "pattern": pattern,
+              "seed": seed, "train_per_level": train_per_level, "history": base.protocol.history, "rows": rows}
+    folder = out_dir / "robustness" / f"{run}-{pattern}-seed{seed}{'-per-level' if train_per_level else ''}"
+    store.atomic_write_json(folder / "robustness.json", result)
+    store.atomic_write_bytes(folder / "robustness.md", markdown(result).encode())
+    plot(result, folder / "robustness.png")
+    return {**result, "folder": folder}
+
+
+def markdown(result: dict) -> str:
+    """Rows: drop levels; columns: minADE / minFDE / MR of the model, constant velocity and linear."""
+    preds = ("model", "cv", "linear")
+    head = [f"{m} {p}" for p in preds for m in ("minADE", "minFDE", "MR %")]
+    lines = [f"{result['dataset']}, {result['split']} split, run {result['run']} ({result['checkpoint']}), "
+             f"{result['pattern']} drops of {result['history']} observed steps, seed {result['seed']}"
+             + (", one model per level" if result["train_per_level"] else ""), "",
+             "| dropped | " + " | ".join(head) + " | samples |", "|---" * (len(head) + 2) + "|"]
+    for r in result["rows"]:
+        cells = []
+        for p in preds:
+            cells += [f"{r[f'{p}_minADE']:.2f}", f"{r[f'{p}_minFDE']:.2f}", f"{100 * r[f'{p}_MR']:.1f}"]
+        lines.append(f"| {r['drop']} | " + " | ".join(cells) + f" | {r['n_samples']} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict, path: Path) -> None:
+    """minADE and minFDE against the number of dropped steps, one line per predictor (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    drops = np.array([r["drop"] for r in result["rows"]])
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), dpi=120)
+    for ax, m in zip(axes, ("minADE", "minFDE")):
+        for p, style in (("model", "o-"), ("linear", "s--"), ("cv", "^:")):
+            ax.plot(drops, [r[f"{p}_{m}"] for r in result["rows"]], style, label=p)
+        ax.set_xlabel(f"observed steps dropped (of {result['history']})")
+        ax.set_ylabel(f"{m} (m)")
+        ax.set_xticks(drops)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(f"{result['dataset']} {result['split']}: {result['run']} under missing frames", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + store.TMP_MARK + "plot.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)

@@ -1,0 +1,183 @@
+"""``mftraj make-missing``: derive the missing-frame variant of a preprocessed folder, cached.
+
+The derived set lives in ``OUT_DIR/missing-drop{K}-{pattern}-seed{S}[-splits]/`` and has the
+layout of a preprocessed folder (``manifest.json``, ``tracks/``, ``features/``, ``samples/``),
+so ``mftraj train`` and ``mftraj evaluate`` take it as it is. Its scenes are windows
+(``<scene>@<t>``, see :mod:`mftraj.pipeline.missing`): each holds the refilled rows of every
+agent seen in that window, plus the observed future of the window's targets (scored, never fed).
+
+Storage stays bounded because windows, not samples, are stored: all targets at one (scene, t)
+share one window, so a highway recording costs about H times its own feature rows (H = 16 steps)
+whatever its number of targets per frame. Each chunk is processed in blocks of windows and
+streamed to disk, so memory does not grow with the recording either.
+
+The samples keep their base identity (target, t, split, neighbour list), so the drop levels are
+compared on exactly the same samples; the feature standardisation is the base set's training
+statistics (a model trained on the base set sees its inputs on the same scale).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import polars as pl
+from tqdm import tqdm
+
+from .. import __version__
+from ..config import MissingConfig, PreprocessConfig, config_hash, from_dict, to_dict
+from . import store
+from .features import FEATURE_COLUMNS, KERNEL_VERSION
+from .manifest import MANIFEST, read_manifest
+from .missing import drop_and_refill, window_features, window_name, window_rows
+from .samples import resolve
+from .schema import TRACK_SCHEMA, frame_time
+
+MISSING_VERSION = 1
+STAGES = ("tracks", "features", "samples")
+ATTRIBUTES = ["dataset", "source_id", "agent_type", "role", "lane", "length", "width"]
+
+
+def find_out_dir(given: Path | None, cwd: Path | None = None) -> Path:
+    """The preprocessed folder to derive from: ``given``, else ``./out`` if it holds one, else ``.``."""
+    if given is not None:
+        return Path(given)
+    cwd = Path(cwd or Path.cwd())
+    for cand in (cwd / "out", cwd):
+        if (cand / MANIFEST).exists() and "missing" not in read_manifest(cand):
+            return cand
+    raise ValueError(f"no preprocessed folder in {cwd} or {cwd / 'out'}: give OUT_DIR, the folder "
+                     "that mftraj preprocess wrote")
+
+
+def derived_dir(out_dir: Path, cfg: MissingConfig) -> Path:
+    return Path(out_dir) / cfg.folder
+
+
+def _window_block(tracks: pl.DataFrame, samples: pl.DataFrame, cfg: MissingConfig, pcfg: PreprocessConfig,
+                  history: int, future: int, rate_hz: float) -> tuple[pl.DataFrame, dict]:
+    """Derived track rows (with their features) of the windows of ``samples``, sorted by (scene, agent, frame)."""
+    windows = samples.select("scene", t="frame", agent="agent")
+    rows = window_rows(tracks, windows, history)
+    filled = drop_and_refill(rows, cfg)
+    feats = window_features(filled, rate_hz, pcfg.features)
+    attrs = tracks.select("scene", "agent", "frame", *ATTRIBUTES)
+    win = (
+        filled.join(attrs, on=["scene", "agent", "frame"], how="left")
+        .with_columns(lane=pl.when(pl.col("kept")).then(pl.col("lane")), available=pl.col("t"),
+                      scene=window_name(pl.col("scene"), pl.col("t")))
+        .rename({"kept": "observed"})
+        .sort("scene", "agent", "frame")
+    )
+    win = pl.concat([win, feats.select(FEATURE_COLUMNS)], how="horizontal")  # same order (both sorted)
+    # the observed future of each window's targets: what a sample is scored on, never fed to it
+    fut = (
+        windows.with_columns(frame=pl.int_ranges(pl.col("t") + 1, pl.col("t") + future + 1)).explode("frame")
+        .join(tracks.filter(pl.col("observed")).select("scene", "agent", "frame", "x", "y", "segment", *ATTRIBUTES),
+              on=["scene", "agent", "frame"])
+        .with_columns(*[pl.lit(0.0).alias(c) for c in FEATURE_COLUMNS], scene=window_name(pl.col("scene"), pl.col("t")),
+                      observed=pl.lit(True), available=pl.col("frame"))
+    )
+    out = pl.concat([win.drop("t"), fut.drop("t").select(win.drop("t").columns)], how="vertical_relaxed")
+    out = out.with_columns(t=frame_time(pl.col("frame"), rate_hz)).sort("scene", "agent", "frame")
+    n_obs = rows.group_by("scene", "t", "agent").agg(n=pl.len(), e=(~(pl.col("is_target") & (pl.col("frame") == pl.col("t")))).sum())
+    stats = {"windows": int(windows.select("scene", "t").n_unique()), "agent_windows": n_obs.height,
+             "dropped_rows": int(rows.height - filled["kept"].sum()),
+             "short_agent_windows": int((n_obs["e"] < cfg.drop).sum())}
+    return out, stats
+
+
+def _chunk(out_dir: Path, dst: Path, c: dict, cfg: MissingConfig, pcfg: PreprocessConfig, keys: dict,
+           history: int, future: int, rate_hz: float, block_windows: int) -> dict | None:
+    """Derive one chunk (streamed in blocks of windows); its record, or None if it has no samples to derive."""
+    paths = {st: dst / st / f"{c['name']}-{keys[st][:12]}.parquet" for st in STAGES}
+    if all(store.is_current(paths[st], keys[st]) for st in STAGES):
+        return {**store.parquet_meta(paths["samples"]), "computed": False}
+    samples = pl.read_parquet(out_dir / c["outputs"]["samples"]).filter(pl.col("split").is_in(list(cfg.splits)))
+    if samples.height == 0:
+        return None
+    tracks = pl.read_parquet(out_dir / c["outputs"]["tracks"])
+    samples = samples.with_columns(_w=window_name(pl.col("scene"), pl.col("frame"))).sort("_w", "agent")
+    names = samples["_w"].unique(maintain_order=True)
+    totals = {"windows": 0, "agent_windows": 0, "dropped_rows": 0, "short_agent_windows": 0, "rows": 0}
+    with store.ParquetStream(paths["tracks"], keys["tracks"]) as tw, \
+            store.ParquetStream(paths["features"], keys["features"]) as fw:
+        for b in range(0, len(names), block_windows):
+            block = samples.filter(pl.col("_w").is_in(names[b : b + block_windows].implode()))
+            lo, hi = int(block["frame"].min()) - history + 1, int(block["frame"].max()) + future
+            part = tracks.filter(pl.col("scene").is_in(block["scene"].unique().implode())
+                                 & pl.col("frame").is_between(lo, hi))
+            rows, stats = _window_block(part, block.drop("_w"), cfg, pcfg, history, future, rate_hz)
+            tw.write(rows.select([pl.col(k).cast(v) for k, v in TRACK_SCHEMA.items()]))
+            fw.write(rows.select("scene", "agent", "frame", "available",
+                                 *[pl.col(f).cast(pl.Float32) for f in FEATURE_COLUMNS]))
+            for k, v in stats.items():
+                totals[k] += v
+            totals["rows"] += rows.height
+    derived = samples.with_columns(scene=pl.col("_w")).drop("_w").sort("scene", "agent", "frame")
+    counts = derived.group_by("split").len().sort("split")
+    record = {"name": c["name"], "keys": keys, "outputs": {st: str(p.relative_to(dst)) for st, p in paths.items()},
+              "samples": {r["split"]: r["len"] for r in counts.iter_rows(named=True)}, **totals}
+    store.write_parquet(derived, paths["samples"], keys["samples"], record)
+    return {**record, "computed": True}
+
+
+def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True, block_windows: int = 256) -> dict:
+    """Derive (or bring up to date) the missing-frame set of ``out_dir``; returns its manifest and timings.
+
+    A chunk is recomputed only when its base files, the options or the code version changed; the
+    manifest is written last, so an interrupted run leaves the previous derived set usable and
+    resumes chunk by chunk.
+    """
+    out_dir = Path(out_dir)
+    base = read_manifest(out_dir)
+    if "missing" in base:
+        raise ValueError(f"{out_dir}: already a missing-frame set; give the preprocessed folder it came from")
+    pcfg = from_dict(PreprocessConfig, base["config"])
+    proto = resolve(pcfg.samples, base["dataset"], base["rate_hz"])
+    if cfg.drop >= proto.history:
+        raise ValueError(f"make-missing: --drop {cfg.drop} must be below the window length H = {proto.history} "
+                         "steps (the target's step at t is never dropped)")
+    dst = derived_dir(out_dir, cfg)
+    store.remove_temporaries(dst)
+    t0 = time.time()
+    chunks, computed = [], 0
+    for c in tqdm(base["chunks"], desc=f"make-missing drop {cfg.drop}", unit="chunk", disable=not progress):
+        key = config_hash("missing", MISSING_VERSION, KERNEL_VERSION, to_dict(cfg), to_dict(pcfg.features),
+                          proto.history, proto.future, c["keys"]["tracks"], c["keys"]["samples"])
+        keys = {st: config_hash(key, st) for st in STAGES}
+        rec = _chunk(out_dir, dst, c, cfg, pcfg, keys, proto.history, proto.future, base["rate_hz"], block_windows)
+        if rec is not None:
+            computed += rec.pop("computed")
+            chunks.append(rec)
+    if not chunks:
+        raise ValueError(f"{out_dir}: no samples in the splits {', '.join(cfg.splits)} to derive")
+    manifest = {
+        "dataset": base["dataset"], "rate_hz": base["rate_hz"], "config": base["config"],
+        "config_hash": base["config_hash"], "mftraj_version": __version__, "base": {"folder": "..", "plan_key": base["plan_key"]},
+        "missing": {**to_dict(cfg), "version": MISSING_VERSION, "history": proto.history},
+        "stages": {st: {"folder": st, "version": MISSING_VERSION} for st in STAGES},
+        "chunks": chunks, "n_chunks": len(chunks), "feature_stats": base["feature_stats"],
+    }
+    store.atomic_write_json(dst / "features" / "stats.json", base["feature_stats"])
+    store.atomic_write_json(dst / MANIFEST, manifest)
+    keep = {dst / o for c in chunks for o in c["outputs"].values()}
+    for st in STAGES:
+        for p in (dst / st).glob("*.parquet"):
+            if p not in keep:
+                p.unlink(missing_ok=True)
+    return {"folder": dst, "manifest": manifest, "computed": computed, "seconds": time.time() - t0}
+
+
+def summary(manifest: dict) -> str:
+    """One line for the CLI."""
+    tot = {k: sum(c[k] for c in manifest["chunks"]) for k in ("windows", "agent_windows", "dropped_rows", "short_agent_windows")}
+    n = {}
+    for c in manifest["chunks"]:
+        for k, v in c["samples"].items():
+            n[k] = n.get(k, 0) + v
+    m = manifest["missing"]
+    return (f"drop {m['drop']} of {m['history']} steps ({m['pattern']}, seed {m['seed']}): {tot['windows']} windows, "
+            f"{tot['dropped_rows']} steps dropped, {tot['short_agent_windows']} of {tot['agent_windows']} agent-windows "
+            f"had fewer than {m['drop']} to drop; samples " + ", ".join(f"{k} {v}" for k, v in sorted(n.items())))
+

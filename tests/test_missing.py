@@ -1,0 +1,239 @@
+"""The missing-frame protocol: exactly K drops per agent and window, exact refill of straight lines,
+nothing after t, determinism, caching, and derived sets that train and evaluate like any other."""
+
+import dataclasses
+import shutil
+
+import numpy as np
+import polars as pl
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mftraj.config import MissingConfig, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig, from_dict
+from mftraj.pipeline.make_missing import _window_block, find_out_dir, run_make_missing
+from mftraj.pipeline.missing import drop_and_refill, window_rows
+from mftraj.pipeline.preprocess import run_preprocess
+from mftraj.pipeline.synth import PRESETS, run_synth
+
+
+def _tracks(present: np.ndarray, rng: np.random.Generator, straight: bool = False) -> pl.DataFrame:
+    """Agents x frames presence matrix -> observed rows of one scene (positions random or on lines)."""
+    rows = []
+    for a in range(present.shape[0]):
+        p0, v = rng.normal(0, 20, 2), rng.normal(0, 3, 2)
+        for f in np.flatnonzero(present[a]):
+            xy = p0 + v * f if straight else rng.normal(0, 30, 2)
+            rows.append({"scene": "s", "agent": a, "frame": int(f), "x": float(xy[0]), "y": float(xy[1]),
+                         "segment": 0, "observed": True})
+    return pl.DataFrame(rows, schema={"scene": pl.String, "agent": pl.Int64, "frame": pl.Int64, "x": pl.Float64,
+                                      "y": pl.Float64, "segment": pl.Int32, "observed": pl.Boolean})
+
+
+@st.composite
+def scenes(draw):
+    n_agents, n_frames = draw(st.integers(1, 6)), draw(st.integers(4, 30))
+    history = draw(st.integers(2, min(n_frames, 12)))
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    present = rng.random((n_agents, n_frames)) < draw(st.floats(0.3, 1.0))
+    ts = sorted(set(draw(st.lists(st.integers(history - 1, n_frames - 1), min_size=1, max_size=5))))
+    return present, history, ts, rng, seed
+
+
+def _windows(present, ts, rng):
+    # a window exists where a sample is: at least one target (the first present agent) per t
+    rows = [{"scene": "s", "t": t, "agent": a} for t in ts for i, a in enumerate(np.flatnonzero(present[:, t]))
+            if i == 0 or rng.random() < 0.6]
+    return pl.DataFrame(rows, schema={"scene": pl.String, "t": pl.Int64, "agent": pl.Int64})
+
+
+@settings(max_examples=300, deadline=None)
+@given(scenes(), st.integers(0, 11), st.sampled_from(["random", "burst"]))
+def test_exactly_k_dropped_per_agent_and_window(scene, k, pattern):
+    present, history, ts, rng, seed = scene
+    k = min(k, history - 1)
+    tracks, windows = _tracks(present, rng), _windows(present, ts, rng)
+    rows = window_rows(tracks, windows, history)
+    filled = drop_and_refill(rows, MissingConfig(drop=k, pattern=pattern, seed=seed))
+    targets = {(r["t"], r["agent"]) for r in windows.iter_rows(named=True)}
+    for t in sorted({t for t, _ in targets}):
+        for a in range(present.shape[0]):
+            obs = [f for f in range(t - history + 1, t + 1) if present[a, f]]
+            if not obs:
+                continue
+            is_target = (t, a) in targets
+            eligible = [f for f in obs if not (is_target and f == t)]
+            got = filled.filter((pl.col("t") == t) & (pl.col("agent") == a))
+            kept = sorted(got.filter(pl.col("kept"))["frame"].to_list())
+            assert len(obs) - len(kept) == min(k, len(eligible))
+            assert set(kept) <= set(obs)
+            if is_target:
+                assert t in kept  # the reference position is never dropped
+            if kept:  # the refill covers the span of the original observations in the window, no more
+                assert got["frame"].to_list() == list(range(obs[0], obs[-1] + 1))
+            else:
+                assert got.height == 0
+            dropped = [f for f in eligible if f not in kept]
+            if pattern == "burst" and dropped:
+                i = eligible.index(dropped[0])
+                assert dropped == eligible[i : i + len(dropped)]
+
+
+@settings(max_examples=150, deadline=None)
+@given(scenes(), st.integers(0, 11), st.sampled_from(["random", "burst"]))
+def test_refill_is_exact_on_straight_lines(scene, k, pattern):
+    present, history, ts, rng, seed = scene
+    k = min(k, history - 1)
+    # the same lines (same generator state), observed at some frames and at all of them
+    tracks = _tracks(present, np.random.default_rng(seed), straight=True)
+    truth = _tracks(np.ones_like(present), np.random.default_rng(seed), straight=True)
+    filled = drop_and_refill(window_rows(tracks, _windows(present, ts, rng), history), MissingConfig(drop=k, pattern=pattern, seed=seed))
+    both = filled.join(truth.select("agent", "frame", tx="x", ty="y"), on=["agent", "frame"])
+    assert both.height == filled.height
+    # two remaining steps fix the line; a single one is held (the documented rule)
+    n_kept = pl.col("kept").sum().over("t", "agent")
+    held = both.filter(n_kept == 1)
+    for (_, _), g in held.group_by("t", "agent"):
+        assert (g["x"] == g.filter(pl.col("kept"))["x"][0]).all()
+    both = both.filter(n_kept >= 2)
+    np.testing.assert_allclose(both["x"], both["tx"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(both["y"], both["ty"], rtol=0, atol=1e-9)
+
+
+def test_choice_is_seeded_and_independent_of_the_other_windows():
+    rng = np.random.default_rng(0)
+    present = np.ones((4, 40), bool)
+    tracks = _tracks(present, rng)
+    all_w = pl.DataFrame({"scene": ["s"] * 4, "t": [15, 20, 25, 30], "agent": [0, 1, 2, 3]})
+    cfg = MissingConfig(drop=5, seed=3)
+    whole = drop_and_refill(window_rows(tracks, all_w, 10), cfg)
+    one = drop_and_refill(window_rows(tracks, all_w[2:3], 10), cfg)
+    assert whole.filter(pl.col("t") == 25).equals(one)
+    other = drop_and_refill(window_rows(tracks, all_w, 10), MissingConfig(drop=5, seed=4))
+    assert not whole["kept"].equals(other["kept"])
+
+
+# ---- derived sets on real Argoverse scenarios and a generated highway recording --------------------
+
+
+@pytest.fixture(scope="module")
+def highway(tmp_path_factory):
+    raw = tmp_path_factory.mktemp("raw")
+    run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], n_recordings=1, duration_s=40.0, seed=9))
+    out = tmp_path_factory.mktemp("out")
+    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=5)), workers=1, progress=False)
+    return out
+
+
+def _base(out):
+    import json
+
+    m = json.loads((out / "manifest.json").read_text())
+    c = m["chunks"][0]
+    return pl.read_parquet(out / c["outputs"]["tracks"]), pl.read_parquet(out / c["outputs"]["samples"]), m
+
+
+@pytest.mark.parametrize("which", ["argo", "highway"])
+def test_nothing_after_t_is_used(which, argo_out, highway):
+    out = argo_out if which == "argo" else highway
+    tracks, samples, m = _base(out)
+    pcfg = from_dict(PreprocessConfig, m["config"])
+    history, future = (20, 30) if which == "argo" else (16, 25)
+    t0 = 19 if which == "argo" else int(samples["frame"].median())
+    samples = samples.filter(pl.col("frame") <= t0)
+    if which == "argo":
+        samples = samples.filter(pl.col("scene").is_in(samples["scene"].unique().sort()[:40].implode()))
+    cfg = MissingConfig(drop=5, seed=1)
+    a, _ = _window_block(tracks, samples, cfg, pcfg, history, future, m["rate_hz"])
+    later = pl.col("frame") > t0
+    shaken = tracks.with_columns(x=pl.when(later).then(pl.col("x") + 7.0).otherwise(pl.col("x")),
+                                 y=pl.when(later).then(-pl.col("y")).otherwise(pl.col("y")))
+    b, _ = _window_block(shaken, samples, cfg, pcfg, history, future, m["rate_hz"])
+    fed = pl.col("available") <= pl.col("scene").str.split("@").list.last().cast(pl.Int64)
+    a_fed, b_fed = a.filter(fed), b.filter(fed)
+    assert a_fed.height > 1000 and a_fed.equals(b_fed)
+    assert (a.filter(~fed)["frame"] > a.filter(~fed)["scene"].str.split("@").list.last().cast(pl.Int64)).all()
+
+
+def test_derived_argoverse_set(argo_out):
+    cfg = MissingConfig(drop=8, seed=2, splits=("val",))
+    res = run_make_missing(argo_out, cfg, progress=False)
+    folder = res["folder"]
+    assert folder == argo_out / "missing-drop8-random-seed2-val" and res["computed"] == len(res["manifest"]["chunks"])
+    tracks = pl.concat([pl.read_parquet(p) for p in sorted((folder / "tracks").glob("*.parquet"))])
+    samples = pl.concat([pl.read_parquet(p) for p in sorted((folder / "samples").glob("*.parquet"))])
+    assert samples.height == 200 and set(samples["split"]) == {"val"}
+    # the AGENT is observed at all 20 steps of each scenario: exactly 12 remain, t among them
+    agent_hist = tracks.join(samples.select("scene", "agent"), on=["scene", "agent"]).filter(pl.col("frame") <= 19)
+    per = agent_hist.group_by("scene").agg(n=pl.col("observed").sum(), last=pl.col("observed").last(), rows=pl.len())
+    assert (per["n"] == 12).all() and per["last"].all() and (per["rows"] == 20).all()
+    blobs = {p.name: p.read_bytes() for p in folder.rglob("*.parquet")}
+    again = run_make_missing(argo_out, cfg, progress=False)
+    assert again["computed"] == 0  # cached
+    shutil.rmtree(folder)
+    run_make_missing(argo_out, cfg, progress=False)
+    assert {p.name: p.read_bytes() for p in folder.rglob("*.parquet")} == blobs  # same seed, same bytes
+    from mftraj.model.evaluate import run_evaluate
+
+    r = run_evaluate(folder, baselines=("cv",), split="val", progress=False)
+    assert r["baseline_cv"]["n_samples"] == 200
+
+
+def test_drop_too_large_is_a_clear_error(argo_out):
+    with pytest.raises(ValueError, match="must be below the window length H = 20"):
+        run_make_missing(argo_out, MissingConfig(drop=20), progress=False)
+
+
+def test_highway_windows_and_training(highway):
+    from mftraj.model.train import run_train
+
+    res = run_make_missing(highway, MissingConfig(drop=3, pattern="burst"), progress=False)
+    folder = res["folder"]
+    tracks = pl.concat([pl.read_parquet(p) for p in sorted((folder / "tracks").glob("*.parquet"))])
+    samples = pl.concat([pl.read_parquet(p) for p in sorted((folder / "samples").glob("*.parquet"))])
+    base = _base(highway)[1]
+    assert samples.height == base.height  # every sample kept, each in its own window
+    t = samples["scene"].str.split("@").list.last().cast(pl.Int64)
+    assert (t == samples["frame"]).all()
+    # the target's observed steps in its window: its base observed steps minus 3 (or all but t)
+    base_tr = _base(highway)[0].filter(pl.col("observed"))
+    win = tracks.join(samples.select("scene", "agent", tp="frame"), on=["scene", "agent"]).filter(pl.col("frame") <= pl.col("tp"))
+    got = win.group_by("scene", "agent").agg(n=pl.col("observed").sum())
+    orig = (samples.select("scene", "agent", t="frame").with_columns(base=pl.col("scene").str.split("@").list.first())
+            .join(base_tr.select(base="scene", agent="agent", f="frame"), on=["base", "agent"])
+            .filter((pl.col("f") <= pl.col("t")) & (pl.col("f") > pl.col("t") - 16))
+            .group_by("scene", "agent").agg(n0=pl.len()))
+    both = got.join(orig, on=["scene", "agent"])
+    assert both.height == samples.height
+    assert ((both["n0"] - both["n"]) == np.minimum(3, both["n0"] - 1)).all()
+    small = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32, gn_groups=4)
+    r = run_train(folder, small, TrainConfig(epochs=1, batch_size=16), run="on-missing", progress=False)
+    assert r["epochs"] and np.isfinite(r["epochs"][0]["train_loss"])
+
+
+def test_find_out_dir(tmp_path, highway):
+    with pytest.raises(ValueError, match="give OUT_DIR"):
+        find_out_dir(None, tmp_path)
+    shutil.copytree(highway, tmp_path / "out", ignore=shutil.ignore_patterns("reader", "runs", "missing-*"))
+    assert find_out_dir(None, tmp_path) == tmp_path / "out"
+    assert find_out_dir(None, tmp_path / "out") == tmp_path / "out"
+    assert find_out_dir(tmp_path / "x", tmp_path) == tmp_path / "x"
+
+
+def test_robustness_table_and_plot(highway):
+    from mftraj.model.robustness import run_robustness
+    from mftraj.model.train import run_train
+
+    small = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32, gn_groups=4)
+    run_train(highway, small, TrainConfig(epochs=1, batch_size=16), run="rb", progress=False)
+    res = run_robustness(highway, "rb", drops=(0, 2, 4), progress=False)
+    assert [r["drop"] for r in res["rows"]] == [0, 2, 4]
+    assert len({r["n_samples"] for r in res["rows"]}) == 1  # the same samples at every level
+    assert res["rows"][1]["folder"] == "missing-drop2-random-seed0-test"
+    for f in ("robustness.json", "robustness.md", "robustness.png"):
+        assert (res["folder"] / f).stat().st_size > 0
+    assert "| 4 |" in (res["folder"] / "robustness.md").read_text()
+    per = run_robustness(highway, "rb", drops=(0, 2), train_per_level=True, model_cfg=small,
+                         train_cfg=TrainConfig(epochs=1, batch_size=16), progress=False)
+    assert (highway / "missing-drop2-random-seed0" / "runs" / "rb" / "best.pt").exists()
+    assert per["rows"][0]["model_minFDE"] == res["rows"][0]["model_minFDE"]  # level 0 reuses the base run
