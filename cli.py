@@ -12,7 +12,9 @@ import os
 # one BLAS thread per process, set before numpy loads. An explicit user setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import dataclasses
 import functools
+import inspect
 import logging
 from pathlib import Path
 from typing import Annotated
@@ -54,6 +56,45 @@ def _friendly(fn):
     return wrapper
 
 
+PREPROCESS_CONFIG_ARGS = ("dataset", "location", "rate_hz", "merge_lanes_from", "max_gap_s", "radius_m", "weighting",
+                          "d_min_m", "katz_alpha_rel", "degree", "closeness", "eigenvector", "power", "power_terms",
+                          "windows", "history_s", "future_s", "full_future", "split", "split_counts", "neighbours",
+                          "neighbour_radius_m", "max_neighbours", "train_targets")
+
+
+def _preprocess_config(dataset, location, rate_hz, merge_lanes_from, max_gap_s, radius_m, weighting, d_min_m,
+                       katz_alpha_rel, degree, closeness, eigenvector, power, power_terms, windows, history_s,
+                       future_s, full_future, split, split_counts, neighbours, neighbour_radius_m, max_neighbours,
+                       train_targets) -> PreprocessConfig:
+    """The stage configs of ``mftraj preprocess``'s options (shared with ``mftraj run``)."""
+    from .pipeline.adapters import canonical_name
+
+    parse = ParseConfig(
+        rate_hz=rate_hz,
+        ngsim_locations=tuple(location) if location else ParseConfig.ngsim_locations,
+        ngsim_merge_lanes_from=merge_lanes_from,
+    )
+    features = FeaturesConfig(
+        radius_m=radius_m, weighting=weighting, d_min_m=d_min_m, katz_alpha_rel=katz_alpha_rel, degree=degree,
+        closeness=closeness, eigenvector=eigenvector, power=power, power_terms=power_terms,
+    )
+    if windows not in ("protocol", "paper"):
+        raise ValueError(f"--windows must be protocol or paper, got {windows!r}")
+    paper = windows == "paper" and canonical_name(dataset) != "argoverse1"
+    try:
+        counts = tuple(int(v) for v in split_counts.split(","))
+        assert len(counts) == 2
+    except (ValueError, AssertionError):
+        raise ValueError(f"--split-counts must be N_TRAIN,N_VAL, got {split_counts!r}") from None
+    samples = SamplesConfig(
+        history_s=history_s if history_s is not None else (2.0 if paper else None),
+        future_s=future_s if future_s is not None else (4.0 if paper else None),
+        full_future=full_future, split=split, split_counts=counts, neighbours=neighbours,
+        radius_m=neighbour_radius_m, max_neighbours=max_neighbours, train_targets=train_targets,
+    )
+    return PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s), features=features, samples=samples)
+
+
 @app.command()
 @_friendly
 def preprocess(
@@ -89,33 +130,9 @@ def preprocess(
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
-    from .pipeline.adapters import canonical_name
     from .pipeline.preprocess import parse_shard, run_preprocess
 
-    parse = ParseConfig(
-        rate_hz=rate_hz,
-        ngsim_locations=tuple(location) if location else ParseConfig.ngsim_locations,
-        ngsim_merge_lanes_from=merge_lanes_from,
-    )
-    features = FeaturesConfig(
-        radius_m=radius_m, weighting=weighting, d_min_m=d_min_m, katz_alpha_rel=katz_alpha_rel, degree=degree,
-        closeness=closeness, eigenvector=eigenvector, power=power, power_terms=power_terms,
-    )
-    if windows not in ("protocol", "paper"):
-        raise ValueError(f"--windows must be protocol or paper, got {windows!r}")
-    paper = windows == "paper" and canonical_name(dataset) != "argoverse1"
-    try:
-        counts = tuple(int(v) for v in split_counts.split(","))
-        assert len(counts) == 2
-    except (ValueError, AssertionError):
-        raise ValueError(f"--split-counts must be N_TRAIN,N_VAL, got {split_counts!r}") from None
-    samples = SamplesConfig(
-        history_s=history_s if history_s is not None else (2.0 if paper else None),
-        future_s=future_s if future_s is not None else (4.0 if paper else None),
-        full_future=full_future, split=split, split_counts=counts, neighbours=neighbours,
-        radius_m=neighbour_radius_m, max_neighbours=max_neighbours, train_targets=train_targets,
-    )
-    cfg = PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s), features=features, samples=samples)
+    cfg = _preprocess_config(**{k: v for k, v in locals().items() if k in PREPROCESS_CONFIG_ARGS})
     res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),
                          chunk_scenes=chunk_scenes, progress=progress)
     rows = sum(c["rows"] for c in res["chunks"])
@@ -124,6 +141,18 @@ def preprocess(
     typer.echo(f"{scenes} scenes, {rows} track rows in {out_dir} (chunks computed: {done})")
     if res["manifest"] is None:
         typer.echo(f"shard {shard} done; {out_dir}/manifest.json appears when every shard has finished")
+
+
+TRAIN_CONFIG_ARGS = ("epochs", "batch_size", "lr", "lr_final", "schedule", "lr_drop_at", "seed", "max_minutes",
+                     "weight_decay", "mirror", "ablation", "modes")
+
+
+def _train_configs(epochs, batch_size, lr, lr_final, schedule, lr_drop_at, seed, max_minutes, weight_decay, mirror,
+                   ablation, modes) -> tuple[ModelConfig, TrainConfig]:
+    """The model and training configs of ``mftraj train``'s options (shared with ``run`` and ``ablate``)."""
+    return ModelConfig(ablation=ablation, n_modes=modes), TrainConfig(
+        epochs=epochs, batch_size=batch_size, lr=lr, lr_final=lr_final, schedule=schedule, lr_drop_at=lr_drop_at,
+        seed=seed, max_minutes=max_minutes, weight_decay=weight_decay, mirror=mirror)
 
 
 @app.command()
@@ -151,17 +180,13 @@ def train(
     """Train MFTraj on a preprocessed folder (plain PyTorch; torchrun for several GPUs/processes)."""
     from .model.train import describe_model, run_train
 
-    model_cfg = ModelConfig(ablation=ablation, n_modes=modes)
+    model_cfg, cfg = _train_configs(**{k: v for k, v in locals().items() if k in TRAIN_CONFIG_ARGS})
     if print_model:
         from .model.reader import ShardReader
 
         proto = ShardReader(out_dir).protocol
-        model_cfg = ModelConfig(ablation=ablation, n_modes=modes, future_steps=proto.future, history_steps=proto.history)
-        typer.echo(describe_model(model_cfg))
+        typer.echo(describe_model(dataclasses.replace(model_cfg, future_steps=proto.future, history_steps=proto.history)))
         return
-    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, lr_final=lr_final, schedule=schedule,
-                      lr_drop_at=lr_drop_at, seed=seed, max_minutes=max_minutes,
-                      weight_decay=weight_decay, mirror=mirror)
     res = run_train(out_dir, model_cfg, cfg, run=run, resume=resume, device=device, progress=progress)
     if res["epochs"]:
         last = res["epochs"][-1]
@@ -318,6 +343,156 @@ def synth(
     cfg = dataclasses.replace(PRESETS[preset], **changes)
     files = run_synth(dataset, out_dir, cfg, layout=layout)
     typer.echo(f"wrote {len(files)} files to {out_dir}")
+
+# ---- chains of stages and looking at results ------------------------------------------------------
+
+
+def _options(fn, skip: set[str]) -> list[inspect.Parameter]:
+    """A command's parameters (keyword-only), for commands that chain several stages."""
+    return [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for n, p in inspect.signature(fn, eval_str=True).parameters.items()
+            if n not in skip]
+
+
+def _scores_table(metrics: dict) -> str:
+    rows = [("MFTraj", metrics), ("linear", metrics["baseline_linear"]), ("constant velocity", metrics["baseline_cv"])]
+    lines = ["predictor            minADE (m)  minFDE (m)  MR (%)  samples"]
+    lines += [f"{n:<20} {m['minADE']:>10.2f}  {m['minFDE']:>10.2f}  {100 * m['MR']:>6.1f}  {m['n_samples']:>7}"
+              for n, m in rows]
+    return "\n".join(lines)
+
+
+def run(**opts) -> None:
+    """Raw data -> preprocess -> train -> evaluate in one command, every stage cached (same options as each stage)."""
+    from .model.workflow import run_chain
+
+    pcfg = _preprocess_config(**{k: opts[k] for k in PREPROCESS_CONFIG_ARGS})
+    model_cfg, cfg = _train_configs(**{k: opts[k] for k in TRAIN_CONFIG_ARGS})
+    res = run_chain(opts["dataset"], opts["raw_dir"], opts["out_dir"], pcfg, model_cfg, cfg, run=opts["run"],
+                    checkpoint=opts["checkpoint"], workers=opts["workers"], chunk_scenes=opts["chunk_scenes"],
+                    progress=opts["progress"])
+    t = res["train"]
+    typer.echo(f"run {opts['run']}: {'reused, ' if t['reused'] else ''}{len(t['epochs'])} epochs, best val minFDE "
+               f"{t['best']['val_minFDE']:.3f} (epoch {t['best']['epoch']})")
+    typer.echo(f"{res['metrics']['dataset']}, {res['metrics']['split']} split, {opts['checkpoint']} checkpoint:")
+    typer.echo(_scores_table(res["metrics"]))
+    typer.echo(f"written: {res['eval_folder']}/metrics.json, metrics.md, horizon.png")
+
+
+_run_params = (_options(preprocess, {"shard", "progress"})
+               + _options(train, {"out_dir", "run", "resume", "device", "print_model", "progress"})
+               + [inspect.Parameter("run", inspect.Parameter.KEYWORD_ONLY, default="mftraj",
+                                    annotation=Annotated[str, typer.Option(help="run name under OUT_DIR/runs/ (a finished run with the same options is reused)")]),
+                  inspect.Parameter("checkpoint", inspect.Parameter.KEYWORD_ONLY, default="best",
+                                    annotation=Annotated[str, typer.Option(help="checkpoint to score: best (val minFDE) or last")]),
+                  inspect.Parameter("progress", inspect.Parameter.KEYWORD_ONLY, default=True,
+                                    annotation=Annotated[bool, typer.Option(help="show progress bars")])])
+run.__signature__ = inspect.Signature(_run_params)
+run.__annotations__ = {p.name: p.annotation for p in _run_params}
+app.command("run")(_friendly(run))
+
+
+@app.command()
+@_friendly
+def demo(
+    folder: Annotated[Path, typer.Argument(help="working folder (raw sample, outputs)")] = Path("mftraj-demo"),
+    epochs: Annotated[int, typer.Option(help="training epochs")] = 6,
+    max_minutes: Annotated[float, typer.Option(help="training time budget (min)")] = 4.0,
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+) -> None:
+    """Generate a small NGSIM-like sample and run the whole chain on it: metrics side by side, plots."""
+    from .model.workflow import run_demo
+
+    res = run_demo(folder, epochs=epochs, max_minutes=max_minutes, progress=progress)
+    m = res["metrics"]
+    typer.echo(f"demo: {m['dataset']} (generated), {m['split']} split, {len(res['train']['epochs'])} epochs "
+               f"in {res['train_minutes']:.1f} min")
+    typer.echo(_scores_table(m))
+    typer.echo(f"metrics: {res['eval_folder']}/metrics.md; plots: {res['plots']}/contact.png "
+               f"(and one PNG per sample); report: {res['report']}")
+
+
+@app.command()
+@_friendly
+def plot(
+    out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")],
+    run: Annotated[str, typer.Option(help="the trained run (OUT_DIR/runs/RUN)")] = ...,
+    samples: Annotated[str | None, typer.Option(help="comma-separated sample indices (instead of --select)")] = None,
+    select: Annotated[str, typer.Option(help="worst or best by the model's FDE, or lane-change")] = "worst",
+    n: Annotated[int, typer.Option(help="--select: how many samples")] = 8,
+    split: Annotated[str | None, typer.Option(help="split to choose from (default: test, or val when test has no futures)")] = None,
+    checkpoint: Annotated[str, typer.Option(help="best or last")] = "best",
+) -> None:
+    """Pictures of predictions: target red, neighbours blue, ground truth, MFTraj and constant velocity, graph at t."""
+    from .model.plot import run_plot
+
+    res = run_plot(out_dir, run, checkpoint, ids=list(_ints(samples, "--samples")) if samples else None,
+                   select=select, n=n, split=split)
+    typer.echo(f"samples {', '.join(map(str, res['samples']))}: {len(res['files']) - 1} figures and "
+               f"{res['folder']}/contact.png")
+
+
+@app.command()
+@_friendly
+def predict(
+    checkpoint: Annotated[Path, typer.Argument(help="a checkpoint file (OUT_DIR/runs/NAME/best.pt)")],
+    raw: Annotated[Path, typer.Argument(help="a raw file or a folder of raw files of unseen scenes")],
+    dataset: Annotated[str | None, typer.Option(help="the raw files' dataset (default: the checkpoint's)")] = None,
+    output: Annotated[Path, typer.Option("--output", "-o", help="predictions table (Parquet)")] = Path("predictions.parquet"),
+    work_dir: Annotated[Path | None, typer.Option(help="keep the preprocessed scenes here (default: a temporary folder)")] = None,
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+) -> None:
+    """Apply a trained model to raw scenes: same parsing, imputation and features; one row per target and step."""
+    from .model.predict import run_predict
+
+    table = run_predict(checkpoint, raw, output, dataset=dataset, work_dir=work_dir, progress=progress)
+    n = table.select("scene", "agent", "t_frame").n_unique()
+    typer.echo(f"{n} targets, {table['step'].max()} future steps each: {table.height} rows in {output}")
+
+
+@app.command()
+@_friendly
+def ablate(
+    out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")],
+    variants: Annotated[str, typer.Option(help="comma-separated models of paper Table 4")] = "A,B,C,D,E,F",
+    epochs: Annotated[int, typer.Option(help="epochs per model")] = TrainConfig.epochs,
+    max_minutes: Annotated[float, typer.Option(help="time budget per model (min; 0 = none)")] = 0.0,
+    batch_size: Annotated[int, typer.Option(help="samples per step")] = TrainConfig.batch_size,
+    lr: Annotated[float, typer.Option(help="first learning rate")] = TrainConfig.lr,
+    seed: Annotated[int, typer.Option(help="the same seed for every model")] = TrainConfig.seed,
+    split: Annotated[str | None, typer.Option(help="split to score (default: test, or val when test has no futures)")] = None,
+    checkpoint: Annotated[str, typer.Option(help="best or last")] = "best",
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+) -> None:
+    """Train and evaluate models A-F of the paper's Table 4 with one seed and budget; write the table."""
+    from .config import ABLATIONS
+    from .model.workflow import run_ablation
+
+    chosen = tuple(v.strip().upper() for v in variants.split(",") if v.strip())
+    bad = [v for v in chosen if v not in ABLATIONS]
+    if bad or not chosen:
+        raise ValueError(f"--variants takes {', '.join(ABLATIONS)}, got {variants!r}")
+    cfg = TrainConfig(epochs=epochs, max_minutes=max_minutes, batch_size=batch_size, lr=lr, seed=seed)
+    res = run_ablation(out_dir, cfg, chosen, split=split, checkpoint=checkpoint, progress=progress)
+    typer.echo((res["folder"] / "ablation.md").read_text())
+    typer.echo(f"written: {res['folder']}/ablation.json, ablation.md")
+
+
+@app.command()
+@_friendly
+def report(out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")]) -> None:
+    """Collect every evaluation, robustness table, ablation and figure of a folder into OUT_DIR/report.md."""
+    from .model.report import write_report
+
+    typer.echo(f"written: {write_report(out_dir)}")
+
+
+@app.command()
+@_friendly
+def info(out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")]) -> None:
+    """What is cached in a folder: stages, options, sizes, samples per split, missing-frame sets, runs."""
+    from .model.report import folder_info, format_info
+
+    typer.echo(format_info(folder_info(out_dir)))
 
 
 def main() -> None:

@@ -161,7 +161,10 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     run = run or time.strftime("%Y%m%d-%H%M%S")
     folder = Path(out_dir) / "runs" / run
     record = {"model_config": to_dict(model_cfg), "train_config": to_dict(cfg), "data_key": data_key(reader),
-              "dataset": reader.dataset, "protocol": dataclasses.asdict(reader.protocol), "world_size": world}
+              "dataset": reader.dataset, "protocol": dataclasses.asdict(reader.protocol), "world_size": world,
+              # what `mftraj predict` needs to treat new raw scenes exactly like the training data
+              "rate_hz": reader.rate_hz, "preprocess_config": reader.manifest["config"],
+              "feature_stats": reader.manifest["feature_stats"]}
 
     torch.manual_seed(cfg.seed)
     model = MFTraj(model_cfg).to(dev)
@@ -189,6 +192,10 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
 
     n_agents = 1 + (np.asarray(reader.a["s_nb"]) >= 0).sum(1)
     t_begin = time.time()
+
+    def out_of_time() -> bool:
+        return bool(cfg.max_minutes) and (time.time() - t_begin) / 60 > cfg.max_minutes
+
     for epoch in range(start, cfg.epochs):
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, epoch)
@@ -224,8 +231,10 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
                 v = score(reader, val_idx, {"model": model_predictor(model, dev, amp)})["model"]
                 line.update({f"val_{k}": v[k] for k in ("minADE", "minFDE", "MR")}, val_rmse=v["rmse"])
             history.append(line)
+            # finished: every epoch done, or the time budget spent (a reused run is not extended)
             state = {**record, "model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
-                     "rng": torch.get_rng_state(), "history": history, "best": best}
+                     "rng": torch.get_rng_state(), "history": history, "best": best,
+                     "finished": epoch + 1 == cfg.epochs or out_of_time()}
             if line.get("val_minFDE", -epoch) <= best["val_minFDE"] or not len(val_idx):
                 best = {"epoch": epoch + 1, "val_minFDE": line.get("val_minFDE", float("nan"))}
                 state["best"] = best
@@ -236,7 +245,12 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
             store.atomic_write_bytes(folder / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history).encode())
         if world > 1:
             torch.distributed.barrier()
-        if cfg.max_minutes and (time.time() - t_begin) / 60 > cfg.max_minutes:
+        stop = out_of_time()
+        if world > 1:  # rank 0's clock decides, so that every rank leaves the loop at the same epoch
+            flag = torch.tensor([float(stop)], device=dev)
+            torch.distributed.broadcast(flag, 0)
+            stop = bool(flag.item())
+        if stop:
             break
     if world > 1:
         torch.distributed.destroy_process_group()

@@ -1,0 +1,155 @@
+"""``mftraj plot``: pictures of predictions, in the manner of the paper's qualitative figures.
+
+One PNG per sample and a contact sheet, in the target's frame (metres, equal axes; Argoverse
+rotated so the target heads along +x, highway data in the road frame): the target in red, its
+neighbours in blue, observed histories as lines, the ground-truth future dashed, the model's
+prediction and constant velocity's, and the graph's edges at t (agents at most the feature
+radius apart) as thin grey lines.
+
+Samples are chosen by index (``ids``), or as the ``worst`` / ``best`` by the model's FDE, or as
+``lane-change``: the largest lateral displacement of the ground-truth future (more than 2 m;
+turns, on Argoverse). Worst and best look at up to 20,000 samples of the split (a seeded subset
+when it has more).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import PreprocessConfig, from_dict
+from ..pipeline import store
+from .baselines import predict_cv
+from .evaluate import default_split
+from .reader import ShardReader
+from .train import load_run, model_predictor
+
+SELECTIONS = ("worst", "best", "lane-change")
+POOL = 20_000
+LANE_CHANGE_M = 2.0
+
+
+def _predict(reader: ShardReader, idx: np.ndarray, predict) -> dict[str, np.ndarray]:
+    """Model and constant-velocity predictions, ground truth and per-sample FDE for ``idx``."""
+    out = {"model": [], "cv": [], "fut": [], "fut_mask": []}
+    for b in reader.batches(idx, 256):
+        blind = {k: v for k, v in b.items() if k not in ("fut", "fut_mask")}
+        out["model"].append(predict(blind)[:, 0])
+        out["cv"].append(predict_cv({**blind, "future_steps": reader.protocol.future})[:, 0])
+        out["fut"].append(b["fut"])
+        out["fut_mask"].append(b["fut_mask"])
+    res = {k: np.concatenate(v) for k, v in out.items()}
+    last = np.where(res["fut_mask"], np.arange(res["fut"].shape[1]), -1).max(1)
+    ok = last >= 0
+    i = np.arange(len(idx))
+    fde = np.full(len(idx), np.nan)
+    fde[ok] = np.linalg.norm(res["model"][i[ok], last[ok]] - res["fut"][i[ok], last[ok]], axis=-1)
+    lateral = np.full(len(idx), np.nan)
+    lateral[ok] = np.abs(res["fut"][i[ok], last[ok], 1])
+    return {**res, "fde": fde, "lateral": lateral}
+
+
+def choose(reader: ShardReader, split: str, predict, select: str, n: int, seed: int = 0) -> np.ndarray:
+    """Sample indices for ``select`` (worst, best, lane-change) among the split's scored samples."""
+    if select not in SELECTIONS:
+        raise ValueError(f"--select must be one of {', '.join(SELECTIONS)}, got {select!r}")
+    pool = reader.indices(split)
+    if len(pool) > POOL:
+        pool = np.sort(np.random.default_rng(seed).choice(pool, POOL, replace=False))
+    r = _predict(reader, pool, predict)
+    scored = ~np.isnan(r["fde"])
+    if select == "lane-change":
+        cand = np.flatnonzero(scored & (r["lateral"] > LANE_CHANGE_M))
+        order = cand[np.argsort(-r["lateral"][cand], kind="stable")]
+    else:
+        cand = np.flatnonzero(scored)
+        order = cand[np.argsort(r["fde"][cand] * (-1 if select == "worst" else 1), kind="stable")]
+    return pool[order[:n]]
+
+
+def draw(ax, batch: dict, j: int, model_xy: np.ndarray, cv_xy: np.ndarray, radius_m: float, title: str = "") -> None:
+    """One sample on ``ax`` (batch arrays in the target frame)."""
+    hist, mask = batch["hist"][j], batch["mask"][j]
+    present = np.flatnonzero(batch["agent_mask"][j])
+    at_t = [a for a in present if mask[a, -1]]
+    pos = hist[at_t, -1]
+    for u in range(len(at_t)):  # the graph at t
+        for v in range(u + 1, len(at_t)):
+            if np.linalg.norm(pos[u] - pos[v]) <= radius_m:
+                ax.plot(*np.stack([pos[u], pos[v]]).T, color="0.75", lw=0.5, zorder=1)
+    for a in present[::-1]:
+        h = hist[a][mask[a]]
+        if len(h) == 0:
+            continue
+        color = "tab:red" if a == 0 else "tab:blue"
+        ax.plot(h[:, 0], h[:, 1], color=color, lw=2.0 if a == 0 else 1.2, zorder=3 if a == 0 else 2)
+        ax.plot(h[-1, 0], h[-1, 1], "o", color=color, ms=4 if a == 0 else 3, zorder=3)
+    fm = batch["fut_mask"][j]
+    fut = batch["fut"][j][fm]
+    ax.plot(fut[:, 0], fut[:, 1], "--", color="k", lw=1.5, label="ground truth", zorder=4)
+    ax.plot(model_xy[:, 0], model_xy[:, 1], "-", color="tab:green", lw=1.8, label="MFTraj", zorder=5)
+    ax.plot(cv_xy[:, 0], cv_xy[:, 1], ":", color="tab:orange", lw=1.8, label="constant velocity", zorder=5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.25)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    if title:
+        ax.set_title(title, fontsize=8)
+
+
+def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] | None = None, select: str = "worst",
+             n: int = 8, split: str | None = None, name: str | None = None) -> dict:
+    """Figures of ``run``'s predictions; returns the folder and the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    reader = ShardReader(out_dir)
+    model, _ = load_run(out_dir, run, checkpoint)
+    predict = model_predictor(model, torch.device("cpu"))
+    split = split or default_split(reader)
+    if ids:
+        bad = [i for i in ids if not 0 <= i < reader.n_samples]
+        if bad:
+            raise ValueError(f"--samples: no sample {bad[0]} (the folder has 0 .. {reader.n_samples - 1})")
+        chosen = np.asarray(ids, dtype=np.int64)
+    else:
+        chosen = choose(reader, split, predict, select, n)
+    if len(chosen) == 0:
+        raise ValueError(f"{out_dir}: no {split} samples to plot for --select {select}")
+    radius = from_dict(PreprocessConfig, reader.manifest["config"]).features.radius_m
+    batch = reader.batch(chosen)
+    r = _predict(reader, chosen, predict)
+    folder = Path(out_dir) / "plots" / (name or f"{run}-{'ids' if ids else select}")
+    files = []
+    cols = min(4, len(chosen))
+    rows = -(-len(chosen) // cols)
+    sheet, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.4 * rows), dpi=110, squeeze=False)
+    for j, i in enumerate(chosen):
+        title = f"sample {i}: FDE MFTraj {r['fde'][j]:.2f} m"
+        fig, ax = plt.subplots(figsize=(6, 4.5), dpi=120)
+        draw(ax, batch, j, r["model"][j], r["cv"][j], radius, title)
+        ax.legend(fontsize=7, loc="best")
+        files.append(_save(fig, folder / f"sample-{i}.png"))
+        plt.close(fig)
+        draw(axes.flat[j], batch, j, r["model"][j], r["cv"][j], radius, title)
+    for ax in axes.flat[len(chosen):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7, loc="best")
+    sheet.suptitle(f"{reader.dataset} {split}: {run} ({checkpoint}), {'given samples' if ids else select}; "
+                   "red target, blue neighbours, grey graph at t", fontsize=10)
+    sheet.tight_layout()
+    files.append(_save(sheet, folder / "contact.png"))
+    plt.close(sheet)
+    return {"folder": folder, "files": files, "samples": [int(i) for i in chosen]}
+
+
+def _save(fig, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + store.TMP_MARK + "plot.png")
+    fig.savefig(tmp)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,122 @@
+"""``mftraj predict``: a trained checkpoint applied to raw scenes it has not seen.
+
+The raw files go through the same parsing, imputation, features and sample index as the training
+data, with the options recorded in the checkpoint, into a working folder (temporary unless
+``work_dir`` is given, where it is cached like any preprocessed folder). Features are standardised
+with the checkpoint's training statistics. Every sample of every split is predicted (Argoverse:
+the AGENT of each scenario). Positions are written in the scene's own frame (Argoverse: the city
+frame; highway data: the canonical metric road frame), one row per target, mode and future step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import torch
+
+from ..config import ModelConfig, PreprocessConfig, from_dict
+from ..pipeline import store
+from ..pipeline.adapters import canonical_name
+from ..pipeline.manifest import read_manifest
+from ..pipeline.preprocess import run_preprocess
+from .model import MFTraj
+from .reader import ShardReader
+from .train import model_predictor
+
+PREDICTION_SCHEMA = {"scene": pl.String, "agent": pl.Int64, "source_id": pl.String, "t_frame": pl.Int64,
+                     "mode": pl.Int32, "step": pl.Int32, "frame": pl.Int64, "time_s": pl.Float64,
+                     "x": pl.Float64, "y": pl.Float64}
+
+
+def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
+    """The model of a checkpoint file and its record, with the preprocessing options it was trained with."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such checkpoint file (runs keep theirs in OUT_DIR/runs/NAME/best.pt)")
+    ck = torch.load(path, map_location=device, weights_only=False)
+    if "preprocess_config" not in ck:  # runs trained before the options were recorded: their folder has them
+        m = read_manifest(path.parents[2])
+        ck = {**ck, "preprocess_config": m["config"], "feature_stats": m["feature_stats"], "rate_hz": m["rate_hz"]}
+    model = MFTraj(from_dict(ModelConfig, ck["model_config"]))
+    model.load_state_dict(ck["model"])
+    return model.to(device).eval(), ck
+
+
+def _raw_folder(raw: Path, tmp: Path) -> Path:
+    """``raw`` itself if it is a folder; else a folder holding a link to the one file."""
+    raw = Path(raw)
+    if raw.is_dir():
+        return raw
+    if not raw.is_file():
+        raise ValueError(f"{raw}: no such raw file or folder")
+    folder = tmp / "raw"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / raw.name).symlink_to(raw.resolve())
+    return folder
+
+
+def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None = None, work_dir: Path | None = None,
+                workers: int | None = None, progress: bool = True) -> pl.DataFrame:
+    """Predict every sample of the raw scenes in ``raw``; write and return the predictions table."""
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    model, ck = load_checkpoint(checkpoint, dev)
+    dataset = canonical_name(dataset or ck["dataset"])
+    if dataset != ck["dataset"]:
+        raise ValueError(f"{checkpoint}: trained on {ck['dataset']}, not {dataset} (give --dataset {ck['dataset']})")
+    pcfg = from_dict(PreprocessConfig, ck["preprocess_config"])
+    if dataset == "argoverse1":  # new scenarios sit in any folder: no split to infer, all are predicted
+        pcfg = dataclasses.replace(pcfg, samples=dataclasses.replace(pcfg.samples, split="ordered", split_counts=(0, 0)))
+    tmp = Path(tempfile.mkdtemp(prefix="mftraj-predict-"))
+    try:
+        work = Path(work_dir) if work_dir else tmp / "out"
+        run_preprocess(dataset, _raw_folder(raw, tmp), work, pcfg, workers=workers, progress=progress)
+        reader = ShardReader(work)
+        if (reader.protocol.history, reader.protocol.future) != (ck["protocol"]["history"], ck["protocol"]["future"]):
+            raise ValueError(f"{raw}: windows of {reader.protocol.history}/{reader.protocol.future} steps, "
+                             f"the model expects {ck['protocol']['history']}/{ck['protocol']['future']}")
+        reader.mean = np.asarray(ck["feature_stats"]["mean"], dtype=np.float32)
+        reader.std = np.asarray(ck["feature_stats"]["std"], dtype=np.float32)
+        table = predict_folder(reader, model, dev, progress)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    store.write_parquet(table, Path(output), key="predictions", meta={"checkpoint": str(checkpoint),
+                                                                     "model_config": ck["model_config"]})
+    return table
+
+
+def predict_folder(reader: ShardReader, model: MFTraj, dev: torch.device, progress: bool = False,
+                   batch_size: int = 256) -> pl.DataFrame:
+    """Predictions for every sample of a preprocessed folder, in the scene frame."""
+    samples = pl.concat([pl.read_parquet(reader.out_dir / c["outputs"]["samples"]).select("scene", "agent", "frame")
+                         for c in reader.manifest["chunks"]])
+    predict = model_predictor(model, dev, amp=dev.type == "cuda")
+    parts = []
+    for b in reader.batches(np.arange(reader.n_samples), batch_size):
+        local = predict({k: v for k, v in b.items() if k not in ("fut", "fut_mask")}).astype(np.float64)
+        scene = b["origin"][:, None, None, :] + np.einsum("bkfj,bij->bkfi", local, b["rotation"])
+        parts.append(scene)
+    xy = np.concatenate(parts)  # [N, K, F, 2]
+    n, k, f, _ = xy.shape
+    ids = reader_source_ids(reader)
+    rows = samples.with_row_index("i").join(ids, on=["scene", "agent"], how="left", maintain_order="left")
+    i = np.repeat(np.arange(n), k * f)
+    step = np.tile(np.arange(1, f + 1), n * k)
+    t = rows["frame"].to_numpy()[i]
+    return pl.DataFrame({
+        "scene": rows["scene"].to_numpy()[i], "agent": rows["agent"].to_numpy()[i],
+        "source_id": rows["source_id"].to_numpy()[i], "t_frame": t, "mode": np.tile(np.repeat(np.arange(k), f), n),
+        "step": step, "frame": t + step, "time_s": (t + step) / reader.rate_hz,
+        "x": xy[..., 0].reshape(-1), "y": xy[..., 1].reshape(-1),
+    }, schema=PREDICTION_SCHEMA)
+
+
+def reader_source_ids(reader: ShardReader) -> pl.DataFrame:
+    """(scene, agent) -> the dataset's own id of the agent (Argoverse TRACK_ID, NGSIM Vehicle_ID)."""
+    return pl.concat([pl.read_parquet(reader.out_dir / c["outputs"]["tracks"], columns=["scene", "agent", "source_id"])
+                      .unique(["scene", "agent"], keep="first") for c in reader.manifest["chunks"]])
+

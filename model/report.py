@@ -1,0 +1,123 @@
+"""``mftraj info`` and ``mftraj report``: what a folder holds, and every result in it in one page.
+
+``info`` reads only manifests, run records and metric files (no Parquet data), so it is instant
+on any folder. ``report`` collects the evaluations (``eval/*``), robustness tables
+(``robustness/*``), the ablation table (``ablation/``) and the figures (``plots/*``) of a folder
+and its missing-frame sets into ``OUT_DIR/report.md``, with relative links to the images.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..config import PreprocessConfig, from_dict
+from ..pipeline import store
+from ..pipeline.manifest import MANIFEST, read_manifest
+
+
+def _size(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) if folder.exists() else 0
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:,.1f} MB"
+
+
+def _runs(folder: Path) -> list[dict]:
+    out = []
+    for cfg in sorted((folder / "runs").glob("*/config.json")):
+        rec = json.loads(cfg.read_text())
+        log = cfg.parent / "metrics.jsonl"
+        lines = [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else []
+        best = min(lines, key=lambda h: h.get("val_minFDE", float("inf")), default=None)
+        out.append({"run": cfg.parent.name, "ablation": rec["model_config"]["ablation"],
+                    "epochs_done": len(lines), "epochs": rec["train_config"]["epochs"],
+                    "best_epoch": best["epoch"] if best else None,
+                    "val_minADE": best.get("val_minADE") if best else None,
+                    "val_minFDE": best.get("val_minFDE") if best else None,
+                    "val_MR": best.get("val_MR") if best else None})
+    return out
+
+
+def folder_info(out_dir: Path) -> dict:
+    """Stages, options, sizes, samples per split, derived sets and runs of a preprocessed folder."""
+    out_dir = Path(out_dir)
+    m = read_manifest(out_dir)
+    splits: dict[str, int] = {}
+    for c in m["chunks"]:
+        for k, v in c["samples"].items():
+            splits[k] = splits.get(k, 0) + v
+    info = {
+        "folder": str(out_dir), "dataset": m["dataset"], "rate_hz": m["rate_hz"], "chunks": len(m["chunks"]),
+        "rows": sum(c["rows"] for c in m["chunks"]), "samples": dict(sorted(splits.items())),
+        "stages": {st: {"folder": d["folder"], "size": _size(out_dir / d["folder"])} for st, d in m["stages"].items()},
+        "config": m["config"], "runs": _runs(out_dir), "missing": m.get("missing"),
+        "evaluations": sorted(p.parent.name for p in (out_dir / "eval").glob("*/metrics.json")),
+        "derived": [],
+    }
+    for sub in sorted(out_dir.glob("missing-*/" + MANIFEST)):
+        d = folder_info(sub.parent)
+        info["derived"].append({k: d[k] for k in ("folder", "samples", "missing", "runs")}
+                               | {"size": sum(s["size"] for s in d["stages"].values())})
+    return info
+
+
+def format_info(info: dict) -> str:
+    """``folder_info`` as aligned text tables."""
+    cfg = from_dict(PreprocessConfig, info["config"])
+    f, s = cfg.features, cfg.samples
+    lines = [f"{info['folder']}: {info['dataset']} at {info['rate_hz']:g} Hz, {info['chunks']} chunks, "
+             f"{info['rows']:,} track rows"]
+    if info["missing"]:
+        mi = info["missing"]
+        lines.append(f"missing-frame set: drop {mi['drop']} of {mi['history']} steps, {mi['pattern']}, seed {mi['seed']}")
+    lines += ["", "stage      folder      size"]
+    lines += [f"{st:<10} {d['folder']:<11} {_mb(d['size']):>10}" for st, d in info["stages"].items()]
+    lines += ["", "options: " + f"graph radius {f.radius_m:g} m, weighting {f.weighting}, degree {f.degree}, "
+              f"closeness {f.closeness}, eigenvector {f.eigenvector}, power {f.power}; "
+              f"max gap {cfg.impute.max_gap_s:g} s; split {s.split or 'dataset default'}, neighbours "
+              f"{s.neighbours or 'dataset default'}, train targets {s.train_targets}",
+              "samples: " + ", ".join(f"{k} {v:,}" for k, v in info["samples"].items())]
+    if info["derived"]:
+        lines += ["", "missing-frame sets        samples                      size"]
+        for d in info["derived"]:
+            lines.append(f"{Path(d['folder']).name:<25} {', '.join(f'{k} {v:,}' for k, v in d['samples'].items()):<28} "
+                         f"{_mb(d['size']):>10}")
+    if info["runs"]:
+        lines += ["", "run                  model  epochs   best  val minADE  val minFDE  val MR"]
+        for r in info["runs"]:
+            def num(v, fmt):
+                return format(v, fmt) if v is not None else "-"
+            lines.append(f"{r['run']:<20} {r['ablation']:<6} {r['epochs_done']:>3}/{r['epochs']:<3} "
+                         f"{num(r['best_epoch'], 'd'):>5}  {num(r['val_minADE'], '.3f'):>10}  "
+                         f"{num(r['val_minFDE'], '.3f'):>10}  {num(r['val_MR'] and 100 * r['val_MR'], '.1f'):>6}")
+    else:
+        lines += ["", "runs: none (mftraj train OUT_DIR)"]
+    if info["evaluations"]:
+        lines += ["", "evaluations: " + ", ".join(info["evaluations"])]
+    return "\n".join(lines)
+
+
+def write_report(out_dir: Path) -> Path:
+    """``OUT_DIR/report.md``: every evaluation, robustness table, ablation table and figure of the folder."""
+    out_dir = Path(out_dir)
+    info = folder_info(out_dir)
+    parts = [f"# mftraj report: {out_dir.name}", "", "```", format_info(info), "```", ""]
+    folders = [out_dir] + [Path(d["folder"]) for d in info["derived"]]
+    for folder in folders:
+        prefix = "" if folder == out_dir else f"{folder.name}/"
+        for md in sorted(folder.glob("eval/*/metrics.md")):
+            parts += [f"## Evaluation {prefix}{md.parent.name}", "", md.read_text().strip(), ""]
+            if (md.parent / "horizon.png").exists():
+                parts += [f"![RMSE by horizon]({(md.parent / 'horizon.png').relative_to(out_dir)})", ""]
+    for md in sorted(out_dir.glob("robustness/*/robustness.md")):
+        parts += [f"## Robustness {md.parent.name}", "", md.read_text().strip(), "",
+                  f"![robustness]({(md.parent / 'robustness.png').relative_to(out_dir)})", ""]
+    if (out_dir / "ablation" / "ablation.md").exists():
+        parts += ["## Ablation (paper Table 4)", "", (out_dir / "ablation" / "ablation.md").read_text().strip(), ""]
+    for sheet in sorted(out_dir.glob("plots/*/contact.png")):
+        parts += [f"## Predictions {sheet.parent.name}", "", f"![{sheet.parent.name}]({sheet.relative_to(out_dir)})", ""]
+    path = out_dir / "report.md"
+    store.atomic_write_bytes(path, "\n".join(parts).encode())
+    return path

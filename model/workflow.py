@@ -1,0 +1,127 @@
+"""Chains of stages: raw data -> preprocess -> train -> evaluate (``mftraj run``, ``demo``, ``ablate``).
+
+Each chain only calls the stages' own functions, so every stage keeps its cache: a second
+``run`` with the same options preprocesses nothing, reuses a finished training run (or resumes an
+interrupted one) and only re-scores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import torch
+
+from ..config import ABLATIONS, ModelConfig, PreprocessConfig, TrainConfig
+from ..pipeline import store
+from ..pipeline.preprocess import run_preprocess
+from .evaluate import run_evaluate
+from .train import load_run, model_predictor, run_train
+
+
+def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run: str, progress: bool = True) -> dict:
+    """Train ``run`` unless it has finished with these options; resume it if it was interrupted.
+
+    A finished run is reused only if its recorded options equal the requested ones; otherwise
+    it is an error (choose another run name), never a silent reuse of a different model.
+    """
+    folder = Path(out_dir) / "runs" / run
+    if (folder / "last.pt").exists():
+        ck = torch.load(folder / "last.pt", map_location="cpu", weights_only=False)
+        want = {"train_config": json.loads(json.dumps(dataclasses.asdict(cfg))),
+                "ablation": model_cfg.ablation, "n_modes": model_cfg.n_modes}
+        have = {"train_config": ck["train_config"], "ablation": ck["model_config"]["ablation"],
+                "n_modes": ck["model_config"]["n_modes"]}
+        if want != have:
+            raise ValueError(f"{folder}: a run with other options exists; choose another --run name")
+        if ck.get("finished", ck["epoch"] + 1 >= cfg.epochs):
+            return {"run": run, "folder": folder, "epochs": ck["history"], "best": ck["best"], "reused": True}
+        return {**run_train(out_dir, model_cfg, cfg, run=run, resume=True, progress=progress), "reused": False}
+    return {**run_train(out_dir, model_cfg, cfg, run=run, progress=progress), "reused": False}
+
+
+def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str | None = None,
+                 progress: bool = True) -> dict:
+    """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/<run>-<checkpoint>/``)."""
+    model, _ = load_run(out_dir, run, checkpoint)
+    preds = {f"mftraj:{run}:{checkpoint}": model_predictor(model, next(model.parameters()).device)}
+    return run_evaluate(out_dir, preds, split=split, name=f"{run}-{checkpoint}", progress=progress)
+
+
+def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,
+              model_cfg: ModelConfig | None = None, train_cfg: TrainConfig | None = None, run: str = "mftraj",
+              checkpoint: str = "best", workers: int | None = None, chunk_scenes: int | None = None,
+              progress: bool = True) -> dict:
+    """Preprocess, train and evaluate with each stage's defaults (or the given configs)."""
+    pre = run_preprocess(dataset, raw_dir, out_dir, pcfg, workers=workers, chunk_scenes=chunk_scenes, progress=progress)
+    trained = train_or_reuse(out_dir, model_cfg or ModelConfig(), train_cfg or TrainConfig(), run, progress)
+    metrics = evaluate_run(out_dir, run, checkpoint, progress=progress)
+    return {"preprocess": pre, "train": trained, "metrics": metrics,
+            "eval_folder": Path(out_dir) / "eval" / f"{run}-{checkpoint}"}
+
+
+def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...] = ABLATIONS,
+                 model_cfg: ModelConfig | None = None, split: str | None = None, checkpoint: str = "best",
+                 progress: bool = True) -> dict:
+    """Models A-F of the paper's Table 4, same seed and budget; the table in ``OUT_DIR/ablation/``."""
+    rows = []
+    for v in variants:
+        cfg = dataclasses.replace(model_cfg or ModelConfig(), ablation=v)
+        trained = train_or_reuse(out_dir, cfg, train_cfg, f"ablation-{v}", progress)
+        m = evaluate_run(out_dir, f"ablation-{v}", checkpoint, split=split, progress=progress)
+        from .model import MFTraj, param_counts
+
+        rows.append({"variant": v, "run": f"ablation-{v}", "epochs": len(trained["epochs"]),
+                     "parameters": param_counts(MFTraj(cfg))["total"],
+                     **{k: m[k] for k in ("minADE", "minFDE", "MR")}, "rmse": m["rmse"],
+                     "linear_minFDE": m["baseline_linear"]["minFDE"], "cv_minFDE": m["baseline_cv"]["minFDE"]})
+    result = {"split": m["split"], "dataset": m["dataset"], "checkpoint": checkpoint,
+              "train_config": dataclasses.asdict(train_cfg), "rows": rows}
+    folder = Path(out_dir) / "ablation"
+    store.atomic_write_json(folder / "ablation.json", result)
+    store.atomic_write_bytes(folder / "ablation.md", ablation_markdown(result).encode())
+    return {**result, "folder": folder}
+
+
+ABLATION_NAMES = {"A": "without the behavior module", "B": "absolute positions", "C": "without GCN and Linformer",
+                  "D": "without Linformer", "E": "standard GCN", "F": "full model"}
+
+
+def ablation_markdown(result: dict) -> str:
+    t = result["train_config"]
+    lines = [f"{result['dataset']}, {result['split']} split, {result['checkpoint']} checkpoints; every model: "
+             f"seed {t['seed']}, {t['epochs']} epochs" + (f" or {t['max_minutes']} min" if t["max_minutes"] else "")
+             + f", batch {t['batch_size']}, lr {t['lr']} -> {t['lr_final']}", "",
+             "| model | variant | parameters | epochs | minADE (m) | minFDE (m) | MR (%) |", "|---" * 7 + "|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['variant']} | {ABLATION_NAMES[r['variant']]} | {r['parameters']:,} | {r['epochs']} | "
+                     f"{r['minADE']:.2f} | {r['minFDE']:.2f} | {100 * r['MR']:.1f} |")
+    r0 = result["rows"][0]
+    lines += ["", f"Same samples: constant velocity minFDE {r0['cv_minFDE']:.2f} m, linear {r0['linear_minFDE']:.2f} m."]
+    return "\n".join(lines) + "\n"
+
+
+def run_demo(folder: Path, epochs: int = 6, max_minutes: float = 4.0, progress: bool = True) -> dict:
+    """The whole chain on a small generated NGSIM-like recording (``mftraj synth ngsim``), then plots and a report.
+
+    Samples every 2nd frame of each vehicle, so that a few epochs fit in minutes on a laptop CPU;
+    everything is cached under ``folder``, so a second demo only re-scores.
+    """
+    import time
+
+    from ..config import SamplesConfig
+    from ..pipeline.synth import PRESETS, run_synth
+    from .plot import run_plot
+    from .report import write_report
+
+    folder = Path(folder)
+    raw, out = folder / "raw", folder / "out"
+    if not any(raw.glob("*.txt")):
+        run_synth("ngsim", raw, PRESETS["small"])
+    t0 = time.time()
+    res = run_chain("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=2)), ModelConfig(),
+                    TrainConfig(epochs=epochs, max_minutes=max_minutes), run="demo", progress=progress)
+    minutes = (time.time() - t0) / 60
+    plots = run_plot(out, "demo", select="worst", n=8)
+    return {**res, "train_minutes": minutes, "plots": plots["folder"], "report": write_report(out)}
