@@ -203,6 +203,7 @@ def evaluate(
     baseline: Annotated[str | None, typer.Option(help="score only this baseline: cv or linear (default: both)")] = None,
     split: Annotated[str | None, typer.Option(help="train, val or test (default: test, or val when test has no futures)")] = None,
     name: Annotated[str | None, typer.Option(help="report folder under OUT_DIR/eval/ (default: baselines or the baseline)")] = None,
+    hide: Annotated[list[str] | None, typer.Option(help="--run, diagnosis: score without neighbours or with the behavior features at their mean (repeatable)")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
@@ -219,9 +220,18 @@ def evaluate(
 
         if checkpoint not in ("best", "last"):
             raise ValueError(f"--checkpoint must be best or last, got {checkpoint!r}")
+        from .model.train import HIDEABLE
+
+        hidden = tuple(hide or ())
+        if any(h not in HIDEABLE for h in hidden):
+            raise ValueError(f"--hide takes {' or '.join(HIDEABLE)}, got {', '.join(hidden)}")
         model, _ = load_run(out_dir, run, checkpoint)
-        predictors = {f"mftraj:{run}:{checkpoint}": model_predictor(model, next(model.parameters()).device)}
-    name = name or (f"{run}-{checkpoint}" if run else f"baseline-{baseline}" if baseline else "baselines")
+        label = f"mftraj:{run}:{checkpoint}" + "".join(f"-no-{h}" for h in hidden)
+        predictors = {label: model_predictor(model, next(model.parameters()).device, hide=hidden)}
+    elif hide:
+        raise ValueError("--hide needs --run")
+    suffix = "".join(f"-no-{h}" for h in (hide or ()))
+    name = name or (f"{run}-{checkpoint}{suffix}" if run else f"baseline-{baseline}" if baseline else "baselines")
     res = run_evaluate(out_dir, predictors, split=split, name=name, baselines=baselines, progress=progress)
     folder = out_dir / "eval" / name
     typer.echo((folder / "metrics.md").read_text())

@@ -8,8 +8,8 @@ radius apart) as thin grey lines.
 
 Samples are chosen by index (``ids``), or as the ``worst`` / ``best`` by the model's FDE, or as
 ``lane-change``: the largest lateral displacement of the ground-truth future (more than 2 m;
-turns, on Argoverse). Worst and best look at up to 20,000 samples of the split (a seeded subset
-when it has more).
+turns, on Argoverse), at most one sample per target. Worst and best look at up to 20,000 samples
+of the split (a seeded subset when it has more).
 """
 
 from __future__ import annotations
@@ -66,7 +66,10 @@ def choose(reader: ShardReader, split: str, predict, select: str, n: int, seed: 
     else:
         cand = np.flatnonzero(scored)
         order = cand[np.argsort(r["fde"][cand] * (-1 if select == "worst" else 1), kind="stable")]
-    return pool[order[:n]]
+    # one sample per target: consecutive frames of one vehicle would otherwise fill the sheet
+    target = np.asarray(reader.a["s_uid"])[pool[order]]
+    _, first = np.unique(target, return_index=True)
+    return pool[order[np.sort(first)][:n]]
 
 
 def draw(ax, batch: dict, j: int, model_xy: np.ndarray, cv_xy: np.ndarray, radius_m: float, title: str = "") -> None:

@@ -93,12 +93,32 @@ def mirror_batch(batch: dict, flip: torch.Tensor) -> dict:
     return out
 
 
-def model_predictor(model: MFTraj, device: torch.device, amp: bool = False):
+HIDEABLE = ("neighbours", "features")
+
+
+def hide_inputs(batch: dict, hide: tuple[str, ...]) -> dict:
+    """A numpy batch with the neighbours removed and/or the behavior features set to their mean (0).
+
+    For diagnosis: how much a trained model relies on each input (``mftraj evaluate --hide``).
+    """
+    out = dict(batch)
+    if "neighbours" in hide:
+        out["agent_mask"] = batch["agent_mask"].copy()
+        out["agent_mask"][:, 1:] = False
+        out["mask"] = batch["mask"].copy()
+        out["mask"][:, 1:] = False
+    if "features" in hide:
+        out["feat"] = np.zeros_like(batch["feat"])
+    return out
+
+
+def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide: tuple[str, ...] = ()):
     """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`."""
 
     @torch.no_grad()
     def predict(batch: dict) -> np.ndarray:
         model.eval()
+        batch = hide_inputs(batch, hide) if hide else batch
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             out = model(to_torch({k: v for k, v in batch.items() if isinstance(v, np.ndarray)}, device))
         return out["pred"].float().cpu().numpy()

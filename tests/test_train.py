@@ -9,6 +9,7 @@ import sys
 import textwrap
 import time
 
+import numpy as np
 import pytest
 import torch
 from mftraj.config import ModelConfig, TrainConfig
@@ -142,3 +143,20 @@ def test_mirror_reflects_only_the_flipped_samples(data):
         assert torch.equal(m[k][flip][..., 1], -b[k][flip][..., 1]) and torch.equal(m[k][..., 0], b[k][..., 0])
         assert torch.equal(m[k][~flip], b[k][~flip])
     assert torch.equal(m["feat"], b["feat"])  # distances, hence the behavior features, do not change
+
+
+def test_hiding_neighbours_equals_a_target_only_batch(data):
+    from mftraj.model.model import MFTraj
+    from mftraj.model.reader import ShardReader
+
+    reader = ShardReader(data)
+    b = reader.batch(reader.indices("test")[:16])
+    assert b["agent_mask"][:, 1:].any()
+    model = MFTraj(dataclasses.replace(SMALL, future_steps=reader.protocol.future, history_steps=reader.protocol.history))
+    hidden = model_predictor(model, torch.device("cpu"), hide=("neighbours",))(b)
+    alone = {k: (v[:, :1] if k in ("hist", "disp", "rel", "feat", "mask", "agent_mask") else v) for k, v in b.items()}
+    np.testing.assert_allclose(hidden, model_predictor(model, torch.device("cpu"))(alone), atol=1e-5)
+    full = model_predictor(model, torch.device("cpu"))(b)
+    assert not np.allclose(full, hidden, atol=1e-5)
+    no_feat = model_predictor(model, torch.device("cpu"), hide=("features",))(b)
+    assert not np.allclose(full, no_feat, atol=1e-6)
