@@ -59,13 +59,13 @@ def _friendly(fn):
 PREPROCESS_CONFIG_ARGS = ("dataset", "location", "rate_hz", "merge_lanes_from", "max_gap_s", "radius_m", "weighting",
                           "d_min_m", "katz_alpha_rel", "degree", "closeness", "eigenvector", "power", "power_terms",
                           "windows", "history_s", "future_s", "full_future", "split", "split_counts", "neighbours",
-                          "neighbour_radius_m", "max_neighbours", "train_targets")
+                          "neighbour_radius_m", "max_neighbours", "train_targets", "heading_steps")
 
 
 def _preprocess_config(dataset, location, rate_hz, merge_lanes_from, max_gap_s, radius_m, weighting, d_min_m,
                        katz_alpha_rel, degree, closeness, eigenvector, power, power_terms, windows, history_s,
                        future_s, full_future, split, split_counts, neighbours, neighbour_radius_m, max_neighbours,
-                       train_targets) -> PreprocessConfig:
+                       train_targets, heading_steps) -> PreprocessConfig:
     """The stage configs of ``mftraj preprocess``'s options (shared with ``mftraj run``)."""
     from .pipeline.adapters import canonical_name
 
@@ -91,6 +91,7 @@ def _preprocess_config(dataset, location, rate_hz, merge_lanes_from, max_gap_s, 
         future_s=future_s if future_s is not None else (4.0 if paper else None),
         full_future=full_future, split=split, split_counts=counts, neighbours=neighbours,
         radius_m=neighbour_radius_m, max_neighbours=max_neighbours, train_targets=train_targets,
+        heading_steps=heading_steps,
     )
     return PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s), features=features, samples=samples)
 
@@ -126,6 +127,7 @@ def preprocess(
     neighbour_radius_m: Annotated[float, typer.Option(help="radius of --neighbours radius (m)")] = SamplesConfig.radius_m,
     max_neighbours: Annotated[int, typer.Option(help="neighbours kept per sample, nearest first")] = SamplesConfig.max_neighbours,
     train_targets: Annotated[str, typer.Option(help="Argoverse training scenes: agent, or moving (also every other complete, moving actor)")] = SamplesConfig.train_targets,
+    heading_steps: Annotated[int, typer.Option(help="Argoverse: the target frame's heading is the direction from step t - N to t (1: HiVT's)")] = SamplesConfig.heading_steps,
     chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file (default: 1 highway, 256 Argoverse)")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:

@@ -95,6 +95,8 @@ class SamplesConfig:
     train_targets: str = "agent"  # Argoverse training scenes: "agent" (the AGENT only) or "moving": also
     #                               every other actor seen at all steps that travels > min_travel_m
     min_travel_m: float = 2.0  # "moving": net displacement over the scenario (m); parked cars teach nothing
+    heading_steps: int = 1  # Argoverse: the target frame's +x is the direction from step t - heading_steps to t
+    #                         (1 = HiVT's t-1 -> t; more steps average out the sensor's position jitter)
     seed: int = 0  # for the "stdan" row split
 
     def __post_init__(self) -> None:
@@ -104,8 +106,8 @@ class SamplesConfig:
             raise ValueError(f"samples: neighbours must be grid or radius, got {self.neighbours!r}")
         if self.train_targets not in ("agent", "moving"):
             raise ValueError(f"samples: train_targets must be agent or moving, got {self.train_targets!r}")
-        if self.max_neighbours < 0 or self.stride < 1:
-            raise ValueError("samples: max_neighbours must be >= 0 and stride >= 1")
+        if self.max_neighbours < 0 or self.stride < 1 or self.heading_steps < 1:
+            raise ValueError("samples: max_neighbours must be >= 0, stride and heading_steps >= 1")
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,8 @@ future only where the target was really observed.
 
 Batch (numpy; ``B`` samples, ``A`` agent slots, slot 0 the target; ``H`` history, ``F`` future):
 ``hist [B, A, H, 2]`` positions relative to the target at t (Argoverse: rotated so the target's
-last step points along +x; highway data: not rotated), ``disp [B, A, H, 2]`` per-step
+heading points along +x, the heading being the direction from step t - heading_steps to t, by
+default t - 1 as HiVT; highway data: not rotated), ``disp [B, A, H, 2]`` per-step
 displacements, ``rel [B, A, H, 2]`` position relative to the target at the same step,
 ``feat [B, A, H, 18]`` standardised behavior features, ``mask [B, A, H]``, ``agent_mask [B, A]``,
 ``fut [B, F, 2]``, ``fut_mask [B, F]``, ``origin [B, 2]`` and ``rotation [B, 2, 2]`` (scene frame
@@ -116,7 +117,8 @@ def _row(uid, frame, t_f0, t_span, t_dense, dense):
 
 
 @njit(cache=True, parallel=True)
-def _gather(agents, t, arrays, mean, std, rotate, H, F, hist, disp, rel, feat, mask, fut, fut_mask, origin, rotation):
+def _gather(agents, t, arrays, mean, std, rotate, heading, H, F, hist, disp, rel, feat, mask, fut, fut_mask, origin,
+            rotation):
     """Fill one batch in place; each sample b writes only its own slices (any thread count)."""
     _, xy, available, observed, feats, t_f0, t_span, t_dense, dense = arrays
     B, A = agents.shape
@@ -126,7 +128,12 @@ def _gather(agents, t, arrays, mean, std, rotate, H, F, hist, disp, rel, feat, m
         ox, oy = xy[r0, 0], xy[r0, 1]
         c, s = 1.0, 0.0
         if rotate:
-            r1 = _row(agents[b, 0], tb - 1, t_f0, t_span, t_dense, dense)
+            # heading from `heading` steps back (the nearest visible step when that one is not)
+            r1 = -1
+            for k in range(heading, 0, -1):
+                r1 = _row(agents[b, 0], tb - k, t_f0, t_span, t_dense, dense)
+                if r1 >= 0 and available[r1] <= tb:
+                    break
             if r1 >= 0 and available[r1] <= tb:
                 dx, dy = ox - xy[r1, 0], oy - xy[r1, 1]
                 n = np.sqrt(dx * dx + dy * dy)
@@ -219,7 +226,7 @@ class ShardReader:
             "mask": np.zeros((B, A, H), np.bool_), "fut": np.zeros((B, F, 2), np.float32),
             "fut_mask": np.zeros((B, F), np.bool_), "origin": np.zeros((B, 2)), "rotation": np.zeros((B, 2, 2)),
         }
-        _gather(agents, a["s_t"][idx], self._arrays, self.mean, self.std, self.rotate, H, F,
+        _gather(agents, a["s_t"][idx], self._arrays, self.mean, self.std, self.rotate, self.protocol.heading_steps, H, F,
                 out["hist"], out["disp"], out["rel"], out["feat"], out["mask"], out["fut"], out["fut_mask"],
                 out["origin"], out["rotation"])
         out["agent_mask"] = agents >= 0

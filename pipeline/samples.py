@@ -48,6 +48,7 @@ class Protocol:
     split: str
     neighbours: str
     full_future: bool
+    heading_steps: int = 1  # Argoverse rotation: heading from step t - heading_steps to t
 
 
 def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
@@ -65,7 +66,10 @@ def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
         raise ValueError(f"samples: split {split!r} is for Argoverse; highway data takes vehicle-id or stdan")
     if history < 2 or future < 1:
         raise ValueError("samples: need at least 2 history steps and 1 future step")
-    return Protocol(argo, history, future, split, cfg.neighbours or ("radius" if argo else "grid"), cfg.full_future)
+    if argo and cfg.heading_steps >= history:
+        raise ValueError(f"samples: heading_steps must be below the {history} history steps")
+    return Protocol(argo, history, future, split, cfg.neighbours or ("radius" if argo else "grid"), cfg.full_future,
+                    cfg.heading_steps)
 
 
 def scene_splits(scenes: dict[str, list[str]], proto: Protocol, cfg: SamplesConfig) -> dict[str, str]:

@@ -212,3 +212,23 @@ def test_bad_inputs_are_one_line_errors(ngsim_out, tmp_path, argo_out):
     (copy / m["chunks"][0]["outputs"]["samples"]).unlink()
     with pytest.raises(ValueError, match="missing"):
         ShardReader(copy)
+
+
+@pytest.mark.parametrize("k", [1, 5])
+def test_argoverse_frame_heads_from_t_minus_k_to_t(argo_out, k):
+    reader = ShardReader(argo_out)
+    reader.protocol = dataclasses.replace(reader.protocol, heading_steps=k)
+    idx = reader.indices("val")[:40]
+    b = reader.batch(idx)
+    samples = pl.concat([pl.read_parquet(argo_out / c["outputs"]["samples"]) for c in reader.manifest["chunks"]])
+    tracks = pl.concat([pl.read_parquet(argo_out / c["outputs"]["tracks"], columns=["scene", "agent", "frame", "x", "y"])
+                        for c in reader.manifest["chunks"]])
+    for j, i in enumerate(idx):
+        s = samples[int(i)]
+        tr = tracks.filter((pl.col("scene") == s["scene"][0]) & (pl.col("agent") == s["agent"][0])).sort("frame")
+        xy = tr.filter(pl.col("frame").is_in([19 - k, 19])).select("x", "y").to_numpy()
+        d = xy[1] - xy[0]
+        if np.linalg.norm(d) > 1e-3:
+            np.testing.assert_allclose(b["rotation"][j][:, 0], d / np.linalg.norm(d), atol=1e-9)
+            # in the local frame the target's step t - k lies straight behind it, on the -x axis
+            assert abs(b["hist"][j, 0, -1 - k, 1]) < 1e-4 and b["hist"][j, 0, -1 - k, 0] < 0
