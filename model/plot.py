@@ -136,7 +136,7 @@ def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] |
         fig, ax = plt.subplots(figsize=(6, 4.5), dpi=120)
         draw(ax, batch, j, r["model"][j], r["cv"][j], radius, title)
         ax.legend(fontsize=7, loc="best")
-        files.append(_save(fig, folder / f"sample-{i}.png"))
+        files.append(store.atomic_savefig(fig, folder / f"sample-{i}.png"))
         plt.close(fig)
         draw(axes.flat[j], batch, j, r["model"][j], r["cv"][j], radius, title)
     for ax in axes.flat[len(chosen):]:
@@ -145,14 +145,7 @@ def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] |
     sheet.suptitle(f"{reader.dataset} {split}: {run} ({checkpoint}), {'given samples' if ids else select}; "
                    "red target, blue neighbours, grey graph at t", fontsize=10)
     sheet.tight_layout()
-    files.append(_save(sheet, folder / "contact.png"))
+    files.append(store.atomic_savefig(sheet, folder / "contact.png"))
     plt.close(sheet)
     return {"folder": folder, "files": files, "samples": [int(i) for i in chosen]}
 
-
-def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + store.TMP_MARK + "plot.png")
-    fig.savefig(tmp)
-    tmp.replace(path)
-    return path

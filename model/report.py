@@ -77,12 +77,13 @@ def format_info(info: dict) -> str:
     lines += ["", "options: " + f"graph radius {f.radius_m:g} m, weighting {f.weighting}, degree {f.degree}, "
               f"closeness {f.closeness}, eigenvector {f.eigenvector}, power {f.power}; "
               f"max gap {cfg.impute.max_gap_s:g} s; split {s.split or 'dataset default'}, neighbours "
-              f"{s.neighbours or 'dataset default'}, train targets {s.train_targets}",
+              f"{s.neighbours or 'dataset default'}, train targets {s.train_targets}"
+              + (f", heading from t-{s.heading_steps}" if info["dataset"] == "argoverse1" else ""),
               "samples: " + ", ".join(f"{k} {v:,}" for k, v in info["samples"].items())]
     if info["derived"]:
-        lines += ["", "missing-frame sets        samples                      size"]
-        for d in info["derived"]:
-            lines.append(f"{Path(d['folder']).name:<25} {', '.join(f'{k} {v:,}' for k, v in d['samples'].items()):<28} "
+        lines += ["", f"{'missing-frame sets':<34} {'samples':<24} {'size':>10}"]
+        for d in sorted(info["derived"], key=lambda d: (d["missing"]["drop"], Path(d["folder"]).name)):
+            lines.append(f"{Path(d['folder']).name:<34} {', '.join(f'{k} {v:,}' for k, v in d['samples'].items()):<24} "
                          f"{_mb(d['size']):>10}")
     if info["runs"]:
         lines += ["", "run                  model  epochs   best  val minADE  val minFDE  val MR"]

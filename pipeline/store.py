@@ -90,6 +90,16 @@ class ParquetStream:
             os.replace(self.tmp, self.path)
 
 
+def atomic_savefig(fig, path: Path) -> Path:
+    """Save a matplotlib figure to ``path`` (PNG) atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}.png")
+    fig.savefig(tmp)
+    os.replace(tmp, path)
+    return path
+
+
 def parquet_metadata(path: Path) -> dict[str, str]:
     """A Parquet file's key-value metadata; empty if the file is absent or unreadable."""
     try:
