@@ -407,8 +407,8 @@ app.command("run")(_friendly(run))
 @_friendly
 def demo(
     folder: Annotated[Path, typer.Argument(help="working folder (raw sample, outputs)")] = Path("mftraj-demo"),
-    epochs: Annotated[int, typer.Option(help="training epochs")] = 6,
-    max_minutes: Annotated[float, typer.Option(help="training time budget (min)")] = 4.0,
+    epochs: Annotated[int, typer.Option(help="training epochs")] = 8,
+    max_minutes: Annotated[float, typer.Option(help="training time budget (min)")] = 5.0,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Generate a small NGSIM-like sample and run the whole chain on it: metrics side by side, plots."""

@@ -102,10 +102,11 @@ def ablation_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_demo(folder: Path, epochs: int = 6, max_minutes: float = 4.0, progress: bool = True) -> dict:
+def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: bool = True) -> dict:
     """The whole chain on a small generated NGSIM-like recording (``mftraj synth ngsim``), then plots and a report.
 
-    Samples every 2nd frame of each vehicle, so that a few epochs fit in minutes on a laptop CPU;
+    One 3-minute recording of the small preset (about 500 vehicles on 300 m of US-101-like road),
+    a sample every 3rd frame of each vehicle, so that a few epochs fit in minutes on a laptop CPU;
     everything is cached under ``folder``, so a second demo only re-scores.
     """
     import time
@@ -118,9 +119,9 @@ def run_demo(folder: Path, epochs: int = 6, max_minutes: float = 4.0, progress: 
     folder = Path(folder)
     raw, out = folder / "raw", folder / "out"
     if not any(raw.glob("*.txt")):
-        run_synth("ngsim", raw, PRESETS["small"])
+        run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], duration_s=180.0))
     t0 = time.time()
-    res = run_chain("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=2)), ModelConfig(),
+    res = run_chain("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=3)), ModelConfig(),
                     TrainConfig(epochs=epochs, max_minutes=max_minutes), run="demo", progress=progress)
     minutes = (time.time() - t0) / 60
     plots = run_plot(out, "demo", select="worst", n=8)
