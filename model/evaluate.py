@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from ..pipeline import store
 from .baselines import LinearBaseline, predict_cv
-from .metrics import l2_errors, min_ade_fde, rmse_at_seconds, rmse_by_step
+from .metrics import l2_errors, min_ade_fde, paired_bootstrap, per_sample_min_fde, rmse_at_seconds, rmse_by_step
 from .reader import ShardReader
 
 Predictor = Callable[[dict], np.ndarray]
@@ -70,6 +70,7 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
             **min_ade_fde(e, mask),
             "n_samples": len(e),
             "k": int(e.shape[1]),
+            "per_sample_minFDE": per_sample_min_fde(e, mask),  # dropped from the reports, for paired tests
         }
     return out
 
@@ -96,6 +97,12 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     if scores[next(iter(scores))]["n_scored"] == 0:
         raise ValueError(f"{out_dir}: the {split} split has no samples with an observed future to score")
     models = [k for k in scores if not k.startswith("baseline_")]
+    if "baseline_linear" in scores:  # is a model's edge over the linear fit more than the noise of these samples?
+        for k in models:
+            scores[k]["vs_linear_minFDE"] = paired_bootstrap(scores["baseline_linear"]["per_sample_minFDE"],
+                                                             scores[k]["per_sample_minFDE"])
+    for v in scores.values():
+        v.pop("per_sample_minFDE")
     result: dict = {"dataset": reader.dataset, "split": split, "rate_hz": reader.rate_hz}
     if len(models) == 1:
         result.update(scores[models[0]])
@@ -120,6 +127,12 @@ def markdown_table(scores: dict[str, dict], split: str, dataset: str) -> str:
         cells = [f"{v:.2f}" for v in s["rmse"]] + [f"{s['minADE']:.2f}", f"{s['minFDE']:.2f}",
                                                   f"{100 * s['MR']:.1f}", str(s["n_samples"])]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    for name, s in scores.items():
+        if "vs_linear_minFDE" in s:
+            b = s["vs_linear_minFDE"]
+            lines.append(f"\n{name}: linear minus model minFDE {b['mean']:+.2f} m, paired bootstrap 95 % interval "
+                         f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] m; the model is closer on "
+                         f"{100 * b['share_positive']:.0f} % of the samples")
     return "\n".join(lines) + "\n"
 
 

@@ -33,6 +33,20 @@ def rmse_at_seconds(err: np.ndarray, mask: np.ndarray, rate_hz: float) -> list[f
     return [float(per_step[k - 1]) for k in range(steps, len(per_step) + 1, steps)]
 
 
+def per_sample_min_fde(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """minFDE of each sample whose last future step is observed (the samples ``min_ade_fde`` scores)."""
+    return err[mask[:, -1], :, -1].min(1)
+
+
+def paired_bootstrap(a: np.ndarray, b: np.ndarray, n: int = 10_000, seed: int = 0) -> dict[str, float]:
+    """Mean of ``a - b`` over paired samples and its 95 % percentile bootstrap interval."""
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, len(d), (n, len(d)))].mean(1) if len(d) else np.zeros(1)
+    return {"mean": float(d.mean()) if len(d) else float("nan"), "ci95": [float(np.percentile(means, 2.5)),
+            float(np.percentile(means, 97.5))], "share_positive": float((d > 0).mean()) if len(d) else float("nan")}
+
+
 def min_ade_fde(err: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     """minADE, minFDE and MR over the samples whose last future step is observed.
 

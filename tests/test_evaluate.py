@@ -30,6 +30,18 @@ def test_metrics_by_hand():
     assert m == {"minADE": 7.5, "minFDE": 10.0, "MR": 1.0, "n_scored": 1}
 
 
+def test_paired_bootstrap():
+    from mftraj.model.metrics import paired_bootstrap
+
+    a = np.random.default_rng(1).normal(5, 2, 300)
+    same = paired_bootstrap(a, a)
+    assert same["mean"] == 0 and same["ci95"] == [0.0, 0.0] and same["share_positive"] == 0
+    shifted = paired_bootstrap(a + 0.5, a)
+    assert shifted["mean"] == pytest.approx(0.5) and shifted["ci95"] == pytest.approx([0.5, 0.5])
+    noisy = paired_bootstrap(a + np.random.default_rng(2).normal(0.3, 1, 300), a)
+    assert noisy["ci95"][0] < 0.3 < noisy["ci95"][1] and noisy["ci95"][1] - noisy["ci95"][0] < 0.5
+
+
 def test_min_over_guesses_chooses_by_fde():
     fut = np.zeros((1, 3, 2))
     pred = np.zeros((1, 2, 3, 2))

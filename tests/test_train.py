@@ -86,6 +86,9 @@ def test_one_step_lowers_the_loss_and_evaluate_scores_the_run(data):
     res = run_evaluate(data, {"mftraj": model_predictor(model, torch.device("cpu"))}, name="straight", progress=False)
     assert res["model"] == "mftraj" and res["n_samples"] == res["baseline_cv"]["n_samples"] > 0
     assert len(res["rmse"]) == 5 and (data / "eval" / "straight" / "horizon.png").exists()
+    b = res["vs_linear_minFDE"]
+    assert b["ci95"][0] <= b["mean"] <= b["ci95"][1]
+    assert "paired bootstrap" in (data / "eval" / "straight" / "metrics.md").read_text()
 
 
 def test_ddp_two_cpu_processes_agree_and_only_rank0_writes(data, tmp_path):
