@@ -214,27 +214,20 @@ def evaluate(
     if baseline not in (None, "cv", "linear"):
         raise ValueError(f"--baseline must be cv or linear, got {baseline!r}")
     baselines = (baseline,) if baseline else ("cv", "linear")
-    predictors = None
+    if hide and not run:
+        raise ValueError("--hide needs --run")
     if run:
+        from .model.workflow import eval_name, evaluate_run
+
         if baseline:
             raise ValueError("--run and --baseline: give one of them")
-        from .model.train import load_run, model_predictor
-
         if checkpoint not in ("best", "last"):
             raise ValueError(f"--checkpoint must be best or last, got {checkpoint!r}")
-        from .model.train import HIDEABLE
-
-        hidden = tuple(hide or ())
-        if any(h not in HIDEABLE for h in hidden):
-            raise ValueError(f"--hide takes {' or '.join(HIDEABLE)}, got {', '.join(hidden)}")
-        model, _ = load_run(out_dir, run, checkpoint)
-        label = f"mftraj:{run}:{checkpoint}" + "".join(f"-no-{h}" for h in hidden)
-        predictors = {label: model_predictor(model, next(model.parameters()).device, hide=hidden)}
-    elif hide:
-        raise ValueError("--hide needs --run")
-    suffix = "".join(f"-no-{h}" for h in (hide or ()))
-    name = name or (f"{run}-{checkpoint}{suffix}" if run else f"baseline-{baseline}" if baseline else "baselines")
-    res = run_evaluate(out_dir, predictors, split=split, name=name, baselines=baselines, progress=progress)
+        res = evaluate_run(out_dir, run, checkpoint, split=split, hide=tuple(hide or ()), name=name, progress=progress)
+        name = name or eval_name(run, checkpoint, tuple(hide or ()))
+    else:
+        name = name or (f"baseline-{baseline}" if baseline else "baselines")
+        res = run_evaluate(out_dir, None, split=split, name=name, baselines=baselines, progress=progress)
     folder = out_dir / "eval" / name
     typer.echo((folder / "metrics.md").read_text())
     typer.echo(f"written: {folder}/metrics.json, metrics.md, horizon.png ({res['split']} split)")

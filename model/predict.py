@@ -19,32 +19,30 @@ import numpy as np
 import polars as pl
 import torch
 
-from ..config import ModelConfig, PreprocessConfig, from_dict
+from ..config import PreprocessConfig, from_dict
 from ..pipeline import store
 from ..pipeline.adapters import canonical_name
 from ..pipeline.manifest import read_manifest
 from ..pipeline.preprocess import run_preprocess
 from .model import MFTraj
 from .reader import ShardReader
-from .train import model_predictor
+from .train import load_checkpoint, model_predictor
 
 PREDICTION_SCHEMA = {"scene": pl.String, "agent": pl.Int64, "source_id": pl.String, "t_frame": pl.Int64,
                      "mode": pl.Int32, "step": pl.Int32, "frame": pl.Int64, "time_s": pl.Float64,
                      "x": pl.Float64, "y": pl.Float64}
 
 
-def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
-    """The model of a checkpoint file and its record, with the preprocessing options it was trained with."""
+def load_for_predict(path: Path, device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
+    """A checkpoint's model and record, with the preprocessing options it was trained with."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such checkpoint file (runs keep theirs in OUT_DIR/runs/NAME/best.pt)")
-    ck = torch.load(path, map_location=device, weights_only=False)
+    model, ck = load_checkpoint(path, device)
     if "preprocess_config" not in ck:  # runs trained before the options were recorded: their folder has them
         m = read_manifest(path.parents[2])
         ck = {**ck, "preprocess_config": m["config"], "feature_stats": m["feature_stats"], "rate_hz": m["rate_hz"]}
-    model = MFTraj(from_dict(ModelConfig, ck["model_config"]))
-    model.load_state_dict(ck["model"])
-    return model.to(device).eval(), ck
+    return model.eval(), ck
 
 
 def _raw_folder(raw: Path, tmp: Path) -> Path:
@@ -64,7 +62,7 @@ def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None =
                 workers: int | None = None, progress: bool = True) -> pl.DataFrame:
     """Predict every sample of the raw scenes in ``raw``; write and return the predictions table."""
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    model, ck = load_checkpoint(checkpoint, dev)
+    model, ck = load_for_predict(checkpoint, dev)
     dataset = canonical_name(dataset or ck["dataset"])
     if dataset != ck["dataset"]:
         raise ValueError(f"{checkpoint}: trained on {ck['dataset']}, not {dataset} (give --dataset {ck['dataset']})")

@@ -14,6 +14,7 @@ from pathlib import Path
 from ..config import PreprocessConfig, from_dict
 from ..pipeline import store
 from ..pipeline.manifest import MANIFEST, read_manifest
+from .reader import describe
 
 
 def _size(folder: Path) -> int:
@@ -44,10 +45,7 @@ def folder_info(out_dir: Path) -> dict:
     """Stages, options, sizes, samples per split, derived sets and runs of a preprocessed folder."""
     out_dir = Path(out_dir)
     m = read_manifest(out_dir)
-    splits: dict[str, int] = {}
-    for c in m["chunks"]:
-        for k, v in c["samples"].items():
-            splits[k] = splits.get(k, 0) + v
+    splits = describe(out_dir)
     info = {
         "folder": str(out_dir), "dataset": m["dataset"], "rate_hz": m["rate_hz"], "chunks": len(m["chunks"]),
         "rows": sum(c["rows"] for c in m["chunks"]), "samples": dict(sorted(splits.items())),

@@ -137,6 +137,11 @@ def load_run(out_dir: Path, run: str, which: str = "best", device: str | torch.d
     path = Path(out_dir) / "runs" / run / f"{which}.pt"
     if not path.exists():
         raise ValueError(f"{path}: no such checkpoint (runs: {', '.join(list_runs(out_dir)) or 'none'})")
+    return load_checkpoint(path, device)
+
+
+def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
+    """The model of a checkpoint file, rebuilt from the file alone, and the file's record."""
     ck = torch.load(path, map_location=device, weights_only=False)
     model = MFTraj(from_dict(ModelConfig, ck["model_config"]))
     model.load_state_dict(ck["model"])

@@ -17,7 +17,7 @@ from ..config import ABLATIONS, ModelConfig, PreprocessConfig, TrainConfig
 from ..pipeline import store
 from ..pipeline.preprocess import run_preprocess
 from .evaluate import run_evaluate
-from .train import load_run, model_predictor, run_train
+from .train import HIDEABLE, load_run, model_predictor, run_train
 
 
 def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run: str, progress: bool = True) -> dict:
@@ -42,11 +42,22 @@ def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run:
 
 
 def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str | None = None,
-                 progress: bool = True) -> dict:
-    """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/<run>-<checkpoint>/``)."""
+                 hide: tuple[str, ...] = (), name: str | None = None, progress: bool = True) -> dict:
+    """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/<run>-<checkpoint>[-no-<input>]/``).
+
+    ``hide``: inputs the model is scored without (see :func:`mftraj.model.train.hide_inputs`).
+    """
+    if any(h not in HIDEABLE for h in hide):
+        raise ValueError(f"--hide takes {' or '.join(HIDEABLE)}, got {', '.join(hide)}")
     model, _ = load_run(out_dir, run, checkpoint)
-    preds = {f"mftraj:{run}:{checkpoint}": model_predictor(model, next(model.parameters()).device)}
-    return run_evaluate(out_dir, preds, split=split, name=f"{run}-{checkpoint}", progress=progress)
+    suffix = "".join(f"-no-{h}" for h in hide)
+    preds = {f"mftraj:{run}:{checkpoint}{suffix}": model_predictor(model, next(model.parameters()).device, hide=hide)}
+    return run_evaluate(out_dir, preds, split=split, name=name or eval_name(run, checkpoint, hide), progress=progress)
+
+
+def eval_name(run: str, checkpoint: str, hide: tuple[str, ...] = ()) -> str:
+    """The report folder of a run's evaluation under ``OUT_DIR/eval/``."""
+    return f"{run}-{checkpoint}" + "".join(f"-no-{h}" for h in hide)
 
 
 def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,
@@ -58,7 +69,7 @@ def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig
     trained = train_or_reuse(out_dir, model_cfg or ModelConfig(), train_cfg or TrainConfig(), run, progress)
     metrics = evaluate_run(out_dir, run, checkpoint, progress=progress)
     return {"preprocess": pre, "train": trained, "metrics": metrics,
-            "eval_folder": Path(out_dir) / "eval" / f"{run}-{checkpoint}"}
+            "eval_folder": Path(out_dir) / "eval" / eval_name(run, checkpoint)}
 
 
 def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...] = ABLATIONS,

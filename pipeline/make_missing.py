@@ -7,8 +7,8 @@ so ``mftraj train`` and ``mftraj evaluate`` take it as it is. Its scenes are win
 agent seen in that window, plus the observed future of the window's targets (scored, never fed).
 
 Storage stays bounded because windows, not samples, are stored: all targets at one (scene, t)
-share one window, so a highway recording costs about H times its own feature rows (H = 16 steps)
-whatever its number of targets per frame. Each chunk is processed in blocks of windows and
+share one window, so a highway recording costs about H + F times its own rows (16 history and 25
+future steps) whatever its number of targets per frame. Each chunk is processed in blocks of windows and
 streamed to disk, so memory does not grow with the recording either.
 
 The samples keep their base identity (target, t, split, neighbour list), so the drop levels are
@@ -28,7 +28,7 @@ from .. import __version__
 from ..config import MissingConfig, PreprocessConfig, config_hash, from_dict, to_dict
 from . import store
 from .features import FEATURE_COLUMNS, KERNEL_VERSION
-from .manifest import MANIFEST, read_manifest
+from .manifest import MANIFEST, collect_garbage, read_manifest
 from .missing import drop_and_refill, window_features, window_name, window_rows
 from .samples import resolve
 from .schema import TRACK_SCHEMA, frame_time
@@ -48,10 +48,6 @@ def find_out_dir(given: Path | None, cwd: Path | None = None) -> Path:
             return cand
     raise ValueError(f"no preprocessed folder in {cwd} or {cwd / 'out'}: give OUT_DIR, the folder "
                      "that mftraj preprocess wrote")
-
-
-def derived_dir(out_dir: Path, cfg: MissingConfig) -> Path:
-    return Path(out_dir) / cfg.folder
 
 
 def _window_block(tracks: pl.DataFrame, samples: pl.DataFrame, cfg: MissingConfig, pcfg: PreprocessConfig,
@@ -138,7 +134,7 @@ def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True, b
     if cfg.drop >= proto.history:
         raise ValueError(f"make-missing: --drop {cfg.drop} must be below the window length H = {proto.history} "
                          "steps (the target's step at t is never dropped)")
-    dst = derived_dir(out_dir, cfg)
+    dst = out_dir / cfg.folder
     store.remove_temporaries(dst)
     t0 = time.time()
     chunks, computed = [], 0
@@ -161,11 +157,7 @@ def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True, b
     }
     store.atomic_write_json(dst / "features" / "stats.json", base["feature_stats"])
     store.atomic_write_json(dst / MANIFEST, manifest)
-    keep = {dst / o for c in chunks for o in c["outputs"].values()}
-    for st in STAGES:
-        for p in (dst / st).glob("*.parquet"):
-            if p not in keep:
-                p.unlink(missing_ok=True)
+    collect_garbage(dst, manifest)
     return {"folder": dst, "manifest": manifest, "computed": computed, "seconds": time.time() - t0}
 
 

@@ -33,10 +33,9 @@ import numpy as np
 import polars as pl
 
 from ..config import FeaturesConfig, MissingConfig
-from .features import compute_features
+from .features import _codes, _run_starts, compute_features
 from .kernels import njit
 
-PATTERNS = ("random", "burst")
 _GOLD = np.uint64(0x9E3779B97F4A7C15)
 
 
@@ -50,6 +49,18 @@ def _mix(h, v):
 
 
 @njit(cache=True)
+def _flagged(flag, lo, hi):
+    """The rows in ``lo .. hi - 1`` where ``flag`` is set (array and count)."""
+    rows = np.empty(hi - lo, dtype=np.int64)
+    n = 0
+    for r in range(lo, hi):
+        if flag[r]:
+            rows[n] = r
+            n += 1
+    return rows, n
+
+
+@njit(cache=True)
 def choose_drops(offsets, frame, eligible, scene_code, t, agent, seed, k, burst):
     """Which rows to drop: ``min(k, eligible)`` of each group's eligible rows.
 
@@ -58,13 +69,7 @@ def choose_drops(offsets, frame, eligible, scene_code, t, agent, seed, k, burst)
     """
     drop = np.zeros(frame.shape[0], dtype=np.bool_)
     for g in range(offsets.shape[0] - 1):
-        lo, hi = offsets[g], offsets[g + 1]
-        rows = np.empty(hi - lo, dtype=np.int64)
-        n = 0
-        for r in range(lo, hi):
-            if eligible[r]:
-                rows[n] = r
-                n += 1
+        rows, n = _flagged(eligible, offsets[g], offsets[g + 1])
         m = min(k, n)
         if m == 0:
             continue
@@ -105,12 +110,7 @@ def refill(offsets, frame, x, y, kept):
     o = 0
     for g in range(offsets.shape[0] - 1):
         lo, hi = offsets[g], offsets[g + 1]
-        ks = np.empty(hi - lo, dtype=np.int64)
-        n = 0
-        for r in range(lo, hi):
-            if kept[r]:
-                ks[n] = r
-                n += 1
+        ks, n = _flagged(kept, lo, hi)
         if n == 0:
             continue
         j = 0  # index into ks of the last kept row at or before f
@@ -138,7 +138,8 @@ def refill(offsets, frame, x, y, kept):
 
 def scene_codes(scenes: pl.Series) -> np.ndarray:
     """A stable integer per scene name (CRC-32): the drop choice must not depend on chunking."""
-    return np.array([zlib.crc32(s.encode()) for s in scenes.to_list()], dtype=np.uint64)
+    names, inverse = np.unique(scenes.to_numpy().astype(str), return_inverse=True)
+    return np.array([zlib.crc32(s.encode()) for s in names], dtype=np.uint64)[inverse.ravel()]
 
 
 def window_name(scene: pl.Expr, t: pl.Expr) -> pl.Expr:
@@ -173,24 +174,16 @@ def drop_and_refill(rows: pl.DataFrame, cfg: MissingConfig) -> pl.DataFrame:
     """
     if rows.height == 0:
         return rows.select("scene", "t", "agent", "frame", "x", "y", "segment").with_columns(kept=pl.lit(True))
-    key = [rows[c].to_numpy() for c in ("scene", "t", "agent")]
-    key[0] = rows["scene"].cast(pl.Categorical).to_physical().to_numpy()
-    starts = np.flatnonzero(np.r_[True, (key[0][1:] != key[0][:-1]) | (key[1][1:] != key[1][:-1])
-                                  | (key[2][1:] != key[2][:-1])])
-    offsets = np.append(starts, rows.height).astype(np.int64)
-    frame = rows["frame"].to_numpy().astype(np.int64)
-    t = rows["t"].to_numpy().astype(np.int64)
+    scene, agent = _codes(rows["scene"]), rows["agent"].to_numpy()
+    frame, t = rows["frame"].to_numpy().astype(np.int64), rows["t"].to_numpy().astype(np.int64)
+    offsets = _run_starts(scene, t, agent)  # one group per window and agent
+    starts = offsets[:-1]
     eligible = ~(rows["is_target"].to_numpy() & (frame == t))
-    first = rows[starts]
-    drop = choose_drops(offsets, frame, eligible, scene_codes(first["scene"]), t[starts],
-                        first["agent"].to_numpy().astype(np.int64), cfg.seed, cfg.drop, cfg.pattern == "burst")
-    seg = rows["segment"].to_numpy()
+    drop = choose_drops(offsets, frame, eligible, scene_codes(rows["scene"][starts]), t[starts],
+                        agent[starts].astype(np.int64), cfg.seed, cfg.drop, cfg.pattern == "burst")
     # refill groups: an agent's rows of one window, split where its track segment changes
-    is_start = np.zeros(rows.height, dtype=bool)
-    is_start[starts] = True
-    is_start[1:] |= seg[1:] != seg[:-1]
-    seg_starts = np.flatnonzero(is_start)
-    g_off = np.append(seg_starts, rows.height).astype(np.int64)
+    g_off = _run_starts(scene, t, agent, rows["segment"].to_numpy())
+    seg_starts = g_off[:-1]
     g, f, x, y, kept = refill(g_off, frame, rows["x"].to_numpy().astype(np.float64),
                               rows["y"].to_numpy().astype(np.float64), ~drop)
     head = rows[seg_starts].select("scene", "t", "agent", "segment")[g]
