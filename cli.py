@@ -132,7 +132,7 @@ def preprocess(
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
-    from .pipeline.preprocess import parse_shard, run_preprocess
+    from .pipeline.stages.preprocess import parse_shard, run_preprocess
 
     cfg = _preprocess_config(**{k: v for k, v in locals().items() if k in PREPROCESS_CONFIG_ARGS})
     res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),
@@ -217,7 +217,7 @@ def evaluate(
     if hide and not run:
         raise ValueError("--hide needs --run")
     if run:
-        from .model.workflow import eval_name, evaluate_run
+        from .flows.run import eval_name, evaluate_run
 
         if baseline:
             raise ValueError("--run and --baseline: give one of them")
@@ -252,7 +252,7 @@ def make_missing(
 ) -> None:
     """Derive the missing-frame variant of a feature set: drop K steps per window, refill, recompute features."""
     from .config import MissingConfig
-    from .pipeline.make_missing import find_out_dir, run_make_missing, summary
+    from .pipeline.stages.make_missing import find_out_dir, run_make_missing, summary
 
     cfg = MissingConfig(drop=drop, pattern=pattern, seed=seed, splits=tuple(s.strip() for s in splits.split(",") if s.strip()))
     res = run_make_missing(find_out_dir(out_dir), cfg, progress=progress)
@@ -276,7 +276,7 @@ def robustness(
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Score one model and the baselines across missing-frame levels: a table and a plot (paper Table 1)."""
-    from .model.robustness import run_robustness
+    from .flows.robustness import run_robustness
 
     if checkpoint not in ("best", "last"):
         raise ValueError(f"--checkpoint must be best or last, got {checkpoint!r}")
@@ -312,7 +312,7 @@ def check(
 @_friendly
 def verify(out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")]) -> None:
     """Check a preprocessed folder: missing shards, missing or stale output files."""
-    from .pipeline.manifest import verify as run_verify
+    from .pipeline.stages.manifest import verify as run_verify
 
     problems = run_verify(out_dir)
     for p in problems:
@@ -337,7 +337,7 @@ def synth(
     """Generate a seeded highway microsimulation (IDM + MOBIL) in a dataset's exact raw layout."""
     import dataclasses
 
-    from .pipeline.synth import PRESETS, run_synth
+    from .pipeline.synth.highway import PRESETS, run_synth
 
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -368,7 +368,7 @@ def _scores_table(metrics: dict) -> str:
 
 def run(**opts) -> None:
     """Raw data -> preprocess -> train -> evaluate in one command, every stage cached (same options as each stage)."""
-    from .model.workflow import run_chain
+    from .flows.run import run_chain
 
     pcfg = _preprocess_config(**{k: opts[k] for k in PREPROCESS_CONFIG_ARGS})
     model_cfg, cfg = _train_configs(**{k: opts[k] for k in TRAIN_CONFIG_ARGS})
@@ -405,7 +405,7 @@ def demo(
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Generate a small NGSIM-like sample and run the whole chain on it: metrics side by side, plots."""
-    from .model.workflow import run_demo
+    from .flows.run import run_demo
 
     res = run_demo(folder, epochs=epochs, max_minutes=max_minutes, progress=progress)
     m = res["metrics"]
@@ -447,7 +447,7 @@ def predict(
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Apply a trained model to raw scenes: same parsing, imputation and features; one row per target and step."""
-    from .model.predict import run_predict
+    from .flows.predict import run_predict
 
     table = run_predict(checkpoint, raw, output, dataset=dataset, work_dir=work_dir, progress=progress)
     n = table.select("scene", "agent", "t_frame").n_unique()
@@ -470,7 +470,7 @@ def ablate(
 ) -> None:
     """Train and evaluate models A-F of the paper's Table 4 with one seed and budget; write the table."""
     from .config import ABLATIONS
-    from .model.workflow import run_ablation
+    from .flows.run import run_ablation
 
     chosen = tuple(v.strip().upper() for v in variants.split(",") if v.strip())
     bad = [v for v in chosen if v not in ABLATIONS]
@@ -486,7 +486,7 @@ def ablate(
 @_friendly
 def report(out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")]) -> None:
     """Collect every evaluation, robustness table, ablation and figure of a folder into OUT_DIR/report.md."""
-    from .model.report import write_report
+    from .flows.report import write_report
 
     typer.echo(f"written: {write_report(out_dir)}")
 
@@ -495,7 +495,7 @@ def report(out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")
 @_friendly
 def info(out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")]) -> None:
     """What is cached in a folder: stages, options, sizes, samples per split, missing-frame sets, runs."""
-    from .model.report import folder_info, format_info
+    from .flows.report import folder_info, format_info
 
     typer.echo(format_info(folder_info(out_dir)))
 

@@ -43,7 +43,7 @@ def main() -> None:
     args = ap.parse_args()
     from mftraj.config import PreprocessConfig, SamplesConfig
     from mftraj.model.reader import ShardReader
-    from mftraj.pipeline.preprocess import run_preprocess
+    from mftraj.pipeline.stages.preprocess import run_preprocess
 
     out = args.out
     if out is None:

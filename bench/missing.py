@@ -25,11 +25,11 @@ from pathlib import Path
 
 import polars as pl
 from mftraj.config import MissingConfig, PreprocessConfig, SamplesConfig, from_dict
-from mftraj.pipeline.make_missing import _window_block, run_make_missing
-from mftraj.pipeline.manifest import read_manifest
-from mftraj.pipeline.preprocess import run_preprocess
 from mftraj.pipeline.samples import resolve
-from mftraj.pipeline.synth import PRESETS, run_synth
+from mftraj.pipeline.stages.make_missing import _window_block, run_make_missing
+from mftraj.pipeline.stages.manifest import read_manifest
+from mftraj.pipeline.stages.preprocess import run_preprocess
+from mftraj.pipeline.synth.highway import PRESETS, run_synth
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGO = ROOT.parent / "shared" / "data" / "argoverse1"

@@ -34,7 +34,7 @@ def main() -> None:
     from mftraj.model.model import MFTraj
     from mftraj.model.reader import ShardReader
     from mftraj.model.train import epoch_order, to_torch
-    from mftraj.pipeline.preprocess import run_preprocess
+    from mftraj.pipeline.stages.preprocess import run_preprocess
 
     out = args.out
     if out is None:

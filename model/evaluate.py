@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..pipeline import store
+from ..pipeline.stages import store
 from .baselines import LinearBaseline, predict_cv
 from .metrics import l2_errors, min_ade_fde, paired_bootstrap, per_sample_min_fde, rmse_at_seconds, rmse_by_step
 from .reader import ShardReader

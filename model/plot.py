@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..config import PreprocessConfig, from_dict
-from ..pipeline import store
+from ..pipeline.stages import store
 from .baselines import predict_cv
 from .evaluate import default_split
 from .reader import ShardReader

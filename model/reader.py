@@ -30,10 +30,10 @@ import polars as pl
 from numba import njit, prange
 
 from ..config import PreprocessConfig, config_hash, from_dict
-from ..pipeline import store
 from ..pipeline.features import FEATURE_COLUMNS
-from ..pipeline.manifest import read_manifest
 from ..pipeline.samples import resolve
+from ..pipeline.stages import store
+from ..pipeline.stages.manifest import read_manifest
 
 READER_VERSION = 2
 ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_span", "t_dense", "dense",

@@ -29,7 +29,7 @@ import torch
 from tqdm import tqdm
 
 from ..config import ModelConfig, TrainConfig, config_hash, from_dict, to_dict
-from ..pipeline import store
+from ..pipeline.stages import store
 from .evaluate import score
 from .model import MFTraj, param_counts
 from .reader import ShardReader

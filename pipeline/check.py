@@ -13,7 +13,7 @@ from pathlib import Path
 
 from ..config import ParseConfig, from_dict
 from .adapters import canonical_name, get_adapter
-from .rawcsv import BOM, HEAD_BYTES, check_columns, identify_header, load_manifest, manifest_names  # noqa: F401
+from .rawio import BOM, HEAD_BYTES, check_columns, identify_header, load_manifest, manifest_names  # noqa: F401
 from .schema import InputError
 
 # ---------------------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ interpolation; it does not say which steps, nor what happens at the window's end
   and the behavior criteria are recomputed along the window, which starts a new segment (BTI = 0 at
   its first step, BCI = 0 at its first two).
 
-This module is pure: tables and arrays in, tables out. :mod:`mftraj.pipeline.make_missing`
+This module is pure: tables and arrays in, tables out. :mod:`mftraj.pipeline.stages.make_missing`
 does the I/O.
 """
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from mftraj.config import PreprocessConfig, SamplesConfig
-from mftraj.pipeline.preprocess import run_preprocess
+from mftraj.pipeline.stages.preprocess import run_preprocess
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 ARGO_REAL = SHARED / "argoverse1"

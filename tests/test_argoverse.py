@@ -10,7 +10,7 @@ import polars as pl
 import pyarrow.csv as pacsv
 import pytest
 from mftraj.config import ParseConfig
-from mftraj.pipeline.adapters import argoverse as av
+from mftraj.pipeline.adapters import argoverse1 as av
 from mftraj.pipeline.schema import TRACK_COLUMNS, InputError, validate_tracks
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -278,8 +278,8 @@ def test_step_count(tmp_path: Path) -> None:
 
 
 def test_synth_output_parses(tmp_path: Path) -> None:
-    """The simulator's Argoverse-layout scenarios (mftraj.pipeline.synth) parse without a problem."""
-    synth = pytest.importorskip("mftraj.pipeline.synth")
+    """The simulator's Argoverse-layout scenarios (mftraj.pipeline.synth.highway) parse without a problem."""
+    synth = pytest.importorskip("mftraj.pipeline.synth.highway")
     files = synth.run_synth(
         "argoverse", tmp_path, synth.SynthConfig(n_scenarios=4, duration_s=10.0, warmup_s=20.0)
     )

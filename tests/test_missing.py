@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mftraj.config import MissingConfig, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig, from_dict
-from mftraj.pipeline.make_missing import _window_block, find_out_dir, run_make_missing
 from mftraj.pipeline.missing import drop_and_refill, window_rows
-from mftraj.pipeline.preprocess import run_preprocess
-from mftraj.pipeline.synth import PRESETS, run_synth
+from mftraj.pipeline.stages.make_missing import _window_block, find_out_dir, run_make_missing
+from mftraj.pipeline.stages.preprocess import run_preprocess
+from mftraj.pipeline.synth.highway import PRESETS, run_synth
 
 
 def _tracks(present: np.ndarray, rng: np.random.Generator, straight: bool = False) -> pl.DataFrame:
@@ -221,7 +221,7 @@ def test_find_out_dir(tmp_path, highway):
 
 
 def test_robustness_table_and_plot(highway):
-    from mftraj.model.robustness import run_robustness
+    from mftraj.flows.robustness import run_robustness
     from mftraj.model.train import run_train
 
     small = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32, gn_groups=4)

@@ -12,10 +12,10 @@ from pathlib import Path
 import polars as pl
 import pytest
 from mftraj.config import FeaturesConfig, ImputeConfig, PreprocessConfig, SamplesConfig
-from mftraj.pipeline.manifest import read_manifest, verify
-from mftraj.pipeline.preprocess import run_preprocess
 from mftraj.pipeline.schema import TRACK_COLUMNS
-from mftraj.pipeline.synth import PRESETS, run_synth
+from mftraj.pipeline.stages.manifest import read_manifest, verify
+from mftraj.pipeline.stages.preprocess import run_preprocess
+from mftraj.pipeline.synth.highway import PRESETS, run_synth
 
 ARGO = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(16, 4)))  # synth folders are flat
 ALL = {"parse": 3, "tracks": 3, "features": 3, "samples": 3}

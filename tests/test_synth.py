@@ -7,8 +7,8 @@ import re
 import numpy as np
 import polars as pl
 import pytest
-from mftraj.pipeline.synth import PRESETS, SynthConfig, run_synth, simulate_highway
-from mftraj.pipeline.synth_writers import (
+from mftraj.pipeline.synth.highway import PRESETS, SynthConfig, run_synth, simulate_highway
+from mftraj.pipeline.synth.writers import (
     ARGO_COLUMNS,
     FT,
     HIGHD_RECORDING_META_COLUMNS,

@@ -10,13 +10,13 @@ import pytest
 import torch
 from mftraj.cli import app
 from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
+from mftraj.flows.predict import run_predict
+from mftraj.flows.report import folder_info, format_info, write_report
+from mftraj.flows.run import run_ablation, run_chain
 from mftraj.model.plot import run_plot
-from mftraj.model.predict import run_predict
 from mftraj.model.reader import ShardReader
-from mftraj.model.report import folder_info, format_info, write_report
 from mftraj.model.train import load_run, model_predictor, run_train
-from mftraj.model.workflow import run_ablation, run_chain
-from mftraj.pipeline.synth import PRESETS, run_synth
+from mftraj.pipeline.synth.highway import PRESETS, run_synth
 from typer.testing import CliRunner
 
 ARGO_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse1"

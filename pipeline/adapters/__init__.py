@@ -20,7 +20,7 @@ import importlib
 from dataclasses import dataclass
 from types import ModuleType
 
-ADAPTERS = {"ngsim": "ngsim", "highd": "highd", "argoverse1": "argoverse"}
+ADAPTERS = {"ngsim": "ngsim", "highd": "highd", "argoverse1": "argoverse1"}
 ALIASES = {"argoverse": "argoverse1", "av1": "argoverse1"}
 
 

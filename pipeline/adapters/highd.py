@@ -19,7 +19,7 @@ from pathlib import Path, PurePosixPath
 import polars as pl
 
 from ...config import ParseConfig
-from ..rawcsv import raise_at_row, read_csv_checked
+from ..rawio import raise_at_row, read_csv_checked
 from ..schema import InputError, conform, frame_time, validate_tracks
 from . import SceneRef
 

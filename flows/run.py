@@ -14,10 +14,10 @@ from pathlib import Path
 import torch
 
 from ..config import ABLATIONS, ModelConfig, PreprocessConfig, TrainConfig
-from ..pipeline import store
-from ..pipeline.preprocess import run_preprocess
-from .evaluate import run_evaluate
-from .train import HIDEABLE, load_run, model_predictor, run_train
+from ..model.evaluate import run_evaluate
+from ..model.train import HIDEABLE, load_run, model_predictor, run_train
+from ..pipeline.stages import store
+from ..pipeline.stages.preprocess import run_preprocess
 
 
 def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run: str, progress: bool = True) -> dict:
@@ -81,7 +81,7 @@ def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...
         cfg = dataclasses.replace(model_cfg or ModelConfig(), ablation=v)
         trained = train_or_reuse(out_dir, cfg, train_cfg, f"ablation-{v}", progress)
         m = evaluate_run(out_dir, f"ablation-{v}", checkpoint, split=split, progress=progress)
-        from .model import MFTraj, param_counts
+        from ..model.model import MFTraj, param_counts
 
         rows.append({"variant": v, "run": f"ablation-{v}", "epochs": len(trained["epochs"]),
                      "parameters": param_counts(MFTraj(cfg))["total"],
@@ -123,8 +123,8 @@ def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: 
     import time
 
     from ..config import SamplesConfig
-    from ..pipeline.synth import PRESETS, run_synth
-    from .plot import run_plot
+    from ..model.plot import run_plot
+    from ..pipeline.synth.highway import PRESETS, run_synth
     from .report import write_report
 
     folder = Path(folder)

@@ -12,9 +12,9 @@ import json
 from pathlib import Path
 
 from ..config import PreprocessConfig, from_dict
-from ..pipeline import store
-from ..pipeline.manifest import MANIFEST, read_manifest
-from .reader import describe
+from ..model.reader import describe
+from ..pipeline.stages import store
+from ..pipeline.stages.manifest import MANIFEST, read_manifest
 
 
 def _size(folder: Path) -> int:

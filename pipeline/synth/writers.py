@@ -1,11 +1,11 @@
 """Writers that turn simulated recordings into the exact raw bytes of NGSIM, highD and Argoverse 1.
 
-This module owns the *file layouts* of :func:`mftraj.pipeline.synth.run_synth`: names, column
+This module owns the *file layouts* of :func:`mftraj.pipeline.synth.highway.run_synth`: names, column
 order, units, number formats and the quirks the real files have (NGSIM's ragged fixed-width text
 without a final newline, the data.transportation.gov CSV with a BOM, integers written as floats and
 unsorted rows; highD's bounding-box corner and two driving directions; Argoverse's seconds-epoch
 timestamps, UUID-like track ids and rows sorted by time). The traffic itself comes from
-:func:`mftraj.pipeline.synth.simulate_highway`. Every writer works on whole columns (polars
+:func:`mftraj.pipeline.synth.highway.simulate_highway`. Every writer works on whole columns (polars
 expressions, ``write_csv``); nothing loops over rows in Python.
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from .synth import DATASETS, SynthConfig, simulate_highway
+from .highway import DATASETS, SynthConfig, simulate_highway
 
 log = logging.getLogger(__name__)
 

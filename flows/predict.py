@@ -20,13 +20,13 @@ import polars as pl
 import torch
 
 from ..config import PreprocessConfig, from_dict
-from ..pipeline import store
+from ..model.model import MFTraj
+from ..model.reader import ShardReader
+from ..model.train import load_checkpoint, model_predictor
 from ..pipeline.adapters import canonical_name
-from ..pipeline.manifest import read_manifest
-from ..pipeline.preprocess import run_preprocess
-from .model import MFTraj
-from .reader import ShardReader
-from .train import load_checkpoint, model_predictor
+from ..pipeline.stages import store
+from ..pipeline.stages.manifest import read_manifest
+from ..pipeline.stages.preprocess import run_preprocess
 
 PREDICTION_SCHEMA = {"scene": pl.String, "agent": pl.Int64, "source_id": pl.String, "t_frame": pl.Int64,
                      "mode": pl.Int32, "step": pl.Int32, "frame": pl.Int64, "time_s": pl.Float64,

@@ -67,7 +67,7 @@ def feature_stats(chunks: list[dict]) -> dict:
 
 
 def _finish(out_dir: Path, manifest: dict) -> Path:
-    from .features import FEATURE_COLUMNS
+    from ..features import FEATURE_COLUMNS
 
     stats = {"columns": FEATURE_COLUMNS, **feature_stats(manifest["chunks"])}
     store.atomic_write_json(out_dir / "features" / "stats.json", stats)

@@ -24,14 +24,14 @@ from pathlib import Path
 import polars as pl
 from tqdm import tqdm
 
-from .. import __version__
-from ..config import MissingConfig, PreprocessConfig, config_hash, from_dict, to_dict
+from ... import __version__
+from ...config import MissingConfig, PreprocessConfig, config_hash, from_dict, to_dict
+from ..features import FEATURE_COLUMNS, KERNEL_VERSION
+from ..missing import drop_and_refill, window_features, window_name, window_rows
+from ..samples import resolve
+from ..schema import TRACK_SCHEMA, frame_time
 from . import store
-from .features import FEATURE_COLUMNS, KERNEL_VERSION
 from .manifest import MANIFEST, collect_garbage, read_manifest
-from .missing import drop_and_refill, window_features, window_name, window_rows
-from .samples import resolve
-from .schema import TRACK_SCHEMA, frame_time
 
 MISSING_VERSION = 1
 STAGES = ("tracks", "features", "samples")

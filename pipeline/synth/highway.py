@@ -3,7 +3,7 @@
 This module owns the *traffic*: the configuration (:class:`SynthConfig`, :data:`PRESETS`), the
 simulation of one recording (:func:`simulate_highway`, IDM car following + MOBIL lane changes in
 one numba kernel) and the entry point :func:`run_synth`. How a simulated recording becomes bytes in
-the NGSIM, highD or Argoverse 1 layout is owned by :mod:`mftraj.pipeline.synth_writers`.
+the NGSIM, highD or Argoverse 1 layout is owned by :mod:`mftraj.pipeline.synth.writers`.
 
 The road is a straight one-way carriageway: ``n_lanes`` main lanes (lane 1 leftmost), an optional
 auxiliary lane to their right, and optionally an on-ramp lane (it ends at ``onramp_merge_end_m``,
@@ -641,7 +641,7 @@ def run_synth(dataset: str, out_dir: Path, cfg: SynthConfig, layout: str = "txt"
     list[Path]
         the files written, in writing order. The same ``cfg`` always gives byte-identical files.
     """
-    from . import synth_writers as w  # the writers import this module
+    from . import writers as w  # the writers import this module
 
     if dataset not in DATASETS:
         raise ValueError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")

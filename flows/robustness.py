@@ -18,12 +18,12 @@ import numpy as np
 import torch
 
 from ..config import MissingConfig, ModelConfig, TrainConfig
-from ..pipeline import store
-from ..pipeline.make_missing import run_make_missing
-from .baselines import predict_cv
-from .evaluate import default_split, fit_linear, score
-from .reader import ShardReader
-from .train import load_run, model_predictor, run_train
+from ..model.baselines import predict_cv
+from ..model.evaluate import default_split, fit_linear, score
+from ..model.reader import ShardReader
+from ..model.train import load_run, model_predictor, run_train
+from ..pipeline.stages import store
+from ..pipeline.stages.make_missing import run_make_missing
 
 METRICS = ("minADE", "minFDE", "MR")
 

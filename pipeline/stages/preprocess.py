@@ -28,15 +28,15 @@ from pathlib import Path
 import polars as pl
 from tqdm import tqdm
 
-from .. import __version__
-from ..config import PreprocessConfig, config_hash, to_dict
+from ... import __version__
+from ...config import PreprocessConfig, config_hash, to_dict
+from ..adapters import SceneRef, canonical_name, get_adapter
+from ..features import FEATURE_COLUMNS, KERNEL_VERSION, compute_features
+from ..impute import compute_imputed
+from ..samples import compute_samples, scene_splits, train_feature_stats
+from ..samples import resolve as resolve_protocol
+from ..schema import InputError, validate_tracks
 from . import store
-from .adapters import SceneRef, canonical_name, get_adapter
-from .features import FEATURE_COLUMNS, KERNEL_VERSION, compute_features
-from .impute import compute_imputed
-from .samples import compute_samples, scene_splits, train_feature_stats
-from .samples import resolve as resolve_protocol
-from .schema import InputError, validate_tracks
 
 log = logging.getLogger(__name__)
 
@@ -192,7 +192,7 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
 def _worker_init(threads: int) -> None:
     # Workers share the cores: each gets its slice of threads for polars and the numba kernels.
     os.environ.setdefault("POLARS_MAX_THREADS", str(threads))
-    from . import kernels
+    from .. import kernels
 
     kernels.set_threads(threads)
 

@@ -1,0 +1,1 @@
+"""Seeded highway microsimulation written in the exact raw layout of each dataset (``mftraj synth``)."""
