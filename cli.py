@@ -38,7 +38,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-Dataset = Annotated[str, typer.Argument(help="ngsim, highd or argoverse1")]
+Dataset = Annotated[str, typer.Argument(help="ngsim, highd, argoverse1 or argoverse2")]
 
 
 def _friendly(fn):
@@ -59,13 +59,13 @@ def _friendly(fn):
 PREPROCESS_CONFIG_ARGS = ("dataset", "location", "rate_hz", "merge_lanes_from", "max_gap_s", "radius_m", "weighting",
                           "d_min_m", "katz_alpha_rel", "degree", "closeness", "eigenvector", "power", "power_terms",
                           "windows", "history_s", "future_s", "full_future", "split", "split_counts", "neighbours",
-                          "neighbour_radius_m", "max_neighbours", "train_targets", "heading_steps")
+                          "neighbour_radius_m", "max_neighbours", "train_targets", "heading_steps", "node_types")
 
 
 def _preprocess_config(dataset, location, rate_hz, merge_lanes_from, max_gap_s, radius_m, weighting, d_min_m,
                        katz_alpha_rel, degree, closeness, eigenvector, power, power_terms, windows, history_s,
                        future_s, full_future, split, split_counts, neighbours, neighbour_radius_m, max_neighbours,
-                       train_targets, heading_steps) -> PreprocessConfig:
+                       train_targets, heading_steps, node_types="dynamic") -> PreprocessConfig:
     """The stage configs of ``mftraj preprocess``'s options (shared with ``mftraj run``)."""
     from .pipeline.adapters import canonical_name
 
@@ -76,11 +76,11 @@ def _preprocess_config(dataset, location, rate_hz, merge_lanes_from, max_gap_s, 
     )
     features = FeaturesConfig(
         radius_m=radius_m, weighting=weighting, d_min_m=d_min_m, katz_alpha_rel=katz_alpha_rel, degree=degree,
-        closeness=closeness, eigenvector=eigenvector, power=power, power_terms=power_terms,
+        closeness=closeness, eigenvector=eigenvector, power=power, power_terms=power_terms, node_types=node_types,
     )
     if windows not in ("protocol", "paper"):
         raise ValueError(f"--windows must be protocol or paper, got {windows!r}")
-    paper = windows == "paper" and canonical_name(dataset) != "argoverse1"
+    paper = windows == "paper" and canonical_name(dataset) not in ("argoverse1", "argoverse2")
     try:
         counts = tuple(int(v) for v in split_counts.split(","))
         assert len(counts) == 2
@@ -117,6 +117,7 @@ def preprocess(
     eigenvector: Annotated[str, typer.Option(help="textbook (Perron vector) or paper (sum of distances / lambda)")] = FeaturesConfig.eigenvector,
     power: Annotated[str, typer.Option(help="textbook (normalised subgraph centrality) or paper (truncated series)")] = FeaturesConfig.power,
     power_terms: Annotated[int, typer.Option(help="terms of the paper's power series")] = FeaturesConfig.power_terms,
+    node_types: Annotated[str, typer.Option(help="graph nodes: dynamic (not Argoverse 2's static, background, construction objects) or all")] = FeaturesConfig.node_types,
     windows: Annotated[str, typer.Option(help="protocol (3 s / 5 s highway, 2 s / 3 s Argoverse) or paper (2 s / 4 s highway)")] = "protocol",
     history_s: Annotated[float | None, typer.Option(help="history window including t (s) (default: by --windows)")] = None,
     future_s: Annotated[float | None, typer.Option(help="future window (s) (default: by --windows)")] = None,
@@ -126,7 +127,7 @@ def preprocess(
     neighbours: Annotated[str | None, typer.Option(help="grid (CS-LSTM 13x3, highway default) or radius (Argoverse default)")] = None,
     neighbour_radius_m: Annotated[float, typer.Option(help="radius of --neighbours radius (m)")] = SamplesConfig.radius_m,
     max_neighbours: Annotated[int, typer.Option(help="neighbours kept per sample, nearest first")] = SamplesConfig.max_neighbours,
-    train_targets: Annotated[str, typer.Option(help="Argoverse training scenes: agent, or moving (also every other complete, moving actor)")] = SamplesConfig.train_targets,
+    train_targets: Annotated[str, typer.Option(help="Argoverse training scenes: agent (AV2: focal), moving (also every other complete, moving actor), scored (AV2: also the scored tracks)")] = SamplesConfig.train_targets,
     heading_steps: Annotated[int, typer.Option(help="Argoverse: the target frame's heading is the direction from step t - N to t (1: HiVT's)")] = SamplesConfig.heading_steps,
     chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file (default: 1 highway, 256 Argoverse)")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
@@ -325,7 +326,7 @@ def verify(out_dir: Annotated[Path, typer.Argument(help="a preprocessed output f
 @app.command()
 @_friendly
 def synth(
-    dataset: Annotated[str, typer.Argument(help="ngsim, highd or argoverse")],
+    dataset: Annotated[str, typer.Argument(help="ngsim, highd, argoverse (1) or argoverse2")],
     out_dir: Annotated[Path, typer.Argument(help="folder to write raw files into")],
     preset: Annotated[str, typer.Option(help="small or full (full NGSIM scale)")] = "small",
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
@@ -338,6 +339,13 @@ def synth(
     import dataclasses
 
     from .pipeline.synth.highway import PRESETS, run_synth
+
+    if dataset.lower() in ("argoverse2", "av2"):  # urban scenarios, their own generator
+        from .pipeline.synth.argoverse2 import N_SCENARIOS, write_argoverse2
+
+        files = write_argoverse2(out_dir, scenarios or N_SCENARIOS[preset], seed=seed)
+        typer.echo(f"wrote {len(files)} files to {out_dir}")
+        return
 
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")

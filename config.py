@@ -15,7 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-DATASETS = ("ngsim", "highd", "argoverse1")
+DATASETS = ("ngsim", "highd", "argoverse1", "argoverse2")
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,10 @@ class ImputeConfig:
 
 WEIGHTINGS = ("distance", "inverse", "binary")
 VARIANTS = ("textbook", "paper")
+NODE_TYPES = ("dynamic", "all")
+# Marks a field added after outputs were cached: at its default it is left out of to_dict, and so
+# of every cache key and manifest, so those outputs keep their keys and bytes.
+KEY_NEUTRAL = {"key_neutral_default": True}
 
 
 @dataclass(frozen=True)
@@ -55,8 +59,12 @@ class FeaturesConfig:
     eigenvector: str = "textbook"  # "textbook" Perron vector, "paper" sum_j d_ij / lambda
     power: str = "textbook"  # "textbook" diag(exp(D^-1/2 A D^-1/2)), "paper" truncated sum_k A^k_ii / k!
     power_terms: int = 20  # K of the paper's truncated power series
+    node_types: str = field(default="dynamic", metadata=KEY_NEUTRAL)  # graph nodes: "dynamic" = agents whose
+    #   agent_type is not static/background/construction (Argoverse 2's non-agents), "all" = every row
 
     def __post_init__(self) -> None:
+        if self.node_types not in NODE_TYPES:
+            raise ValueError(f"features: node_types must be one of {NODE_TYPES}, got {self.node_types!r}")
         if not self.radius_m > 0:
             raise ValueError(f"features: radius_m must be > 0, got {self.radius_m}")
         if self.weighting not in WEIGHTINGS:
@@ -78,11 +86,12 @@ class SamplesConfig:
     16 steps at 5 Hz including t, 5 s future, split by vehicle id at 0.7 / 0.8 of the largest id
     of each recording, neighbours in the 13 x 3 grid), Argoverse's for Argoverse 1 (2 s / 3 s at
     10 Hz, one sample per scenario with the AGENT as target, split by folder, neighbours within
-    50 m). See ``docs/samples.md``.
+    50 m), and the same for Argoverse 2 with its official single-agent windows (5 s = 50 steps
+    including t = step 49, 6 s future) and the focal track as target. See ``docs/samples.md``.
     """
 
-    history_s: float | None = None  # observed window including t (s); 3.0 highway, 2.0 Argoverse
-    future_s: float | None = None  # predicted window (s); 5.0 highway, 3.0 Argoverse
+    history_s: float | None = None  # observed window including t (s); 3.0 highway, 2.0 Argoverse 1, 5.0 AV2
+    future_s: float | None = None  # predicted window (s); 5.0 highway, 3.0 Argoverse 1, 6.0 Argoverse 2
     full_future: bool = False  # highway: keep only samples whose whole future is observed
     split: str | None = None  # "vehicle-id" (CS-LSTM), "stdan" (rows, 70/10/20), "folder", "ordered"
     split_fractions: tuple[float, float] = (0.7, 0.8)  # vehicle-id / stdan cut points
@@ -92,8 +101,9 @@ class SamplesConfig:
     radius_m: float = 50.0  # "radius" neighbours: distance at t at most this (m)
     max_neighbours: int = 38  # cap, nearest first; 38 = the 13 x 3 grid's cells without the target's
     stride: int = 1  # highway: a sample every `stride` frames of each target
-    train_targets: str = "agent"  # Argoverse training scenes: "agent" (the AGENT only) or "moving": also
-    #                               every other actor seen at all steps that travels > min_travel_m
+    train_targets: str = "agent"  # Argoverse training scenes: "agent" (the AGENT / Argoverse 2's focal track
+    #                               only), "moving": also every other actor seen at all steps that travels
+    #                               > min_travel_m, "scored": also Argoverse 2's scored tracks
     min_travel_m: float = 2.0  # "moving": net displacement over the scenario (m); parked cars teach nothing
     heading_steps: int = 1  # Argoverse: the target frame's +x is the direction from step t - heading_steps to t
     #                         (1 = HiVT's t-1 -> t; more steps average out the sensor's position jitter)
@@ -104,8 +114,8 @@ class SamplesConfig:
             raise ValueError(f"samples: unknown split {self.split!r}")
         if self.neighbours not in (None, "grid", "radius"):
             raise ValueError(f"samples: neighbours must be grid or radius, got {self.neighbours!r}")
-        if self.train_targets not in ("agent", "moving"):
-            raise ValueError(f"samples: train_targets must be agent or moving, got {self.train_targets!r}")
+        if self.train_targets not in ("agent", "moving", "scored"):
+            raise ValueError(f"samples: train_targets must be agent, moving or scored, got {self.train_targets!r}")
         if self.max_neighbours < 0 or self.stride < 1 or self.heading_steps < 1:
             raise ValueError("samples: max_neighbours must be >= 0, stride and heading_steps >= 1")
 
@@ -213,8 +223,19 @@ class TrainConfig:
 
 
 def to_dict(cfg: Any) -> dict:
-    """A JSON-ready dict of a config dataclass (tuples become lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+    """A JSON-ready dict of a config dataclass (tuples become lists), without KEY_NEUTRAL defaults."""
+    return json.loads(json.dumps(_asdict(cfg)))
+
+
+def _asdict(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _asdict(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if not (f.metadata.get("key_neutral_default") and getattr(obj, f.name) == f.default)}
+    if isinstance(obj, (list, tuple)):
+        return [_asdict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _asdict(v) for k, v in obj.items()}
+    return obj
 
 
 def config_hash(*parts: Any) -> str:

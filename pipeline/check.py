@@ -46,6 +46,8 @@ def _group_key(f: str, group: re.Pattern) -> str:
 
 def _header_problem(path: Path, spec: dict, label: str, own: frozenset[str]) -> str | None:
     """One line describing what is wrong with the start of ``path`` against ``spec``, or None."""
+    if spec.get("format", "text") != "text":
+        return None  # binary or JSON files (Argoverse 2): their adapter reads and checks the schema
     try:
         with open(path, "rb") as fh:
             # Read only as far as the header and the start of a data row: at 200k+ files, whole

@@ -11,6 +11,11 @@ exactly like its position, so they carry the same ``available`` frame. The crite
 differences along each track segment, so a feature row depends only on rows at or before it, and
 the tracks' rule carries over unchanged: a sample at frame t uses a feature row only if
 ``available <= t``.
+
+Node types. With ``node_types="dynamic"`` (the default) rows whose ``agent_type`` is one of
+:data:`~mftraj.pipeline.schema.STATIC_TYPES` (Argoverse 2's static, background, construction
+objects) are no nodes of any graph; their centralities are 0 at every frame, so their criteria
+are 0. The highway datasets and Argoverse 1 have no such types: their features are unchanged.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import polars as pl
 
 from ..config import WEIGHTINGS, FeaturesConfig
 from . import kernels
+from .schema import STATIC_TYPES
 
 KERNEL_VERSION = 2  # bump when a kernel's output changes (2: sparse Lanczos/Chebyshev spectral paths)
 FEATURE_COLUMNS: list[str] = list(kernels.CRITERIA_COLUMNS)
@@ -75,9 +81,14 @@ def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig) -> pl.DataFrame:
     """
     n = tracks.height
     rows = tracks.with_row_index("_row")
-    obs = rows.filter(pl.col("observed")).sort(["scene", "frame", "agent"])
     cent = np.zeros((n, 6), dtype=np.float64)
     have = np.zeros(n, dtype=bool)
+    node = pl.col("observed")
+    if cfg.node_types == "dynamic":
+        static = tracks["agent_type"].is_in(list(STATIC_TYPES)).to_numpy()
+        have[static] = True  # not nodes: centralities stay 0 and are not interpolated
+        node = node & ~pl.col("agent_type").is_in(list(STATIC_TYPES))
+    obs = rows.filter(node).sort(["scene", "frame", "agent"])
     if obs.height:
         obs_rows = obs["_row"].to_numpy()
         cent[obs_rows] = compute_centralities(obs, cfg)

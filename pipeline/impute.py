@@ -23,7 +23,7 @@ import math
 import polars as pl
 
 from ..config import ImputeConfig
-from .schema import TRACK_COLUMNS, frame_time
+from .schema import OPTIONAL_SCHEMA, frame_time, schema_of
 
 
 def max_gap_frames(cfg: ImputeConfig, rate_hz: float) -> int:
@@ -79,5 +79,10 @@ def compute_imputed(tracks: pl.DataFrame, cfg: ImputeConfig, rate_hz: float) -> 
             y=pl.Series(y0 + (fill["y_next"].to_numpy() - y0) * w),
             t=frame_time(pl.col("frame"), rate_hz),
         )
-    out = pl.concat([obs.select(TRACK_COLUMNS), fill.select(TRACK_COLUMNS)]) if fill.height else obs
-    return out.select(TRACK_COLUMNS).sort(["scene", "agent", "frame"])
+    cols = list(schema_of(tracks))
+    if fill.height:
+        # heading/velocity are the source's measurements: an imputed row has none (schema.py)
+        opt = [c for c in OPTIONAL_SCHEMA if c in cols]
+        fill = fill.with_columns(pl.lit(None, OPTIONAL_SCHEMA[c]).alias(c) for c in opt) if opt else fill
+    out = pl.concat([obs.select(cols), fill.select(cols)]) if fill.height else obs
+    return out.select(cols).sort(["scene", "agent", "frame"])

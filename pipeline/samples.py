@@ -13,6 +13,9 @@ The protocols (``docs/samples.md``):
   future = the 30 steps after it; neighbours = the actors seen at some step <= t whose last
   position seen by t is within 50 m of the target at t. Split = the folder of the scenario file
   (train / val / test), or ``ordered`` counts.
+* Argoverse 2 (the official single-agent protocol): the same with the focal track as target at
+  t = step 49 (5 s of history, 50 steps including t) and the 60 steps after it; ``train_targets
+  scored`` adds the scored tracks observed at t of the training scenes.
 
 Only rows with ``available <= t`` are ever looked at for a sample at t, so imputed values that
 depend on later observations never enter (the rule of :mod:`mftraj.pipeline.impute`).
@@ -49,13 +52,21 @@ class Protocol:
     neighbours: str
     full_future: bool
     heading_steps: int = 1  # Argoverse rotation: heading from step t - heading_steps to t
+    target_role: str = "agent"  # per-scenario: the role of the target track
+
+
+# Per-scenario datasets: default history (s, t included), future (s) and the target's role.
+PER_SCENARIO = {"argoverse1": (2.0, 3.0, "agent"), "argoverse2": (5.0, 6.0, "focal")}
 
 
 def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
     """The protocol for ``dataset``: the config's values where given, the dataset's defaults elsewhere."""
-    argo = dataset == "argoverse1"
-    history_s = cfg.history_s if cfg.history_s is not None else (2.0 if argo else 3.0)
-    future_s = cfg.future_s if cfg.future_s is not None else (3.0 if argo else 5.0)
+    argo = dataset in PER_SCENARIO
+    hist_default, fut_default, role = PER_SCENARIO.get(dataset, (3.0, 5.0, "agent"))
+    history_s = cfg.history_s if cfg.history_s is not None else hist_default
+    future_s = cfg.future_s if cfg.future_s is not None else fut_default
+    if cfg.train_targets == "scored" and dataset != "argoverse2":
+        raise ValueError("samples: train_targets scored is for Argoverse 2 (the only dataset with scored tracks)")
     # CS-LSTM counts t on top of 3 s (16 steps); Argoverse's 2 s are 20 steps including t.
     history = round(history_s * rate_hz) + (0 if argo else 1)
     future = round(future_s * rate_hz)
@@ -69,7 +80,7 @@ def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
     if argo and cfg.heading_steps >= history:
         raise ValueError(f"samples: heading_steps must be below the {history} history steps")
     return Protocol(argo, history, future, split, cfg.neighbours or ("radius" if argo else "grid"), cfg.full_future,
-                    cfg.heading_steps)
+                    cfg.heading_steps, role)
 
 
 def scene_splits(scenes: dict[str, list[str]], proto: Protocol, cfg: SamplesConfig) -> dict[str, str]:
@@ -142,9 +153,13 @@ def compute_samples(tracks: pl.DataFrame, proto: Protocol, cfg: SamplesConfig, s
         at_t = tracks.join(t_of, on="scene").filter(
             (pl.col("frame") == pl.col("f0") + proto.history - 1) & pl.col("observed")
         )
-        cand = at_t.filter(pl.col("role") == "agent").select("scene", "agent", "frame")
+        cand = at_t.filter(pl.col("role") == proto.target_role).select("scene", "agent", "frame")
         if cfg.train_targets == "moving" and splits:
             cand = pl.concat([cand, _moving_targets(tracks, at_t, proto, cfg, splits)]).sort("scene", "agent")
+        elif cfg.train_targets == "scored" and splits:
+            train = [s for s, sp in splits.items() if sp == "train"]
+            scored = at_t.filter((pl.col("role") == "scored") & pl.col("scene").is_in(train))
+            cand = pl.concat([cand, scored.select("scene", "agent", "frame")]).sort("scene", "agent")
     else:
         cand = tracks.filter(
             pl.col("observed") & (pl.col("frame") - seg_start >= proto.history - 1) & (pl.col("frame") % cfg.stride == 0)
@@ -182,7 +197,7 @@ def _moving_targets(tracks: pl.DataFrame, at_t: pl.DataFrame, proto: Protocol, c
         .filter((pl.col("n") == proto.history + proto.future)
                 & ((pl.col("dx") ** 2 + pl.col("dy") ** 2).sqrt() > cfg.min_travel_m))
     )
-    return (at_t.filter(pl.col("role") != "agent").join(full.select("scene", "agent"), on=["scene", "agent"])
+    return (at_t.filter(pl.col("role") != proto.target_role).join(full.select("scene", "agent"), on=["scene", "agent"])
             .select("scene", "agent", "frame"))
 
 

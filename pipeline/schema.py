@@ -9,12 +9,13 @@ Columns
 ========== ======== =======================================================================
 column     dtype    meaning (units)
 ========== ======== =======================================================================
-dataset    str      ``ngsim``, ``highd``, ``argoverse1``
+dataset    str      ``ngsim``, ``highd``, ``argoverse1``, ``argoverse2``
 scene      str      one recording (NGSIM file or Location+period, highD recording+direction,
                     one Argoverse scenario); scenes never share agents
 agent      int64    agent id, unique within the scene (NGSIM/highD: the source's vehicle id,
                     so id-based splits keep working; Argoverse: rank of TRACK_ID in the file)
-source_id  str      the source's own id when it is not an integer (Argoverse TRACK_ID), else null
+source_id  str      the source's own id when it is not an integer (Argoverse TRACK_ID / track_id),
+                    else null
 frame      int64    step index on the scene's regular grid at the canonical rate (``dt_s``)
 t          float64  time of the frame, seconds since the scene's frame 0 = ``frame * dt_s``
 x, y       float64  position in metres. Highway data (NGSIM, highD): x longitudinal, positive in
@@ -28,13 +29,30 @@ available  int64    the first frame at which the row's values are known: ``frame
                     rule of :mod:`mftraj.pipeline.impute`)
 segment    int32    continuous piece of the agent's track; a gap longer than the imputation
                     limit starts a new segment instead of being bridged
-agent_type str      ``car``, ``truck``, ``motorcycle``, ``vehicle`` (class unknown)
-role       str      ``agent`` (Argoverse's AGENT), ``av`` (the recording vehicle), ``other``
+agent_type str      ``car``, ``truck``, ``motorcycle``, ``vehicle`` (class unknown); Argoverse 2
+                    keeps its object_type: also ``pedestrian``, ``motorcyclist``, ``cyclist``,
+                    ``bus``, ``riderless_bicycle``, ``unknown`` and the non-agents ``static``,
+                    ``background``, ``construction`` (:data:`STATIC_TYPES`)
+role       str      ``agent`` (Argoverse 1's AGENT), ``av`` (the recording vehicle), ``other``;
+                    Argoverse 2's object_category: ``focal``, ``scored``, ``unscored``,
+                    ``fragment`` (the AV is ``av`` whatever its category)
 lane       int16    the source's lane id, numbered as the source does (NGSIM US-101 lanes >= 6
                     merged into 6; highD ids grow to the driver's left in the upper direction);
                     adjacent lanes differ by 1; null if none
 length     float32  vehicle length along its heading (m); null if the source has none
 width      float32  vehicle width (m); null if the source has none
+========== ======== =======================================================================
+
+Optional columns
+----------------
+Present only in the tables of an adapter that provides them (today Argoverse 2), after the
+columns above and in this order; every other dataset's table, and so every byte it writes, is
+exactly the one above. Stages carry them through (imputed rows get nulls: a heading cannot be
+interpolated across its wrap and a finite difference would not be causal).
+
+========== ======== =======================================================================
+heading    float64  yaw in the city frame (rad), as the source gives it
+vx, vy     float64  velocity in the city frame (m/s), as the source gives it
 ========== ======== =======================================================================
 
 Sorted by (scene, agent, frame); (scene, agent, frame) is unique.
@@ -64,10 +82,18 @@ TRACK_SCHEMA: dict[str, pl.DataType] = {
     "width": pl.Float32(),
 }
 TRACK_COLUMNS: list[str] = list(TRACK_SCHEMA)
+OPTIONAL_SCHEMA: dict[str, pl.DataType] = {"heading": pl.Float64(), "vx": pl.Float64(), "vy": pl.Float64()}
 SORT_KEY: list[str] = ["scene", "agent", "frame"]
-AGENT_TYPES = ("car", "truck", "motorcycle", "vehicle")
-ROLES = ("agent", "av", "other")
+STATIC_TYPES = ("static", "background", "construction")  # Argoverse 2 objects that are not agents
+AGENT_TYPES = ("car", "truck", "motorcycle", "vehicle", "pedestrian", "motorcyclist", "cyclist", "bus",
+               "riderless_bicycle", "unknown", *STATIC_TYPES)
+ROLES = ("agent", "av", "other", "focal", "scored", "unscored", "fragment")
 FEET_TO_M = 0.3048
+
+
+def schema_of(df: pl.DataFrame) -> dict[str, pl.DataType]:
+    """The canonical columns of ``df``: :data:`TRACK_SCHEMA` plus the optional columns it has."""
+    return {**TRACK_SCHEMA, **{c: dt for c, dt in OPTIONAL_SCHEMA.items() if c in df.columns}}
 
 
 def frame_time(frame: pl.Expr, rate_hz: float) -> pl.Expr:
@@ -101,7 +127,7 @@ def conform(df: pl.DataFrame) -> pl.DataFrame:
     missing = {k: v.alias(k) for k, v in defaults.items() if k not in df.columns}
     if missing:
         df = df.with_columns(**missing)
-    df = df.select(pl.col(c).cast(dt) for c, dt in TRACK_SCHEMA.items())
+    df = df.select(pl.col(c).cast(dt) for c, dt in schema_of(df).items())
     return df if is_strictly_sorted(df) else df.sort(SORT_KEY)
 
 
@@ -122,12 +148,13 @@ def is_strictly_sorted(df: pl.DataFrame) -> bool:
 def validate_tracks(df: pl.DataFrame, source: str = "tracks") -> pl.DataFrame:
     """Check that ``df`` is a canonical track table; raise :class:`InputError` naming the problem.
 
-    Checks the exact columns and dtypes, the sort order, uniqueness of (scene, agent, frame),
+    Checks the exact columns (optional ones in their place) and dtypes, the sort order, uniqueness of (scene, agent, frame),
     finite coordinates and times, and the enumerated values. Returns ``df`` unchanged.
     """
-    if list(df.schema) != TRACK_COLUMNS:
-        raise InputError(f"{source}: columns {list(df.schema)} are not the canonical {TRACK_COLUMNS}")
-    for col, dt in TRACK_SCHEMA.items():
+    want = schema_of(df)
+    if list(df.schema) != list(want):
+        raise InputError(f"{source}: columns {list(df.schema)} are not the canonical {list(want)}")
+    for col, dt in want.items():
         if df.schema[col] != dt:
             raise InputError(f"{source}: column {col} has dtype {df.schema[col]}, expected {dt}")
     if df.height == 0:

@@ -20,8 +20,8 @@ import importlib
 from dataclasses import dataclass
 from types import ModuleType
 
-ADAPTERS = {"ngsim": "ngsim", "highd": "highd", "argoverse1": "argoverse1"}
-ALIASES = {"argoverse": "argoverse1", "av1": "argoverse1"}
+ADAPTERS = {"ngsim": "ngsim", "highd": "highd", "argoverse1": "argoverse1", "argoverse2": "argoverse2"}
+ALIASES = {"argoverse": "argoverse1", "av1": "argoverse1", "av2": "argoverse2"}
 
 
 def canonical_name(dataset: str) -> str:

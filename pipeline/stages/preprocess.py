@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 
 STAGES = {"parse": "parsed", "tracks": "tracks", "features": "features", "samples": "samples"}  # in order
 STAGE_VERSION = {"parse": 1, "tracks": 1, "features": KERNEL_VERSION, "samples": 1}  # bump on output change
-DEFAULT_CHUNK_SCENES = {"ngsim": 1, "highd": 1, "argoverse1": 256}
+DEFAULT_CHUNK_SCENES = {"ngsim": 1, "highd": 1, "argoverse1": 256, "argoverse2": 256}
 
 
 @dataclass(frozen=True)
@@ -211,7 +211,7 @@ def run_preprocess(
 
     Parameters
     ----------
-    dataset : ``ngsim``, ``highd`` or ``argoverse1``.
+    dataset : ``ngsim``, ``highd``, ``argoverse1`` or ``argoverse2``.
     raw_dir, out_dir : the raw folder and the output folder (created if needed).
     cfg : the stage configs (defaults if None); ``cfg.parse.dataset`` is overwritten by ``dataset``.
     workers : processes working on chunks at once (default: the machine's cores); outputs do not

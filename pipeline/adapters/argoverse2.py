@@ -1,0 +1,300 @@
+"""The Argoverse 2 motion-forecasting adapter: one scenario Parquet file -> one canonical scene.
+
+This module owns the Argoverse 2 raw layout: ``<split>/<scenario_id>/scenario_<scenario_id>.parquet``
+beside ``log_map_archive_<scenario_id>.json`` (the vector map; mftraj is map-free, so it is never
+read, and a scenario without it is fine), 10 Hz, ``timestep`` 0..109 in train/val (50 observed +
+60 to predict), 0..49 in test. Timesteps already are a regular step grid, so ``frame`` is the
+timestep itself; track ids (numeric strings and ``"AV"``) become integer agents by rank, as for
+Argoverse 1. ``object_type`` is kept as ``agent_type``, ``object_category`` becomes the ``role``,
+and heading and velocity go into the schema's optional columns. Each file is one pyarrow read of
+the columns used plus one polars pass of checks; no Python runs per row. No ``av2`` package.
+
+Checked on the official API's test scenario ``0a1e6f0a-1817-4a98-b02e-db8c9327d151`` (av2-api
+commit b7321d1, written by fastparquet; see shared/data/argoverse2-scenario/PROVENANCE.md), i.e.
+the motion-forecasting release as the av2 API reads it since its 2023 re-release of the data.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from pathlib import Path, PurePosixPath
+
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ...config import ParseConfig
+from ..rawio import check_columns, identify_header
+from ..schema import InputError, conform, frame_time, validate_tracks
+from . import SceneRef
+
+RATE_HZ = 10.0
+DATASET = "argoverse2"
+LABEL = "Argoverse 2 scenario"  # = manifest title + file role
+OBSERVED_STEPS = 50  # 5 s of history: what every focal track has in full
+TOTAL_STEPS = 110  # 11 s in train/val; test files hold the first OBSERVED_STEPS only
+# The columns of a scenario file, with the kind of dtype each must have ("float" accepts integers).
+COLUMNS: dict[str, str] = {
+    "observed": "bool",  # timestep < 50; redundant with timestep and not kept
+    "track_id": "str",
+    "object_type": "str",
+    "object_category": "int",
+    "timestep": "int",
+    "position_x": "float",  # m, city frame
+    "position_y": "float",
+    "heading": "float",  # rad
+    "velocity_x": "float",  # m/s
+    "velocity_y": "float",
+    "scenario_id": "str",
+    "start_timestamp": "float",  # ns
+    "end_timestamp": "float",  # ns
+    "num_timestamps": "int",
+    "focal_track_id": "str",
+    "city": "str",
+}
+OPTIONAL_COLUMNS: dict[str, str] = {"map_id": "int", "slice_id": "str"}  # not in every release
+OBJECT_TYPES = ("vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
+                "construction", "riderless_bicycle", "unknown")
+ROLE = {0: "fragment", 1: "unscored", 2: "scored", 3: "focal"}  # object_category -> role
+AV_ID = "AV"
+PARQUET_MAGIC = b"PAR1"
+READ = ["track_id", "object_type", "object_category", "timestep", "position_x", "position_y", "heading",
+        "velocity_x", "velocity_y", "scenario_id", "start_timestamp", "num_timestamps", "focal_track_id", "city"]
+
+_FIRST_DISTINCT = pl.struct("track_id", "timestep").is_first_distinct()
+_SUMMARY = [
+    (~pl.col("position_x").is_finite()).any().alias("bad_x"),
+    (~pl.col("position_y").is_finite()).any().alias("bad_y"),
+    (~pl.col("object_type").is_in(list(OBJECT_TYPES))).any().alias("bad_type"),
+    (~pl.col("object_category").is_in(list(ROLE))).any().alias("bad_category"),
+    (~pl.col("timestep").is_between(0, TOTAL_STEPS - 1)).any().alias("bad_step"),
+    pl.col("scenario_id").n_unique().alias("scenario_ids"),
+    pl.col("focal_track_id").n_unique().alias("focal_ids"),
+    pl.col("city").n_unique().alias("cities"),
+    pl.col("track_id").n_unique().alias("tracks"),
+    pl.struct("track_id", "object_type", "object_category").n_unique().alias("track_kinds"),
+    pl.col("track_id").filter(pl.col("object_category") == 3).unique().sort().implode().alias("focal_tracks"),
+    (~_FIRST_DISTINCT).sum().alias("dups"),
+    pl.col("timestep").max().alias("last_step"),
+    pl.col("scenario_id").first(),
+    pl.col("focal_track_id").first(),
+    pl.col("city").first(),
+    pl.col("start_timestamp").first(),
+    pl.col("num_timestamps").first(),
+]
+_FRAME = pl.col("timestep")
+_CANONICAL = [
+    (pl.col("track_id").rank("dense") - 1).cast(pl.Int64).alias("agent"),
+    pl.col("track_id").alias("source_id"),
+    _FRAME.alias("frame"),
+    frame_time(_FRAME, RATE_HZ).alias("t"),
+    pl.col("position_x").alias("x"),
+    pl.col("position_y").alias("y"),
+    pl.lit(True).alias("observed"),
+    _FRAME.alias("available"),
+    pl.lit(0, pl.Int32).alias("segment"),
+    pl.col("object_type").alias("agent_type"),
+    pl.when(pl.col("track_id") == AV_ID)
+    .then(pl.lit("av"))
+    .otherwise(pl.col("object_category").replace_strict(ROLE, return_dtype=pl.String))
+    .alias("role"),
+    pl.lit(None, pl.Int16).alias("lane"),
+    pl.lit(None, pl.Float32).alias("length"),
+    pl.lit(None, pl.Float32).alias("width"),
+    pl.col("heading").alias("heading"),
+    pl.col("velocity_x").alias("vx"),
+    pl.col("velocity_y").alias("vy"),
+]
+
+
+def _check_rate(cfg: ParseConfig) -> None:
+    if cfg.rate_hz is not None and cfg.rate_hz != RATE_HZ:
+        raise ValueError(f"Argoverse 2 is read at its {RATE_HZ:g} Hz step grid only, not rate_hz={cfg.rate_hz}")
+
+
+def _scenario_id(file_name: str, prefix: str, suffix: str) -> str | None:
+    if file_name.startswith(prefix) and file_name.endswith(suffix) and len(file_name) > len(prefix) + len(suffix):
+        return file_name[len(prefix) : -len(suffix)]
+    return None
+
+
+def list_scenes(raw_dir: Path, cfg: ParseConfig) -> list[SceneRef]:
+    """One scene per ``scenario_<id>.parquet`` under ``raw_dir`` (recursive; hidden entries skipped).
+
+    The scene name is ``<id>``. Reads no file. Raises :class:`InputError` for a map
+    ``log_map_archive_<id>.json`` without its ``scenario_<id>.parquet`` beside it, for a scenario
+    folder (a folder without sub-folders, other than a ``train``/``val``/``test`` folder) that holds
+    no scenario file, and for two files of one scenario id.
+    """
+    _check_rate(cfg)
+    raw_dir = Path(raw_dir)
+    if not raw_dir.is_dir():
+        raise InputError(f"{raw_dir}: raw folder does not exist")
+    rels: list[PurePosixPath] = []
+    # os.walk's DirEntry types avoid one stat() per file, which matters at 250k scenario folders.
+    for root, dirs, files in os.walk(raw_dir):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        base = PurePosixPath(Path(root).relative_to(raw_dir).as_posix())
+        ids = {i for f in files if (i := _scenario_id(f, "scenario_", ".parquet"))}
+        for f in sorted(files):
+            map_id = _scenario_id(f, "log_map_archive_", ".json")
+            if map_id is not None and map_id not in ids:
+                raise InputError(f"{raw_dir / base / f}: map without its scenario file scenario_{map_id}.parquet")
+        if not ids and not dirs and root != str(raw_dir) and base.name.lower() not in ("train", "val", "test"):
+            raise InputError(f"{raw_dir / base}: scenario folder without its scenario_{base.name}.parquet")
+        rels += [base / f"scenario_{i}.parquet" for i in sorted(ids)]
+    if not rels:
+        raise InputError(f"{raw_dir}: no Argoverse 2 scenario files (<split>/<id>/scenario_<id>.parquet)")
+    names = Counter(_scenario_id(r.name, "scenario_", ".parquet") for r in rels)
+    clash = sorted(n for n, k in names.items() if k > 1)
+    if clash:
+        raise InputError(f"{raw_dir}: scenario {clash[0]!r} is in two folders; keep one")
+    return sorted((SceneRef(_scenario_id(r.name, "scenario_", ".parquet"), (r.as_posix(),)) for r in rels),
+                  key=lambda ref: ref.name)
+
+
+def read_scene(raw_dir: Path, ref: SceneRef, cfg: ParseConfig) -> tuple[pl.DataFrame, dict]:
+    """The scene of ``ref`` as the canonical table, and its stats (see :func:`read_argoverse2`)."""
+    _check_rate(cfg)
+    return read_argoverse2(Path(raw_dir) / ref.files[0], ref.name)
+
+
+def _not_parquet(path: Path, head: bytes) -> str:
+    """Why a file that pyarrow cannot open is not a scenario: a CSV (whose?), cut off, or other."""
+    if head.startswith(PARQUET_MAGIC):
+        return f"{path}: truncated or corrupt Parquet file (no valid footer)"
+    text = head.split(b"\n", 1)[0].decode("utf-8", "replace").lstrip("\ufeff").rstrip("\r")
+    if text.isprintable() and "," in text:
+        seen = identify_header(text.split(","))
+        what = f"the header of an {seen} file" if seen else f"a text header {text[:60]!r}"
+        return f"{path}: not a Parquet file: it starts with {what}, not an {LABEL}"
+    return f"{path}: not a Parquet file (an {LABEL} is scenario_<id>.parquet)"
+
+
+def _read_table(path: Path) -> pl.DataFrame:
+    """The columns of ``READ`` of one scenario file, after checking its schema; one-line errors."""
+    try:
+        schema = pq.read_schema(path)
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except OSError as e:
+        if isinstance(e, pa.ArrowException):
+            with open(path, "rb") as f:
+                raise InputError(_not_parquet(path, f.read(256))) from None
+        raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
+    names = list(schema.names)
+    expected = list(COLUMNS) + [c for c in OPTIONAL_COLUMNS if c in names]
+    check_columns(path, names, expected, LABEL)
+    for name, kind in {**COLUMNS, **OPTIONAL_COLUMNS}.items():
+        if name not in names:
+            continue
+        t = schema.field(name).type
+        ok = {
+            "bool": pa.types.is_boolean(t),
+            "str": pa.types.is_string(t) or pa.types.is_large_string(t),
+            "int": pa.types.is_integer(t),
+            "float": pa.types.is_floating(t) or pa.types.is_integer(t),
+        }[kind]
+        if not ok:
+            want = {"bool": "a boolean", "str": "a string", "int": "an integer", "float": "a number"}[kind]
+            raise InputError(f"{path}: column {name} has type {t}, expected {want}")
+    try:
+        table = pq.read_table(path, columns=READ)
+    except (OSError, pa.ArrowException) as e:
+        raise InputError(f"{path}: truncated or corrupt Parquet file ({str(e).splitlines()[0]})") from None
+    df = pl.from_arrow(table)
+    nulls = [c for c in READ if df[c].null_count()]
+    if nulls:
+        row = df.with_row_index("row").filter(pl.col(nulls[0]).is_null())["row"][0]
+        raise InputError(f"{path}: row {row}, column {nulls[0]}: empty value")
+    return df.with_columns(
+        pl.col("object_category", "timestep", "num_timestamps").cast(pl.Int64),
+        pl.col("position_x", "position_y", "heading", "velocity_x", "velocity_y", "start_timestamp").cast(pl.Float64),
+    )
+
+
+def _raise_at_row(path: Path, df: pl.DataFrame, mask: pl.Expr, column: str, what: str) -> None:
+    hit = df.with_row_index("row").filter(mask).head(1)
+    if hit.height:
+        what = what.format(value=hit[column][0])
+        raise InputError(f"{path}: row {hit['row'][0]}, column {column}: {what}")
+
+
+def read_argoverse2(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
+    """Read one Argoverse 2 scenario file into the canonical track table.
+
+    Parameters
+    ----------
+    path : the ``scenario_<id>.parquet`` file.
+    scene : the scene name to write in the ``scene`` column (the scenario id).
+
+    Returns
+    -------
+    tracks : canonical table (``dataset`` = ``argoverse2``) with the optional ``heading, vx, vy``
+        columns; ``frame`` = timestep, ``t`` = frame / 10 s, ``agent`` = rank of track_id among the
+        sorted distinct track ids, ``source_id`` = track_id, ``x, y`` = position_x, position_y (m,
+        city frame), ``agent_type`` = object_type, ``role`` = focal / scored / unscored /
+        fragment from object_category (3 .. 0), ``av`` for track ``AV``.
+    stats : ``{"city", "scenario_id", "focal_track_id", "steps" (last timestep + 1), "num_timestamps",
+        "start_timestamp_ns", "map" (its log_map_archive JSON is beside it), "duplicates_dropped"}``.
+
+    Raises
+    ------
+    InputError
+        one line naming the file and, where it applies, the row (0-based, in file order) and
+        column: not a Parquet file (a CSV such as Argoverse 1's is named), a truncated file,
+        missing, extra or renamed columns, a column of the wrong type, an empty value, NaN or
+        infinite positions, an unknown object_type or object_category, a timestep outside 0..109,
+        two scenario ids, cities or focal ids in one file, a scenario id other than the file
+        name's, a track with two types or categories, not exactly one focal track (category 3)
+        or one that is not focal_track_id, a focal track with fewer than 50 observed steps.
+    """
+    df = _read_table(path)
+    q = df.select(_SUMMARY).row(0, named=True)
+    bad_rows = {
+        "bad_x": ("position_x", ~pl.col("position_x").is_finite(), "{value} is not a finite coordinate"),
+        "bad_y": ("position_y", ~pl.col("position_y").is_finite(), "{value} is not a finite coordinate"),
+        "bad_type": ("object_type", ~pl.col("object_type").is_in(list(OBJECT_TYPES)),
+                     f"unknown object_type {{value!r}} (expected one of {', '.join(OBJECT_TYPES)})"),
+        "bad_category": ("object_category", ~pl.col("object_category").is_in(list(ROLE)),
+                         "object_category {value} is not 0 (fragment) .. 3 (focal)"),
+        "bad_step": ("timestep", ~pl.col("timestep").is_between(0, TOTAL_STEPS - 1),
+                     f"timestep {{value}} is outside 0..{TOTAL_STEPS - 1}"),
+    }  # fmt: skip
+    for flag, (col, mask, what) in bad_rows.items():
+        if q[flag]:
+            _raise_at_row(path, df, mask, col, what)
+    for n, col in (("scenario_ids", "scenario_id"), ("focal_ids", "focal_track_id"), ("cities", "city")):
+        if q[n] > 1:
+            _raise_at_row(path, df, pl.col(col) != q[col], col, f"{{value!r}} after {q[col]!r}: one per scenario")
+    file_id = _scenario_id(path.name, "scenario_", ".parquet")
+    if file_id is not None and q["scenario_id"] != file_id:
+        raise InputError(f"{path}: column scenario_id: {q['scenario_id']!r} is not the file's scenario {file_id!r}")
+    if q["track_kinds"] != q["tracks"]:
+        first = pl.struct("object_type", "object_category").first().over("track_id")
+        _raise_at_row(path, df, pl.struct("object_type", "object_category") != first, "track_id",
+                      "track {value!r} had another object_type or object_category earlier in the file")
+    focal = q["focal_tracks"]
+    if len(focal) != 1:
+        raise InputError(f"{path}: column object_category: {len(focal)} focal tracks (category 3); "
+                         "an Argoverse 2 scenario has exactly one")
+    if focal[0] != q["focal_track_id"]:
+        raise InputError(f"{path}: column focal_track_id: {q['focal_track_id']!r}, but the focal track is {focal[0]!r}")
+    seen = df.filter((pl.col("track_id") == focal[0]) & (pl.col("timestep") < OBSERVED_STEPS))["timestep"].n_unique()
+    if seen < OBSERVED_STEPS:
+        raise InputError(f"{path}: focal track {focal[0]!r} has {seen} of the {OBSERVED_STEPS} observed steps "
+                         f"(timesteps 0..{OBSERVED_STEPS - 1})")
+
+    if q["dups"]:
+        df = df.filter(_FIRST_DISTINCT)  # keep the first of each duplicated (track_id, timestep)
+    out = df.select(pl.lit(DATASET).alias("dataset"), pl.lit(scene).alias("scene"), *_CANONICAL)
+    tracks = validate_tracks(conform(out), str(path))
+    stats = {
+        "city": q["city"], "scenario_id": q["scenario_id"], "focal_track_id": q["focal_track_id"],
+        "steps": q["last_step"] + 1, "num_timestamps": q["num_timestamps"],
+        "start_timestamp_ns": q["start_timestamp"],
+        "map": (path.parent / f"log_map_archive_{file_id or scene}.json").is_file(),
+        "duplicates_dropped": q["dups"],
+    }  # fmt: skip
+    return tracks, stats
