@@ -178,10 +178,10 @@ def _read_table(path: Path) -> pl.DataFrame:
         schema = pq.read_schema(path)
     except FileNotFoundError:
         raise InputError(f"{path}: file not found") from None
+    except pa.ArrowException:  # not Parquet, or no valid footer: say which
+        with open(path, "rb") as f:
+            raise InputError(_not_parquet(path, f.read(256))) from None
     except OSError as e:
-        if isinstance(e, pa.ArrowException):
-            with open(path, "rb") as f:
-                raise InputError(_not_parquet(path, f.read(256))) from None
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
     names = list(schema.names)
     expected = list(COLUMNS) + [c for c in OPTIONAL_COLUMNS if c in names]

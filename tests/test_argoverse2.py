@@ -1,0 +1,332 @@
+"""Argoverse 2: the real scenario (../shared/data/argoverse2-scenario) row for row against pyarrow,
+every kind of bad input, graph nodes against networkx, the focal-track protocol, and generated
+folders (``synth argoverse2``) through preprocess and evaluate. Raw folders are laid out in tmp_path."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig, PreprocessConfig, SamplesConfig, config_hash
+from mftraj.pipeline.adapters import argoverse2 as av2
+from mftraj.pipeline.adapters import canonical_name
+from mftraj.pipeline.features import compute_centralities, compute_features
+from mftraj.pipeline.impute import compute_imputed
+from mftraj.pipeline.rawio import load_manifest
+from mftraj.pipeline.samples import compute_samples, resolve, scene_splits
+from mftraj.pipeline.schema import STATIC_TYPES, TRACK_COLUMNS, InputError, validate_tracks
+from mftraj.pipeline.stages.preprocess import run_preprocess
+from mftraj.pipeline.synth.argoverse2 import write_argoverse2
+from test_kernels import assert_matches_oracle, oracle_centralities
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse2-scenario"
+SID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+REAL_PARQUET = REAL / f"scenario_{SID}.parquet"
+CFG = ParseConfig(dataset="argoverse2")
+
+
+def lay_out(root: Path, split: str = "val", sid: str = SID, table: pa.Table | None = None, map_file: bool = True) -> Path:
+    """``root/<split>/<sid>/`` with the real scenario (symlinked) or ``table`` written there."""
+    folder = root / split / sid
+    folder.mkdir(parents=True, exist_ok=True)
+    if table is None:
+        os.symlink(REAL_PARQUET, folder / f"scenario_{sid}.parquet")
+    else:
+        pq.write_table(table, folder / f"scenario_{sid}.parquet")
+    if map_file:
+        os.symlink(REAL / f"log_map_archive_{SID}.json", folder / f"log_map_archive_{sid}.json")
+    return root
+
+
+def read_one(root: Path) -> tuple[pl.DataFrame, dict]:
+    (ref,) = av2.list_scenes(root, CFG)
+    return av2.read_scene(root, ref, CFG)
+
+
+@pytest.fixture(scope="module")
+def real_table() -> pa.Table:
+    return pq.read_table(REAL_PARQUET)
+
+
+# ------------------------------------------------------------------------------ the real file
+
+
+def test_real_scenario_parses_row_for_row(tmp_path, real_table) -> None:
+    df, stats = read_one(lay_out(tmp_path))
+    src = real_table
+    tid = np.asarray(src.column("track_id").to_pylist(), dtype=object).astype(str)
+    step = src.column("timestep").to_numpy()
+    _, agent = np.unique(tid, return_inverse=True)
+    order = np.lexsort((step, agent))
+    assert df.height == src.num_rows == 2434  # no duplicates in the real file: every row kept
+    assert list(df.columns) == [*TRACK_COLUMNS, "heading", "vx", "vy"]
+    np.testing.assert_array_equal(df["agent"].to_numpy(), agent[order])
+    np.testing.assert_array_equal(df["source_id"].to_numpy().astype(str), tid[order])
+    np.testing.assert_array_equal(df["frame"].to_numpy(), step[order])
+    np.testing.assert_array_equal(df["t"].to_numpy(), step[order] / 10)
+    for ours, theirs in (("x", "position_x"), ("y", "position_y"), ("heading", "heading"),
+                         ("vx", "velocity_x"), ("vy", "velocity_y")):
+        np.testing.assert_array_equal(df[ours].to_numpy(), src.column(theirs).to_numpy()[order])  # exact
+    cat = src.column("object_category").to_numpy()[order]
+    want_role = np.where(tid[order] == "AV", "av", np.array(["fragment", "unscored", "scored", "focal"])[cat])
+    np.testing.assert_array_equal(df["role"].to_numpy().astype(str), want_role)
+    kind = np.asarray(src.column("object_type").to_pylist(), dtype=object).astype(str)[order]
+    np.testing.assert_array_equal(df["agent_type"].to_numpy().astype(str), kind)
+    focal = df.filter(pl.col("role") == "focal")
+    assert focal.height == 110 and focal["source_id"].unique().to_list() == ["138951"]
+    assert focal["frame"].to_list() == list(range(110))
+    assert stats == {"city": "austin", "scenario_id": SID, "focal_track_id": "138951", "steps": 110,
+                     "num_timestamps": 110, "start_timestamp_ns": src.column("start_timestamp")[0].as_py(),
+                     "map": True, "duplicates_dropped": 0}
+    validate_tracks(df)
+
+
+def test_map_is_optional_and_listing_names_the_scenario(tmp_path) -> None:
+    root = lay_out(tmp_path, map_file=False)
+    (ref,) = av2.list_scenes(root, CFG)
+    assert ref.name == SID and ref.files == (f"val/{SID}/scenario_{SID}.parquet",)
+    _, stats = av2.read_scene(root, ref, CFG)
+    assert stats["map"] is False
+    assert canonical_name("av2") == "argoverse2"
+
+
+def test_data_manifest_lists_the_adapters_columns() -> None:
+    man = load_manifest("argoverse2")
+    (layout,) = man["layouts"]
+    scen = next(f for f in layout["files"] if f["role"] == "scenario")
+    assert [c["name"] for c in scen["columns"]] == [*av2.COLUMNS, *av2.OPTIONAL_COLUMNS]
+    assert [c["name"] for c in scen["columns"] if c.get("optional")] == list(av2.OPTIONAL_COLUMNS)
+    assert man["protocol"]["observed_steps"] == av2.OBSERVED_STEPS
+    assert man["protocol"]["observed_steps"] + man["protocol"]["predicted_steps"] == av2.TOTAL_STEPS
+
+
+# ------------------------------------------------------------------------------ bad input
+
+
+def _set(table: pa.Table, name: str, values) -> pa.Table:
+    return table.set_column(table.schema.get_field_index(name), name, values)
+
+
+def _focal_mask(table: pa.Table) -> np.ndarray:
+    return table.column("object_category").to_numpy() == 3
+
+
+def _bad_tables(t: pa.Table) -> dict[str, tuple[pa.Table, str]]:
+    x = t.column("position_x").to_numpy().copy()
+    x[7] = np.nan
+    step = t.column("timestep").to_numpy().copy()
+    step[3] = 110
+    cat = t.column("object_category").to_numpy().copy()
+    cat[_focal_mask(t)] = 2
+    focal_obs = _focal_mask(t) & (t.column("timestep").to_numpy() == 20)
+    return {
+        "renamed column": (t.rename_columns(["x" if c == "position_x" else c for c in t.column_names]),
+                           r"missing columns \['position_x'\]; extra columns \['x'\]"),
+        "missing column": (t.drop(["heading"]), r"missing columns \['heading'\]"),
+        "wrong type": (_set(t, "timestep", pa.array(step.astype(str))), "column timestep has type string, expected an integer"),
+        "non-finite": (_set(t, "position_x", pa.array(x)), "row 7, column position_x: nan is not a finite coordinate"),
+        "timestep": (_set(t, "timestep", pa.array(step)), "row 3, column timestep: timestep 110 is outside 0..109"),
+        "no focal": (_set(t, "object_category", pa.array(cat)), "0 focal tracks"),
+        "short focal": (t.filter(pa.array(~focal_obs)), "focal track '138951' has 49 of the 50 observed steps"),
+        "empty value": (_set(t, "track_id", pa.array([None] + t.column("track_id").to_pylist()[1:], pa.string())),
+                        "row 0, column track_id: empty value"),
+    }
+
+
+@pytest.mark.parametrize("case", ["renamed column", "missing column", "wrong type", "non-finite", "timestep",
+                                  "no focal", "short focal", "empty value"])
+def test_bad_scenarios_are_one_line_errors(tmp_path, real_table, case) -> None:
+    table, msg = _bad_tables(real_table)[case]
+    root = lay_out(tmp_path, table=table)
+    with pytest.raises(InputError, match=msg) as e:
+        read_one(root)
+    assert str(e.value).startswith(str(root / "val" / SID / f"scenario_{SID}.parquet"))
+    assert "\n" not in str(e.value)
+
+
+def test_foreign_and_broken_files(tmp_path, real_table) -> None:
+    path = tmp_path / "val" / SID / f"scenario_{SID}.parquet"
+    path.parent.mkdir(parents=True)
+    # an Argoverse 1 CSV renamed
+    path.write_text("TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n315969904.2,00000000-0000-0000-0000-000000000000,AV,1.0,2.0,PIT\n")
+    with pytest.raises(InputError, match=f"{path}: not a Parquet file: it starts with the header of an Argoverse 1 scenario file"):
+        read_one(tmp_path)
+    # another parquet (a canonical track table)
+    pq.write_table(pa.table({"scene": ["a"], "agent": [1], "x": [0.0], "y": [0.0]}), path)
+    with pytest.raises(InputError, match=f"{path}: line 1: missing columns"):
+        read_one(tmp_path)
+    # a truncated download
+    data = REAL_PARQUET.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match=f"{path}: truncated or corrupt Parquet file"):
+        read_one(tmp_path)
+    # another scenario's file under this scenario's name
+    ids = pa.array(["0" * 8 + SID[8:]] * real_table.num_rows)
+    pq.write_table(_set(real_table, "scenario_id", ids), path)
+    with pytest.raises(InputError, match="is not the file's scenario"):
+        read_one(tmp_path)
+
+
+def test_folders_without_their_parquet(tmp_path) -> None:
+    folder = tmp_path / "a" / "train" / SID
+    folder.mkdir(parents=True)
+    os.symlink(REAL / f"log_map_archive_{SID}.json", folder / f"log_map_archive_{SID}.json")
+    with pytest.raises(InputError, match=f"log_map_archive_{SID}.json: map without its scenario file"):
+        av2.list_scenes(tmp_path / "a", CFG)
+    empty = tmp_path / "b" / "train" / "some-scenario"
+    empty.mkdir(parents=True)
+    lay_out(tmp_path / "b", split="train", sid=SID)
+    with pytest.raises(InputError, match=f"{empty}: scenario folder without its scenario_some-scenario.parquet"):
+        av2.list_scenes(tmp_path / "b", CFG)
+    lay_out(tmp_path / "c", split="train")
+    lay_out(tmp_path / "c", split="val")
+    with pytest.raises(InputError, match=f"scenario '{SID}' is in two folders"):
+        av2.list_scenes(tmp_path / "c", CFG)
+
+
+def test_duplicated_rows_keep_the_first(tmp_path, real_table) -> None:
+    dup = real_table.slice(5, 1)
+    dup = _set(dup, "position_x", pa.array([123.0]))
+    df, stats = read_one(lay_out(tmp_path, table=pa.concat_tables([real_table, dup])))
+    assert stats["duplicates_dropped"] == 1 and df.height == real_table.num_rows
+    row = real_table.slice(5, 1).to_pylist()[0]
+    kept = df.filter((pl.col("source_id") == row["track_id"]) & (pl.col("frame") == row["timestep"]))
+    assert kept["x"].to_list() == [row["position_x"]]
+
+
+def test_bad_scenario_leaves_earlier_outputs_intact(tmp_path, real_table) -> None:
+    raw = tmp_path / "raw"
+    write_argoverse2(raw, 6, seed=3)
+    out = tmp_path / "out"
+    run_preprocess("av2", raw, out, workers=1, progress=False)
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file() and ".cache" not in p.parts}
+    table, _ = _bad_tables(real_table)["non-finite"]
+    lay_out(raw, split="train", table=table)
+    with pytest.raises(InputError, match=f"scenario_{SID}.parquet: row 7, column position_x"):
+        run_preprocess("av2", raw, out, workers=1, progress=False)
+    for p, data in before.items():
+        assert p.read_bytes() == data, p
+
+
+# ------------------------------------------------------------------------------ features
+
+
+def _tracks(root: Path) -> pl.DataFrame:
+    parts = [av2.read_scene(root, ref, CFG)[0] for ref in av2.list_scenes(root, CFG)]
+    return validate_tracks(compute_imputed(pl.concat(parts), ImputeConfig(), av2.RATE_HZ))
+
+
+def test_graph_nodes_are_the_dynamic_agents_and_match_networkx(tmp_path) -> None:
+    tracks = _tracks(lay_out(tmp_path))
+    cfg = FeaturesConfig()
+    obs = tracks.filter(pl.col("observed") & ~pl.col("agent_type").is_in(list(STATIC_TYPES)))
+    obs = obs.sort("scene", "frame", "agent")
+    ours = compute_centralities(obs, cfg)
+    for frame in (0, 25, 49, 80, 109):
+        rows = (obs["frame"] == frame).to_numpy()
+        pos = obs.filter(pl.Series(rows)).select("x", "y").to_numpy()
+        ref, _, eig_atol = oracle_centralities(pos, cfg.radius_m, 0, cfg.d_min_m, cfg.katz_alpha_rel, lattice=False)
+        assert 15 <= len(pos) <= 30
+        assert_matches_oracle(ours[rows], ref, eig_atol)
+    feats = compute_features(tracks, cfg)
+    static = tracks["agent_type"].is_in(list(STATIC_TYPES)).to_numpy()
+    assert static.sum() == 167 + 22  # the real file's static and background rows
+    assert np.all(feats.select(pl.exclude("scene", "agent", "frame", "available")).to_numpy()[static] == 0.0)
+    # with every object a node, the static ones change their neighbours' centralities
+    every = compute_features(tracks, FeaturesConfig(node_types="all"))
+    assert not every.equals(feats)
+    assert np.any(every.select("bci_degree").to_numpy()[static] != 0)
+
+
+def test_node_types_leave_other_datasets_and_their_keys_unchanged(argo_out) -> None:
+    tracks = pl.read_parquet(sorted((argo_out / "tracks").glob("*.parquet"))[0])
+    assert compute_features(tracks, FeaturesConfig()).equals(compute_features(tracks, FeaturesConfig(node_types="all")))
+    # the default is left out of the cache key: outputs cached before the option existed stay valid
+    assert "node_types" not in json.dumps(config_hash.__globals__["to_dict"](FeaturesConfig()))
+    assert config_hash(FeaturesConfig()) != config_hash(FeaturesConfig(node_types="all"))
+
+
+# ------------------------------------------------------------------------------ samples
+
+
+def test_focal_track_at_step_49_and_scored_training_targets(tmp_path, real_table) -> None:
+    lay_out(tmp_path, split="val")
+    other = _set(real_table, "scenario_id", pa.array(["11111111" + SID[8:]] * real_table.num_rows))
+    lay_out(tmp_path, split="train", sid="11111111" + SID[8:], table=other)
+    tracks = _tracks(tmp_path)
+    refs = av2.list_scenes(tmp_path, CFG)
+    for targets, want in (("agent", {"focal"}), ("scored", {"focal", "scored"})):
+        scfg = SamplesConfig(train_targets=targets)
+        proto = resolve(scfg, "argoverse2", 10.0)
+        assert (proto.history, proto.future, proto.target_role) == (50, 60, "focal")
+        splits = scene_splits({r.name: list(r.files) for r in refs}, proto, scfg)
+        s = compute_samples(tracks, proto, scfg, splits)
+        roles = s.join(tracks.select("scene", "agent", "frame", "role"), on=["scene", "agent", "frame"])
+        assert set(roles["frame"]) == {49} and set(roles["n_future"]) == {60}
+        assert set(roles.filter(pl.col("split") == "train")["role"]) == want
+        assert set(roles.filter(pl.col("split") == "val")["role"]) == {"focal"}  # never scored outside train
+        # neighbours: actors seen at some step <= 49 within 50 m of the focal track at 49
+        seen = tracks.filter((pl.col("scene") == SID) & (pl.col("available") <= 49))
+        last = seen.group_by("agent").agg(pl.col("x").last(), pl.col("y").last())
+        tgt = s.filter((pl.col("scene") == SID))
+        fx, fy = last.filter(pl.col("agent") == tgt["agent"][0]).select("x", "y").row(0)
+        near = last.filter(((pl.col("x") - fx) ** 2 + (pl.col("y") - fy) ** 2 <= 50.0**2) & (pl.col("agent") != tgt["agent"][0]))
+        assert set(tgt["neighbours"][0].to_list()) == set(near["agent"].to_list())
+    with pytest.raises(ValueError, match="scored is for Argoverse 2"):
+        resolve(SamplesConfig(train_targets="scored"), "argoverse1", 10.0)
+
+
+# ------------------------------------------------------------------------------ end to end
+
+
+def test_real_scenario_preprocesses_and_evaluates(tmp_path) -> None:
+    from mftraj.cli import app
+    from typer.testing import CliRunner
+
+    raw = tmp_path / "raw"
+    lay_out(raw, split="val")
+    write_argoverse2(raw / "gen", 40, seed=1, split_shares=(1.0, 0.0, 0.0))  # training scenes for the linear fit
+    out = tmp_path / "out"
+    runner = CliRunner()
+    res = runner.invoke(app, ["preprocess", "av2", str(raw), str(out), "--workers", "1", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["evaluate", str(out), "--split", "val", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "eval" / "baselines" / "metrics.json").read_text())
+    assert metrics["baseline_cv"]["n_samples"] == 1 and np.isfinite(metrics["baseline_cv"]["minFDE"])
+    res = runner.invoke(app, ["check", "argoverse2", str(raw)])
+    assert res.exit_code == 0 and res.output.strip().endswith("OK"), res.output
+
+
+def test_generated_folder_has_the_layout_and_preprocesses(tmp_path, real_table) -> None:
+    from mftraj.cli import app
+    from typer.testing import CliRunner
+
+    raw = tmp_path / "raw"
+    res = CliRunner().invoke(app, ["synth", "argoverse2", str(raw), "--scenarios", "300", "--seed", "5"])
+    assert res.exit_code == 0, res.output
+    files = sorted(raw.glob("*/*/scenario_*.parquet"))
+    assert len(files) == 300 and {f.parent.parent.name for f in files} == {"train", "val", "test"}
+    for f in files[:20]:
+        sid = f.parent.name
+        assert f.name == f"scenario_{sid}.parquet" and (f.parent / f"log_map_archive_{sid}.json").is_file()
+        t = pq.read_table(f)
+        assert [(x.name, x.type) for x in t.schema] == [(x.name, x.type) for x in real_table.schema]
+        assert pc.all(pc.equal(t.column("scenario_id"), sid)).as_py()
+    t = pl.read_parquet([f for f in files if f.parent.parent.name != "test"][:50])
+    per_scene = t.group_by("scenario_id").agg(tracks=pl.col("track_id").n_unique(), rows=pl.len())
+    assert 45 <= per_scene["tracks"].mean() <= 70 and 18 <= per_scene["rows"].mean() / 110 <= 26
+    out = tmp_path / "out"
+    done = run_preprocess("argoverse2", raw, out, workers=2, progress=False)
+    counts = {k: sum(c["samples"].get(k, 0) for c in done["chunks"]) for k in ("train", "val", "test")}
+    assert sum(counts.values()) == 300 and min(counts.values()) > 0
+    assert json.loads((out / "manifest.json").read_text())["dataset"] == "argoverse2"
+    shutil.rmtree(out)
