@@ -67,7 +67,7 @@ def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None =
     if dataset != ck["dataset"]:
         raise ValueError(f"{checkpoint}: trained on {ck['dataset']}, not {dataset} (give --dataset {ck['dataset']})")
     pcfg = from_dict(PreprocessConfig, ck["preprocess_config"])
-    if dataset == "argoverse1":  # new scenarios sit in any folder: no split to infer, all are predicted
+    if dataset in ("argoverse1", "argoverse2"):  # new scenarios sit in any folder: no split to infer, all are predicted
         pcfg = dataclasses.replace(pcfg, samples=dataclasses.replace(pcfg.samples, split="ordered", split_counts=(0, 0)))
     tmp = Path(tempfile.mkdtemp(prefix="mftraj-predict-"))
     try:

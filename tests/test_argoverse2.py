@@ -15,7 +15,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig, PreprocessConfig, SamplesConfig, config_hash
+from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig, SamplesConfig, config_hash
 from mftraj.pipeline.adapters import argoverse2 as av2
 from mftraj.pipeline.adapters import canonical_name
 from mftraj.pipeline.features import compute_centralities, compute_features
@@ -276,7 +276,7 @@ def test_focal_track_at_step_49_and_scored_training_targets(tmp_path, real_table
         # neighbours: actors seen at some step <= 49 within 50 m of the focal track at 49
         seen = tracks.filter((pl.col("scene") == SID) & (pl.col("available") <= 49))
         last = seen.group_by("agent").agg(pl.col("x").last(), pl.col("y").last())
-        tgt = s.filter((pl.col("scene") == SID))
+        tgt = s.filter(pl.col("scene") == SID)
         fx, fy = last.filter(pl.col("agent") == tgt["agent"][0]).select("x", "y").row(0)
         near = last.filter(((pl.col("x") - fx) ** 2 + (pl.col("y") - fy) ** 2 <= 50.0**2) & (pl.col("agent") != tgt["agent"][0]))
         assert set(tgt["neighbours"][0].to_list()) == set(near["agent"].to_list())

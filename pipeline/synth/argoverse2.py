@@ -21,7 +21,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-
 STEPS, OBSERVED, DT_S = 110, 50, 0.1
 N_SCENARIOS = {"small": 200, "full": 2000}  # per --preset
 SPLIT_SHARES = (0.8, 0.1, 0.1)  # train / val / test, as the release (199,908 / 24,988 / 24,988)
