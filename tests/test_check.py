@@ -62,7 +62,7 @@ def highd_raw(tmp_path: Path) -> Path:
 
 
 def test_manifests_are_complete() -> None:
-    assert manifest_names() == ["argoverse1", "highd", "mocad", "ngsim"]
+    assert manifest_names() == ["argoverse1", "argoverse2", "highd", "mocad", "ngsim"]
     for name in manifest_names():
         m = load_manifest(name)
         assert m["dataset"] == name and m["license"]["name"] and "access" in m["source"]
