@@ -112,8 +112,12 @@ def _future_counts(tracks: pl.DataFrame, cand: pl.DataFrame, future: int) -> np.
     obs = tracks.filter(pl.col("observed")).select("scene", "agent", "frame")
     codes = pl.concat([obs["scene"], cand["scene"]]).cast(pl.Categorical).to_physical().to_numpy().astype(np.int64)
     ids = pl.concat([obs["agent"], cand["agent"]]).to_numpy()
-    # one sortable int64 key per (scene, agent, frame): scene and agent ranks in the high bits
-    uid = np.unique(np.stack([codes, ids], 1), axis=0, return_inverse=True)[1].ravel().astype(np.int64)
+    # one sortable int64 key per (scene, agent, frame): scene and agent ranks in the high bits.
+    # The (scene, agent) pair is packed into one int64 first: np.unique on a 1-D array sorts
+    # numbers, while axis=0 on pairs sorts row views and was most of this stage's time.
+    ids = ids - ids.min() if ids.size else ids
+    span = int(ids.max()) + 1 if ids.size else 1
+    uid = np.unique(codes * span + ids, return_inverse=True)[1].ravel().astype(np.int64)
     key_obs = (uid[: obs.height] << 32) + obs["frame"].to_numpy()
     key_c = (uid[obs.height:] << 32) + cand["frame"].to_numpy()
     order = np.sort(key_obs)

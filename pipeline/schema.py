@@ -70,6 +70,28 @@ ROLES = ("agent", "av", "other")
 FEET_TO_M = 0.3048
 
 
+# The expressions of conform and validate_tracks, built once: they run on every scene an adapter
+# reads (200k+ Argoverse files), where building them cost more than evaluating them.
+_CASTS = [pl.col(c).cast(dt) for c, dt in TRACK_SCHEMA.items()]
+_NOT_NULL = ("scene", "agent", "frame", "t", "x", "y")
+
+
+def _step_up() -> pl.Expr:
+    s, a, f = pl.col("scene"), pl.col("agent"), pl.col("frame")
+    ps, pa, pf = s.shift(1), a.shift(1), f.shift(1)
+    return ((s > ps) | ((s == ps) & ((a > pa) | ((a == pa) & (f > pf))))).slice(1).all()
+
+
+_STEP_UP = _step_up()
+_CHECKS = [
+    (~pl.col("x").is_finite() | ~pl.col("y").is_finite() | ~pl.col("t").is_finite()).any().alias("nonfinite"),
+    (~pl.col("agent_type").is_in(AGENT_TYPES)).any().alias("types"),
+    (~pl.col("role").is_in(ROLES)).any().alias("roles"),
+    (pl.col("available") < pl.col("frame")).any().alias("early"),
+    _STEP_UP.alias("sorted"),
+]
+
+
 def frame_time(frame: pl.Expr, rate_hz: float) -> pl.Expr:
     """``t = frame / rate_hz`` in seconds, correctly rounded, for every adapter and stage alike.
 
@@ -101,7 +123,9 @@ def conform(df: pl.DataFrame) -> pl.DataFrame:
     missing = {k: v.alias(k) for k, v in defaults.items() if k not in df.columns}
     if missing:
         df = df.with_columns(**missing)
-    df = df.select(pl.col(c).cast(dt) for c, dt in TRACK_SCHEMA.items())
+    # Skipped when names, order and dtypes already match: the casting select would copy for nothing.
+    if list(df.schema.items()) != list(TRACK_SCHEMA.items()):
+        df = df.select(_CASTS)
     return df if is_strictly_sorted(df) else df.sort(SORT_KEY)
 
 
@@ -113,10 +137,7 @@ def is_strictly_sorted(df: pl.DataFrame) -> bool:
     """
     if df.height < 2:
         return True
-    s, a, f = pl.col("scene"), pl.col("agent"), pl.col("frame")
-    ps, pa, pf = s.shift(1), a.shift(1), f.shift(1)
-    step_up = (s > ps) | ((s == ps) & ((a > pa) | ((a == pa) & (f > pf))))
-    return bool(df.select(step_up.slice(1).all()).item())
+    return bool(df.select(_STEP_UP).item())
 
 
 def validate_tracks(df: pl.DataFrame, source: str = "tracks") -> pl.DataFrame:
@@ -132,22 +153,16 @@ def validate_tracks(df: pl.DataFrame, source: str = "tracks") -> pl.DataFrame:
             raise InputError(f"{source}: column {col} has dtype {df.schema[col]}, expected {dt}")
     if df.height == 0:
         return df
-    bad = df.select(
-        nonfinite=(~pl.col("x").is_finite() | ~pl.col("y").is_finite() | ~pl.col("t").is_finite()).any(),
-        nulls=pl.any_horizontal(pl.col(["scene", "agent", "frame", "t", "x", "y"]).is_null()).any(),
-        types=(~pl.col("agent_type").is_in(AGENT_TYPES)).any(),
-        roles=(~pl.col("role").is_in(ROLES)).any(),
-        early=(pl.col("available") < pl.col("frame")).any(),
-    ).row(0, named=True)
-    if bad["nulls"]:
+    if any(df[c].null_count() for c in _NOT_NULL):
         raise InputError(f"{source}: null scene/agent/frame/t/x/y")
+    bad = df.select(_CHECKS).row(0, named=True)
     if bad["nonfinite"]:
         raise InputError(f"{source}: NaN or infinite x, y or t")
     if bad["types"] or bad["roles"]:
         raise InputError(f"{source}: agent_type/role outside {AGENT_TYPES}/{ROLES}")
     if bad["early"]:
         raise InputError(f"{source}: a row is available before its own frame")
-    if not is_strictly_sorted(df):
+    if not bad["sorted"]:
         key = df.select(SORT_KEY)
         if key.is_duplicated().any():
             raise InputError(f"{source}: duplicated (scene, agent, frame) rows")

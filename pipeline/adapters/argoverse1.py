@@ -210,7 +210,9 @@ def read_argoverse(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
 
     if q["dups"]:
         df = df.filter(_FIRST_DISTINCT)  # keep the first of each duplicated (TRACK_ID, TIMESTAMP)
-    out = df.select(pl.lit(DATASET).alias("dataset"), pl.lit(scene).alias("scene"), *_CANONICAL)
+    # Sorted here by (agent, frame), the key within one scene: conform's sort by the full key
+    # would compare the (constant) scene strings too, at twice the cost.
+    out = df.select(pl.lit(DATASET).alias("dataset"), pl.lit(scene).alias("scene"), *_CANONICAL).sort("agent", "frame")
     tracks = validate_tracks(conform(out), str(path))
     stats = {"city": q["city"], "steps": q["steps"], "timestamp0_s": q["t0"], "duplicates_dropped": q["dups"]}
     return tracks, stats
