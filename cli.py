@@ -173,7 +173,7 @@ def train(
     weight_decay: Annotated[float, typer.Option(help="Adam's L2 penalty")] = TrainConfig.weight_decay,
     mirror: Annotated[bool, typer.Option(help="augment: reflect a random half of each batch across the target's heading (y -> -y)")] = TrainConfig.mirror,
     ablation: Annotated[str, typer.Option(help="paper Table 4: A no behavior, B absolute positions, C no GCN/Linformer, D no Linformer, E standard GCN, F full")] = "F",
-    modes: Annotated[int, typer.Option(help="predicted trajectories K")] = 1,
+    modes: Annotated[int, typer.Option(help="predicted trajectories K (K > 1: a score head gives each a probability)")] = ModelConfig.n_modes,
     resume: Annotated[bool, typer.Option(help="continue the run from its last checkpoint")] = False,
     device: Annotated[str, typer.Option(help="auto (GPU if there is one), cpu or cuda")] = "auto",
     print_model: Annotated[bool, typer.Option(help="print the parameter count per module and exit")] = False,
@@ -202,7 +202,7 @@ def evaluate(
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
     run: Annotated[str | None, typer.Option(help="score this trained run beside the baselines")] = None,
     checkpoint: Annotated[str, typer.Option(help="--run: best (lowest val minFDE) or last")] = "best",
-    baseline: Annotated[str | None, typer.Option(help="score only this baseline: cv or linear (default: both)")] = None,
+    baseline: Annotated[str | None, typer.Option(help="score only this baseline: cv, linear or linear_features (default: all three)")] = None,
     split: Annotated[str | None, typer.Option(help="train, val or test (default: test, or val when test has no futures)")] = None,
     name: Annotated[str | None, typer.Option(help="report folder under OUT_DIR/eval/ (default: baselines or the baseline)")] = None,
     hide: Annotated[list[str] | None, typer.Option(help="--run, diagnosis: score without neighbours or with the behavior features at their mean (repeatable)")] = None,
@@ -211,9 +211,11 @@ def evaluate(
     """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
     from .model.evaluate import run_evaluate
 
-    if baseline not in (None, "cv", "linear"):
-        raise ValueError(f"--baseline must be cv or linear, got {baseline!r}")
-    baselines = (baseline,) if baseline else ("cv", "linear")
+    from .model.evaluate import BASELINES
+
+    if baseline not in (None, *BASELINES):
+        raise ValueError(f"--baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")
+    baselines = (baseline,) if baseline else BASELINES
     if hide and not run:
         raise ValueError("--hide needs --run")
     if run:

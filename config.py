@@ -157,7 +157,9 @@ class ModelConfig:
     history_steps: int = 20  # H, observed steps including t (20 Argoverse, 16 highway); set by the trainer
     linear_residual: bool = True  # the decoder's "linear residual": a linear map from the target's own
     #                               observed history to its future, added to the projection (our reading)
-    n_modes: int = 1  # K, predicted trajectories (the paper reports K = 1)
+    n_modes: int = 1  # K, predicted trajectories (the paper reports K = 1; `--modes`). K > 1 adds a score head
+    #                   (softmax over the K), trained winner-takes-all; K = 1 builds no score head
+    score_weight: float = 1.0  # K > 1: weight of the cross-entropy on which mode is closest (no effect at K = 1)
     d_behavior: int = 128  # width of O_behavior (the GRU after the VRNN)
     d_position: int = 128  # width of O_position (the two-layer LSTM)
     vrnn_hidden: int = 96  # VRNN recurrent state h_t and feature/latent embeddings
@@ -178,7 +180,9 @@ class ModelConfig:
         if self.ablation not in ABLATIONS:
             raise ValueError(f"model: ablation must be one of {ABLATIONS}, got {self.ablation!r}")
         if self.n_modes < 1 or self.future_steps < 1 or self.gcn_layers < 1:
-            raise ValueError("model: n_modes, future_steps and gcn_layers must be >= 1")
+            raise ValueError("model: n_modes (--modes), future_steps and gcn_layers must be >= 1")
+        if not self.score_weight >= 0:
+            raise ValueError(f"model: score_weight must be >= 0, got {self.score_weight}")
         if self.node_dim % self.n_heads or self.node_dim % self.gn_groups:
             raise ValueError(f"model: node width {self.node_dim} must divide by n_heads and gn_groups")
 

@@ -4,6 +4,8 @@
   ``sqrt(sum_i m_ik ||yhat_ik - y_ik||^2 / sum_i m_ik)`` over all samples, k = rate, 2 rate, ...
 * Argoverse (Table 1): minADE / minFDE over K guesses (the guess with the lowest FDE is chosen and
   its ADE reported) and MR, the share of samples whose minFDE exceeds 2.0 m.
+* Argoverse 2's leaderboard (:func:`ranked_metrics`): the same three over the k most probable
+  guesses (k = 1 and k = 6), and brier-minFDE at k = 6.
 """
 
 from __future__ import annotations
@@ -64,3 +66,68 @@ def min_ade_fde(err: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     min_fde = fde[rows, best]
     return {"minADE": float(ade.mean()), "minFDE": float(min_fde.mean()),
             "MR": float((min_fde > MISS_THRESHOLD_M).mean()), "n_scored": len(e)}
+
+
+def check_probabilities(prob: np.ndarray, n: int, k: int, name: str = "predictor") -> np.ndarray:
+    """``prob`` as float64 [n, k], or a one-line ValueError naming the first bad sample.
+
+    Like the official ``_compute_brier_score``, every value must lie in [0, 1]; a row must also not
+    sum to 0, since it is normalised afterwards.
+    """
+    p = np.asarray(prob, dtype=np.float64)
+    if p.shape != (n, k):
+        raise ValueError(f"{name}: probabilities of shape {p.shape}, expected [{n}, {k}] (one per trajectory)")
+    bad = ~np.isfinite(p).all(1) | (p < 0).any(1) | (p > 1).any(1) | (p.sum(1) <= 0)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name}: sample {i} has probabilities {p[i].tolist()}; each must lie in [0, 1], "
+                         "and not all may be 0")
+    return p
+
+
+def ranked_metrics(err: np.ndarray, prob: np.ndarray, mask: np.ndarray, k: int) -> dict[str, float]:
+    """minADE, minFDE, MR and brier-minFDE over the ``k`` most probable guesses, as Argoverse 2 scores them.
+
+    ``err`` [N, K, F] Euclidean errors, ``prob`` [N, K] the guesses' probabilities, ``mask`` [N, F].
+    As the official ``av2.datasets.motion_forecasting.eval.metrics`` functions: the guesses are ranked
+    by probability (ties keep the earlier guess) and the first ``min(k, K)`` kept; of those, the one
+    with the lowest final displacement error (FDE) is the best, and its FDE is the sample's minFDE,
+    its mean error over the future its minADE (not the lowest ADE of any guess), MR the share of
+    samples with minFDE > 2.0 m, and brier-minFDE = minFDE + (1 - p)^2 with p the best guess's
+    probability after the kept probabilities are **normalised to sum to 1** (the leaderboard calls
+    ``compute_brier_fde(..., normalize=True)``; a model with fewer than k guesses is scored on all
+    of them). Probabilities must lie in [0, 1] (:func:`check_probabilities`).
+
+    Only the samples whose last future step is observed are scored (as :func:`min_ade_fde`); the
+    ADE averages over their observed steps (every step in Argoverse 2's val split).
+    """
+    valid = mask[:, -1]
+    e, m = err[valid], mask[valid]
+    p = check_probabilities(prob, len(err), err.shape[1])[valid]
+    if len(e) == 0:
+        return {"minADE": float("nan"), "minFDE": float("nan"), "MR": float("nan"), "brier_minFDE": float("nan")}
+    top = np.argsort(-p, axis=1, kind="stable")[:, :k]  # [N, k'], most probable first
+    rows = np.arange(len(e))[:, None]
+    fde = e[rows, top, -1]  # [N, k']
+    pk = p[rows, top]
+    pk = pk / pk.sum(1, keepdims=True)
+    j = fde.argmin(1)
+    r = np.arange(len(e))
+    best = top[r, j]
+    ade = np.where(m, e[r, best], 0.0).sum(1) / m.sum(1)
+    min_fde = fde[r, j]
+    return {"minADE": float(ade.mean()), "minFDE": float(min_fde.mean()),
+            "MR": float((min_fde > MISS_THRESHOLD_M).mean()),
+            "brier_minFDE": float((min_fde + (1.0 - pk[r, j]) ** 2).mean())}
+
+
+def leaderboard_metrics(err: np.ndarray, prob: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """The JSON keys of Argoverse 2's leaderboard: ``minADE_k1``, ``minFDE_k1``, ``MR_k1`` for every
+    predictor; ``minADE_k6``, ``minFDE_k6``, ``MR_k6``, ``brier_minFDE_k6`` only for one that gives
+    more than one trajectory (for a single one they would repeat K = 1, with a Brier term of 0)."""
+    one = ranked_metrics(err, prob, mask, 1)
+    out = {f"{n}_k1": one[n] for n in ("minADE", "minFDE", "MR")}
+    if err.shape[1] > 1:
+        six = ranked_metrics(err, prob, mask, 6)
+        out |= {f"{n}_k6": six[n] for n in ("minADE", "minFDE", "MR", "brier_minFDE")}
+    return out

@@ -8,8 +8,13 @@ never reach a result: their inputs are zeroed, recurrent states skip them, sums 
 Usage::
 
     model = MFTraj(ModelConfig())
-    out = model(batch)                    # {"pred": [B, K, F, 2], "kl": [], "recon": []}
-    loss, parts = model.loss(batch, out)  # smooth-L1 + kl_weight * kl + recon_weight * recon
+    out = model(batch)                    # {"pred": [B, K, F, 2], "prob": [B, K], "kl": [], "recon": []}
+    loss, parts = model.loss(batch, out)  # smooth-L1 + kl_weight * kl + recon_weight * recon (+ score CE, K > 1)
+
+With ``n_modes`` K > 1 the decoder gives K trajectories and a score head (an MLP on the target's
+context, softmax over K) their probabilities; the loss is winner-takes-all (``docs/samples.md``).
+K = 1 builds no score head, so its parameters, their creation order (the RNG draws) and its loss
+are those of the single-trajectory network; its ``prob`` is a constant 1.
 
 Choices the paper leaves open, as decided here (each a field of :class:`ModelConfig` where it can
 vary): the VRNN's outputs fed to the GRU are ``phi_z(z_t) || h_t``; its ELBO (KL plus a unit-variance
@@ -225,6 +230,10 @@ class MFTraj(nn.Module):
         # future, so the network learns the scene's correction to a kinematic fit, not the fit itself.
         steps_in = 3 * cfg.history_steps
         self.residual = nn.Linear(steps_in, cfg.n_modes * cfg.future_steps * 2) if cfg.linear_residual else None
+        # created last and only for K > 1: a K = 1 model draws the same initial weights as before it existed
+        self.score = (
+            nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.n_modes)) if cfg.n_modes > 1 else None
+        )
 
     def forward(self, batch: dict) -> dict:
         """batch of tensors (``fut`` never read) -> {"pred" [B, K, F, 2], "kl" [], "recon" []}."""
@@ -263,30 +272,47 @@ class MFTraj(nn.Module):
                 raise ValueError(f"model: built for {self.cfg.history_steps} history steps, batch has {steps}")
             own = torch.cat([hist[:, 0].reshape(b, -1), m[:, 0].float()], -1)  # [B, 3H]
             pred = pred + self.residual(own).view_as(pred)
-        return {"pred": pred, "kl": kl, "recon": recon}
+        if self.score is None:
+            return {"pred": pred, "prob": pred.new_ones(b, 1), "kl": kl, "recon": recon}
+        logits = self.score(ctx).float()  # [B, K]
+        return {"pred": pred, "logits": logits, "prob": torch.softmax(logits, -1), "kl": kl, "recon": recon}
 
     def loss(self, batch: dict, out: dict) -> tuple[torch.Tensor, dict]:
-        """Masked smooth-L1 on the future (best of K by masked FDE) + kl_weight * kl + recon_weight * recon."""
+        """Masked smooth-L1 on the future + kl_weight * kl + recon_weight * recon; K > 1: winner takes all.
+
+        K > 1: the regression term reads only the mode closest to the truth (lowest mean L2 error over
+        the observed future steps), and ``score_weight`` times the cross-entropy of the score head on
+        that mode's index is added (over the samples with at least one observed future step).
+        """
         pred = out["pred"].float()  # [B, K, F, 2]
         fm = torch.as_tensor(batch["fut_mask"], device=pred.device).bool()  # [B, F]
         fut = torch.where(fm[..., None], torch.as_tensor(batch["fut"], device=pred.device).float(), 0.0)
         b, k, steps, _ = pred.shape
-        if k > 1:  # the mode closest at the last observed future step
-            last = torch.where(fm, torch.arange(steps, device=fm.device), 0).amax(-1)  # [B]
-            i = torch.arange(b, device=fm.device)
-            fde = (pred[i, :, last] - fut[i, last][:, None]).norm(dim=-1)  # [B, K]
-            pred = pred[i, fde.argmin(-1)]  # [B, F, 2]
+        parts = {}
+        if k > 1:
+            with torch.no_grad():  # the choice of the winner is not differentiated
+                l2 = (pred - fut[:, None]).norm(dim=-1)  # [B, K, F]
+                ade = (l2 * fm[:, None]).sum(-1) / fm.sum(-1, keepdim=True).clamp(min=1)  # [B, K]
+                best = ade.argmin(-1)  # [B]
+            pred = pred[torch.arange(b, device=pred.device), best]  # [B, F, 2]
+            seen = fm.any(-1).float()  # samples without an observed future teach no mode
+            ce = F.cross_entropy(out["logits"].float(), best, reduction="none")
+            parts["score"] = (ce * seen).sum() / seen.sum().clamp(min=1)
         else:
             pred = pred[:, 0]
         err = F.smooth_l1_loss(pred, fut, reduction="none").sum(-1)  # [B, F]
         traj = (err * fm).sum() / fm.sum().clamp(min=1)
         loss = traj + self.cfg.kl_weight * out["kl"] + self.cfg.recon_weight * out["recon"]
-        return loss, {"traj": traj.detach(), "kl": out["kl"].detach(), "recon": out["recon"].detach()}
+        if "score" in parts:
+            loss = loss + self.cfg.score_weight * parts["score"]
+        parts = {"traj": traj.detach(), "kl": out["kl"].detach(), "recon": out["recon"].detach(),
+                 **{n: v.detach() for n, v in parts.items()}}
+        return loss, parts
 
 
 def param_counts(model: MFTraj) -> dict[str, int]:
     """Trainable parameters per top-level module (0 where ablated) and ``"total"``."""
-    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual")
+    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "score")
     counts = {
         n: sum(p.numel() for p in getattr(model, n).parameters()) if getattr(model, n) is not None else 0
         for n in names

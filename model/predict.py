@@ -5,7 +5,8 @@ data, with the options recorded in the checkpoint, into a working folder (tempor
 ``work_dir`` is given, where it is cached like any preprocessed folder). Features are standardised
 with the checkpoint's training statistics. Every sample of every split is predicted (Argoverse:
 the AGENT of each scenario). Positions are written in the scene's own frame (Argoverse: the city
-frame; highway data: the canonical metric road frame), one row per target, mode and future step.
+frame; highway data: the canonical metric road frame), one row per target, mode and future step,
+with the mode's ``probability`` (the score head's softmax; 1 for a one-mode model) on each row.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from .train import load_checkpoint, model_predictor
 
 PREDICTION_SCHEMA = {"scene": pl.String, "agent": pl.Int64, "source_id": pl.String, "t_frame": pl.Int64,
                      "mode": pl.Int32, "step": pl.Int32, "frame": pl.Int64, "time_s": pl.Float64,
-                     "x": pl.Float64, "y": pl.Float64}
+                     "x": pl.Float64, "y": pl.Float64, "probability": pl.Float64}
 
 
 def load_for_predict(path: Path, device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
@@ -92,12 +93,13 @@ def predict_folder(reader: ShardReader, model: MFTraj, dev: torch.device, progre
     """Predictions for every sample of a preprocessed folder, in the scene frame."""
     samples = pl.concat([pl.read_parquet(reader.out_dir / c["outputs"]["samples"]).select("scene", "agent", "frame")
                          for c in reader.manifest["chunks"]])
-    predict = model_predictor(model, dev, amp=dev.type == "cuda")
-    parts = []
+    predict = model_predictor(model, dev, amp=dev.type == "cuda", probabilities=True)
+    parts, probs = [], []
     for b in reader.batches(np.arange(reader.n_samples), batch_size):
-        local = predict({k: v for k, v in b.items() if k not in ("fut", "fut_mask")}).astype(np.float64)
-        scene = b["origin"][:, None, None, :] + np.einsum("bkfj,bij->bkfi", local, b["rotation"])
+        local, prob = predict({k: v for k, v in b.items() if k not in ("fut", "fut_mask")})
+        scene = b["origin"][:, None, None, :] + np.einsum("bkfj,bij->bkfi", local.astype(np.float64), b["rotation"])
         parts.append(scene)
+        probs.append(prob.astype(np.float64))
     xy = np.concatenate(parts)  # [N, K, F, 2]
     n, k, f, _ = xy.shape
     ids = reader_source_ids(reader)
@@ -110,6 +112,7 @@ def predict_folder(reader: ShardReader, model: MFTraj, dev: torch.device, progre
         "source_id": rows["source_id"].to_numpy()[i], "t_frame": t, "mode": np.tile(np.repeat(np.arange(k), f), n),
         "step": step, "frame": t + step, "time_s": (t + step) / reader.rate_hz,
         "x": xy[..., 0].reshape(-1), "y": xy[..., 1].reshape(-1),
+        "probability": np.repeat(np.concatenate(probs).reshape(-1), f),
     }, schema=PREDICTION_SCHEMA)
 
 

@@ -33,11 +33,27 @@ def _runs(folder: Path) -> list[dict]:
         lines = [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else []
         best = min(lines, key=lambda h: h.get("val_minFDE", float("inf")), default=None)
         out.append({"run": cfg.parent.name, "ablation": rec["model_config"]["ablation"],
+                    "modes": rec["model_config"].get("n_modes", 1),
                     "epochs_done": len(lines), "epochs": rec["train_config"]["epochs"],
                     "best_epoch": best["epoch"] if best else None,
-                    "val_minADE": best.get("val_minADE") if best else None,
-                    "val_minFDE": best.get("val_minFDE") if best else None,
-                    "val_MR": best.get("val_MR") if best else None})
+                    **{f"val_{k}": best.get(f"val_{k}") if best else None
+                       for k in ("minADE", "minFDE", "MR", "minFDE_k6", "brier_minFDE_k6")}})
+    return out
+
+
+def _evaluations(folder: Path) -> list[dict]:
+    """Each evaluation's headline: the leaderboard's minFDE at K = 1 and 6 and brier-minFDE of its model
+    (or of its baselines, for a baselines-only report)."""
+    out = []
+    for path in sorted((folder / "eval").glob("*/metrics.json")):
+        m = json.loads(path.read_text())
+        scored = {m.get("model", "model"): m} if "minFDE" in m else {
+            k: v for k, v in m.items() if isinstance(v, dict) and "minFDE" in v and not k.startswith("baseline_")}
+        if not scored:
+            scored = {k: v for k, v in m.items() if isinstance(v, dict) and k.startswith("baseline_")}
+        out.append({"name": path.parent.name, "split": m.get("split"),
+                    "scores": {k: {n: v.get(n) for n in ("k", "minFDE_k1", "minFDE_k6", "brier_minFDE_k6")}
+                               for k, v in scored.items()}})
     return out
 
 
@@ -51,7 +67,7 @@ def folder_info(out_dir: Path) -> dict:
         "rows": sum(c["rows"] for c in m["chunks"]), "samples": dict(sorted(splits.items())),
         "stages": {st: {"folder": d["folder"], "size": _size(out_dir / d["folder"])} for st, d in m["stages"].items()},
         "config": m["config"], "runs": _runs(out_dir), "missing": m.get("missing"),
-        "evaluations": sorted(p.parent.name for p in (out_dir / "eval").glob("*/metrics.json")),
+        "evaluations": _evaluations(out_dir),
         "derived": [],
     }
     for sub in sorted(out_dir.glob("missing-*/" + MANIFEST)):
@@ -84,18 +100,28 @@ def format_info(info: dict) -> str:
             lines.append(f"{Path(d['folder']).name:<34} {', '.join(f'{k} {v:,}' for k, v in d['samples'].items()):<24} "
                          f"{_mb(d['size']):>10}")
     if info["runs"]:
-        lines += ["", "run                  model  epochs   best  val minADE  val minFDE  val MR"]
+        lines += ["", "run                  model   K  epochs   best  val minADE  val minFDE  val MR  "
+                  "val minFDE K=6  val brier-minFDE K=6"]
         for r in info["runs"]:
-            def num(v, fmt):
-                return format(v, fmt) if v is not None else "-"
-            lines.append(f"{r['run']:<20} {r['ablation']:<6} {r['epochs_done']:>3}/{r['epochs']:<3} "
-                         f"{num(r['best_epoch'], 'd'):>5}  {num(r['val_minADE'], '.3f'):>10}  "
-                         f"{num(r['val_minFDE'], '.3f'):>10}  {num(r['val_MR'] and 100 * r['val_MR'], '.1f'):>6}")
+            lines.append(f"{r['run']:<20} {r['ablation']:<6} {r.get('modes', 1):>2} {r['epochs_done']:>3}/{r['epochs']:<3} "
+                         f"{_num(r['best_epoch'], 'd'):>5}  {_num(r['val_minADE'], '.3f'):>10}  "
+                         f"{_num(r['val_minFDE'], '.3f'):>10}  {_num(r['val_MR'] and 100 * r['val_MR'], '.1f'):>6}  "
+                         f"{_num(r.get('val_minFDE_k6'), '.3f'):>14}  {_num(r.get('val_brier_minFDE_k6'), '.3f'):>20}")
     else:
         lines += ["", "runs: none (mftraj train OUT_DIR)"]
     if info["evaluations"]:
-        lines += ["", "evaluations: " + ", ".join(info["evaluations"])]
+        lines += ["", "evaluation                     split  predictor                          K  minFDE K=1  "
+                  "minFDE K=6  brier-minFDE K=6"]
+        for e in info["evaluations"]:
+            for name, s in e["scores"].items():
+                lines.append(f"{e['name']:<30} {e['split'] or '-':<6} {name:<34} {_num(s['k'], 'd'):>2}  "
+                             f"{_num(s['minFDE_k1'], '.3f'):>10}  {_num(s['minFDE_k6'], '.3f'):>10}  "
+                             f"{_num(s['brier_minFDE_k6'], '.3f'):>16}")
     return "\n".join(lines)
+
+
+def _num(v, fmt: str) -> str:
+    return format(v, fmt) if v is not None else "-"
 
 
 def write_report(out_dir: Path) -> Path:

@@ -112,16 +112,19 @@ def hide_inputs(batch: dict, hide: tuple[str, ...]) -> dict:
     return out
 
 
-def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide: tuple[str, ...] = ()):
-    """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`."""
+def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide: tuple[str, ...] = (),
+                    probabilities: bool = False):
+    """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`;
+    with ``probabilities``, ``batch -> (pred [B, K, F, 2], prob [B, K])`` (prob 1 for K = 1)."""
 
     @torch.no_grad()
-    def predict(batch: dict) -> np.ndarray:
+    def predict(batch: dict):
         model.eval()
         batch = hide_inputs(batch, hide) if hide else batch
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             out = model(to_torch({k: v for k, v in batch.items() if isinstance(v, np.ndarray)}, device))
-        return out["pred"].float().cpu().numpy()
+        pred = out["pred"].float().cpu().numpy()
+        return (pred, out["prob"].float().cpu().numpy()) if probabilities else pred
 
     return predict
 
@@ -144,6 +147,9 @@ def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[MFT
     """The model of a checkpoint file, rebuilt from the file alone, and the file's record."""
     ck = torch.load(path, map_location=device, weights_only=False)
     model = MFTraj(from_dict(ModelConfig, ck["model_config"]))
+    if model.score is not None and not any(k.startswith("score.") for k in ck["model"]):
+        raise ValueError(f"{path}: a {model.cfg.n_modes}-mode checkpoint from before the score head; "
+                         "retrain it (mftraj train --modes)")
     model.load_state_dict(ck["model"])
     return model.to(device), ck
 
@@ -199,7 +205,8 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
         if not (folder / "last.pt").exists():
             raise ValueError(f"{folder}: nothing to resume (no last.pt)")
         ck = torch.load(folder / "last.pt", map_location=dev, weights_only=False)
-        if ck["data_key"] != record["data_key"] or ck["model_config"] != record["model_config"]:
+        # compared as configs: a field added since the checkpoint was written takes its default
+        if ck["data_key"] != record["data_key"] or from_dict(ModelConfig, ck["model_config"]) != model_cfg:
             raise ValueError(f"{folder}: the checkpoint was made with other data or model options")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
@@ -253,8 +260,10 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
             line["ranks_agree"] = _ranks_agree(model)
         if rank == 0:
             if len(val_idx):
-                v = score(reader, val_idx, {"model": model_predictor(model, dev, amp)})["model"]
+                v = score(reader, val_idx, {"model": model_predictor(model, dev, amp, probabilities=True)})["model"]
                 line.update({f"val_{k}": v[k] for k in ("minADE", "minFDE", "MR")}, val_rmse=v["rmse"])
+                if model_cfg.n_modes > 1:  # the leaderboard's view; at K = 1 it repeats the keys above
+                    line.update({f"val_{k}": v[k] for k in ("minFDE_k1", "minFDE_k6", "MR_k6", "brier_minFDE_k6")})
             history.append(line)
             # finished: every epoch done, or the time budget spent (a reused run is not extended)
             state = {**record, "model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,

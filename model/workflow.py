@@ -51,7 +51,8 @@ def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str |
         raise ValueError(f"--hide takes {' or '.join(HIDEABLE)}, got {', '.join(hide)}")
     model, _ = load_run(out_dir, run, checkpoint)
     suffix = "".join(f"-no-{h}" for h in hide)
-    preds = {f"mftraj:{run}:{checkpoint}{suffix}": model_predictor(model, next(model.parameters()).device, hide=hide)}
+    preds = {f"mftraj:{run}:{checkpoint}{suffix}": model_predictor(model, next(model.parameters()).device, hide=hide,
+                                                                    probabilities=True)}
     return run_evaluate(out_dir, preds, split=split, name=name or eval_name(run, checkpoint, hide), progress=progress)
 
 

@@ -1,10 +1,22 @@
-"""The MFTraj network: shapes, masks, ablations, one optimiser step, save/load, no access to the future."""
+"""The MFTraj network: shapes, masks, ablations, one optimiser step, save/load, no access to the future,
+K = 1 unchanged by the multimodal head, the winner-takes-all loss of K > 1."""
 
 import io
 
 import pytest
 import torch
-from mftraj.model.model import ABLATIONS, MFTraj, ModelConfig, param_counts
+import torch.nn.functional as F
+from mftraj.model.model import (
+    ABLATIONS,
+    AdaptiveGCNLayer,
+    BehaviorEncoder,
+    LinformerLayer,
+    MFTraj,
+    ModelConfig,
+    PositionEncoder,
+    ResidualDecoder,
+    param_counts,
+)
 
 H, FUT, X = 20, 30, 18
 
@@ -66,8 +78,11 @@ def test_shapes(a, k):
     out = model(batch)
     assert out["pred"].shape == (2, k, FUT, 2)
     assert out["kl"].shape == () and out["kl"] > 0
+    assert out["prob"].shape == (2, k)
+    torch.testing.assert_close(out["prob"].sum(-1), torch.ones(2))
     loss, parts = model.loss(batch, out)
-    assert loss.shape == () and torch.isfinite(loss) and set(parts) == {"traj", "kl", "recon"}
+    assert loss.shape == () and torch.isfinite(loss)
+    assert set(parts) == ({"traj", "kl", "recon"} | ({"score"} if k > 1 else set()))
 
 
 def test_future_never_read(models):
@@ -218,17 +233,120 @@ def test_best_of_k_loss():
     fut = batch["fut"]
     pred = torch.stack([fut + 5, fut, fut - 5], 1)  # mode 1 is exact
     zero = torch.zeros(())
-    loss, parts = model.loss(batch, {"pred": pred, "kl": zero, "recon": zero})
-    assert loss.item() == 0.0 and parts["traj"].item() == 0.0
+    sure = torch.tensor([[-1e4, 1e4, -1e4]] * 2)  # the score head certain of mode 1: cross-entropy 0
+    loss, parts = model.loss(batch, {"pred": pred, "logits": sure, "kl": zero, "recon": zero})
+    assert loss.item() == 0.0 and parts["traj"].item() == 0.0 and parts["score"].item() == 0.0
     # masked future steps never count
     far = pred.clone()
     far[0, :, 20:] = 1e6
-    assert model.loss(batch, {"pred": far, "kl": zero, "recon": zero})[0].item() == 0.0
+    assert model.loss(batch, {"pred": far, "logits": sure, "kl": zero, "recon": zero})[0].item() == 0.0
+
+
+def test_winner_is_the_mode_with_the_lowest_mean_error_over_observed_steps():
+    """Mode 0 is exact but for one step 3 m off (mean error 3/F); mode 1 is 0.5 m off everywhere
+    (lower final error): mode 0 wins. In sample 0 the steps after 20 are unobserved, and mode 2 is
+    exact on the observed ones only; it wins there. By hand: smooth-L1 of the winner over the observed
+    steps, plus the cross-entropy of the given logits on the winner's index."""
+    model, batch = build(n_modes=3, score_weight=0.5, kl_weight=0.0, recon_weight=0.0), make_batch(b=2, a=2)
+    fut, fm = batch["fut"], batch["fut_mask"]  # fm[0, 20:] is False
+    m0 = fut.clone()
+    m0[:, 19, 0] += 3.0  # the last observed step of sample 0, a middle step of sample 1
+    m1 = fut + torch.tensor([0.5, 0.0])
+    m2 = fut + 10.0
+    m2[0, :20] = fut[0, :20]
+    pred = torch.stack([m0, m1, m2], 1)
+    logits = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, -1.0]])
+    zero = torch.zeros(())
+    loss, parts = model.loss(batch, {"pred": pred, "logits": logits, "kl": zero, "recon": zero})
+    # winners: sample 0 mode 2 (error 0), sample 1 mode 0 (one step of smooth-L1 3 - 0.5 = 2.5)
+    traj = 2.5 / (20 + 30)
+    ce = (-torch.log_softmax(logits[0], 0)[2] - torch.log_softmax(logits[1], 0)[0]) / 2
+    torch.testing.assert_close(parts["traj"], torch.tensor(traj))
+    torch.testing.assert_close(parts["score"], ce)
+    torch.testing.assert_close(loss, traj + 0.5 * ce)
+    # a sample with no observed future step teaches no mode
+    none = dict(batch, fut_mask=fm.clone())
+    none["fut_mask"][0] = False
+    _, p2 = model.loss(none, {"pred": pred, "logits": logits, "kl": zero, "recon": zero})
+    torch.testing.assert_close(p2["score"], -torch.log_softmax(logits[1], 0)[0])
+
+
+def test_multimodal_step_trains_every_module():
+    model, batch = build(n_modes=6).train(), make_batch(b=4, a=5)
+    assert param_counts(model)["score"] > 0
+    loss, parts = model.loss(batch, model(batch))
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+    assert parts["score"] > 0
+
+
+def _old_construction(cfg: ModelConfig) -> torch.nn.ModuleDict:
+    """MFTraj's modules as the single-trajectory network created them, in its order (ablation F)."""
+    d = cfg.node_dim
+    return torch.nn.ModuleDict({
+        "behavior": BehaviorEncoder(cfg),
+        "position": PositionEncoder(4, cfg.d_position),
+        "interaction": torch.nn.ModuleList(AdaptiveGCNLayer(d, cfg.gcn_norm) for _ in range(cfg.gcn_layers)),
+        "linformer": LinformerLayer(d, cfg.n_heads, cfg.lin_k, cfg.max_agents, cfg.d_ff),
+        "decoder": ResidualDecoder(d, cfg.gn_groups, cfg.n_modes, cfg.future_steps),
+        "residual": torch.nn.Linear(3 * cfg.history_steps, cfg.n_modes * cfg.future_steps * 2),
+    })
+
+
+def _old_loss(model: MFTraj, batch: dict, out: dict) -> torch.Tensor:
+    """The single-trajectory loss, written out: masked smooth-L1 of mode 0 plus the VRNN terms."""
+    fm = batch["fut_mask"]
+    fut = torch.where(fm[..., None], batch["fut"], 0.0)
+    err = F.smooth_l1_loss(out["pred"][:, 0].float(), fut, reduction="none").sum(-1)
+    traj = (err * fm).sum() / fm.sum().clamp(min=1)
+    return traj + model.cfg.kl_weight * out["kl"] + model.cfg.recon_weight * out["recon"]
+
+
+def test_one_mode_is_the_single_trajectory_network_bit_for_bit():
+    """K = 1: no score head, the same parameters drawn in the same order from the same seed (the RNG
+    ends in the same state), the same loss, and one Adam step gives the same weights as a step on
+    the written-out old loss."""
+    cfg = ModelConfig(n_modes=1)
+    torch.manual_seed(11)
+    new = MFTraj(cfg)
+    rng_new = torch.get_rng_state()
+    torch.manual_seed(11)
+    old = _old_construction(cfg)
+    assert torch.equal(torch.get_rng_state(), rng_new)
+    assert new.score is None and not any(k.startswith("score") for k in new.state_dict())
+    sd_new, sd_old = new.state_dict(), old.state_dict()
+    assert list(sd_new) == list(sd_old)
+    assert all(torch.equal(sd_new[k], sd_old[k]) for k in sd_old)
+
+    batch = make_batch(b=4, a=5)
+    twin = MFTraj(cfg)
+    twin.load_state_dict(sd_new)
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-3) for m in (new, twin)]
+    torch.manual_seed(12)  # the VRNN's samples: the same draws for both
+    out = new.train()(batch)
+    rng_after = torch.get_rng_state()
+    torch.manual_seed(12)
+    out_twin = twin.train()(batch)
+    assert torch.equal(torch.get_rng_state(), rng_after)
+    assert set(out) == {"pred", "prob", "kl", "recon"} and torch.equal(out["prob"], torch.ones(4, 1))
+    loss, parts = new.loss(batch, out)
+    assert set(parts) == {"traj", "kl", "recon"}
+    ref = _old_loss(twin, batch, out_twin)
+    assert torch.equal(loss, ref)
+    for opt, value in zip(opts, (loss, ref)):
+        opt.zero_grad()
+        value.backward()
+        opt.step()
+    assert all(torch.equal(a, b) for a, b in zip(new.state_dict().values(), twin.state_dict().values()))
 
 
 def test_bad_config_and_too_many_agents():
     with pytest.raises(ValueError):
         ModelConfig(ablation="G")
+    with pytest.raises(ValueError, match="--modes"):
+        ModelConfig(n_modes=0)
+    with pytest.raises(ValueError, match="score_weight"):
+        ModelConfig(n_modes=6, score_weight=-1.0)
     model = build(max_agents=4).eval()
     with pytest.raises(ValueError, match="max_agents"):
         model(make_batch(a=5))
