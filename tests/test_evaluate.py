@@ -8,9 +8,16 @@ import numpy as np
 import polars as pl
 import pytest
 from mftraj.config import FeaturesConfig, PreprocessConfig
-from mftraj.model.baselines import LinearBaseline, predict_cv
+from mftraj.model.baselines import LinearBaseline, behavior_summary, predict_cv
 from mftraj.model.evaluate import run_evaluate, score
-from mftraj.model.metrics import l2_errors, min_ade_fde, rmse_at_seconds, rmse_by_step
+from mftraj.model.metrics import (
+    l2_errors,
+    leaderboard_metrics,
+    min_ade_fde,
+    ranked_metrics,
+    rmse_at_seconds,
+    rmse_by_step,
+)
 from mftraj.model.reader import ShardReader
 from mftraj.pipeline.preprocess import run_preprocess
 from mftraj.pipeline.synth import PRESETS, run_synth
@@ -49,6 +56,85 @@ def test_min_over_guesses_chooses_by_fde():
     pred[0, 1, :, 0] = [2.0, 2.0, 1.0]  # worse ADE, best FDE
     m = min_ade_fde(l2_errors(pred, fut), np.ones((1, 3), bool))
     assert m["minFDE"] == pytest.approx(1.0) and m["minADE"] == pytest.approx(5.0 / 3) and m["MR"] == 0.0
+
+
+def test_leaderboard_metrics_by_hand():
+    """Three samples, three guesses, three steps. Sample 0: probabilities 0.2, 0.1, 0.3 (sum 0.6, so
+    normalised to 1/3, 1/6, 1/2). Sample 1: its middle step unobserved, a tie between guesses 0 and 1
+    (the earlier is the most probable). Sample 2: last step unobserved, not scored."""
+    err = np.array([
+        [[1, 1, 4], [2, 2, 1], [0.5, 0.5, 3]],
+        [[1, 100, 1.5], [3, 3, 3], [9, 9, 9]],
+        [[50, 50, 50], [50, 50, 50], [50, 50, 50]],
+    ], dtype=float)
+    prob = np.array([[0.2, 0.1, 0.3], [0.5, 0.5, 0.0], [1.0, 0.0, 0.0]])
+    mask = np.array([[True, True, True], [True, False, True], [True, True, False]])
+    one = ranked_metrics(err, prob, mask, 1)
+    # K = 1: sample 0 takes guess 2 (FDE 3, ADE 4/3, a miss); sample 1 guess 0 (FDE 1.5, ADE (1 + 1.5) / 2)
+    assert one["minFDE"] == pytest.approx((3 + 1.5) / 2) and one["MR"] == 0.5
+    assert one["minADE"] == pytest.approx((4 / 3 + 1.25) / 2)
+    six = ranked_metrics(err, prob, mask, 6)  # K = 3 < 6: all three guesses count
+    # sample 0: guess 1 has the lowest FDE (1; ADE 5/3; p = 0.1 / 0.6); sample 1: guess 0 (p = 0.5)
+    assert six["minFDE"] == pytest.approx((1 + 1.5) / 2) and six["MR"] == 0.0
+    assert six["minADE"] == pytest.approx((5 / 3 + 1.25) / 2)
+    assert six["brier_minFDE"] == pytest.approx(((1 + (1 - 1 / 6) ** 2) + (1.5 + 0.5**2)) / 2)
+    keys = leaderboard_metrics(err, prob, mask)
+    assert keys == {"minADE_k1": one["minADE"], "minFDE_k1": one["minFDE"], "MR_k1": one["MR"],
+                    "minADE_k6": six["minADE"], "minFDE_k6": six["minFDE"], "MR_k6": six["MR"],
+                    "brier_minFDE_k6": six["brier_minFDE"]}
+    # a single trajectory: K = 1 keys only
+    assert set(leaderboard_metrics(err[:, :1], np.ones((3, 1)), mask)) == {"minADE_k1", "minFDE_k1", "MR_k1"}
+
+
+def test_more_than_six_guesses_keep_the_six_most_probable():
+    err = np.full((1, 8, 2), 3.0)
+    err[0, 7] = 0.0  # the exact guess is the least probable one
+    prob = np.array([[0.15] * 6 + [0.05, 0.05]])
+    six = ranked_metrics(err, prob, np.ones((1, 2), bool), 6)
+    # the kept probabilities 0.15 each are renormalised to 1/6
+    assert six["minFDE"] == 3.0 and six["MR"] == 1.0 and six["brier_minFDE"] == pytest.approx(3 + (5 / 6) ** 2)
+    assert min_ade_fde(err, np.ones((1, 2), bool))["minFDE"] == 0.0  # today's key: the best of all K
+
+
+@pytest.mark.parametrize("bad", [[1.2, 0.1], [-0.1, 0.5], [np.nan, 0.5], [0.0, 0.0]])
+def test_bad_probabilities_are_one_line_errors(bad):
+    err, mask = np.ones((2, 2, 3)), np.ones((2, 3), bool)
+    prob = np.array([[0.5, 0.5], bad])
+    with pytest.raises(ValueError, match="sample 1 has probabilities"):
+        ranked_metrics(err, prob, mask, 6)
+    with pytest.raises(ValueError, match="expected"):
+        ranked_metrics(err, prob[:, :1], mask, 6)
+
+
+def test_behavior_summary_by_hand():
+    """Target seen at steps 1 and 2 of 3; neighbour 1 seen at t; neighbour 2 seen before t only;
+    slot 3 absent (its garbage never counts)."""
+    feat = np.arange(4 * 3 * 2, dtype=float).reshape(1, 4, 3, 2)
+    mask = np.array([[[False, True, True], [True, True, True], [True, True, False], [True, True, True]]])
+    batch = {"feat": feat, "mask": mask, "agent_mask": np.array([[True, True, True, False]])}
+    own, own_mean, nb = behavior_summary(batch)
+    np.testing.assert_allclose(own, feat[:, 0, 2])
+    np.testing.assert_allclose(own_mean, (feat[:, 0, 1] + feat[:, 0, 2]) / 2)
+    np.testing.assert_allclose(nb, feat[:, 1, 2])
+    alone = {**batch, "agent_mask": np.array([[True, False, False, False]])}
+    np.testing.assert_allclose(behavior_summary(alone)[2], 0.0)  # no neighbour: the training mean
+
+
+def test_linear_fit_with_features_uses_them():
+    """A future shifted by the target's feature at t: only the fit with features can follow it."""
+    rng = np.random.default_rng(0)
+    B, H, F, X = 200, 4, 3, 18
+    feat = rng.normal(size=(B, 2, H, X))
+    hist = np.cumsum(rng.normal(size=(B, 2, H, 2)), 2)
+    fut = hist[:, 0, -1][:, None] + np.arange(1, F + 1)[None, :, None] * feat[:, 0, -1, :2][:, None]
+    batch = {"hist": hist, "mask": np.ones((B, 2, H), bool), "agent_mask": np.ones((B, 2), bool), "feat": feat,
+             "fut": fut, "fut_mask": np.ones((B, F), bool)}
+    plain, with_feat = LinearBaseline(ridge=1e-9), LinearBaseline(ridge=1e-9, features=True)
+    for lin in (plain, with_feat):
+        lin.partial_fit(batch)
+        lin.finish()
+    np.testing.assert_allclose(with_feat.predict(batch)[:, 0], fut, atol=1e-4)
+    assert np.abs(plain.predict(batch)[:, 0] - fut).mean() > 0.5
 
 
 def test_baselines_on_straight_lines():
@@ -186,12 +272,16 @@ def test_evaluate_writes_reports(ngsim_out):
     _, out = ngsim_out
     res = run_evaluate(out, progress=False)
     assert res["split"] == "test" and len(res["baseline_cv"]["rmse"]) == 5
-    for k in ("baseline_cv", "baseline_linear"):
-        assert {"rmse", "minADE", "minFDE", "MR", "n_samples"} <= set(res[k])
+    for k in ("baseline_cv", "baseline_linear", "baseline_linear_features"):
+        assert {"rmse", "minADE", "minFDE", "MR", "n_samples", "minADE_k1", "minFDE_k1", "MR_k1"} <= set(res[k])
+        assert not any(n.endswith("_k6") for n in res[k])  # one trajectory: K = 1 keys only
+        assert res[k]["minFDE_k1"] == res[k]["minFDE"] and res[k]["k"] == 1
         assert all(np.isfinite(res[k]["rmse"]))
     folder = out / "eval" / "baselines"
     assert (folder / "metrics.json").exists() and (folder / "horizon.png").stat().st_size > 1000
-    assert "baseline_linear" in (folder / "metrics.md").read_text()
+    md = (folder / "metrics.md").read_text()
+    assert "| baseline_linear |" in md and "| baseline_linear_features |" in md
+    assert json.loads((folder / "metrics.json").read_text())["baseline_linear_features"]["n_samples"] > 0
 
 
 def test_constant_velocity_on_real_argoverse_is_plausible(argo_out):
