@@ -10,6 +10,7 @@ import textwrap
 import time
 
 import numpy as np
+import polars as pl
 import pytest
 import torch
 from mftraj.config import ModelConfig, TrainConfig
@@ -163,3 +164,42 @@ def test_hiding_neighbours_equals_a_target_only_batch(data):
     assert not np.allclose(full, hidden, atol=1e-5)
     no_feat = model_predictor(model, torch.device("cpu"), hide=("features",))(b)
     assert not np.allclose(full, no_feat, atol=1e-6)
+
+
+def test_six_modes_train_evaluate_predict_and_info(data):
+    """`--modes 6` on the small generated set: two epochs, then every leaderboard key in evaluate's
+    JSON, K = 6 no worse than K = 1, the three baselines with K = 1 keys only; predict writes the six
+    trajectories with probabilities summing to 1; `mftraj info` shows K and the K = 6 metrics."""
+    from mftraj.model.predict import predict_folder
+    from mftraj.model.reader import ShardReader
+    from mftraj.model.report import folder_info, format_info
+    from mftraj.model.workflow import evaluate_run
+
+    torch.set_num_threads(1)
+    six = dataclasses.replace(SMALL, n_modes=6)
+    res = run_train(data, six, TrainConfig(epochs=2, batch_size=32), run="six", progress=False)
+    assert {"val_minFDE_k1", "val_minFDE_k6", "val_brier_minFDE_k6"} <= set(res["epochs"][-1])
+    m = evaluate_run(data, "six", progress=False)
+    keys = ("minADE_k1", "minFDE_k1", "MR_k1", "minADE_k6", "minFDE_k6", "MR_k6", "brier_minFDE_k6")
+    assert all(k in m and np.isfinite(m[k]) for k in keys) and m["k"] == 6
+    assert m["minFDE_k6"] <= m["minFDE_k1"] and m["minFDE_k6"] <= m["brier_minFDE_k6"] <= m["minFDE_k6"] + 1
+    assert {"minADE", "minFDE", "MR", "rmse"} <= set(m)  # today's keys beside the new ones
+    for b in ("baseline_cv", "baseline_linear", "baseline_linear_features"):
+        assert {"minADE_k1", "minFDE_k1", "MR_k1"} <= set(m[b]) and not any(k.endswith("_k6") for k in m[b])
+    md = (data / "eval" / "six-best" / "metrics.md").read_text()
+    assert "brier-minFDE K=6" in md and "baseline_linear_features" in md
+
+    model, _ = load_run(data, "six")
+    reader = ShardReader(data)
+    table = predict_folder(reader, model, torch.device("cpu"))
+    assert table["mode"].n_unique() == 6 and table.height == reader.n_samples * 6 * reader.protocol.future
+    sums = table.group_by("scene", "agent", "t_frame", "step").agg(p=pl.col("probability").sum())
+    np.testing.assert_allclose(sums["p"].to_numpy(), 1.0, atol=1e-5)
+    # the probability is the mode's, the same on each of its steps
+    assert table.group_by("scene", "agent", "t_frame", "mode").agg(n=pl.col("probability").n_unique())["n"].max() == 1
+
+    text = format_info(folder_info(data))
+    row = next(line for line in text.splitlines() if line.startswith("six "))
+    assert row.split()[2] == "6" and f"{res['best']['val_minFDE']:.3f}" in row
+    ev = next(line for line in text.splitlines() if line.startswith("six-best"))
+    assert f"{m['minFDE_k6']:.3f}" in ev and f"{m['brier_minFDE_k6']:.3f}" in ev
