@@ -209,9 +209,7 @@ def evaluate(
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
-    from .model.evaluate import run_evaluate
-
-    from .model.evaluate import BASELINES
+    from .model.evaluate import BASELINES, run_evaluate
 
     if baseline not in (None, *BASELINES):
         raise ValueError(f"--baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")
