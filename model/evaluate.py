@@ -31,7 +31,7 @@ from .metrics import (
 )
 from .reader import ShardReader
 
-Predictor = Callable[[dict], np.ndarray]
+Predictor = Callable[[dict], np.ndarray | tuple[np.ndarray, np.ndarray]]  # pred, or (pred, prob)
 HIDDEN = ("fut", "fut_mask")
 
 
