@@ -196,18 +196,20 @@ class TrainConfig:
     batch_size: int = 32  # samples per step (per process under torchrun)
     lr: float = 1e-3  # first learning rate
     lr_final: float = 1e-4  # second learning rate (the paper's two rates)
-    schedule: str = "step"  # "step": lr, then lr_final after lr_drop_at of the epochs; "constant"
+    schedule: str = "step"  # "step": lr, then lr_final after lr_drop_at of the epochs; "constant"; "cosine":
+    #                         lr to lr_final per step over the epochs, or over max_minutes if that comes first
     lr_drop_at: float = 0.7  # fraction of the epochs after which lr_final applies
     weight_decay: float = 0.0  # Adam's L2 penalty
     grad_clip: float = 5.0  # max global gradient norm (0 = off)
     seed: int = 0  # weights, shuffles and the VRNN's sampling
     max_minutes: float = 0.0  # stop after the epoch that crosses this wall time (0 = no limit)
     bucket: bool = True  # batch samples of similar agent counts together (less padding), see epoch_order
+    linear_init: bool = False  # start the model's linear residual at the ridge fit of the training split
     mirror: bool = False  # reflect a random half of each batch across the target's heading axis (y -> -y)
 
     def __post_init__(self) -> None:
-        if self.schedule not in ("step", "constant"):
-            raise ValueError(f"train: schedule must be step or constant, got {self.schedule!r}")
+        if self.schedule not in ("step", "constant", "cosine"):
+            raise ValueError(f"train: schedule must be step, constant or cosine, got {self.schedule!r}")
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
             raise ValueError("train: epochs and batch_size must be >= 1 and lr > 0")
 

@@ -1,7 +1,8 @@
 """``mftraj plot``: pictures of predictions, in the manner of the paper's qualitative figures.
 
-One PNG per sample and a contact sheet, in the target's frame (metres, equal axes; Argoverse
-rotated so the target heads along +x, highway data in the road frame): the target in red, its
+One PNG per sample and a contact sheet, in the target's frame (metres; Argoverse at equal axes,
+rotated so the target heads along +x; highway data in the road frame with the lateral axis
+stretched, each sample's PNG with its error along and across the lane against time beside it): the target in red, its
 neighbours in blue, observed histories as lines, the ground-truth future dashed, the model's
 prediction and constant velocity's, and the graph's edges at t (agents at most the feature
 radius apart) as thin grey lines.
@@ -72,8 +73,13 @@ def choose(reader: ShardReader, split: str, predict, select: str, n: int, seed: 
     return pool[order[np.sort(first)][:n]]
 
 
-def draw(ax, batch: dict, j: int, model_xy: np.ndarray, cv_xy: np.ndarray, radius_m: float, title: str = "") -> None:
-    """One sample on ``ax`` (batch arrays in the target frame)."""
+def draw(ax, batch: dict, j: int, model_xy: np.ndarray, cv_xy: np.ndarray, radius_m: float, title: str = "",
+         stretch: bool = False) -> None:
+    """One sample on ``ax`` (batch arrays in the target frame).
+
+    ``stretch``: the lateral axis is not to scale (highway samples: at an equal aspect over the
+    +-40 m of a sample the lanes are flat lines and a lane change or a lateral error is invisible).
+    """
     hist, mask = batch["hist"][j], batch["mask"][j]
     present = np.flatnonzero(batch["agent_mask"][j])
     at_t = [a for a in present if mask[a, -1]]
@@ -94,12 +100,28 @@ def draw(ax, batch: dict, j: int, model_xy: np.ndarray, cv_xy: np.ndarray, radiu
     ax.plot(fut[:, 0], fut[:, 1], "--", color="k", lw=1.5, label="ground truth", zorder=4)
     ax.plot(model_xy[:, 0], model_xy[:, 1], "-", color="tab:green", lw=1.8, label="MFTraj", zorder=5)
     ax.plot(cv_xy[:, 0], cv_xy[:, 1], ":", color="tab:orange", lw=1.8, label="constant velocity", zorder=5)
-    ax.set_aspect("equal", adjustable="datalim")
+    if not stretch:
+        ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.25)
     ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
+    ax.set_ylabel("y (m, stretched)" if stretch else "y (m)")
     if title:
         ax.set_title(title, fontsize=8)
+
+
+def draw_errors(ax, batch: dict, j: int, model_xy: np.ndarray, cv_xy: np.ndarray, rate_hz: float) -> None:
+    """Signed error against prediction time, along the lane (x) and across it (y), MFTraj and constant velocity."""
+    fm = batch["fut_mask"][j]
+    t = (np.arange(len(fm)) + 1)[fm] / rate_hz
+    for xy, name, color in ((model_xy, "MFTraj", "tab:green"), (cv_xy, "constant velocity", "tab:orange")):
+        err = xy[fm] - batch["fut"][j][fm]
+        ax.plot(t, err[:, 0], "-", color=color, lw=1.6, label=f"{name} along (x)")
+        ax.plot(t, err[:, 1], "--", color=color, lw=1.2, label=f"{name} across (y)")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.grid(alpha=0.25)
+    ax.set_xlabel("prediction time (s)")
+    ax.set_ylabel("prediction - truth (m)")
+    ax.legend(fontsize=7, loc="best")
 
 
 def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] | None = None, select: str = "worst",
@@ -126,6 +148,7 @@ def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] |
     radius = from_dict(PreprocessConfig, reader.manifest["config"]).features.radius_m
     batch = reader.batch(chosen)
     r = _predict(reader, chosen, predict)
+    highway = not reader.dataset.startswith("argoverse")
     folder = Path(out_dir) / "plots" / (name or f"{run}-{'ids' if ids else select}")
     files = []
     cols = min(4, len(chosen))
@@ -133,17 +156,23 @@ def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] |
     sheet, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.4 * rows), dpi=110, squeeze=False)
     for j, i in enumerate(chosen):
         title = f"sample {i}: FDE MFTraj {r['fde'][j]:.2f} m"
-        fig, ax = plt.subplots(figsize=(6, 4.5), dpi=120)
-        draw(ax, batch, j, r["model"][j], r["cv"][j], radius, title)
+        if highway:  # the map view with a stretched lateral axis, and the errors against time beside it
+            fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(11, 4.5), dpi=120, width_ratios=(3, 2))
+            draw_errors(ax_err, batch, j, r["model"][j], r["cv"][j], reader.rate_hz)
+        else:
+            fig, ax = plt.subplots(figsize=(6, 4.5), dpi=120)
+        draw(ax, batch, j, r["model"][j], r["cv"][j], radius, title, stretch=highway)
         ax.legend(fontsize=7, loc="best")
+        fig.tight_layout()
         files.append(store.atomic_savefig(fig, folder / f"sample-{i}.png"))
         plt.close(fig)
-        draw(axes.flat[j], batch, j, r["model"][j], r["cv"][j], radius, title)
+        draw(axes.flat[j], batch, j, r["model"][j], r["cv"][j], radius, title, stretch=highway)
     for ax in axes.flat[len(chosen):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7, loc="best")
     sheet.suptitle(f"{reader.dataset} {split}: {run} ({checkpoint}), {'given samples' if ids else select}; "
-                   "red target, blue neighbours, grey graph at t", fontsize=10)
+                   "red target, blue neighbours, grey graph at t" + ("; lateral axes stretched" if highway else ""),
+                   fontsize=10)
     sheet.tight_layout()
     files.append(store.atomic_savefig(sheet, folder / "contact.png"))
     plt.close(sheet)

@@ -30,13 +30,15 @@ from tqdm import tqdm
 
 from ..config import ModelConfig, TrainConfig, config_hash, from_dict, to_dict
 from ..pipeline import store
-from .evaluate import score
+from .evaluate import fit_linear, score
 from .model import MFTraj, param_counts
 from .reader import ShardReader
 
 
-def lr_at(cfg: TrainConfig, epoch: int) -> float:
-    """Learning rate of epoch ``epoch`` (0-based)."""
+def lr_at(cfg: TrainConfig, epoch: int, progress: float = 0.0) -> float:
+    """Learning rate of epoch ``epoch`` (0-based); ``cosine``: at ``progress`` in [0, 1] of the run."""
+    if cfg.schedule == "cosine":
+        return cfg.lr_final + (cfg.lr - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
     if cfg.schedule == "step" and epoch >= math.ceil(cfg.lr_drop_at * cfg.epochs):
         return cfg.lr_final
     return cfg.lr
@@ -193,6 +195,8 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
 
     torch.manual_seed(cfg.seed)
     model = MFTraj(model_cfg).to(dev)
+    if cfg.linear_init and model.residual is not None and not resume:
+        linear_init(model, reader)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, history, best = 0, [], {"epoch": -1, "val_minFDE": float("inf")}
     if resume:
@@ -230,6 +234,11 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
         t0, total, n, wait = time.time(), 0.0, 0, 0.0
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0)
         for s in bar:
+            if cfg.schedule == "cosine":  # the share of the epochs or of the time budget done, whichever is more
+                done = max((epoch * steps + s) / (cfg.epochs * steps),
+                           (time.time() - t_begin) / 60 / cfg.max_minutes if cfg.max_minutes else 0.0)
+                for g in opt.param_groups:
+                    g["lr"] = lr_at(cfg, epoch, done)
             tw = time.perf_counter()
             batch = to_torch(reader.batch(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]), dev)
             if cfg.mirror:  # drawn from (seed, epoch, step): a resumed run flips the same samples
@@ -247,7 +256,7 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
             total += float(loss.detach()) * len(batch["index"])
             n += len(batch["index"])
             bar.set_postfix(loss=f"{total / n:.3f}", samples_s=f"{n / (time.time() - t0):.0f}")
-        line = {"epoch": epoch + 1, "lr": lr_at(cfg, epoch), "train_loss": total / n,
+        line = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"], "train_loss": total / n,
                 "samples_per_s": n * world / (time.time() - t0), "data_wait_share": wait / (time.time() - t0)}
         if world > 1:
             line["ranks_agree"] = _ranks_agree(model)
@@ -280,6 +289,20 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     if world > 1:
         torch.distributed.destroy_process_group()
     return {"run": run, "folder": folder, "epochs": history, "best": best}
+
+
+def linear_init(model: MFTraj, reader: ShardReader) -> None:
+    """Set the linear residual to the ridge fit of the training split (the linear baseline's weights).
+
+    Both map the same inputs (the target's history positions and mask) to the future, so the model
+    starts at the baseline and its network only has the scene's correction to learn.
+    """
+    w = fit_linear(reader).w  # [F, 3H + 1, 2]: history positions and mask, then the constant
+    k = model.cfg.n_modes
+    weight = np.tile(w[:, :-1].transpose(0, 2, 1).reshape(-1, w.shape[1] - 1), (k, 1))  # row (k, f, xy)
+    with torch.no_grad():
+        model.residual.weight.copy_(torch.from_numpy(weight))
+        model.residual.bias.copy_(torch.from_numpy(np.tile(w[:, -1].reshape(-1), k)))
 
 
 def _ranks_agree(model: torch.nn.Module) -> bool:

@@ -113,6 +113,28 @@ def ablation_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def uncompiled_kernels() -> list[str]:
+    """The numba kernels of the loaded pipeline modules that have no on-disk cache yet (compiled on first use).
+
+    A kernel counts as compiled when numba's cache index for it exists (``*.nbi`` in the
+    ``__pycache__`` next to its module, or under ``NUMBA_CACHE_DIR``); a kernel whose cache is
+    disabled or unknown to this numba is not counted.
+    """
+    import sys
+
+    from numba.core.registry import CPUDispatcher
+
+    missing = []
+    for name, module in list(sys.modules.items()):
+        if not name.startswith(__package__.rsplit(".", 1)[0] + ".pipeline") or module is None:
+            continue
+        for fn in vars(module).values():
+            index = getattr(getattr(getattr(fn, "_cache", None), "_cache_file", None), "_index_path", None)
+            if isinstance(fn, CPUDispatcher) and index and fn.__module__ == name and not Path(index).exists():
+                missing.append(f"{name}.{fn.__name__}")
+    return missing
+
+
 def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: bool = True) -> dict:
     """The whole chain on a small generated NGSIM-like recording (``mftraj synth ngsim``), then plots and a report.
 
@@ -129,6 +151,9 @@ def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: 
 
     folder = Path(folder)
     raw, out = folder / "raw", folder / "out"
+    if uncompiled_kernels():
+        print("first run: compiling the numba kernels of synth and the features (cached afterwards; "
+              "about 1 to 2 minutes on one core)", flush=True)
     if not any(raw.glob("*.txt")):
         run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], duration_s=180.0))
     t0 = time.time()
