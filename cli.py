@@ -400,8 +400,8 @@ app.command("run")(_friendly(run))
 @_friendly
 def demo(
     folder: Annotated[Path, typer.Argument(help="working folder (raw sample, outputs)")] = Path("mftraj-demo"),
-    epochs: Annotated[int, typer.Option(help="training epochs")] = 8,
-    max_minutes: Annotated[float, typer.Option(help="training time budget (min)")] = 5.0,
+    epochs: Annotated[int, typer.Option(help="training epochs")] = 2,
+    max_minutes: Annotated[float, typer.Option(help="training time budget (min)")] = 3.5,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Generate a small NGSIM-like sample and run the whole chain on it: metrics side by side, plots."""
@@ -412,6 +412,9 @@ def demo(
     typer.echo(f"demo: {m['dataset']} (generated), {m['split']} split, {len(res['train']['epochs'])} epochs "
                f"in {res['train_minutes']:.1f} min")
     typer.echo(_scores_table(m))
+    b = m["vs_linear_minFDE"]
+    typer.echo(f"MFTraj's minFDE edge over the linear fit: {b['mean']:+.2f} m, paired bootstrap 95 % interval "
+               f"[{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}] m")
     typer.echo(f"metrics: {res['eval_folder']}/metrics.md; plots: {res['plots']}/contact.png "
                f"(and one PNG per sample); report: {res['report']}")
 

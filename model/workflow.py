@@ -135,11 +135,32 @@ def uncompiled_kernels() -> list[str]:
     return missing
 
 
-def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: bool = True) -> dict:
+# The demo's traffic: the small preset made dense, with a strong speed-limited zone inside the
+# section (2 to 7 m/s there), so the queue and its stop-and-go waves reach most targets and a
+# vehicle's future depends on its leaders, which the linear fit on its own history cannot see.
+# Chosen on the validation split (val minFDE, these settings): the model 2.16 m against linear 2.45 m
+# here (paired bootstrap interval of the edge [+0.20, +0.39] m); 3.04 m against 2.98 m on the light
+# preset it replaces.
+DEMO_TRAFFIC = {"duration_s": 180.0, "inflow_veh_per_h": 7500.0, "bottleneck_start_m": 200.0,
+                "bottleneck_length_m": 160.0, "bottleneck_speed_factor": 0.35}
+DEMO_STRIDE = 6  # a sample every 6th frame (1.2 s) of each vehicle: ~9,000 training samples, less alike
+# A quarter-width network (~125K parameters, about 3x the default's samples/s on one core), its linear
+# residual started at the ridge fit, and a cosine decay over the epochs or the budget, whichever ends
+# first, so that a slow machine stopped by the budget still ends at the low rate.
+DEMO_MODEL = ModelConfig(d_behavior=32, d_position=32, vrnn_hidden=32, vrnn_latent=8, d_ff=128, gcn_layers=2,
+                         gn_groups=4)
+
+
+def demo_train_config(epochs: int, max_minutes: float) -> TrainConfig:
+    return TrainConfig(epochs=epochs, max_minutes=max_minutes, lr=2e-3, lr_final=1e-5, schedule="cosine",
+                       linear_init=True)
+
+
+def run_demo(folder: Path, epochs: int = 2, max_minutes: float = 3.5, progress: bool = True) -> dict:
     """The whole chain on a small generated NGSIM-like recording (``mftraj synth ngsim``), then plots and a report.
 
-    One 3-minute recording of the small preset (about 500 vehicles on 300 m of US-101-like road),
-    a sample every 3rd frame of each vehicle, so that a few epochs fit in minutes on a laptop CPU;
+    One 3-minute recording of dense traffic on the small preset's 300 m of US-101-like road (see
+    ``DEMO_TRAFFIC``), a small network that fits its epochs in the budget on one laptop core;
     everything is cached under ``folder``, so a second demo only re-scores.
     """
     import time
@@ -155,10 +176,10 @@ def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: 
         print("first run: compiling the numba kernels of synth and the features (cached afterwards; "
               "about 1 to 2 minutes on one core)", flush=True)
     if not any(raw.glob("*.txt")):
-        run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], duration_s=180.0))
+        run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], **DEMO_TRAFFIC))
     t0 = time.time()
-    res = run_chain("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=3)), ModelConfig(),
-                    TrainConfig(epochs=epochs, max_minutes=max_minutes), run="demo", progress=progress)
+    res = run_chain("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=DEMO_STRIDE)), DEMO_MODEL,
+                    demo_train_config(epochs, max_minutes), run="demo", progress=progress)
     minutes = (time.time() - t0) / 60
     plots = run_plot(out, "demo", select="worst", n=8)
     return {**res, "train_minutes": minutes, "plots": plots["folder"], "report": write_report(out)}
