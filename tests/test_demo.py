@@ -16,7 +16,6 @@ from mftraj.model.model import MFTraj
 from mftraj.model.plot import run_plot
 from mftraj.model.reader import ShardReader
 from mftraj.model.train import linear_init, lr_at, run_train, to_torch
-from mftraj.model.workflow import uncompiled_kernels
 from mftraj.pipeline.preprocess import run_preprocess
 from mftraj.pipeline.synth import PRESETS, run_synth
 
