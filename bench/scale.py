@@ -4,7 +4,7 @@
     python bench/scale.py --quick         # small sizes, under two minutes
     python bench/scale.py --sizes 2000,20000,60000 --ngsim 2 --base 0
 
-Argoverse 1 folders come from ``mftraj.pipeline.synth`` (``run_synth("argoverse", ...)``). Generating
+Argoverse 1 folders come from ``mftraj.pipeline.synth.highway`` (``run_synth("argoverse", ...)``). Generating
 a scenario costs about as much CPU as preprocessing it, so by default ``--base`` scenarios are
 generated once and each larger folder holds hard links to them under new names
 (``r01-<id>.csv``, ...): every file is parsed, hashed and processed like a distinct scenario,

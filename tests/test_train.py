@@ -170,10 +170,10 @@ def test_six_modes_train_evaluate_predict_and_info(data):
     """`--modes 6` on the small generated set: two epochs, then every leaderboard key in evaluate's
     JSON, K = 6 no worse than K = 1, the three baselines with K = 1 keys only; predict writes the six
     trajectories with probabilities summing to 1; `mftraj info` shows K and the K = 6 metrics."""
-    from mftraj.model.predict import predict_folder
+    from mftraj.flows.predict import predict_folder
+    from mftraj.flows.report import folder_info, format_info
+    from mftraj.flows.run import evaluate_run
     from mftraj.model.reader import ShardReader
-    from mftraj.model.report import folder_info, format_info
-    from mftraj.model.workflow import evaluate_run
 
     torch.set_num_threads(1)
     six = dataclasses.replace(SMALL, n_modes=6)
