@@ -7,27 +7,17 @@ contract), and returns every problem found as one line of text instead of stoppi
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
 from ..config import ParseConfig, from_dict
 from .adapters import canonical_name, get_adapter
-from .rawio import BOM, HEAD_BYTES, check_columns, identify_header, load_manifest, manifest_names  # noqa: F401
+from .rawio import BOM, HEAD_BYTES, check_columns, identify_header, load_manifest, manifest_names, walk_raw  # noqa: F401
 from .schema import InputError
 
 # ---------------------------------------------------------------------------------------------
 # The folder check
 # ---------------------------------------------------------------------------------------------
-
-
-def _walk(raw_dir: Path) -> list[str]:
-    out = []
-    for root, dirs, files in os.walk(raw_dir):
-        dirs[:] = [d for d in dirs if not d.startswith(".")]
-        rel = os.path.relpath(root, raw_dir)
-        out += [f if rel == "." else f"{rel}/{f}" for f in files if not f.startswith(".")]
-    return sorted(out)
 
 
 def _glob_regex(pattern: str) -> re.Pattern:
@@ -110,7 +100,7 @@ def run_check(dataset: str, raw_dir: Path, cfg: ParseConfig | None = None) -> li
         cfg = from_dict(ParseConfig, {"dataset": canonical_name(adapter_name), **man.get("parse_config", {})})
     if not raw_dir.is_dir():
         return [f"{raw_dir}: raw folder does not exist"]
-    files = _walk(raw_dir)
+    files = walk_raw(raw_dir)
     if not files:
         return [f"{raw_dir}: raw folder is empty"]
 

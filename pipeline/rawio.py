@@ -1,21 +1,34 @@
-"""Reading raw CSV files so that bad input becomes one line naming the file, line and column.
+"""The one raw-file I/O module: folder walking, checked CSV reading, and the bad-line locator.
 
-The helpers every adapter uses (:func:`read_csv_checked`, :func:`raise_at_row`) and the
-data-manifest lookups they need (:func:`load_manifest`, :func:`identify_header`, to name the
-dataset a foreign header belongs to). A malformed file becomes one
-:class:`~mftraj.pipeline.schema.InputError` with the 1-based physical line and the column.
-Nothing here knows one dataset's layout: that lives in the manifests and the adapters.
+Every adapter and ``check`` reads raw folders and files through these helpers, so that bad input
+becomes one :class:`~mftraj.pipeline.schema.InputError` line naming the file, the 1-based physical
+line and the column, worded the same way everywhere:
+
+* :func:`walk_raw`: the files of a raw folder (hidden files and folders skipped);
+* :func:`read_csv_checked`: a whole small CSV with an exact header and schema (highD, Argoverse);
+* :func:`read_csv_blocks`: a large CSV in blocks of whole lines (NGSIM's export, gigabytes);
+* :func:`find_bad_line` / :func:`line_error`: the slow path both readers take after polars
+  failed, naming the first malformed line;
+* :func:`raise_at_row`: a value check on a table as read, naming the line of the first failure;
+* the data-manifest lookups (:func:`load_manifest`, :func:`identify_header`) that name the
+  dataset a foreign header belongs to.
+
+Nothing here knows one dataset's layout: that lives in :mod:`~mftraj.pipeline.formats`, the
+manifests and the adapters. (The NGSIM whitespace layout has its own byte parser, a numba kernel
+in :mod:`~mftraj.pipeline.adapters.ngsim_txt`.)
 """
 
 from __future__ import annotations
 
-import csv
 import functools
 import importlib.resources
-import io
 import json
-from collections.abc import Mapping
+import os
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 import polars as pl
 
@@ -24,7 +37,30 @@ from .schema import InputError
 
 BOM = b"\xef\xbb\xbf"
 HEAD_BYTES = 8192  # bytes read per file by the header check (a header is a few hundred)
-_NUMERIC = (pl.Int64, pl.Int32, pl.Int16, pl.Float64, pl.Float32)
+CSV_BLOCK_BYTES = 1 << 22  # bytes parsed per polars call by read_csv_blocks: memory holds a block or two
+# What a field must hold, per column, for find_bad_line: "int", "float", "float?" (a number or
+# empty), "str" (not empty), or a tuple of the allowed values.
+Kind = str | tuple[str, ...]
+
+
+# ---------------------------------------------------------------------------------------------
+# Raw folders
+# ---------------------------------------------------------------------------------------------
+
+
+def walk_raw(raw_dir: Path) -> list[str]:
+    """The files under ``raw_dir`` as sorted relative POSIX paths; hidden files and folders skipped.
+
+    A name starting with ``.`` is hidden at any depth (editor swap files, ``.cache`` of a previous
+    run, macOS ``._*`` twins). Uses ``os.walk`` (no ``stat()`` per file: at 200k+ scenarios that
+    matters) and does not follow symlinked folders; symlinked files are listed.
+    """
+    out = []
+    for root, dirs, files in os.walk(raw_dir):
+        dirs[:] = [d for d in dirs if not d.startswith(".")]
+        rel = Path(root).relative_to(raw_dir).as_posix()
+        out += [f if rel == "." else f"{rel}/{f}" for f in files if not f.startswith(".")]
+    return sorted(out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -105,39 +141,117 @@ def check_columns(
     raise InputError(f"{path}: line 1: {'; '.join(parts)} (the {label} header is {','.join(expected)})")
 
 
-def _locate_bad_field(
-    path: Path, data: bytes, columns: list[str], schema: Mapping[str, pl.DataType]
-) -> str | None:
-    """The first malformed line of a CSV, as an error message; None if every line looks fine.
+def _kind(dtype: pl.DataType) -> Kind:
+    return "int" if dtype.is_integer() else "float" if dtype.is_numeric() else "str"
 
-    Runs only after the fast polars read failed, so a per-line Python loop is acceptable here.
+
+@dataclass(frozen=True)
+class BadLine:
+    """The first malformed line of a file, as :func:`find_bad_line` finds it."""
+
+    line: int  # 1-based physical line
+    fields: int  # its number of comma-separated fields (0 for a blank line)
+    column: int  # index of the bad field; -1: wrong field count, -2: blank line
+    value: str  # the bad field, quotes stripped ("" for the whole-line cases)
+
+
+def find_bad_line(
+    source: Path | bytes, names: Sequence[str], kinds: Sequence[Kind], *, skip_blank: bool,
+    upto_line: int | None = None,
+) -> BadLine | None:  # fmt: skip
+    """The first line after the header whose fields do not fit ``kinds``; None if every line fits.
+
+    The slow path after a fast polars read failed: the file is re-read as text lines (streamed
+    for a path, so a gigabyte file is not held whole) and every field is tested with vectorised
+    casts. ``names`` is the header's column order, ``kinds`` what each column must hold;
+    ``skip_blank`` passes blank lines instead of reporting them; ``upto_line`` stops the scan
+    there. Fields are split at every comma (the raw formats quote nothing; quotes around a field
+    are stripped). Bytes that are not UTF-8 are replaced, so they show as a bad value.
     """
-    text = data.decode("utf-8", "replace")
-    reader = csv.reader(io.StringIO(text, newline=""))
-    next(reader, None)  # the header was checked already
-    n = len(columns)
-    numeric = [isinstance(schema[c], _NUMERIC) for c in columns]
-    ints = [schema[c].is_integer() for c in columns]
-    # Only a last line without its newline can be a cut-off write; elsewhere a short line is short.
-    cut_line = None if text.endswith("\n") else text.count("\n") + 1
-    for fields in reader:
-        line = reader.line_num
-        if not fields:
-            return f"{path}: line {line}: empty line"
-        if len(fields) != n:
-            if len(fields) < n and line == cut_line:
-                return f"{path}: line {line}: truncated last line ({len(fields)} of {n} fields)"
-            return f"{path}: line {line}: {len(fields)} fields, expected {n}"
-        for col, val, num, is_int in zip(columns, fields, numeric, ints):
-            if val == "":
-                return f"{path}: line {line}, column {col}: empty field"
-            if num:
-                try:
-                    int(val) if is_int else float(val)
-                except ValueError:
-                    kind = "an integer" if is_int else "a number"
-                    return f"{path}: line {line}, column {col}: {val[:40]!r} is not {kind}"
-    return None
+    opts = {"has_header": False, "separator": "\x1f", "quote_char": None, "schema": {"text": pl.String()},
+            "row_index_name": "row", "encoding": "utf8-lossy"}  # fmt: skip
+    lf = pl.scan_csv(source, **opts) if isinstance(source, Path) else pl.read_csv(source, **opts).lazy()
+    text = pl.col("text")  # null for a blank line; polars drops the CR of a CRLF line end
+    lf = lf.filter(pl.col("row") > 0)
+    if skip_blank:
+        lf = lf.filter(text.str.strip_chars().str.len_bytes() > 0)
+    if upto_line is not None:
+        lf = lf.filter(pl.col("row") < upto_line)
+    fields = text.str.split(",")
+    checks = [] if skip_blank else [pl.when(text.is_null() | (text == "")).then(pl.lit(-2))]
+    checks.append(pl.when(fields.list.len() != len(names)).then(pl.lit(-1)))
+    for k, kind in enumerate(kinds):
+        f = fields.list.get(k, null_on_oob=True).str.strip_chars('"')
+        if isinstance(kind, tuple):
+            bad = f.is_null() | ~f.is_in(kind)
+        elif kind == "str":
+            bad = f.is_null() | (f == "")
+        else:
+            num = f.cast(pl.Int64 if kind == "int" else pl.Float64, strict=False).is_null()
+            bad = ((f != "") & num) if kind == "float?" else (f.is_null() | (f == "") | num)
+        checks.append(pl.when(bad).then(pl.lit(k)))
+    first = (
+        lf.with_columns(col=pl.coalesce(checks), n=fields.list.len())
+        .filter(pl.col("col").is_not_null())
+        .head(1)
+        .collect(engine="streaming")
+    )
+    if first.height == 0:
+        return None
+    row = first.row(0, named=True)
+    k = row["col"]
+    value = row["text"].split(",")[k].strip('"') if k >= 0 else ""
+    return BadLine(row["row"] + 1, row["n"] or 0, k, value)
+
+
+def describe_bad_line(
+    path: Path, bad: BadLine, names: Sequence[str], kinds: Sequence[Kind], *, numbered: bool,
+    cut_line: int | None = None,
+) -> str:  # fmt: skip
+    """The one-line message for ``bad``.
+
+    ``numbered`` names a column by position and name (``column 5 (Local_X)``, for NGSIM, whose
+    txt layout has no header to look names up in) instead of by name (``column X``);
+    ``cut_line`` is the last line of a file without a final newline, where a short line is
+    reported as truncated.
+    """
+    n = len(names)
+    at = f"{path}: line {bad.line}"
+    if bad.column == -2:
+        return f"{at}: empty line"
+    if bad.column == -1:
+        if numbered:
+            return f"{at}: {bad.fields} fields, expected {n} ({'truncated line?' if bad.fields < n else 'extra fields'})"
+        if bad.fields < n and bad.line == cut_line:
+            return f"{at}: truncated last line ({bad.fields} of {n} fields)"
+        return f"{at}: {bad.fields} fields, expected {n}"
+    name, kind, value = names[bad.column], kinds[bad.column], bad.value
+    where = f"{at}, column {bad.column + 1} ({name})" if numbered else f"{at}, column {name}"
+    if isinstance(kind, tuple):
+        return f"{where}: unknown {name} {value!r}; expected one of {', '.join(kind)}"
+    if value == "":
+        return f"{where}: empty field"
+    return f"{where}: {value[:40]!r} is not {'an integer' if kind == 'int' else 'a number'}"
+
+
+def line_error(
+    path: Path, names: Sequence[str], kinds: Sequence[Kind], *, source: Path | bytes | None = None,
+    numbered: bool = False, skip_blank: bool = False, upto_line: int | None = None,
+    cut_line: int | None = None, fallback: str | None = None,
+) -> InputError:  # fmt: skip
+    """The :class:`InputError` naming the first bad line of ``path`` (or of ``source``, its bytes).
+
+    ``fallback`` is the message where the line scan finds nothing (the fast reader failed for a
+    reason no single field shows).
+    """
+    try:
+        bad = find_bad_line(path if source is None else source, names, kinds, skip_blank=skip_blank,
+                            upto_line=upto_line)  # fmt: skip
+    except pl.exceptions.PolarsError as e:
+        return InputError(f"{path}: unreadable CSV: {str(e).splitlines()[0]}")
+    if bad is None:
+        return InputError(fallback or f"{path}: unreadable CSV (no bad line found by the line scan)")
+    return InputError(describe_bad_line(path, bad, names, kinds, numbered=numbered, cut_line=cut_line))
 
 
 def read_csv_checked(
@@ -178,16 +292,65 @@ def read_csv_checked(
     if final_newline and not data.endswith(b"\n"):
         last = data.count(b"\n") + 1
         raise InputError(f"{path}: line {last}: truncated last line (no final newline)")
+    # Only a last line without its newline can be a cut-off write; elsewhere a short line is short.
+    bad = functools.partial(
+        line_error, path, columns, [_kind(schema[c]) for c in columns], source=data,
+        cut_line=None if data.endswith(b"\n") else data.count(b"\n") + 1,
+    )  # fmt: skip
     try:
         df = pl.read_csv(data, schema={c: schema[c] for c in columns})
     except pl.exceptions.PolarsError as e:
-        msg = _locate_bad_field(path, data, columns, schema)
-        raise InputError(msg or f"{path}: not a valid {label} CSV ({str(e).splitlines()[0]})") from None
-    # Short lines, empty fields and blank lines all come back as nulls: find the line in Python.
-    if any(s.null_count() for s in df.get_columns()):
-        msg = _locate_bad_field(path, data, columns, schema)
-        raise InputError(msg or f"{path}: empty fields")
+        raise bad(fallback=f"{path}: not a valid {label} CSV ({str(e).splitlines()[0]})") from None
+    # Short lines, empty fields and blank lines all come back as nulls: find the line.
+    if has_nulls(df):
+        raise bad(fallback=f"{path}: empty fields")
     return df if columns == list(schema) else df.select(list(schema))
+
+
+def has_nulls(df: pl.DataFrame, columns: Sequence[str] | None = None) -> bool:
+    """Whether any of ``columns`` (default all) holds a null; null counts are stored, no pass over the data."""
+    return any(df[c].null_count() for c in (df.columns if columns is None else columns))
+
+
+def read_csv_blocks(
+    path: Path, schema: Mapping[str, pl.DataType], columns: Sequence[str], on_bad: Callable[[int], Exception]
+) -> Iterator[tuple[pl.DataFrame, int]]:
+    """Yield ``(block, line)``: ``columns`` of successive runs of whole lines, and the first one's line.
+
+    For files too large to hold whole (NGSIM's export): the file is read :data:`CSV_BLOCK_BYTES` at a
+    time, each block parsed with the explicit ``schema`` (column -> dtype in header order; no
+    inference) and only the asked-for columns converted. The header line (checked by the
+    caller) is skipped. polars returns one row per physical line (a blank line is a row of
+    nulls), which numbers the lines. Every non-blank line must have one comma fewer than the
+    schema has columns: this catches short and long lines in the columns that are not
+    converted; a block that fails it raises ``on_bad(last line of the block)``. Assumes no
+    quoted newlines (the raw formats quote nothing).
+    """
+    names = list(schema)
+    idx = [names.index(c) for c in columns]
+    size = CSV_BLOCK_BYTES
+    with open(path, "rb", buffering=0) as f:
+        f.readline()  # the header (and BOM)
+        line = 2
+        while data := f.read(size):
+            cut = data.rfind(b"\n") + 1
+            if 0 < cut < len(data):  # leave the incomplete last line to the next read
+                f.seek(cut - len(data), os.SEEK_CUR)
+                data = data[:cut]
+            elif cut == 0 and len(data) == size:  # a line longer than the block
+                f.seek(-len(data), os.SEEK_CUR)
+                size *= 2
+                continue
+            # missing_columns="insert": a block may start with a short or a blank line
+            block = pl.read_csv(data, has_header=False, schema=dict(schema), columns=idx, missing_columns="insert")
+            blank = 0
+            if has_nulls(block, columns):
+                blank = block.select(pl.all_horizontal(pl.all().is_null()).sum()).item()
+            commas = np.count_nonzero(np.frombuffer(data, np.uint8) == 44)  # 5x faster than bytes.count
+            if commas != (block.height - blank) * (len(names) - 1):
+                raise on_bad(line + block.height - 1)
+            yield block, line
+            line += block.height
 
 
 def raise_at_row(path: Path, df: pl.DataFrame, mask: pl.Expr, column: str, what: str) -> None:

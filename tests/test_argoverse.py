@@ -227,11 +227,24 @@ def test_truncated_last_line(tmp_path: Path) -> None:
     one_line_error(write(tmp_path / "b.csv", cut), f"line {n}: 3 fields, expected 6")
 
 
-def test_time_going_back(tmp_path: Path) -> None:
-    lines = scenario()
-    lines[10], lines[20] = lines[20], lines[10]  # a later timestamp moved earlier in the file
-    msg = one_line_error(write(tmp_path / "a.csv", lines), "column TIMESTAMP")
-    assert "line 12," in msg and "time goes back" in msg  # the first row smaller than the one before
+def test_rows_out_of_time_order_are_sorted(tmp_path: Path) -> None:
+    """A real scenario with its rows shuffled reads as the same canonical table and stats."""
+    src = sorted(REAL.glob("*.csv"))[7]
+    lines = src.read_text().splitlines()
+    rows = lines[1:]
+    order = np.random.default_rng(0).permutation(len(rows))
+    shuffled = write(tmp_path / src.name, [lines[0]] + [rows[i] for i in order])
+    assert shuffled.read_bytes() != src.read_bytes()
+    want, want_stats = av.read_argoverse(src, src.stem)
+    got, got_stats = av.read_argoverse(shuffled, src.stem)
+    assert got.equals(want) and got_stats == want_stats
+    # of a duplicated (TRACK_ID, TIMESTAMP) the first in the file is kept, wherever it sits
+    dup = rows[order[-1]].split(",")
+    dup[3] = "999.0"
+    mixed = [rows[i] for i in order]
+    mixed.insert(0, ",".join(dup))  # the altered copy first: it wins over the true row
+    got, stats = read(write(tmp_path / "dup.csv", [lines[0]] + mixed))
+    assert stats["duplicates_dropped"] == 1 and 999.0 in got["x"].to_list()
 
 
 def test_nan_and_inf(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ import numpy as np
 import polars as pl
 import pytest
 from mftraj.config import ParseConfig
+from mftraj.pipeline import rawio
 from mftraj.pipeline.adapters import get_adapter, ngsim, ngsim_txt
 from mftraj.pipeline.schema import FEET_TO_M, SORT_KEY, TRACK_COLUMNS, InputError, validate_tracks
 
@@ -436,7 +437,7 @@ def test_duplicate_scene_names(tmp_path):
 
 def test_csv_small_blocks_same_result_and_lines(tmp_path, monkeypatch):
     whole, _ = read_all(PEACH, PEACH_CFG)
-    monkeypatch.setattr(ngsim, "CSV_BLOCK_BYTES", 2000)  # ~13 lines a block: many borders
+    monkeypatch.setattr(rawio, "CSV_BLOCK_BYTES", 2000)  # ~13 lines a block: many borders
     assert read_all(PEACH, PEACH_CFG)[0].equals(whole)
 
     def edit(text):
@@ -451,7 +452,7 @@ def test_csv_small_blocks_same_result_and_lines(tmp_path, monkeypatch):
 
 def test_csv_blank_lines_keep_line_numbers(tmp_path, monkeypatch):
     clean, _ = read_all(FIX / "csv")
-    monkeypatch.setattr(ngsim, "CSV_BLOCK_BYTES", 700)
+    monkeypatch.setattr(rawio, "CSV_BLOCK_BYTES", 700)
 
     def blanks(text):
         text[4:4] = ["", ""]  # lines 5 and 6 are blank

@@ -12,28 +12,21 @@ It does not centre, rotate or window anything (that is :mod:`mftraj.pipeline.sam
 
 from __future__ import annotations
 
-import os
 from collections import Counter
 from pathlib import Path, PurePosixPath
 
 import polars as pl
 
 from ...config import ParseConfig
-from ..rawio import raise_at_row, read_csv_checked
+from ..formats import ARGOVERSE1, ARGOVERSE1_RATE_HZ
+from ..rawio import raise_at_row, read_csv_checked, walk_raw
 from ..schema import InputError, conform, frame_time, validate_tracks
 from . import SceneRef
 
-RATE_HZ = 10.0
+RATE_HZ = ARGOVERSE1_RATE_HZ
 DATASET = "argoverse1"
 LABEL = "Argoverse 1 scenario"  # = manifest title + file role, so foreign headers are named right
-SCHEMA: dict[str, pl.DataType] = {
-    "TIMESTAMP": pl.Float64(),  # s
-    "TRACK_ID": pl.String(),
-    "OBJECT_TYPE": pl.String(),
-    "X": pl.Float64(),  # m, city frame
-    "Y": pl.Float64(),  # m, city frame
-    "CITY_NAME": pl.String(),
-}
+SCHEMA = ARGOVERSE1
 ROLE = {"AGENT": "agent", "AV": "av", "OTHERS": "other"}
 CITIES = ("PIT", "MIA")
 STEPS = (50, 20)  # distinct timestamps of a train/val file and of a test file
@@ -54,7 +47,7 @@ _SUMMARY = [
     pl.col("TRACK_ID").n_unique().alias("tracks"),
     pl.struct("TRACK_ID", "OBJECT_TYPE").n_unique().alias("track_types"),
     (~_FIRST_DISTINCT).sum().alias("dups"),
-    _TS.first().alias("t0"),
+    _TS.min().alias("t0"),
     pl.col("CITY_NAME").first().alias("city"),
 ]
 _FRAME = (_TS.rank("dense") - 1).cast(pl.Int64)  # step = rank of TIMESTAMP among the distinct ones
@@ -100,19 +93,9 @@ def list_scenes(raw_dir: Path, cfg: ParseConfig) -> list[SceneRef]:
     raw_dir = Path(raw_dir)
     if not raw_dir.is_dir():
         raise InputError(f"{raw_dir}: raw folder does not exist")
-    rels: list[PurePosixPath] = []
-    others = 0
-    # os.walk's DirEntry types avoid one stat() per file, which matters at 200k+ scenarios.
-    for root, dirs, files in os.walk(raw_dir):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        base = PurePosixPath(Path(root).relative_to(raw_dir).as_posix())
-        for f in files:
-            if f.startswith("."):
-                continue
-            if f.endswith(".csv"):
-                rels.append(base / f)
-            else:
-                others += 1
+    files = walk_raw(raw_dir)
+    rels = [PurePosixPath(f) for f in files if f.endswith(".csv")]
+    others = len(files) - len(rels)
     if not rels:
         what = (
             f"no Argoverse 1 scenario CSVs (*.csv), {others} other files" if others else "raw folder is empty"
@@ -151,8 +134,9 @@ def read_argoverse(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
         frame / 10 s, ``agent`` = rank of TRACK_ID among the sorted distinct TRACK_IDs,
         ``source_id`` = TRACK_ID, ``x, y`` = X, Y (m, city frame), ``role`` from OBJECT_TYPE,
         ``agent_type`` = ``vehicle``; no lane, length or width.
-    stats : ``{"city": "PIT" | "MIA", "steps": 50 | 20, "timestamp0_s": first TIMESTAMP,
-        "duplicates_dropped": n}``.
+    stats : ``{"city": "PIT" | "MIA", "steps": 50 | 20, "timestamp0_s": smallest TIMESTAMP,
+        "duplicates_dropped": n}``. Rows need not be in time order: they are sorted stably by
+        TIMESTAMP first (the real files are in order already).
 
     Raises
     ------
@@ -160,8 +144,8 @@ def read_argoverse(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
         one line naming the file and, where it applies, the line and column: a wrong header
         (another dataset's file, missing or extra columns), a non-numeric or empty field, a
         truncated last line, NaN or infinite X/Y, an unknown OBJECT_TYPE or CITY_NAME, two
-        cities, a TIMESTAMP smaller than the one before it, a count of distinct timestamps
-        other than 50 or 20, a track with two OBJECT_TYPEs, not exactly one AGENT track.
+        cities, a count of distinct timestamps other than 50 or 20, a track with two
+        OBJECT_TYPEs, not exactly one AGENT track.
     """
     df = read_csv_checked(path, SCHEMA, LABEL, final_newline=True)
     q = df.select(_SUMMARY).row(0, named=True)
@@ -185,14 +169,6 @@ def read_argoverse(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
             "CITY_NAME",
             f"{{value}} after {q['city']}: one city per scenario",
         )
-    if q["back"]:
-        raise_at_row(
-            path,
-            df,
-            _TS.diff() < 0,
-            "TIMESTAMP",
-            "{value} is smaller than the TIMESTAMP before it (time goes back)",
-        )
     if q["steps"] not in STEPS:
         raise InputError(
             f"{path}: {q['steps']} distinct timestamps; an Argoverse 1 scenario has 50 (train/val) or 20 (test)"
@@ -208,6 +184,10 @@ def read_argoverse(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
     if q["agents"] != 1:
         raise InputError(f"{path}: {q['agents']} AGENT tracks; an Argoverse 1 scenario has exactly one")
 
+    if q["back"]:
+        # Rows out of time order are put in it, as the highway readers sort theirs; the sort is
+        # stable, so of a duplicated (TRACK_ID, TIMESTAMP) the first in the file stays first.
+        df = df.sort("TIMESTAMP", maintain_order=True)
     if q["dups"]:
         df = df.filter(_FIRST_DISTINCT)  # keep the first of each duplicated (TRACK_ID, TIMESTAMP)
     out = df.select(pl.lit(DATASET).alias("dataset"), pl.lit(scene).alias("scene"), *_CANONICAL)

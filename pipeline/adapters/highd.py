@@ -13,43 +13,25 @@ this repository (the license forbids it); the tests use hand-made files in the e
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path, PurePosixPath
 
 import polars as pl
 
 from ...config import ParseConfig
-from ..rawio import raise_at_row, read_csv_checked
+from ..formats import HIGHD_RECORDING_META, HIGHD_SUFFIXES, HIGHD_TRACKS, HIGHD_TRACKS_META
+from ..rawio import raise_at_row, read_csv_checked, walk_raw
 from ..schema import InputError, conform, frame_time, validate_tracks
 from . import SceneRef
 
 RATE_HZ = 5.0
 DATASET = "highd"
-SUFFIXES = ("_tracks.csv", "_tracksMeta.csv", "_recordingMeta.csv")  # the order of SceneRef.files
+SUFFIXES = HIGHD_SUFFIXES  # the order of SceneRef.files
 DIRECTIONS = {1: "upper", 2: "lower"}  # drivingDirection -> scene suffix; 1 drives towards -x
 CLASSES = {"Car": "car", "Truck": "truck"}
 
-_F, _I, _S = pl.Float64(), pl.Int64(), pl.String()
-TRACKS_SCHEMA: dict[str, pl.DataType] = {
-    "frame": _I, "id": _I, "x": _F, "y": _F, "width": _F, "height": _F,
-    "xVelocity": _F, "yVelocity": _F, "xAcceleration": _F, "yAcceleration": _F,
-    "frontSightDistance": _F, "backSightDistance": _F, "dhw": _F, "thw": _F, "ttc": _F,
-    "precedingXVelocity": _F, "precedingId": _I, "followingId": _I, "leftPrecedingId": _I,
-    "leftAlongsideId": _I, "leftFollowingId": _I, "rightPrecedingId": _I, "rightAlongsideId": _I,
-    "rightFollowingId": _I, "laneId": _I,
-}  # fmt: skip
-TRACKS_META_SCHEMA: dict[str, pl.DataType] = {
-    "id": _I, "width": _F, "height": _F, "initialFrame": _I, "finalFrame": _I, "numFrames": _I,
-    "class": _S, "drivingDirection": _I, "traveledDistance": _F, "minXVelocity": _F,
-    "maxXVelocity": _F, "meanXVelocity": _F, "minDHW": _F, "minTHW": _F, "minTTC": _F,
-    "numLaneChanges": _I,
-}  # fmt: skip
-RECORDING_META_SCHEMA: dict[str, pl.DataType] = {
-    "id": _I, "frameRate": _F, "locationId": _I, "speedLimit": _F, "month": _S, "weekDay": _S,
-    "startTime": _S, "duration": _F, "totalDrivenDistance": _F, "totalDrivenTime": _F,
-    "numVehicles": _I, "numCars": _I, "numTrucks": _I, "upperLaneMarkings": _S,
-    "lowerLaneMarkings": _S,
-}  # fmt: skip
+TRACKS_SCHEMA = HIGHD_TRACKS
+TRACKS_META_SCHEMA = HIGHD_TRACKS_META
+RECORDING_META_SCHEMA = HIGHD_RECORDING_META
 # Labels = manifest title + file role, so that a file given in the wrong place is named right.
 LABELS = ("highD tracks", "highD tracksMeta", "highD recordingMeta")
 
@@ -71,22 +53,19 @@ def list_scenes(raw_dir: Path, cfg: ParseConfig) -> list[SceneRef]:
     if not raw_dir.is_dir():
         raise InputError(f"{raw_dir}: raw folder does not exist")
     found: dict[str, PurePosixPath] = {}
-    n_files = 0
-    for root, dirs, files in os.walk(raw_dir):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        base = PurePosixPath(Path(root).relative_to(raw_dir).as_posix())
-        names = {f for f in files if not f.startswith(".")}
-        n_files += len(names)
-        for f in sorted(names):
-            if not f.endswith(SUFFIXES[0]):
-                continue
-            rec = f[: -len(SUFFIXES[0])]
-            for suffix in SUFFIXES[1:]:
-                if rec + suffix not in names:
-                    raise InputError(f"{raw_dir / base / f}: recording {rec} has no {rec + suffix} beside it")
-            if rec in found:
-                raise InputError(f"{raw_dir}: recording {rec} is in two folders ({found[rec]} and {base})")
-            found[rec] = base
+    files = [PurePosixPath(f) for f in walk_raw(raw_dir)]
+    n_files = len(files)
+    present = set(files)
+    for f in files:
+        if not f.name.endswith(SUFFIXES[0]):
+            continue
+        rec, base = f.name[: -len(SUFFIXES[0])], f.parent
+        for suffix in SUFFIXES[1:]:
+            if base / (rec + suffix) not in present:
+                raise InputError(f"{raw_dir / f}: recording {rec} has no {rec + suffix} beside it")
+        if rec in found:
+            raise InputError(f"{raw_dir}: recording {rec} is in two folders ({found[rec]} and {base})")
+        found[rec] = base
     if not found:
         what = (
             f"no highD recordings (*_tracks.csv) among {n_files} files" if n_files else "raw folder is empty"

@@ -35,7 +35,6 @@ says so. Duplicated (Vehicle_ID, Frame_ID) rows keep the first in file order.
 
 from __future__ import annotations
 
-import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -44,16 +43,21 @@ import numpy as np
 import polars as pl
 
 from ...config import ParseConfig
+from ..formats import NGSIM_CSV_COLUMNS, NGSIM_LOCATIONS, NGSIM_RATE_HZ, NGSIM_TXT_COLUMNS, NGSIM_ZONE_COLUMNS
+from ..rawio import BOM, has_nulls, line_error, read_csv_blocks, walk_raw
 from ..schema import FEET_TO_M, InputError, conform, frame_time, validate_tracks
 from . import SceneRef
-from .ngsim_txt import KEPT_COLUMNS, TXT_COLUMNS, read_txt_columns
+from .ngsim_txt import KEPT_COLUMNS, read_txt_columns
 
 RATE_HZ = 5.0  # the CS-LSTM protocol's rate
-NATIVE_HZ = 10.0  # NGSIM's recording rate
-LOCATIONS = ("us-101", "i-80", "peachtree", "lankershim")
-CSV_COLUMNS: tuple[str, ...] = TXT_COLUMNS[:14] + (
-    "O_Zone", "D_Zone", "Int_ID", "Section_ID", "Direction", "Movement",
-) + TXT_COLUMNS[14:] + ("Location",)  # fmt: skip
+NATIVE_HZ = NGSIM_RATE_HZ  # NGSIM's recording rate
+LOCATIONS = NGSIM_LOCATIONS
+TXT_COLUMNS = NGSIM_TXT_COLUMNS
+# The export's columns spelled as in the txt layout (v_Length), the names the readers use: the
+# header is matched without case.
+CSV_COLUMNS: tuple[str, ...] = tuple(
+    next((t for t in TXT_COLUMNS if t.lower() == c.lower()), c) for c in NGSIM_CSV_COLUMNS
+)
 # Origins further apart than a minute belong to different recording periods. A minute is 60,000 in
 # the 13-digit epoch-ms copies (US-101, I-80) but 60 in the 10-digit Peachtree copy, whose period
 # origins are in seconds: its two periods (12:45 and 16:00) sit 11,700 apart = 3 h 15 min.
@@ -95,16 +99,10 @@ def frame_step(cfg: ParseConfig) -> tuple[int, float]:
     return step, rate
 
 
-def _raw_files(raw_dir: Path) -> list[Path]:
+def _raw_files(raw_dir: Path) -> list[str]:
     if not raw_dir.is_dir():
         raise InputError(f"{raw_dir}: raw folder does not exist")
-    files = sorted(
-        p
-        for p in raw_dir.rglob("*")
-        if p.is_file()
-        and p.suffix.lower() in _SUFFIXES
-        and not any(part.startswith(".") for part in p.relative_to(raw_dir).parts)
-    )
+    files = [f for f in walk_raw(raw_dir) if Path(f).suffix.lower() in _SUFFIXES]
     if not files:
         raise InputError(f"{raw_dir}: raw folder holds no NGSIM .txt or .csv file")
     return files
@@ -114,8 +112,7 @@ def _first_line(path: Path) -> tuple[str, int]:
     """The first non-blank line of a file (BOM removed) and its line number."""
     with open(path, "rb") as f:
         head = f.read(1 << 16)
-    if head.startswith(b"\xef\xbb\xbf"):
-        head = head[3:]
+    head = head.removeprefix(BOM)
     for k, ln in enumerate(head.split(b"\n")):
         if ln.strip():
             return ln.decode("utf-8", "replace").strip(), k + 1
@@ -170,98 +167,23 @@ def _layout(path: Path) -> tuple[str, list[str]]:
     return "txt", []
 
 
-CSV_BLOCK_BYTES = 1 << 22  # CSV bytes parsed per polars call: memory holds a block or two, not the file
 _LOCATION = pl.Enum(LOCATIONS)  # parsing into the Enum rejects an unknown Location at read time
+# What each column must hold (rawio.find_bad_line): the arterial-only zone columns may be empty
+# on freeway rows.
+_KINDS = {c: "float?" if c in NGSIM_ZONE_COLUMNS else "float" for c in CSV_COLUMNS} | {"Location": LOCATIONS}
 
 
 def _csv_blocks(path: Path, names: list[str], columns: list[str]) -> Iterator[tuple[pl.DataFrame, int]]:
-    """Yield ``(block, line)``: ``columns`` of successive runs of whole lines, and the first one's line.
-
-    The file is read block by block instead of handing it whole to polars (which would hold all
-    of it in memory); each block is parsed with the explicit schema (no inference) and only the
-    asked-for columns are converted. polars returns one row per physical line (a blank line is a
-    row of nulls), which numbers the lines. Assumes no quoted newlines (NGSIM has no quotes).
-    """
+    """``columns`` of the CSV in blocks (:func:`~mftraj.pipeline.rawio.read_csv_blocks`), Float64
+    but for the Location Enum; a block whose field count is off names its first bad line."""
     schema = {c: _LOCATION if c == "Location" else pl.Float64() for c in names}
-    idx = [names.index(c) for c in columns]
-    size = CSV_BLOCK_BYTES
-    with open(path, "rb", buffering=0) as f:
-        f.readline()  # the header (and BOM), checked by _layout
-        line = 2
-        while data := f.read(size):
-            cut = data.rfind(b"\n") + 1
-            if 0 < cut < len(data):  # leave the incomplete last line to the next read
-                f.seek(cut - len(data), os.SEEK_CUR)
-                data = data[:cut]
-            elif cut == 0 and len(data) == size:  # a line longer than the block
-                f.seek(-len(data), os.SEEK_CUR)
-                size *= 2
-                continue
-            # missing_columns="insert": a block may start with a short or a blank line
-            block = pl.read_csv(data, has_header=False, schema=schema, columns=idx, missing_columns="insert")
-            # Every non-blank line has len(names) - 1 commas: this catches short and long lines
-            # in the columns that are not converted, at the cost of one byte count.
-            blank = 0
-            if _has_nulls(block, columns):
-                blank = block.select(pl.all_horizontal(pl.all().is_null()).sum()).item()
-            commas = np.count_nonzero(np.frombuffer(data, np.uint8) == 44)  # 5x faster than bytes.count
-            if commas != (block.height - blank) * (len(names) - 1):
-                raise _csv_line_error(path, names, upto_line=line + block.height - 1)
-            yield block, line
-            line += block.height
-
-
-def _has_nulls(df: pl.DataFrame, cols: list[str]) -> bool:
-    # null counts are kept with each column: no pass over the data
-    return any(df[c].null_count() for c in cols)
+    return read_csv_blocks(path, schema, columns, lambda upto: _csv_line_error(path, names, upto))
 
 
 def _csv_line_error(path: Path, names: list[str], upto_line: int | None = None) -> InputError:
-    """Re-read a CSV as text lines and describe its first bad line (slow path, failures only)."""
-    lf = pl.scan_csv(
-        path,
-        has_header=False,
-        separator="\x1f",
-        quote_char=None,
-        schema={"text": pl.String()},
-        row_index_name="row",
-    ).filter(pl.col("row") > 0, pl.col("text").str.strip_chars().str.len_bytes() > 0)
-    if upto_line is not None:
-        lf = lf.filter(pl.col("row") < upto_line)
-    fields = pl.col("text").str.strip_chars_end("\r").str.split(",")
-    checks = [pl.when(fields.list.len() != len(names)).then(pl.lit(-1))]
-    for k, c in enumerate(names):
-        f = fields.list.get(k, null_on_oob=True).str.strip_chars('"')
-        if c == "Location":
-            bad = ~f.is_in(LOCATIONS) | f.is_null()
-        elif c in TXT_COLUMNS:
-            bad = f.is_null() | (f == "") | f.cast(pl.Float64, strict=False).is_null()
-        else:  # the arterial-only zone columns may be empty on freeway rows
-            bad = (f != "") & f.cast(pl.Float64, strict=False).is_null()
-        checks.append(pl.when(bad).then(pl.lit(k)))
-    try:
-        first = (
-            lf.with_columns(col=pl.coalesce(checks), n=fields.list.len())
-            .filter(pl.col("col").is_not_null())
-            .head(1)
-            .collect(engine="streaming")
-        )
-    except pl.exceptions.PolarsError as e:  # e.g. bytes that are not UTF-8 text
-        return InputError(f"{path}: unreadable CSV: {str(e).splitlines()[0]}")
-    if first.height == 0:
-        return InputError(f"{path}: unreadable CSV (no bad line found by the line scan)")
-    row = first.row(0, named=True)
-    line, k, n = row["row"] + 1, row["col"], row["n"]
-    if k < 0:
-        what = "truncated line?" if n < len(names) else "extra fields"
-        return InputError(f"{path}: line {line}: {n} fields, expected {len(names)} ({what})")
-    value = row["text"].rstrip("\r").split(",")[k].strip('"')
-    where = f"{path}: line {line}, column {k + 1} ({names[k]})"
-    if names[k] == "Location":
-        return InputError(f"{where}: unknown Location {value!r}; expected one of {', '.join(LOCATIONS)}")
-    if value == "":
-        return InputError(f"{where}: empty field")
-    return InputError(f"{where}: {value[:40]!r} is not a number")
+    """Describe the first bad line of an NGSIM CSV (slow path, failures only)."""
+    kinds = [_KINDS.get(c, "float") for c in names]
+    return line_error(path, names, kinds, numbered=True, skip_blank=True, upto_line=upto_line)
 
 
 def _csv_periods(path: Path, rel: str, names: list[str], cfg: ParseConfig) -> list[SceneRef]:
@@ -275,7 +197,7 @@ def _csv_periods(path: Path, rel: str, names: list[str], cfg: ParseConfig) -> li
     try:
         for blk, line in _csv_blocks(path, names, cols):
             blk = blk.with_row_index("row", offset=line)
-            if _has_nulls(blk, cols):
+            if has_nulls(blk, cols):
                 blank = pl.all_horizontal(pl.col(cols).is_null())
                 bad = blk.filter(~blank & pl.any_horizontal(pl.col(cols).is_null()))
                 if bad.height:
@@ -341,8 +263,8 @@ def list_scenes(raw_dir: Path, cfg: ParseConfig) -> list[SceneRef]:
     """
     frame_step(cfg)
     refs: list[SceneRef] = []
-    for path in _raw_files(raw_dir):
-        rel = str(path.relative_to(raw_dir))
+    for rel in _raw_files(raw_dir):
+        path = raw_dir / rel
         kind, names = _layout(path)
         if kind == "csv" and "Location" in names:
             refs += _csv_periods(path, rel, names, cfg)
@@ -387,7 +309,7 @@ def _read_csv_rows(path: Path, names: list[str], select: tuple, step: int) -> di
     try:
         for blk, line in _csv_blocks(path, names, required):
             blk = blk.with_row_index("line", offset=line)
-            if _has_nulls(blk, required):  # an empty field, a short or a blank line
+            if has_nulls(blk, required):  # an empty field, a short or a blank line
                 first_bad = blk.filter(bad)["line"].min()
                 if first_bad is not None:
                     raise _csv_line_error(path, names, upto_line=int(first_bad))

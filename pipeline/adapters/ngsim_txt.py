@@ -19,6 +19,7 @@ whether the field is numeric at all.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -27,14 +28,12 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from ..formats import NGSIM_TXT_COLUMNS as TXT_COLUMNS
+from ..rawio import BOM, BadLine, describe_bad_line
 from ..schema import InputError
 
-TXT_COLUMNS: tuple[str, ...] = (
-    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
-    "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
-    "Following", "Space_Headway", "Time_Headway",
-)  # fmt: skip
 N_FIELDS = len(TXT_COLUMNS)
+_KINDS = ("float",) * N_FIELDS  # what every field must hold, for the messages
 # The columns the adapter needs (the other fields are parsed and checked, not kept).
 KEPT_COLUMNS: tuple[str, ...] = (
     "Vehicle_ID", "Frame_ID", "Global_Time", "Local_X", "Local_Y", "v_Length", "v_Width", "v_Class", "Lane_ID",
@@ -195,11 +194,11 @@ def _parse_block(buf, n, final, pos, line, step, col_slot, pow10, out, out_line,
 
 
 class _LineError(Exception):
-    """An error at a line number local to one byte range; ``template`` has a ``{line}`` field."""
+    """A bad line of one byte range, its line number local to the range."""
 
-    def __init__(self, line: int, template: str):
-        super().__init__(template)
-        self.line, self.template = line, template
+    def __init__(self, bad: BadLine):
+        super().__init__(bad)
+        self.bad = bad
 
 
 def _grow(out: tuple, out_line: np.ndarray, n: int) -> tuple[tuple, np.ndarray]:
@@ -219,11 +218,7 @@ def _resolve_fallbacks(buf: np.ndarray, fb: np.ndarray, n_fb: int, out: tuple) -
         try:
             value = float(token)
         except ValueError:
-            text = token.decode("utf-8", "replace")
-            raise _LineError(
-                line,
-                f"line {{line}}, column {field + 1} ({TXT_COLUMNS[field]}): {text[:40]!r} is not a number",
-            ) from None
+            raise _LineError(BadLine(line, N_FIELDS, field, token.decode("utf-8", "replace"))) from None
         slot = _COL_SLOT[field]
         if row >= 0 and slot >= 0:
             out[slot][row] = value
@@ -253,7 +248,7 @@ def _parse_range(path: Path, start: int, end: int, step: int) -> tuple[list, np.
             pos = 0
             if first:
                 first = False
-                if bytes(buf[:3]) == b"\xef\xbb\xbf":
+                if bytes(buf[:3]) == BOM:
                     pos = 3
             final = left == 0
             while True:
@@ -264,8 +259,7 @@ def _parse_range(path: Path, start: int, end: int, step: int) -> tuple[list, np.
                 if status == _OUT_FULL:
                     out, out_line = _grow(out, out_line, n_out)
                 elif status == _BAD_COUNT:
-                    what = "truncated line?" if count < N_FIELDS else "extra fields"
-                    raise _LineError(line, f"line {{line}}: {count} fields, expected {N_FIELDS} ({what})")
+                    raise _LineError(BadLine(line, count, -1, ""))
                 elif status == _NEED_INPUT:
                     break
             if final:
@@ -334,7 +328,8 @@ def read_txt_columns(
             try:
                 cols, lines, n_lines = fut.result()
             except _LineError as e:
-                raise InputError(f"{path}: " + e.template.format(line=e.line + offset)) from None
+                bad = dataclasses.replace(e.bad, line=e.bad.line + offset)
+                raise InputError(describe_bad_line(path, bad, TXT_COLUMNS, _KINDS, numbered=True)) from None
             lines += offset
             parts.append((cols, lines))
             offset += n_lines

@@ -1,0 +1,71 @@
+"""The column lists of every raw format, declared once for the adapters, ``synth`` and ``check``.
+
+Each list is in the order the real files have. Where an adapter reads a file with an explicit
+schema the list is that schema (column -> polars dtype; ``tuple(SCHEMA)`` is the column list);
+NGSIM's layouts are plain name tuples because its readers parse every field as a float and
+check integers afterwards. ``data_manifests/*.json`` documents the same columns with units and
+descriptions; ``tests/test_check.py`` fails when the two disagree.
+"""
+
+from __future__ import annotations
+
+import polars as pl
+
+_F, _I, _S = pl.Float64(), pl.Int64(), pl.String()
+
+# ------------------------------------------------------------------------------------ NGSIM
+
+# The original whitespace ``trajectories-*.txt`` files: 18 fields a line, no header.
+NGSIM_TXT_COLUMNS: tuple[str, ...] = (
+    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
+    "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
+    "Following", "Space_Headway", "Time_Headway",
+)  # fmt: skip
+# The six arterial columns the data.transportation.gov export inserts after Lane_ID.
+NGSIM_ZONE_COLUMNS: tuple[str, ...] = ("O_Zone", "D_Zone", "Int_ID", "Section_ID", "Direction", "Movement")
+# The export, spelled as it is published (``v_length`` in lower case; names are compared without
+# case, so the adapter accepts either spelling). ``Location`` is absent from single-site excerpts.
+NGSIM_CSV_COLUMNS: tuple[str, ...] = (
+    *NGSIM_TXT_COLUMNS[:8], "v_length", *NGSIM_TXT_COLUMNS[9:14], *NGSIM_ZONE_COLUMNS,
+    *NGSIM_TXT_COLUMNS[14:], "Location",
+)  # fmt: skip
+NGSIM_LOCATIONS: tuple[str, ...] = ("us-101", "i-80", "peachtree", "lankershim")
+NGSIM_RATE_HZ = 10.0  # Frame_ID steps, and Global_Time advances 100 ms a frame
+
+# ------------------------------------------------------------------------------------ highD
+
+HIGHD_TRACKS: dict[str, pl.DataType] = {
+    "frame": _I, "id": _I, "x": _F, "y": _F, "width": _F, "height": _F,
+    "xVelocity": _F, "yVelocity": _F, "xAcceleration": _F, "yAcceleration": _F,
+    "frontSightDistance": _F, "backSightDistance": _F, "dhw": _F, "thw": _F, "ttc": _F,
+    "precedingXVelocity": _F, "precedingId": _I, "followingId": _I, "leftPrecedingId": _I,
+    "leftAlongsideId": _I, "leftFollowingId": _I, "rightPrecedingId": _I, "rightAlongsideId": _I,
+    "rightFollowingId": _I, "laneId": _I,
+}  # fmt: skip
+HIGHD_TRACKS_META: dict[str, pl.DataType] = {
+    "id": _I, "width": _F, "height": _F, "initialFrame": _I, "finalFrame": _I, "numFrames": _I,
+    "class": _S, "drivingDirection": _I, "traveledDistance": _F, "minXVelocity": _F,
+    "maxXVelocity": _F, "meanXVelocity": _F, "minDHW": _F, "minTHW": _F, "minTTC": _F,
+    "numLaneChanges": _I,
+}  # fmt: skip
+HIGHD_RECORDING_META: dict[str, pl.DataType] = {
+    "id": _I, "frameRate": _F, "locationId": _I, "speedLimit": _F, "month": _S, "weekDay": _S,
+    "startTime": _S, "duration": _F, "totalDrivenDistance": _F, "totalDrivenTime": _F,
+    "numVehicles": _I, "numCars": _I, "numTrucks": _I, "upperLaneMarkings": _S,
+    "lowerLaneMarkings": _S,
+}  # fmt: skip
+# The file suffixes of one recording, in the order of the three schemas above.
+HIGHD_SUFFIXES: tuple[str, ...] = ("_tracks.csv", "_tracksMeta.csv", "_recordingMeta.csv")
+HIGHD_RATE_HZ = 25.0  # the frameRate of every released recording (the adapter reads it per file)
+
+# ------------------------------------------------------------------------------ Argoverse 1
+
+ARGOVERSE1: dict[str, pl.DataType] = {
+    "TIMESTAMP": _F,  # s
+    "TRACK_ID": _S,
+    "OBJECT_TYPE": _S,
+    "X": _F,  # m, city frame
+    "Y": _F,  # m, city frame
+    "CITY_NAME": _S,
+}
+ARGOVERSE1_RATE_HZ = 10.0  # nominal; the adapter snaps the irregular timestamps to this grid
