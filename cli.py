@@ -325,7 +325,7 @@ def verify(out_dir: Annotated[Path, typer.Argument(help="a preprocessed output f
 @app.command()
 @_friendly
 def synth(
-    dataset: Annotated[str, typer.Argument(help="ngsim, highd or argoverse")],
+    dataset: Annotated[str, typer.Argument(help="ngsim, highd or argoverse1 (alias argoverse)")],
     out_dir: Annotated[Path, typer.Argument(help="folder to write raw files into")],
     preset: Annotated[str, typer.Option(help="small or full (full NGSIM scale)")] = "small",
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
@@ -337,7 +337,7 @@ def synth(
     """Generate a seeded highway microsimulation (IDM + MOBIL) in a dataset's exact raw layout."""
     import dataclasses
 
-    from .pipeline.synth.highway import PRESETS, run_synth
+    from .pipeline.synth import PRESETS, run_synth
 
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")

@@ -181,7 +181,7 @@ def bench_recording():
     from mftraj.pipeline.adapters import get_adapter
     from mftraj.pipeline.features import compute_features
     from mftraj.pipeline.impute import compute_imputed
-    from mftraj.pipeline.synth.highway import PRESETS, run_synth
+    from mftraj.pipeline.synth import PRESETS, run_synth
 
     raw = Path(tempfile.gettempdir()) / "mftraj-bench-recording"
     if not any(raw.glob("*.txt")):

@@ -29,7 +29,7 @@ from mftraj.pipeline.samples import resolve
 from mftraj.pipeline.stages.make_missing import _window_block, run_make_missing
 from mftraj.pipeline.stages.manifest import read_manifest
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGO = ROOT.parent / "shared" / "data" / "argoverse1"

@@ -1,7 +1,7 @@
 """Parse speed of the NGSIM adapter against polars' own plain CSV -> Parquet, for both raw layouts.
 
 Generates (or reuses) one full-scale NGSIM recording (~1.2M rows at 10 Hz, ~2,000 vehicles,
-15 min) written in both raw layouts by ``mftraj.pipeline.synth.highway``, then times in one process,
+15 min) written in both raw layouts by ``mftraj.pipeline.synth``, then times in one process,
 side by side:
 
 * polars: ``pl.read_csv(csv_file).write_parquet(...)`` (type inference, every column);
@@ -39,13 +39,14 @@ from pathlib import Path
 import polars as pl
 from mftraj.config import ParseConfig
 from mftraj.pipeline.adapters import ngsim
+from mftraj.pipeline.formats import NGSIM_ZONE_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 MB = 1e6
 
 
 def _fallback_generate(out_dir: Path, layout: str, n_vehicles: int, minutes: float, seed: int = 0) -> Path:
-    """TEMPORARY FALLBACK, used only while ``mftraj.pipeline.synth.highway`` cannot write NGSIM files.
+    """TEMPORARY FALLBACK, used only while ``mftraj.pipeline.synth`` cannot write NGSIM files.
 
     Straight-lane kinematics (no interaction) in the exact raw layouts: enough bytes and rows of
     the right shape to time a parser, nothing more.
@@ -79,7 +80,7 @@ def _fallback_generate(out_dir: Path, layout: str, n_vehicles: int, minutes: flo
     )  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
     if layout == "csv":
-        zones = {c: pl.lit(None, pl.Float64) for c in ngsim.CSV_COLUMNS[14:20]}
+        zones = {c: pl.lit(None, pl.Float64) for c in NGSIM_ZONE_COLUMNS}
         path = out_dir / "NGSIM.csv"
         df.with_columns(**zones, Location=pl.lit("us-101")).select(ngsim.CSV_COLUMNS).rename(
             {"v_Length": "v_length"}
@@ -113,7 +114,7 @@ def recording(out_dir: Path, quick: bool, fallback: bool = False) -> tuple[Path,
     try:
         if fallback:
             raise ImportError("--fallback")
-        from mftraj.pipeline.synth.highway import PRESETS, run_synth
+        from mftraj.pipeline.synth import PRESETS, run_synth
 
         # --quick: the full-scale road and traffic, recorded for one minute instead of fifteen
         preset = "full"
@@ -121,7 +122,7 @@ def recording(out_dir: Path, quick: bool, fallback: bool = False) -> tuple[Path,
         for layout in ("txt", "csv"):
             written = run_synth("ngsim", out_dir / layout, cfg, layout=layout)
             made[layout] = min(Path(f) for f in written if str(f).endswith(f".{layout}"))
-        how = f"mftraj.pipeline.synth.highway preset {preset!r}, n_recordings=1, duration_s={cfg.duration_s:g}"
+        how = f"mftraj.pipeline.synth preset {preset!r}, n_recordings=1, duration_s={cfg.duration_s:g}"
     except ImportError:  # TEMPORARY FALLBACK while synth cannot write NGSIM files (or --fallback)
         shutil.rmtree(out_dir, ignore_errors=True)
         nveh, minutes = (120, 1.0) if quick else (2000, 15.0)

@@ -124,7 +124,7 @@ def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: 
 
     from ..config import SamplesConfig
     from ..model.plot import run_plot
-    from ..pipeline.synth.highway import PRESETS, run_synth
+    from ..pipeline.synth import PRESETS, run_synth
     from .report import write_report
 
     folder = Path(folder)

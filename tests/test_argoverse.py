@@ -12,6 +12,7 @@ import pytest
 from mftraj.config import ParseConfig
 from mftraj.pipeline.adapters import argoverse1 as av
 from mftraj.pipeline.schema import TRACK_COLUMNS, InputError, validate_tracks
+from mftraj.pipeline.synth import SynthConfig, run_synth
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "argoverse1"
@@ -291,10 +292,9 @@ def test_step_count(tmp_path: Path) -> None:
 
 
 def test_synth_output_parses(tmp_path: Path) -> None:
-    """The simulator's Argoverse-layout scenarios (mftraj.pipeline.synth.highway) parse without a problem."""
-    synth = pytest.importorskip("mftraj.pipeline.synth.highway")
-    files = synth.run_synth(
-        "argoverse", tmp_path, synth.SynthConfig(n_scenarios=4, duration_s=10.0, warmup_s=20.0)
+    """The simulator's Argoverse-layout scenarios (mftraj.pipeline.synth) parse without a problem."""
+    files = run_synth(
+        "argoverse1", tmp_path, SynthConfig(n_scenarios=4, duration_s=10.0, warmup_s=20.0)
     )
     refs = av.list_scenes(tmp_path, CFG)
     assert sorted(r.name for r in refs) == sorted(f.stem for f in files)

@@ -225,14 +225,12 @@ def test_ngsim_headers(tmp_path: Path) -> None:
 
 
 def test_ngsim_ok_through_adapter(tmp_path: Path) -> None:
-    pytest.importorskip("mftraj.pipeline.adapters.ngsim")
     write(tmp_path / "NGSIM.csv", ngsim_rows("us-101"))
     write(tmp_path / "site" / "veh.csv", ngsim_rows(None))  # 24 columns: Location is optional
     assert run_check("ngsim", tmp_path) == []
 
 
 def test_mocad_bring_your_own(tmp_path: Path) -> None:
-    pytest.importorskip("mftraj.pipeline.adapters.ngsim")
     write(tmp_path / "recording-a.csv", ngsim_rows(None))
     assert run_check("mocad", tmp_path) == []
     write(tmp_path / "recording-b.csv", ngsim_rows("i-80"))

@@ -13,7 +13,7 @@ from mftraj.model.evaluate import run_evaluate, score
 from mftraj.model.metrics import l2_errors, min_ade_fde, rmse_at_seconds, rmse_by_step
 from mftraj.model.reader import ShardReader
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 
 def test_metrics_by_hand():

@@ -9,7 +9,7 @@ from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig
 from mftraj.pipeline.adapters import get_adapter
 from mftraj.pipeline.features import FEATURE_COLUMNS, compute_centralities, compute_features
 from mftraj.pipeline.impute import compute_imputed
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 
 @pytest.fixture(scope="module")

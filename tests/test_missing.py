@@ -13,7 +13,7 @@ from mftraj.config import MissingConfig, ModelConfig, PreprocessConfig, SamplesC
 from mftraj.pipeline.missing import drop_and_refill, window_rows
 from mftraj.pipeline.stages.make_missing import _window_block, find_out_dir, run_make_missing
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 
 def _tracks(present: np.ndarray, rng: np.random.Generator, straight: bool = False) -> pl.DataFrame:

@@ -15,7 +15,7 @@ from mftraj.config import FeaturesConfig, ImputeConfig, PreprocessConfig, Sample
 from mftraj.pipeline.schema import TRACK_COLUMNS
 from mftraj.pipeline.stages.manifest import read_manifest, verify
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 ARGO = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(16, 4)))  # synth folders are flat
 ALL = {"parse": 3, "tracks": 3, "features": 3, "samples": 3}

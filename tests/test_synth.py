@@ -7,7 +7,9 @@ import re
 import numpy as np
 import polars as pl
 import pytest
-from mftraj.pipeline.synth.highway import PRESETS, SynthConfig, run_synth, simulate_highway
+from numba import njit
+from mftraj.pipeline.synth import PRESETS, SynthConfig, run_synth, simulate_highway
+from mftraj.pipeline.synth.highway import _legacy_generator, _standard_normal
 from mftraj.pipeline.synth.writers import (
     ARGO_COLUMNS,
     FT,
@@ -32,7 +34,7 @@ def sim() -> pl.DataFrame:
 def written(tmp_path_factory) -> dict:
     """Every dataset/layout written twice with the same config and once with another seed."""
     out = {}
-    for ds, layout in (("ngsim", "txt"), ("ngsim", "csv"), ("highd", "txt"), ("argoverse", "txt")):
+    for ds, layout in (("ngsim", "txt"), ("ngsim", "csv"), ("highd", "txt"), ("argoverse1", "txt")):
         runs = []
         for k, cfg in enumerate((TINY, TINY, dataclasses.replace(TINY, seed=1))):
             d = tmp_path_factory.mktemp(f"{ds}-{layout}-{k}")
@@ -102,11 +104,43 @@ def test_config_is_validated():
 # ---------------------------------------------------------------------------- determinism
 
 
-@pytest.mark.parametrize("key", [("ngsim", "txt"), ("ngsim", "csv"), ("highd", "txt"), ("argoverse", "txt")])
+@pytest.mark.parametrize("key", [("ngsim", "txt"), ("ngsim", "csv"), ("highd", "txt"), ("argoverse1", "txt")])
 def test_deterministic_bytes(written, key):
     a, b, other = (_bytes(f) for f in written[key])
     assert a and a == b
     assert a != other
+
+
+def test_argoverse_alias(written, tmp_path):
+    files = run_synth("argoverse", tmp_path, TINY)  # the old name stays accepted
+    assert _bytes(files) == _bytes(written["argoverse1", "txt"][0])
+
+
+@njit
+def _numba_seed(seed):
+    np.random.seed(seed)
+
+
+@njit
+def _numba_draw():
+    return np.random.random()
+
+
+@njit
+def _normals(rng, n):
+    cache = np.zeros(2)
+    return np.array([_standard_normal(rng, cache) for _ in range(n)])
+
+
+def test_noise_is_the_legacy_stream_and_no_global_state():
+    """The kernel's noise: the numbers np.random.seed gave, drawn from a generator passed in."""
+    got = _normals(_legacy_generator(12345), 10_001)
+    np.testing.assert_array_equal(got, np.random.RandomState(12345).standard_normal(10_001))
+    _numba_seed(3)
+    want = _numba_draw()
+    _numba_seed(3)
+    simulate_highway(dataclasses.replace(TINY, duration_s=2.0, warmup_s=2.0), 0.1, np.random.default_rng(1))
+    assert _numba_draw() == want  # numba's global generator was not reseeded or drawn from
 
 
 # ---------------------------------------------------------------------------------- NGSIM
@@ -213,7 +247,7 @@ def test_highd_layout_and_bbox(written):
 
 
 def test_argoverse_layout(written):
-    files = written["argoverse", "txt"][0]
+    files = written["argoverse1", "txt"][0]
     assert len(files) == TINY.n_scenarios and all(re.fullmatch(r"\d+\.csv", p.name) for p in files)
     for p in files:
         assert p.read_text().split("\n", 1)[0] == ",".join(ARGO_COLUMNS)

@@ -16,7 +16,7 @@ from mftraj.config import ModelConfig, TrainConfig
 from mftraj.model.evaluate import run_evaluate
 from mftraj.model.train import load_run, model_predictor, run_train
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 SMALL = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
                     gn_groups=4)

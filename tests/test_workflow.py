@@ -16,7 +16,7 @@ from mftraj.flows.run import run_ablation, run_chain
 from mftraj.model.plot import run_plot
 from mftraj.model.reader import ShardReader
 from mftraj.model.train import load_run, model_predictor, run_train
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 from typer.testing import CliRunner
 
 ARGO_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse1"

@@ -33,6 +33,7 @@ from ...config import PreprocessConfig, config_hash, to_dict
 from ..adapters import SceneRef, canonical_name, get_adapter
 from ..features import FEATURE_COLUMNS, KERNEL_VERSION, compute_features
 from ..impute import compute_imputed
+from ..rawio import walk_raw
 from ..samples import compute_samples, scene_splits, train_feature_stats
 from ..samples import resolve as resolve_protocol
 from ..schema import InputError, validate_tracks
@@ -82,19 +83,11 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
-def _list_files(raw_dir: Path) -> list[str]:
-    return sorted(
-        str(p.relative_to(raw_dir))
-        for p in raw_dir.rglob("*")
-        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(raw_dir).parts)
-    )
-
-
 def list_scenes_cached(dataset: str, raw_dir: Path, cfg: PreprocessConfig, cache_dir: Path) -> list[SceneRef]:
     """The adapter's scene list, cached on the folder's listing (names, sizes, mtimes) and options."""
     if not raw_dir.is_dir():
         raise InputError(f"{raw_dir}: raw folder does not exist")
-    files = _list_files(raw_dir)
+    files = walk_raw(raw_dir)
     if not files:
         raise InputError(f"{raw_dir}: raw folder is empty")
     stats = [(raw_dir / f).stat() for f in files]

@@ -1,9 +1,9 @@
 """Seeded multi-lane highway microsimulation that writes files in each dataset's raw layout.
 
-This module owns the *traffic*: the configuration (:class:`SynthConfig`, :data:`PRESETS`), the
-simulation of one recording (:func:`simulate_highway`, IDM car following + MOBIL lane changes in
-one numba kernel) and the entry point :func:`run_synth`. How a simulated recording becomes bytes in
-the NGSIM, highD or Argoverse 1 layout is owned by :mod:`mftraj.pipeline.synth.writers`.
+This module owns the *traffic*: the simulation of one recording (:func:`simulate_highway`, IDM
+car following + MOBIL lane changes in one numba kernel) under a
+:class:`~mftraj.pipeline.synth.config.SynthConfig`. How a simulated recording becomes bytes in the
+NGSIM, highD or Argoverse 1 layout is owned by :mod:`mftraj.pipeline.synth.writers`.
 
 The road is a straight one-way carriageway: ``n_lanes`` main lanes (lane 1 leftmost), an optional
 auxiliary lane to their right, and optionally an on-ramp lane (it ends at ``onramp_merge_end_m``,
@@ -21,112 +21,14 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import polars as pl
 from numba import njit
 
+from .config import SynthConfig
+
 log = logging.getLogger(__name__)
-
-DATASETS = ("ngsim", "highd", "argoverse")
-
-
-@dataclass(frozen=True)
-class SynthConfig:
-    """Every knob of the synthetic traffic. Lengths in m, speeds in m/s, times in s."""
-
-    seed: int = 0
-    # NGSIM: one trajectories-*.txt per recording (one Location + period in the CSV);
-    # highD: one XX_* triple per recording; Argoverse: ignored (see n_scenarios).
-    n_recordings: int = 1
-    duration_s: float = 60.0  # recorded time per recording
-    warmup_s: float = 90.0  # simulated before recording starts, so the road is already filled
-    # --- geometry
-    n_lanes: int = 5  # main lanes; lane 1 is the leftmost
-    aux_lane: bool = True  # an auxiliary lane right of the main lanes over the whole road
-    onramp_merge_end_m: float = 130.0  # on-ramp lane exists up to this x; <= 0 disables it
-    offramp_start_m: float = 520.0  # off-ramp lane exists from this x on; >= road_length_m disables it
-    lane_width_m: float = 3.66  # 12 ft, as on US-101 / I-80
-    road_length_m: float = 640.0  # recorded section
-    upstream_m: float = 120.0  # simulated road before the section (vehicles enter here)
-    downstream_m: float = 120.0  # simulated road after the section (vehicles leave here)
-    # --- demand
-    inflow_veh_per_h: float = 6000.0  # total demand over all entry lanes (queued if the road is full)
-    aux_inflow_share: float = 0.10  # share of the demand entering in the auxiliary lane
-    onramp_inflow_share: float = 0.08  # share of the demand entering by the on-ramp
-    exit_share: float = 0.5  # share of auxiliary-lane entrants that leave by the off-ramp
-    truck_share: float = 0.05
-    motorcycle_share: float = 0.005
-    # --- desired speeds (normal, clipped to >= 30 % of the mean)
-    car_speed_mean_mps: float = 30.0
-    car_speed_std_mps: float = 3.0
-    truck_speed_mean_mps: float = 24.0
-    truck_speed_std_mps: float = 2.0
-    # --- a speed-limited zone (x in [start, start+length]); factor 1 disables it
-    bottleneck_start_m: float = 560.0
-    bottleneck_length_m: float = 200.0
-    bottleneck_speed_factor: float = 1.0
-    # --- vehicle sizes
-    car_length_mean_m: float = 4.6
-    car_length_std_m: float = 0.45
-    truck_length_min_m: float = 9.0
-    truck_length_max_m: float = 18.0
-    # --- IDM (cars; trucks get truck_accel_factor * accel and +0.3 s time gap)
-    idm_time_gap_s: float = 1.2
-    idm_time_gap_std_s: float = 0.2
-    idm_min_gap_m: float = 2.0
-    idm_accel_mps2: float = 1.2
-    idm_decel_mps2: float = 2.0
-    truck_accel_factor: float = 0.6
-    accel_noise_mps2: float = 0.15  # std of an Ornstein-Uhlenbeck acceleration noise (drivers are not robots)
-    accel_noise_tau_s: float = 1.0
-    # --- MOBIL
-    mobil_politeness: float = 0.3
-    mobil_threshold_mps2: float = 0.2
-    mobil_bsafe_mps2: float = 3.0
-    mobil_right_bias_mps2: float = 0.0  # > 0 favours changes to the right (keep-right rule)
-    mandatory_bonus_mps2: float = 5.0  # extra incentive of a lane change a route needs (merge, exit)
-    lc_decision_interval_s: float = 1.0  # how often a driver reconsiders its lane
-    lc_duration_s: float = 4.0  # lateral move from one lane centre to the next
-    lc_cooldown_s: float = 4.0  # minimum time between the end of a change and the next decision
-    lateral_wander_m: float = 0.15  # amplitude of the slow sway around the lane centre
-    # --- dataset specific
-    highd_lanes_per_direction: int = 3
-    n_scenarios: int = 50  # Argoverse only: files to write
-    argo_radius_m: float = 80.0  # Argoverse: OTHERS are tracked within this distance of the AV
-
-    def __post_init__(self) -> None:
-        if self.n_lanes < 1 or self.highd_lanes_per_direction < 1:
-            raise ValueError("need at least one lane")
-        if self.duration_s <= 0 or self.road_length_m <= 0 or self.inflow_veh_per_h <= 0:
-            raise ValueError("duration_s, road_length_m and inflow_veh_per_h must be > 0")
-        if self.n_recordings < 1 or self.n_scenarios < 1:
-            raise ValueError("n_recordings and n_scenarios must be >= 1")
-
-
-PRESETS: dict[str, SynthConfig] = {
-    # A short, light recording for demos and tests: the US-101 lane layout on a 300 m road that
-    # fills in seconds.
-    "small": SynthConfig(
-        n_recordings=1, duration_s=60.0, warmup_s=40.0, n_lanes=5, road_length_m=300.0,
-        upstream_m=60.0, downstream_m=60.0, onramp_merge_end_m=60.0, offramp_start_m=220.0,
-        inflow_veh_per_h=6000.0, car_speed_mean_mps=16.0, truck_speed_mean_mps=13.0,
-        bottleneck_start_m=260.0, bottleneck_length_m=100.0, bottleneck_speed_factor=0.6,
-        n_scenarios=50,
-    ),
-    # Full NGSIM scale (US-101-like): ~640 m, 5 main lanes + auxiliary lane + ramps, 15-minute
-    # recordings, ~2,000 vehicles each and ~150-250 in view per frame at 5-10 m/s. The congestion
-    # comes from a speed-limited zone downstream (the queue it causes spills back over the section).
-    "full": SynthConfig(
-        n_recordings=3, duration_s=900.0, warmup_s=700.0, n_lanes=5, road_length_m=640.0,
-        inflow_veh_per_h=9000.0, car_speed_mean_mps=16.0, car_speed_std_mps=2.5,
-        truck_speed_mean_mps=13.0, truck_speed_std_mps=1.5,
-        bottleneck_start_m=620.0, bottleneck_length_m=140.0, bottleneck_speed_factor=0.6,
-        idm_time_gap_s=1.8, idm_min_gap_m=2.5, n_scenarios=200,
-    ),
-}  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------
@@ -151,6 +53,29 @@ def _idm(v, v0, dv, gap, a_max, b, t_gap, s0):
     r = v / v0
     free = a_max * (1.0 - r * r * r * r) if r <= 1.0 else -b * (1.0 - r ** (-4.0 * a_max / b))
     return free - a_max * (s_star / g) ** 2
+
+
+@njit(cache=True)
+def _standard_normal(rng, cache):
+    """A standard normal from ``rng`` by the polar method, the second of each pair kept in ``cache``.
+
+    This is the algorithm of NumPy's legacy ``RandomState.standard_normal`` (and of numba's
+    global generator), so a Generator holding a legacy-seeded MT19937 state gives the very
+    numbers ``np.random.seed`` + ``np.random.standard_normal`` gave; ``Generator.standard_normal``
+    (ziggurat) would not. ``cache`` is float64[2]: the kept value and whether it is set.
+    """
+    if cache[1] != 0.0:
+        cache[1] = 0.0
+        return cache[0]
+    while True:
+        x1 = 2.0 * rng.random() - 1.0
+        x2 = 2.0 * rng.random() - 1.0
+        r2 = x1 * x1 + x2 * x2
+        if r2 < 1.0 and r2 != 0.0:
+            break
+    f = math.sqrt(-2.0 * math.log(r2) / r2)
+    cache[0], cache[1] = f * x1, 1.0
+    return f * x2
 
 
 @njit(cache=True)
@@ -209,12 +134,15 @@ def _side_neighbours(i, kp, x, alen, rk, rv, rl, n, key0):
 @njit(cache=True)
 def _simulate(arr_t, alen, av0, at, aa, ab, ap, aex, aph, wamp, wom, wph, q_start, q_end,
               lane_x0, lane_x1, lane_lat, n_through, on_idx, off_idx, par, n_steps, warm_steps,
-              dec_steps, seed):  # fmt: skip
-    """Run the whole recording; returns (float rows, int rows, entry rank per arrival)."""
+              dec_steps, rng):  # fmt: skip
+    """Run the whole recording; returns (float rows, int rows, entry rank per arrival).
+
+    ``rng`` (a numpy Generator) draws the acceleration noise; no global generator is touched.
+    """
     (dt, x_in, x_out, road, s0, lc_dur, lc_cool, thr, b_safe, nsd, ntau, lane_w,
      bn0, bn1, bnf, mand, rbias) = par[0], par[1], par[2], par[3], par[4], par[5], par[6], par[7], \
         par[8], par[9], par[10], par[11], par[12], par[13], par[14], par[15], par[16]  # fmt: skip
-    np.random.seed(seed)
+    gauss = np.zeros(2)  # the polar method's second value (see _standard_normal)
     nv = arr_t.shape[0]
     n_lane = lane_x0.shape[0]
     key = x_out - x_in + 50.0  # lane * key + x + off sorts by lane, then position
@@ -397,7 +325,7 @@ def _simulate(arr_t, alen, av0, at, aa, ab, ap, aex, aph, wamp, wom, wph, q_star
             xs[a] = -x[act[a]]
         for a in np.argsort(xs):
             i = act[a]
-            noise[i] = noise[i] * ka + kb * np.random.standard_normal()
+            noise[i] = noise[i] * ka + kb * _standard_normal(rng, gauss)
             ai = min(max(aidm[i] + noise[i], -9.0), 1.5 * aa[i])
             vi = v[i]
             vnew = vi + ai * dt
@@ -549,6 +477,18 @@ def _arrivals(cfg: SynthConfig, total_s: float, n_lane: int, n_through: int, on_
     }  # fmt: skip
 
 
+def _legacy_generator(seed: int) -> np.random.Generator:
+    """A Generator whose MT19937 starts where ``np.random.seed(seed)`` puts the legacy stream.
+
+    The kernel once seeded numba's global generator with ``seed``; this keeps its numbers (and
+    so the written files) while the state is passed in instead of held globally.
+    """
+    _, key, pos, _, _ = np.random.RandomState(seed).get_state(legacy=True)
+    bits = np.random.MT19937()
+    bits.state = {"bit_generator": "MT19937", "state": {"key": key, "pos": pos}}
+    return np.random.Generator(bits)
+
+
 def simulate_highway(cfg: SynthConfig, dt_s: float, rng: np.random.Generator) -> pl.DataFrame:
     """Simulate one recording and return one row per vehicle and recorded frame.
 
@@ -559,7 +499,7 @@ def simulate_highway(cfg: SynthConfig, dt_s: float, rng: np.random.Generator) ->
     dt_s : float
         simulation and recording step (0.1 for NGSIM / Argoverse, 0.04 for highD).
     rng : numpy.random.Generator
-        the only source of randomness (the kernel's noise is seeded from it).
+        the only source of randomness (the kernel's noise generator is seeded from it).
 
     Returns
     -------
@@ -594,7 +534,7 @@ def simulate_highway(cfg: SynthConfig, dt_s: float, rng: np.random.Generator) ->
         arr["t"], arr["len"], arr["v0"], arr["tg"], arr["acc"], arr["dec"], arr["pol"],
         arr["exit"].astype(np.bool_), arr["phase"] % dec_steps, arr["wamp"], arr["wom"], arr["wph"],
         q_start, q_end, x0, x1, lat, n_through, on_idx, off_idx, par, n_steps, warm_steps,
-        dec_steps, int(rng.integers(0, 2**31 - 1)),
+        dec_steps, _legacy_generator(int(rng.integers(0, 2**31 - 1))),
     )  # fmt: skip
     # Output ids 1..n in order of first appearance in the section (ties: earlier entry first), so
     # that ids increase with entry time as in NGSIM; -1 (no neighbour) maps to 0.
@@ -621,36 +561,3 @@ def simulate_highway(cfg: SynthConfig, dt_s: float, rng: np.random.Generator) ->
     })  # fmt: skip
     log.debug("simulated %d rows, %d vehicles, %d entered", df.height, seen.size, int((rank >= 0).sum()))
     return df.sort("vehicle_id", "frame")
-
-
-def run_synth(dataset: str, out_dir: Path, cfg: SynthConfig, layout: str = "txt") -> list[Path]:
-    """Simulate and write raw files of ``dataset`` into ``out_dir``; returns the files written.
-
-    Parameters
-    ----------
-    dataset : {"ngsim", "highd", "argoverse"}
-    out_dir : Path
-        created if missing; only the dataset's own files are written there.
-    cfg : SynthConfig
-    layout : {"txt", "csv"}
-        NGSIM only: the original ``trajectories-*.txt`` files or one data.transportation.gov
-        ``NGSIM.csv`` holding every recording (the first half US-101 periods, the rest I-80).
-
-    Returns
-    -------
-    list[Path]
-        the files written, in writing order. The same ``cfg`` always gives byte-identical files.
-    """
-    from . import writers as w  # the writers import this module
-
-    if dataset not in DATASETS:
-        raise ValueError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
-    if layout not in ("txt", "csv"):
-        raise ValueError(f"unknown layout {layout!r}; choose txt or csv")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if dataset == "ngsim":
-        return w.write_ngsim(cfg, out_dir, layout)
-    if dataset == "highd":
-        return w.write_highd(cfg, out_dir)
-    return w.write_argoverse(cfg, out_dir)

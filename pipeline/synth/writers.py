@@ -1,7 +1,7 @@
 """Writers that turn simulated recordings into the exact raw bytes of NGSIM, highD and Argoverse 1.
 
-This module owns the *file layouts* of :func:`mftraj.pipeline.synth.highway.run_synth`: names, column
-order, units, number formats and the quirks the real files have (NGSIM's ragged fixed-width text
+This module owns the *file layouts* of :func:`mftraj.pipeline.synth.run_synth`: names, column
+order (the lists of :mod:`mftraj.pipeline.formats`), units, number formats and the quirks the real files have (NGSIM's ragged fixed-width text
 without a final newline, the data.transportation.gov CSV with a BOM, integers written as floats and
 unsorted rows; highD's bounding-box corner and two driving directions; Argoverse's seconds-epoch
 timestamps, UUID-like track ids and rows sorted by time). The traffic itself comes from
@@ -20,42 +20,30 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from .highway import DATASETS, SynthConfig, simulate_highway
+from ..formats import (
+    ARGOVERSE1,
+    HIGHD_RATE_HZ,
+    HIGHD_RECORDING_META,
+    HIGHD_SUFFIXES,
+    HIGHD_TRACKS,
+    HIGHD_TRACKS_META,
+    NGSIM_CSV_COLUMNS,
+    NGSIM_TXT_COLUMNS,
+)
+from ..schema import FEET_TO_M as FT
+from .config import DATASETS, SynthConfig
+from .highway import simulate_highway
 
 log = logging.getLogger(__name__)
 
-FT = 0.3048  # metres per foot
-NGSIM_TXT_COLUMNS = (
-    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
-    "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
-    "Following", "Space_Headway", "Time_Headway",
-)  # fmt: skip
 # Field widths and decimals of the original text files (measured on the real I-80 excerpt).
 _TXT_WIDTHS = (5, 6, 6, 15, 10, 10, 13, 13, 6, 5, 4, 7, 7, 4, 6, 6, 7, 10)
 _TXT_DECIMALS = (None, None, None, None, 3, 3, 3, 3, 1, 1, None, 2, 2, None, None, None, 2, 2)
-NGSIM_CSV_COLUMNS = (
-    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
-    "Global_Y", "v_length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "O_Zone", "D_Zone",
-    "Int_ID", "Section_ID", "Direction", "Movement", "Preceding", "Following", "Space_Headway",
-    "Time_Headway", "Location",
-)  # fmt: skip
-HIGHD_TRACKS_COLUMNS = (
-    "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration",
-    "yAcceleration", "frontSightDistance", "backSightDistance", "dhw", "thw", "ttc",
-    "precedingXVelocity", "precedingId", "followingId", "leftPrecedingId", "leftAlongsideId",
-    "leftFollowingId", "rightPrecedingId", "rightAlongsideId", "rightFollowingId", "laneId",
-)  # fmt: skip
-HIGHD_TRACKS_META_COLUMNS = (
-    "id", "width", "height", "initialFrame", "finalFrame", "numFrames", "class", "drivingDirection",
-    "traveledDistance", "minXVelocity", "maxXVelocity", "meanXVelocity", "minDHW", "minTHW",
-    "minTTC", "numLaneChanges",
-)  # fmt: skip
-HIGHD_RECORDING_META_COLUMNS = (
-    "id", "frameRate", "locationId", "speedLimit", "month", "weekDay", "startTime", "duration",
-    "totalDrivenDistance", "totalDrivenTime", "numVehicles", "numCars", "numTrucks",
-    "upperLaneMarkings", "lowerLaneMarkings",
-)  # fmt: skip
-ARGO_COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
+HIGHD_TRACKS_COLUMNS = tuple(HIGHD_TRACKS)
+HIGHD_TRACKS_META_COLUMNS = tuple(HIGHD_TRACKS_META)
+HIGHD_RECORDING_META_COLUMNS = tuple(HIGHD_RECORDING_META)
+ARGO_COLUMNS = tuple(ARGOVERSE1)
+_HZ = round(HIGHD_RATE_HZ)  # highD's frames per second
 
 _PDT = timezone(timedelta(hours=-7))
 # Per site: first period start, state-plane origin (ft) and road azimuth (rad from north).
@@ -237,7 +225,7 @@ def _highd_direction(sim: pl.DataFrame, direction: int, cfg: SynthConfig, upper:
         frame=pl.col("frame").cast(pl.Int64) + 1, key=key["vehicle_id"], x=x_box, y=y_c - pl.col("width_m") / 2,
         width=pl.col("length_m"), height=pl.col("width_m"), xVelocity=s * pl.col("v_mps"), yVelocity=yv,
         xAcceleration=s * pl.col("a_mps2"),
-        yAcceleration=(yv.diff().over("vehicle_id").fill_null(0.0) * 25.0),
+        yAcceleration=(yv.diff().over("vehicle_id").fill_null(0.0) * HIGHD_RATE_HZ),
         frontSightDistance=L - pl.col("x_m"), backSightDistance=pl.col("x_m").clip(lower_bound=0.0),
         dhw=pl.when(has_pre).then(gap).otherwise(0.0),
         thw=pl.when(has_pre & (pl.col("v_mps") > 0.01)).then(gap / pl.col("v_mps")).otherwise(0.0),
@@ -260,7 +248,7 @@ def write_highd(cfg: SynthConfig, out_dir: Path) -> list[Path]:
     lower = [round(upper[-1] + 4.5 + k * w, 2) for k in range(n + 1)]  # 4.5 m median
     written = []
     for r in range(cfg.n_recordings):
-        dirs = [_highd_direction(simulate_highway(hc, 0.04, recording_rng(cfg, "highd", r, d)), d, hc, upper, lower)
+        dirs = [_highd_direction(simulate_highway(hc, 1 / HIGHD_RATE_HZ, recording_rng(cfg, "highd", r, d)), d, hc, upper, lower)
                 for d in (1, 2)]  # fmt: skip
         df = pl.concat(dirs)
         # ids of both carriageways in one sequence, increasing with the first frame seen
@@ -283,21 +271,21 @@ def write_highd(cfg: SynthConfig, out_dir: Path) -> list[Path]:
             minTTC=pl.col("ttc").filter(pl.col("ttc") > 0).min().fill_null(-1.0),
             numLaneChanges=(pl.col("laneId").diff().fill_null(0) != 0).sum().cast(pl.Int64),
         ).sort("id").select(HIGHD_TRACKS_META_COLUMNS)  # fmt: skip
-        n_frames = round(hc.duration_s * 25)
+        n_frames = round(hc.duration_s * _HZ)
         n_trucks = int((meta["class"] == "Truck").sum())
         rec = pl.DataFrame({
-            "id": [r + 1], "frameRate": [25], "locationId": [r % 6 + 1], "speedLimit": [-1.0],
+            "id": [r + 1], "frameRate": [_HZ], "locationId": [r % 6 + 1], "speedLimit": [-1.0],
             "month": ["09.2017"], "weekDay": [("Monday", "Tuesday", "Wednesday", "Thursday", "Friday")[r % 5]],
-            "startTime": [f"{8 + r // 4:02d}:{(r % 4) * 15:02d}"], "duration": [n_frames / 25.0],
+            "startTime": [f"{8 + r // 4:02d}:{(r % 4) * 15:02d}"], "duration": [n_frames / HIGHD_RATE_HZ],
             "totalDrivenDistance": [float(meta["traveledDistance"].sum())],
-            "totalDrivenTime": [float(meta["numFrames"].sum()) / 25.0], "numVehicles": [meta.height],
+            "totalDrivenTime": [float(meta["numFrames"].sum()) / HIGHD_RATE_HZ], "numVehicles": [meta.height],
             "numCars": [meta.height - n_trucks], "numTrucks": [n_trucks],
             "upperLaneMarkings": [";".join(f"{m:.2f}" for m in upper)],
             "lowerLaneMarkings": [";".join(f"{m:.2f}" for m in lower)],
         })  # fmt: skip
         stem = f"{r + 1:02d}"
-        for suffix, table in (("tracks", tracks), ("tracksMeta", meta), ("recordingMeta", rec)):
-            p = out_dir / f"{stem}_{suffix}.csv"
+        for suffix, table in zip(HIGHD_SUFFIXES, (tracks, meta, rec)):
+            p = out_dir / f"{stem}{suffix}"
             table.write_csv(p, float_precision=2)
             written.append(p)
     return written
@@ -358,9 +346,9 @@ def _argo_window(
     )  # fmt: skip
 
 
-def write_argoverse(cfg: SynthConfig, out_dir: Path) -> list[Path]:
+def write_argoverse1(cfg: SynthConfig, out_dir: Path) -> list[Path]:
     """``n_scenarios`` files ``<id>.csv``: 50 timestamps, one AGENT and one AV seen throughout."""
-    rng = recording_rng(cfg, "argoverse", -1)
+    rng = recording_rng(cfg, "argoverse1", -1)
     per_rec = max(1, int(cfg.duration_s // 5))
     n_frames = round(cfg.duration_s * 10)
     ids = np.sort(rng.choice(np.arange(1, max(10 * cfg.n_scenarios, 1000)), cfg.n_scenarios, replace=False))
@@ -370,7 +358,7 @@ def write_argoverse(cfg: SynthConfig, out_dir: Path) -> list[Path]:
         for _ in range(50):
             if left == 0:  # a fresh recording every per_rec scenarios
                 rec += 1
-                sim, left = simulate_highway(cfg, 0.1, recording_rng(cfg, "argoverse", rec)), per_rec
+                sim, left = simulate_highway(cfg, 0.1, recording_rng(cfg, "argoverse1", rec)), per_rec
             scen = _argo_window(sim, n_frames, cfg.argo_radius_m, rng)
             left -= 1
             if scen is not None:
