@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 import polars as pl
 
 from .adapters import canonical_name

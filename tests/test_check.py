@@ -6,8 +6,15 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import polars as pl
 import pytest
+from mftraj.config import SamplesConfig
+from mftraj.pipeline import formats
+from mftraj.pipeline.adapters import argoverse1 as av1
+from mftraj.pipeline.adapters import get_adapter, highd, ngsim
 from mftraj.pipeline.check import identify_header, load_manifest, manifest_names, run_check
+from mftraj.pipeline.samples import resolve
+from mftraj.pipeline.schema import FEET_TO_M
 
 TESTS = Path(__file__).resolve().parent
 HIGHD = TESTS / "data" / "highd"
@@ -75,17 +82,8 @@ def test_manifests_are_complete() -> None:
             for spec in layout["files"]:
                 assert spec["glob"].startswith("**/") and spec["columns"]
                 assert all({"name", "unit", "type"} <= set(c) for c in spec["columns"]), (name, spec["role"])
-    for name in ("ngsim", "highd", "mocad"):
-        p = load_manifest(name)["protocol"]
-        assert (p["history_s"], p["future_s"], p["history_steps"], p["future_steps"]) == (3.0, 5.0, 16, 25)
-        assert (p["split"]["train_upto"], p["split"]["val_upto"]) == (0.7, 0.8)
     av = load_manifest("argoverse")  # alias
-    assert (
-        av["protocol"]["observed_steps"],
-        av["protocol"]["predicted_steps"],
-        av["protocol"]["rate_hz"],
-    ) == (20, 30, 10)
-    assert av["protocol"]["split"]["folders"] == {"train": "train", "val": "val", "test": "test_obs"}
+    assert av["dataset"] == "argoverse1"
     assert any("8ect-6jqj" in u for u in load_manifest("ngsim")["source"]["urls"])
     assert any("levelxdata.com" in u for u in load_manifest("highd")["source"]["urls"])
     assert any("highd-dataset.com" in u for u in load_manifest("highd")["source"]["urls"])
@@ -94,8 +92,63 @@ def test_manifests_are_complete() -> None:
     assert (
         mocad["adapter"] == "ngsim" and mocad["source"]["urls"] == [] and "NOT public" in mocad["description"]
     )
-    ngsim_csv = load_manifest("ngsim")["layouts"][1]["files"][0]["columns"]
-    assert len(ngsim_csv) == 25 and ngsim_csv[-1]["name"] == "Location"
+
+
+def _columns(name: str, role: str) -> list[dict]:
+    (spec,) = [s for lay in load_manifest(name)["layouts"] for s in lay["files"] if s["role"] == role]
+    return spec["columns"]
+
+
+_TYPE = {"int": pl.Int64(), "float": pl.Float64(), "str": pl.String()}
+
+
+def test_manifests_match_the_code() -> None:
+    """Columns, types, units, rates and protocol windows of every manifest, against what the code uses."""
+    schemas = {
+        ("highd", "tracks"): formats.HIGHD_TRACKS,
+        ("highd", "tracksMeta"): formats.HIGHD_TRACKS_META,
+        ("highd", "recordingMeta"): formats.HIGHD_RECORDING_META,
+        ("argoverse1", "scenario"): formats.ARGOVERSE1,
+    }
+    for (name, role), schema in schemas.items():
+        cols = _columns(name, role)
+        assert {c["name"]: _TYPE[c["type"]] for c in cols} == schema, (name, role)
+        assert [c["name"] for c in cols] == list(schema), (name, role)  # the same order too
+    assert highd.TRACKS_SCHEMA is formats.HIGHD_TRACKS and av1.SCHEMA is formats.ARGOVERSE1
+    assert tuple(s["glob"][len("**/*") :] for lay in load_manifest("highd")["layouts"] for s in lay["files"]) == (
+        formats.HIGHD_SUFFIXES
+    )
+    # NGSIM: names (the CSV spelled as published), the optional Location, and the feet the adapter converts
+    txt, csv = _columns("ngsim", "trajectories"), _columns("ngsim", "CSV export")
+    assert tuple(c["name"] for c in txt) == formats.NGSIM_TXT_COLUMNS == ngsim.TXT_COLUMNS
+    assert tuple(c["name"] for c in csv) == formats.NGSIM_CSV_COLUMNS
+    assert [c["name"] for c in csv if c.get("optional")] == ["Location"]
+    assert tuple(c["name"] for c in _columns("mocad", "NGSIM-layout CSV")) == formats.NGSIM_CSV_COLUMNS[:-1]
+    assert [c["name"].lower() for c in csv] == [c.lower() for c in ngsim.CSV_COLUMNS]
+    units = {c["name"]: c["unit"] for c in txt}
+    assert FEET_TO_M == 0.3048 and all(units[c] == "ft" for c in ("Local_X", "Local_Y", "v_Length", "v_Width"))
+    assert units["Frame_ID"] == f"frame ({1 / ngsim.NATIVE_HZ:g} s)" and units["Global_Time"] == "ms"
+    for name, role in (("highd", "tracks"), ("argoverse1", "scenario")):
+        assert {c["unit"] for c in _columns(name, role) if c["name"].lower() in ("x", "y")} == {"m"}
+    # rates: the raw rate the code assumes, the canonical rate of each adapter and its protocol
+    adapters = {"ngsim": ngsim, "highd": highd, "argoverse1": av1, "mocad": ngsim}
+    raw = {"ngsim": formats.NGSIM_RATE_HZ, "highd": formats.HIGHD_RATE_HZ, "argoverse1": formats.ARGOVERSE1_RATE_HZ}
+    for name in manifest_names():
+        m = load_manifest(name)
+        assert get_adapter(m["adapter"]) is adapters[name]
+        assert m["raw_rate_hz"] == raw[m["adapter"]] and m["canonical_rate_hz"] == adapters[name].RATE_HZ
+        assert m["protocol"]["rate_hz"] == m["canonical_rate_hz"]
+        # the protocol windows and split the sample stage uses by default
+        p = m["protocol"]
+        proto = resolve(SamplesConfig(), m["adapter"], m["canonical_rate_hz"])
+        if m["adapter"] == "argoverse1":
+            assert (p["observed_steps"], p["predicted_steps"]) == (proto.history, proto.future)
+            assert p["observed_s"] * p["rate_hz"] == proto.history and proto.split == "folder"
+            assert (p["split"]["folders"]["train"], p["split"]["folders"]["val"]) == ("train", "val")
+        else:
+            assert (p["history_steps"], p["future_steps"]) == (proto.history, proto.future)
+            assert p["future_s"] * p["rate_hz"] == proto.future and proto.split == "vehicle-id"
+            assert (p["split"]["train_upto"], p["split"]["val_upto"]) == SamplesConfig().split_fractions
 
 
 def test_identify_header() -> None:

@@ -7,7 +7,6 @@ import re
 import numpy as np
 import polars as pl
 import pytest
-from numba import njit
 from mftraj.pipeline.synth import PRESETS, SynthConfig, run_synth, simulate_highway
 from mftraj.pipeline.synth.highway import _legacy_generator, _standard_normal
 from mftraj.pipeline.synth.writers import (
@@ -20,6 +19,7 @@ from mftraj.pipeline.synth.writers import (
     highd_config,
     recording_rng,
 )
+from numba import njit
 
 TINY = dataclasses.replace(PRESETS["small"], duration_s=20.0, warmup_s=25.0, n_recordings=2, n_scenarios=6)
 TXT_WIDTHS = [5, 6, 6, 15, 10, 10, 13, 13, 6, 5, 4, 7, 7, 4, 6, 6, 7, 10]  # of the real I-80 excerpt
