@@ -326,7 +326,7 @@ def verify(out_dir: Annotated[Path, typer.Argument(help="a preprocessed output f
 @app.command()
 @_friendly
 def synth(
-    dataset: Annotated[str, typer.Argument(help="ngsim, highd, argoverse (1) or argoverse2")],
+    dataset: Annotated[str, typer.Argument(help="ngsim, highd, argoverse1 (alias argoverse) or argoverse2 (alias av2)")],
     out_dir: Annotated[Path, typer.Argument(help="folder to write raw files into")],
     preset: Annotated[str, typer.Option(help="small or full (full NGSIM scale)")] = "small",
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
@@ -338,7 +338,7 @@ def synth(
     """Generate a seeded highway microsimulation (IDM + MOBIL) in a dataset's exact raw layout."""
     import dataclasses
 
-    from .pipeline.synth.highway import PRESETS, run_synth
+    from .pipeline.synth import PRESETS, run_synth
 
     if dataset.lower() in ("argoverse2", "av2"):  # urban scenarios, their own generator
         from .pipeline.synth.argoverse2 import N_SCENARIOS, write_argoverse2

@@ -4,7 +4,7 @@
     python bench/scale.py --quick         # small sizes, under two minutes
     python bench/scale.py --sizes 2000,20000,60000 --ngsim 2 --base 0
 
-Argoverse 1 folders come from ``mftraj.pipeline.synth.highway`` (``run_synth("argoverse", ...)``). Generating
+Argoverse 1 folders come from ``mftraj.pipeline.synth.highway`` (``run_synth("argoverse1", ...)``). Generating
 a scenario costs about as much CPU as preprocessing it, so by default ``--base`` scenarios are
 generated once and each larger folder holds hard links to them under new names
 (``r01-<id>.csv``, ...): every file is parsed, hashed and processed like a distinct scenario,
@@ -84,7 +84,7 @@ def folder_bytes(folder: Path) -> int:
 
 
 def make_argoverse(work: Path, sizes: list[int], base: int, seed: int) -> dict[int, Path]:
-    from mftraj.pipeline.synth.highway import PRESETS, run_synth
+    from mftraj.pipeline.synth import PRESETS, run_synth
 
     folders = {}
     if base:
@@ -92,7 +92,7 @@ def make_argoverse(work: Path, sizes: list[int], base: int, seed: int) -> dict[i
         if not (src / ".done").exists():
             shutil.rmtree(src, ignore_errors=True)
             t0 = time.perf_counter()
-            run_synth("argoverse", src, _replace(PRESETS["small"], n_scenarios=base, seed=seed))
+            run_synth("argoverse1", src, _replace(PRESETS["small"], n_scenarios=base, seed=seed))
             (src / ".done").write_text(f"{time.perf_counter() - t0:.1f}\n")
             print(f"generated {base} Argoverse 1 scenarios in {time.perf_counter() - t0:.1f} s", flush=True)
         files = sorted(p for p in src.glob("*.csv"))
@@ -112,7 +112,7 @@ def make_argoverse(work: Path, sizes: list[int], base: int, seed: int) -> dict[i
             if not (dst / ".done").exists():
                 shutil.rmtree(dst, ignore_errors=True)
                 t0 = time.perf_counter()
-                run_synth("argoverse", dst, _replace(PRESETS["small"], n_scenarios=n, seed=seed))
+                run_synth("argoverse1", dst, _replace(PRESETS["small"], n_scenarios=n, seed=seed))
                 (dst / ".done").write_text("")
                 print(f"generated {n} Argoverse 1 scenarios in {time.perf_counter() - t0:.1f} s", flush=True)
             folders[n] = dst
@@ -120,7 +120,7 @@ def make_argoverse(work: Path, sizes: list[int], base: int, seed: int) -> dict[i
 
 
 def make_ngsim(work: Path, n: int, preset: str, seed: int) -> Path:
-    from mftraj.pipeline.synth.highway import PRESETS, run_synth
+    from mftraj.pipeline.synth import PRESETS, run_synth
 
     dst = work / f"ngsim-{preset}-{n}"
     if not (dst / ".done").exists():

@@ -20,7 +20,7 @@ from mftraj.model.metrics import (
 )
 from mftraj.model.reader import ShardReader
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 
 def test_metrics_by_hand():

@@ -15,7 +15,7 @@ from mftraj.config import FeaturesConfig, ImputeConfig, PreprocessConfig, Sample
 from mftraj.pipeline.schema import TRACK_COLUMNS
 from mftraj.pipeline.stages.manifest import read_manifest, verify
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 ARGO = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(16, 4)))  # synth folders are flat
 ALL = {"parse": 3, "tracks": 3, "features": 3, "samples": 3}
@@ -32,7 +32,7 @@ def ngsim_raw(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def argo_raw(tmp_path_factory) -> Path:
     raw = tmp_path_factory.mktemp("argo-raw")
-    run_synth("argoverse", raw, dataclasses.replace(PRESETS["small"], n_scenarios=24, seed=5))
+    run_synth("argoverse1", raw, dataclasses.replace(PRESETS["small"], n_scenarios=24, seed=5))
     return raw
 
 
