@@ -35,7 +35,7 @@ class ImputeConfig:
     max_gap_s: float = 1.0  # a gap of missing frames longer than this splits the track (seconds)
 
 
-WEIGHTINGS = ("distance", "inverse", "binary")
+WEIGHTINGS = {"distance": 0, "inverse": 1, "binary": 2}  # name -> the kernels' weighting code
 VARIANTS = ("textbook", "paper")
 
 

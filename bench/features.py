@@ -28,6 +28,7 @@ import time
 import networkx as nx
 import numpy as np
 import scipy.linalg
+from mftraj.config import WEIGHTINGS
 from mftraj.pipeline import kernels as K
 
 ROAD_M = 640.0
@@ -124,7 +125,7 @@ def main():
     positions, offsets, vehicle = simulate_frames(kernel_frames, args.agents, args.seed)
     threads = K.get_threads()
     print(f"frames: {kernel_frames} x {args.agents} agents, r = {args.radius} m, "
-          f"weighting = {K.WEIGHTING_NAMES[args.weighting]}, numba threads = {threads}, "
+          f"weighting = {next(k for k, v in WEIGHTINGS.items() if v == args.weighting)}, numba threads = {threads}, "
           f"OPENBLAS_NUM_THREADS = {os.environ.get('OPENBLAS_NUM_THREADS')}")
     _, first, _ = time_kernels(positions[: offsets[1]], offsets[:2], args)  # JIT compile or cache load
     print(f"kernels first call (compile or cache load): {first:.2f} s")

@@ -50,7 +50,7 @@ def compute_centralities(obs: pl.DataFrame, cfg: FeaturesConfig) -> np.ndarray:
         positions,
         offsets,
         radius_m=cfg.radius_m,
-        weighting=WEIGHTINGS.index(cfg.weighting),
+        weighting=WEIGHTINGS[cfg.weighting],
         d_min_m=cfg.d_min_m,
         katz_alpha_rel=cfg.katz_alpha_rel,
         paper_closeness=cfg.closeness == "paper",

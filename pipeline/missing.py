@@ -31,10 +31,10 @@ import zlib
 
 import numpy as np
 import polars as pl
+from numba import njit
 
 from ..config import FeaturesConfig, MissingConfig
 from .features import _codes, _run_starts, compute_features
-from .kernels import njit
 
 _GOLD = np.uint64(0x9E3779B97F4A7C15)
 

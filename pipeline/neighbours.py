@@ -8,11 +8,7 @@ adjacent lanes, a longitudinal reach of 90 ft either way) for highway data, and 
 from __future__ import annotations
 
 import numpy as np
-
-try:
-    from numba import njit, prange
-except ImportError:  # pragma: no cover - the kernels module already warned
-    from .kernels import njit, prange  # type: ignore[attr-defined]
+from numba import njit, prange
 
 GRID = 0
 RADIUS = 1

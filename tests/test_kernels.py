@@ -17,9 +17,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import networkx as nx
 import numba
@@ -28,10 +25,11 @@ import pytest
 import scipy.linalg
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from mftraj.config import WEIGHTINGS as WEIGHTING_CODES
 from mftraj.pipeline import kernels as K
 
-KERNELS_PY = Path(K.__file__)
-WEIGHTINGS = (K.DISTANCE, K.INVERSE, K.BINARY)
+WEIGHTINGS = tuple(WEIGHTING_CODES.values())
+WEIGHTING_NAMES = tuple(WEIGHTING_CODES)
 RTOL = 1e-9
 
 
@@ -248,14 +246,14 @@ def check_against_oracle(frames_group, weighting, katz_alpha_rel):
 ORACLE = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=WEIGHTING_NAMES)
 @ORACLE
 @given(frames=st.lists(lattice_frame(), min_size=1, max_size=4), katz=st.sampled_from([0.5, 0.1, 0.95]))
 def test_lattice_frames_match_networkx(weighting, frames, katz):
     check_against_oracle(frames, weighting, katz)
 
 
-@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=WEIGHTING_NAMES)
 @ORACLE
 @given(frames=st.lists(continuous_frame(), min_size=1, max_size=4), katz=st.sampled_from([0.5, 0.1, 0.95, 0.0]))
 def test_continuous_frames_match_networkx(weighting, frames, katz):
@@ -308,7 +306,7 @@ def oracle_paper(pos, radius_m, weighting, d_min_m, power_terms):
     return out
 
 
-@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=WEIGHTING_NAMES)
 @settings(max_examples=100, deadline=None)
 @given(frame=st.one_of(lattice_frame(), continuous_frame()), terms=st.sampled_from([20, 4, 0, 7]))
 def test_paper_variants_match_numpy(weighting, frame, terms):
@@ -420,7 +418,7 @@ def test_coincident_agents_use_the_floor():
 
 
 # ------------------------------------------------------------------------------------- no NaN/inf
-@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=WEIGHTING_NAMES)
 @pytest.mark.parametrize("paper", [False, True])
 def test_finite_for_extreme_radii_and_floors(weighting, paper):
     rng = np.random.default_rng(3)
@@ -444,7 +442,7 @@ def test_finite_for_extreme_radii_and_floors(weighting, paper):
             assert np.all(np.isfinite(crit))
 
 
-@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=K.WEIGHTING_NAMES)
+@pytest.mark.parametrize("weighting", WEIGHTINGS, ids=WEIGHTING_NAMES)
 def test_finite_for_dense_300_agent_frames(weighting):
     # 300 agents in a 60 m square with r = 100 m: the complete graph K300 (and K300 of coincident
     # agents); paper power there reaches ~e_20(299 * 85) ~ 1e70 with DISTANCE, still finite
@@ -578,33 +576,3 @@ def test_bad_arguments_raise(kwargs):
     args = {"positions": np.zeros((1, 2)), "frame_offsets": [0, 1]} | kwargs
     with pytest.raises(ValueError):
         K.compute_frame_centralities(**args)
-
-
-# ------------------------------------------------------------------------------- without numba
-def test_pure_python_fallback_matches_and_warns(tmp_path):
-    script = f"""
-import importlib.util, sys, warnings
-import numpy as np
-sys.modules["numba"] = None  # import numba -> ImportError
-spec = importlib.util.spec_from_file_location("kernels_no_numba", {str(KERNELS_PY)!r})
-module = importlib.util.module_from_spec(spec)
-with warnings.catch_warnings(record=True) as caught:
-    warnings.simplefilter("always")
-    spec.loader.exec_module(module)
-assert len(caught) == 1 and "numba is not installed" in str(caught[0].message), caught
-pos = np.load({str(tmp_path / "pos.npy")!r})
-np.save({str(tmp_path / "out.npy")!r}, module.compute_frame_centralities(pos, [0, 12, 12, 20], 6.0))
-np.save({str(tmp_path / "crit.npy")!r}, module.compute_behavior_criteria(np.load({str(tmp_path / "val.npy")!r}),
-        np.arange(20.0), [0, 7, 20], True))
-"""
-    rng = np.random.default_rng(1)
-    pos = rng.uniform(0, 20, size=(20, 2))
-    pos[3] = pos[4]
-    values = rng.normal(size=(20, 6))
-    np.save(tmp_path / "pos.npy", pos)
-    np.save(tmp_path / "val.npy", values)
-    subprocess.run([sys.executable, "-c", script], check=True, env=os.environ | {"PYTHONWARNINGS": ""})
-    np.testing.assert_allclose(np.load(tmp_path / "out.npy"),
-                               K.compute_frame_centralities(pos, [0, 12, 12, 20], 6.0), rtol=1e-12, atol=1e-14)
-    np.testing.assert_array_equal(np.load(tmp_path / "crit.npy"),
-                                  K.compute_behavior_criteria(values, np.arange(20.0), [0, 7, 20], True))
