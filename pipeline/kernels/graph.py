@@ -17,7 +17,7 @@ from numba import njit, prange
 
 from ...config import WEIGHTINGS
 from .paths import _paths
-from .spectral import _DBL_MAX, _katz_sparse, _perron, _perron_sparse, _power_cheb, _truncated_exp
+from .spectral import _katz, _spectrum
 
 # Edge weighting codes, owned by config.WEIGHTINGS (A_ij for an edge, d_ij <= r, i != j;
 # d = max(d_ij, d_min)); numba compiles them in as constants.
@@ -169,41 +169,10 @@ def _frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness, p
         if nc == 1:
             continue
         lptr, lnbr, lw, first = _local_graph(mem, local, indptr, nbr, weight)
-        # weights > 0 on a connected component: lambda_1 is simple, its eigenvector positive
-        if paper_power:
-            adj = np.zeros((nc, nc))
-            for a in range(nc):
-                for p in range(lptr[a], lptr[a + 1]):
-                    adj[a, lnbr[p]] = lw[p]
-            lam, vec = np.linalg.eigh(adj)
-            v1 = vec[:, nc - 1].copy()
-            lam1s[c] = lam[nc - 1]
-            for a in range(nc):
-                total = 0.0
-                for b in range(nc):
-                    total += vec[a, b] * vec[a, b] * _truncated_exp(lam[b], power_terms)
-                power[mem[a]] = min(max(total, -_DBL_MAX), _DBL_MAX)
-        else:
-            work = np.empty((nc, nc))
-            ok, lam1, v1 = _perron_sparse(lptr, lnbr, lw, first, work)
-            if ok:
-                lam1s[c] = lam1
-            else:  # dense path (nearly degenerate root, or the sparse iteration did not settle)
-                adj = np.zeros((nc, nc))
-                for a in range(nc):
-                    for p in range(lptr[a], lptr[a + 1]):
-                        adj[a, lnbr[p]] = lw[p]
-                lam = np.linalg.eigvalsh(adj)
-                if lam[nc - 1] - lam[nc - 2] >= 1e-6 * lam[nc - 1]:
-                    v1 = _perron(adj, lam[nc - 1], lam[nc - 2])
-                else:  # nearly degenerate: inverse iteration would crawl
-                    lam, vec = np.linalg.eigh(adj)
-                    v1 = vec[:, nc - 1].copy()
-                lam1s[c] = lam[nc - 1]
-            pw = np.empty(nc)
-            _power_cheb(lptr, lnbr, lw, pw)
-            for a in range(nc):
-                power[mem[a]] = pw[a]
+        pw = np.empty(nc)
+        lam1s[c], v1 = _spectrum(lptr, lnbr, lw, first, paper_power, power_terms, pw)
+        for a in range(nc):
+            power[mem[a]] = pw[a]
         if paper_eigenvector:
             for a in range(nc):
                 strength = 0.0
@@ -239,7 +208,7 @@ def _frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness, p
         if nc > 1:
             lptr, lnbr, lw, first = _local_graph(mem, local, indptr, nbr, weight)
             kz = np.empty(nc)
-            _katz_sparse(lptr, lnbr, lw, first, alpha, alpha * lam1s[c], np.empty((nc, nc)), kz)
+            _katz(lptr, lnbr, lw, first, alpha, np.empty((nc, nc)), kz)
             for a in range(nc):
                 katz[mem[a]] = kz[a]
     for i in range(n):

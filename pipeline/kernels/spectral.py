@@ -14,55 +14,6 @@ CHEB_DEGREE = 14  # Chebyshev degree of exp(A_hat); truncation < sum_{k>14} 2 I_
 _DBL_MAX = 1.7976931348623157e308
 
 
-@njit(cache=True)
-def _cholesky_solve(chol, b):
-    """Solve L L^T x = b for a lower-triangular Cholesky factor L."""
-    n = b.shape[0]
-    y = np.empty(n)
-    for i in range(n):  # L y = b
-        total = b[i]
-        for j in range(i):
-            total -= chol[i, j] * y[j]
-        y[i] = total / chol[i, i]
-    for i in range(n - 1, -1, -1):  # L^T x = y, column-oriented, in place
-        y[i] /= chol[i, i]
-        for j in range(i):
-            y[j] -= chol[i, j] * y[i]
-    return y
-
-
-@njit(cache=True)
-def _perron(adj, lam1, lam2):
-    """Perron vector of an irreducible non-negative symmetric ``adj`` by inverse iteration.
-
-    Shift sigma = lam1 (1 + 1e-8): sigma I - adj is positive definite with margin 1e-8 lam1, far
-    above LAPACK's eigenvalue error (~n eps lam1), so one Cholesky factorisation serves every step.
-    Each step shrinks the other eigen-directions by rho = (sigma - lam1) / (sigma - lam2); the
-    caller guarantees lam1 - lam2 >= 1e-6 lam1 (rho < 0.01), and the steps run until
-    rho^k < 1e-18 with one more for the start vector (uniform, so never orthogonal to the positive
-    Perron vector). All iterates stay positive: (sigma I - adj)^-1 is a positive matrix.
-    """
-    nc = adj.shape[0]
-    delta = 1e-8 * lam1
-    rho = delta / (lam1 - lam2 + delta)
-    steps = 2 + math.ceil(math.log(1e-18) / math.log(rho))
-    shifted = -adj
-    for a in range(nc):
-        shifted[a, a] += lam1 + delta
-    chol = np.linalg.cholesky(shifted)
-    x = np.full(nc, 1.0 / math.sqrt(nc))
-    for _ in range(steps):
-        y = _cholesky_solve(chol, x)
-        norm = 0.0
-        for i in range(nc):
-            norm += y[i] * y[i]
-        norm = math.sqrt(norm)
-        for i in range(nc):
-            x[i] = y[i] / norm
-    return x
-
-
-
 def _bessel_i(k, x):
     """Modified Bessel function I_k(x) by its power series (import time only, plain Python)."""
     total = 0.0
@@ -137,7 +88,7 @@ def _perron_sparse(lptr, lnbr, lw, first, work):
     Lanczos (full reorthogonalisation, uniform start, up to 48 steps) gives Ritz values
     theta_1 >= theta_2 and the Ritz vector; theta_1 <= lambda_1 (Ritz values lie inside the
     spectrum). If theta_1 - theta_2 < 1e-6 theta_1 the root may be nearly degenerate: ok = False
-    and the caller takes the dense path. Otherwise sigma = theta_1 + margin with margin >= 1e-8
+    and the caller takes eigh. Otherwise sigma = theta_1 + margin with margin >= 1e-8
     theta_1 (four times the Ritz error estimate r^2 / gap): the envelope Cholesky of sigma I - A
     succeeds only if sigma > lambda_1 (else the margin grows tenfold, at most 6 times). Inverse
     iteration from the Ritz vector then shrinks the other eigen-directions by rho = (sigma -
@@ -354,56 +305,28 @@ def _power_cheb(lptr, lnbr, lw, out):
 
 
 @njit(cache=True)
-def _katz_sparse(lptr, lnbr, lw, first, alpha, rho, work, out):
+def _katz(lptr, lnbr, lw, first, alpha, work, out):
     """Katz x = sum_k (alpha A)^k 1 = (I - alpha A)^-1 1 of one component into ``out``.
 
-    rho = alpha lambda_1 of the component (<= katz_alpha_rel < 1). I - alpha A is positive
-    definite with eigenvalues in [1 - rho, 1 + rho]; it is solved by the envelope Cholesky
-    (``work`` an (n, n) scratch matrix) when that is cheaper than the Neumann series, and always
-    above rho = 0.9. The Neumann series on the sparse A has all terms >= 0 (no cancellation):
-    ||(alpha A)^j t|| <= rho^j ||t||, so stopping once ||t|| rho / (1 - rho) <= 1e-17 ||x|| bounds
-    the tail's 2-norm by 1e-17 ||x||.
+    alpha lambda_1 of the component is <= katz_alpha_rel < 1, so I - alpha A is positive definite
+    with eigenvalues >= 1 - katz_alpha_rel; it is solved by the envelope Cholesky (``work`` an
+    (n, n) scratch matrix). That factorisation fails only when 1 - katz_alpha_rel is within
+    rounding (~1e-13) of 0; the dense LU solve then still gives a finite answer.
     """
     nc = first.shape[0]
-    nnz = lptr[nc]
-    chol_cost = 0.0
     for a in range(nc):
-        width = a - first[a] + 1.0
-        chol_cost += 0.5 * width * width + 2.0 * width
-    neumann_cost = 2.0 * nnz * (2.0 + math.log(1e-17 * (1.0 - rho)) / math.log(max(rho, 1e-300)))
-    if rho > 0.9 or chol_cost < neumann_cost:
-        for a in range(nc):
-            for b in range(first[a], a + 1):
-                work[a, b] = 0.0
-            work[a, a] = 1.0
-            for p in range(lptr[a], lptr[a + 1]):
-                b = lnbr[p]
-                if b < a:
-                    work[a, b] = -alpha * lw[p]
-        x = np.ones(nc)
-        if _env_cholesky(work, first):  # always, in exact arithmetic (eigenvalues >= 1 - rho)
-            _env_solve(work, first, x)
-            for a in range(nc):
-                out[a] = x[a]
-            return
+        for b in range(first[a], a + 1):
+            work[a, b] = 0.0
+        work[a, a] = 1.0
+        for p in range(lptr[a], lptr[a + 1]):
+            b = lnbr[p]
+            if b < a:
+                work[a, b] = -alpha * lw[p]
     x = np.ones(nc)
-    term = np.ones(nc)
-    nxt = np.empty(nc)
-    xnorm = math.sqrt(nc)
-    tnorm = xnorm
-    while tnorm * rho > 1e-17 * (1.0 - rho) * xnorm:
-        _matvec(lptr, lnbr, lw, term, nxt)
-        tnorm = 0.0
-        for a in range(nc):
-            nxt[a] *= alpha
-            tnorm += nxt[a] * nxt[a]
-        tnorm = math.sqrt(tnorm)
-        xnorm = 0.0
-        for a in range(nc):
-            term[a] = nxt[a]
-            x[a] += nxt[a]
-            xnorm += x[a] * x[a]
-        xnorm = math.sqrt(xnorm)
+    if _env_cholesky(work, first):
+        _env_solve(work, first, x)
+    else:
+        x = np.linalg.solve(np.eye(nc) - alpha * _dense(lptr, lnbr, lw), x)
     for a in range(nc):
         out[a] = x[a]
 
@@ -417,3 +340,41 @@ def _truncated_exp(x, terms):
         term = min(max(term * (x / k), -_DBL_MAX), _DBL_MAX)
         total = min(max(total + term, -_DBL_MAX), _DBL_MAX)
     return total
+
+
+@njit(cache=True)
+def _dense(lptr, lnbr, lw):
+    """The component's A as a dense matrix."""
+    nc = lptr.shape[0] - 1
+    adj = np.zeros((nc, nc))
+    for a in range(nc):
+        for p in range(lptr[a], lptr[a + 1]):
+            adj[a, lnbr[p]] = lw[p]
+    return adj
+
+
+@njit(cache=True)
+def _spectrum(lptr, lnbr, lw, first, paper_power, power_terms, power):
+    """(lambda_1, Perron vector) of a component's A (size >= 2); its power column into ``power``.
+
+    Weights > 0 on a connected component: lambda_1 is simple and its eigenvector positive. Textbook
+    power: the Perron pair by ``_perron_sparse``, or ``eigh`` of the dense A where that does not
+    settle (a nearly degenerate root); power by the Chebyshev series. Paper power: one ``eigh``
+    serves the Perron pair and sum_m V_im^2 e_K(lambda_m).
+    """
+    nc = first.shape[0]
+    if paper_power:
+        lam, vec = np.linalg.eigh(_dense(lptr, lnbr, lw))
+        for a in range(nc):
+            total = 0.0
+            for b in range(nc):
+                total += vec[a, b] * vec[a, b] * _truncated_exp(lam[b], power_terms)
+            power[a] = min(max(total, -_DBL_MAX), _DBL_MAX)
+        return lam[nc - 1], vec[:, nc - 1].copy()
+    ok, lam1, v1 = _perron_sparse(lptr, lnbr, lw, first, np.empty((nc, nc)))
+    if not ok:
+        lam, vec = np.linalg.eigh(_dense(lptr, lnbr, lw))
+        lam1 = lam[nc - 1]
+        v1 = vec[:, nc - 1].copy()
+    _power_cheb(lptr, lnbr, lw, power)
+    return lam1, v1
