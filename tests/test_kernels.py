@@ -27,6 +27,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from mftraj.config import WEIGHTINGS as WEIGHTING_CODES
 from mftraj.pipeline import kernels as K
+from mftraj.pipeline.kernels import spectral
 
 WEIGHTINGS = tuple(WEIGHTING_CODES.values())
 WEIGHTING_NAMES = tuple(WEIGHTING_CODES)
@@ -279,6 +280,25 @@ def test_nearly_degenerate_perron_root_falls_back_to_eigh():
     assert lam[-1] - lam[-2] < 1e-6 * lam[-1]
     ref, _, eig_atol = oracle_centralities(pos, 20.0, K.INVERSE, 1e-6, 0.5, lattice=False)
     assert_matches_oracle(K.compute_frame_centralities(pos, [0, 5], 20.0, K.INVERSE, 1e-6), ref, eig_atol)
+
+
+def test_katz_solves_where_the_envelope_cholesky_fails():
+    # I - alpha A with alpha lambda_1 = 1.5 is indefinite: the envelope Cholesky refuses it and the
+    # dense solve answers (compute_frame_centralities keeps alpha lambda_1 < 1; this is the branch
+    # for 1 - katz_alpha_rel within rounding of 0)
+    rng = np.random.default_rng(4)
+    pos = rng.uniform(0, 20, size=(12, 2))
+    graph = oracle_graph(pos, 30.0, K.DISTANCE, 1.0, lattice=False)
+    adj = nx.to_numpy_array(graph, nodelist=range(12), weight="weight")
+    alpha = 1.5 / np.linalg.eigvalsh(adj)[-1]
+    lptr = np.concatenate([[0], np.cumsum((adj > 0).sum(axis=1))]).astype(np.int64)
+    lnbr = np.concatenate([np.flatnonzero(row) for row in adj]).astype(np.int64)
+    lw = adj[adj > 0]
+    first = np.array([min(a, lnbr[lptr[a]:lptr[a + 1]].min()) for a in range(12)], np.int64)
+    assert not spectral._env_cholesky((np.eye(12) - alpha * adj).copy(), first)
+    out = np.empty(12)
+    spectral._katz(lptr, lnbr, lw, first, alpha, np.empty((12, 12)), out)
+    np.testing.assert_allclose(out, np.linalg.solve(np.eye(12) - alpha * adj, np.ones(12)), rtol=1e-10)
 
 
 # ------------------------------------------------------------------------- paper-literal variants

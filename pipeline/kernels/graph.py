@@ -317,7 +317,6 @@ def compute_frame_centralities(
     return out
 
 
-
 def set_threads(n):
     """Set the number of threads of the parallel kernels (``numba.set_num_threads``).
 
