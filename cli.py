@@ -16,19 +16,24 @@ import dataclasses
 import functools
 import inspect
 import logging
+import typing
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, Literal
 
+import click
 import typer
 
 from .config import (
-    FeaturesConfig,
-    ImputeConfig,
+    CHECKPOINTS,
+    DEVICES,
+    MissingConfig,
     ModelConfig,
     ParseConfig,
     PreprocessConfig,
-    SamplesConfig,
     TrainConfig,
+    from_dict,
+    read_config_file,
 )
 
 app = typer.Typer(
@@ -39,6 +44,13 @@ app = typer.Typer(
 )
 
 Dataset = Annotated[str, typer.Argument(help="ngsim, highd or argoverse1")]
+# checked where they are used (mftraj.model.train.load_run, mftraj.model.device.resolve_device)
+Checkpoint = Annotated[str, typer.Option(help=f"checkpoint of the run: {' or '.join(CHECKPOINTS)} (best: lowest val minFDE)")]
+Device = Annotated[str, typer.Option(help=f"where the model runs: {', '.join(DEVICES)} (auto: the GPU if there is one)")]
+ConfigFile = Annotated[Path | None, typer.Option(
+    "--config", help="start from the configuration recorded in a manifest.json or a run's config.json "
+                     "(options given on the command line override it)")]
+Progress = Annotated[bool, typer.Option(help="show progress bars")]
 
 
 def _friendly(fn):
@@ -56,133 +68,186 @@ def _friendly(fn):
     return wrapper
 
 
-PREPROCESS_CONFIG_ARGS = ("dataset", "location", "rate_hz", "merge_lanes_from", "max_gap_s", "radius_m", "weighting",
-                          "d_min_m", "katz_alpha_rel", "degree", "closeness", "eigenvector", "power", "power_terms",
-                          "windows", "history_s", "future_s", "full_future", "split", "split_counts", "neighbours",
-                          "neighbour_radius_m", "max_neighbours", "train_targets", "heading_steps")
+# ---- options derived from the config dataclasses ---------------------------------------------------
 
 
-def _preprocess_config(dataset, location, rate_hz, merge_lanes_from, max_gap_s, radius_m, weighting, d_min_m,
-                       katz_alpha_rel, degree, closeness, eigenvector, power, power_terms, windows, history_s,
-                       future_s, full_future, split, split_counts, neighbours, neighbour_radius_m, max_neighbours,
-                       train_targets, heading_steps) -> PreprocessConfig:
-    """The stage configs of ``mftraj preprocess``'s options (shared with ``mftraj run``)."""
-    from .pipeline.adapters import canonical_name
+@dataclass(frozen=True)
+class _Option:
+    """One command-line option derived from one config field."""
 
-    parse = ParseConfig(
-        rate_hz=rate_hz,
-        ngsim_locations=tuple(location) if location else ParseConfig.ngsim_locations,
-        ngsim_merge_lanes_from=merge_lanes_from,
-    )
-    features = FeaturesConfig(
-        radius_m=radius_m, weighting=weighting, d_min_m=d_min_m, katz_alpha_rel=katz_alpha_rel, degree=degree,
-        closeness=closeness, eigenvector=eigenvector, power=power, power_terms=power_terms,
-    )
-    if windows not in ("protocol", "paper"):
-        raise ValueError(f"--windows must be protocol or paper, got {windows!r}")
-    paper = windows == "paper" and canonical_name(dataset) != "argoverse1"
-    try:
-        counts = tuple(int(v) for v in split_counts.split(","))
-        assert len(counts) == 2
-    except (ValueError, AssertionError):
-        raise ValueError(f"--split-counts must be N_TRAIN,N_VAL, got {split_counts!r}") from None
-    samples = SamplesConfig(
-        history_s=history_s if history_s is not None else (2.0 if paper else None),
-        future_s=future_s if future_s is not None else (4.0 if paper else None),
-        full_future=full_future, split=split, split_counts=counts, neighbours=neighbours,
-        radius_m=neighbour_radius_m, max_neighbours=max_neighbours, train_targets=train_targets,
-        heading_steps=heading_steps,
-    )
-    return PreprocessConfig(parse=parse, impute=ImputeConfig(max_gap_s=max_gap_s), features=features, samples=samples)
+    section: str  # "preprocess", "model", "train", "missing"
+    path: tuple[str, ...]  # the field inside its section's config: ("samples", "neighbour_radius_m")
+    param: inspect.Parameter
+    hint: Any
+
+    def value(self, raw: Any) -> Any:
+        """The field's value of what the user typed."""
+        base = _strip_none(self.hint)
+        if typing.get_origin(base) is not tuple or raw is None:
+            return raw
+        if isinstance(raw, list):  # a repeatable option
+            return tuple(raw)
+        args = typing.get_args(base)
+        elem = str if typing.get_origin(args[0]) is Literal else args[0]
+        flag = "--" + self.param.name.replace("_", "-")
+        try:
+            return tuple(elem(v.strip()) for v in raw.split(",") if v.strip())
+        except ValueError:
+            raise ValueError(f"{flag} takes comma-separated {elem.__name__} values, got {raw!r}") from None
+
+
+def _strip_none(hint: Any) -> Any:
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return args[0] if type(None) in typing.get_args(hint) and len(args) == 1 else hint
+
+
+def _cli_type(hint: Any, default: Any) -> tuple[Any, Any]:
+    """The type Typer parses and its default, for a field's type hint and default.
+
+    Choices (``Literal``) are typed as text and checked by the dataclass, so that every check of
+    a value lives in one place; a fixed-length tuple is comma-separated text (``1000,200``), a
+    tuple of choices too (``train,val``), any other tuple a repeatable option.
+    """
+    optional = type(None) in typing.get_args(hint)
+    base = _strip_none(hint)
+    if typing.get_origin(base) is Literal:
+        return (str | None if optional else str), default
+    if typing.get_origin(base) is tuple:
+        args = typing.get_args(base)
+        variable = len(args) == 2 and args[1] is Ellipsis
+        if variable and typing.get_origin(args[0]) is not Literal:
+            return list[str] | None, None
+        return str, ",".join(map(str, default))
+    return hint, default
+
+
+def config_options(section: str, cls: type, only: set[str] | None = None, path: tuple[str, ...] = ()) -> list[_Option]:
+    """The command-line options of a config dataclass's fields (nested configs included).
+
+    A field's option is named after the field (or its ``flag``), typed after it, with its default,
+    help and unit; fields marked ``cli=False`` have none. ``only``: keep just these options.
+    """
+    hints = typing.get_type_hints(cls)
+    out: list[_Option] = []
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            out += config_options(section, hint, only, path + (f.name,))
+            continue
+        if not f.metadata.get("cli", False):
+            continue
+        name = f.metadata.get("flag") or f.name
+        if only is not None and name not in only:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else ...
+        typ, cli_default = _cli_type(hint, default)
+        if default is ...:
+            cli_default = ...
+        unit = f.metadata.get("unit")
+        help_ = f.metadata["help"] + (f" ({unit})" if unit else "")
+        param = inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=cli_default,
+                                  annotation=Annotated[typ, typer.Option(help=help_)])
+        out.append(_Option(section, path + (f.name,), param, hint))
+    return out
+
+
+PREPROCESS_OPTIONS = config_options("preprocess", PreprocessConfig)
+MODEL_OPTIONS = config_options("model", ModelConfig)
+TRAIN_OPTIONS = config_options("train", TrainConfig)
+
+
+def _with_options(*groups: list[_Option]):
+    """Add the derived options to a command's own parameters (the command gets them in ``**opts``)."""
+
+    def deco(fn):
+        own = [p for p in inspect.signature(fn, eval_str=True).parameters.values() if p.kind != p.VAR_KEYWORD]
+        params = own + [o.param for g in groups for o in g]
+        names = [p.name for p in params]
+        assert len(names) == len(set(names)), f"{fn.__name__}: an option is declared twice"
+        fn.__signature__ = inspect.Signature(params)
+        fn.__annotations__ = {p.name: p.annotation for p in params}
+        return fn
+
+    return deco
+
+
+def _given(ctx: click.Context, name: str) -> bool:
+    return ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)
+
+
+def _replace(cfg: Any, path: tuple[str, ...], value: Any) -> Any:
+    if len(path) == 1:
+        return dataclasses.replace(cfg, **{path[0]: value})
+    return dataclasses.replace(cfg, **{path[0]: _replace(getattr(cfg, path[0]), path[1:], value)})
+
+
+def build_config(ctx: click.Context, opts: dict, options: list[_Option], cls: type, recorded: dict | None) -> Any:
+    """``cls`` from a recorded config (or its defaults), with the options given on the command line applied."""
+    cfg = from_dict(cls, recorded, strict=True) if recorded is not None else cls()
+    for o in options:
+        if _given(ctx, o.param.name):
+            cfg = _replace(cfg, o.path, o.value(opts[o.param.name]))
+    return cfg
+
+
+def _recorded(config: Path | None, *sections: str) -> dict[str, dict | None]:
+    found = read_config_file(config) if config else {}
+    if config and not any(s in found for s in sections):
+        raise ValueError(f"{config}: holds no {' or '.join(sections)} configuration")
+    return {s: found.get(s) for s in sections}
 
 
 @app.command()
 @_friendly
+@_with_options(PREPROCESS_OPTIONS)
 def preprocess(
+    ctx: typer.Context,
     dataset: Dataset,
     raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
     out_dir: Annotated[Path, typer.Argument(help="output folder (created; reused as a cache)")],
+    config: ConfigFile = None,
     workers: Annotated[int | None, typer.Option(help="processes working at once (default: all cores)")] = None,
     shard: Annotated[str, typer.Option(help="I/N: process only the I-th of N parts of the scenes")] = "0/1",
-    location: Annotated[list[str] | None, typer.Option(help="NGSIM CSV: Location to keep (repeatable) (default: us-101, i-80)")] = None,
-    rate_hz: Annotated[float | None, typer.Option(help="canonical rate (default: 5 highway, 10 Argoverse)")] = None,
-    merge_lanes_from: Annotated[int, typer.Option(help="US-101: merge Lane_ID >= this (0 = off)")] = ParseConfig.ngsim_merge_lanes_from,
-    max_gap_s: Annotated[float, typer.Option(help="longest gap bridged by linear imputation (s); longer gaps split the track")] = ImputeConfig.max_gap_s,
-    radius_m: Annotated[float, typer.Option(help="graph edge where agents are at most this far apart (m)")] = FeaturesConfig.radius_m,
-    weighting: Annotated[str, typer.Option(help="edge weight: distance (the paper's), inverse or binary")] = FeaturesConfig.weighting,
-    d_min_m: Annotated[float, typer.Option(help="distances below this count as this (m)")] = FeaturesConfig.d_min_m,
-    katz_alpha_rel: Annotated[float, typer.Option(help="Katz alpha as a fraction of 1/lambda_max")] = FeaturesConfig.katz_alpha_rel,
-    degree: Annotated[str, typer.Option(help="textbook (|N_i|) or paper (cumulative over time)")] = FeaturesConfig.degree,
-    closeness: Annotated[str, typer.Option(help="textbook (shortest paths) or paper (direct neighbours)")] = FeaturesConfig.closeness,
-    eigenvector: Annotated[str, typer.Option(help="textbook (Perron vector) or paper (sum of distances / lambda)")] = FeaturesConfig.eigenvector,
-    power: Annotated[str, typer.Option(help="textbook (normalised subgraph centrality) or paper (truncated series)")] = FeaturesConfig.power,
-    power_terms: Annotated[int, typer.Option(help="terms of the paper's power series")] = FeaturesConfig.power_terms,
-    windows: Annotated[str, typer.Option(help="protocol (3 s / 5 s highway, 2 s / 3 s Argoverse) or paper (2 s / 4 s highway)")] = "protocol",
-    history_s: Annotated[float | None, typer.Option(help="history window including t (s) (default: by --windows)")] = None,
-    future_s: Annotated[float | None, typer.Option(help="future window (s) (default: by --windows)")] = None,
-    full_future: Annotated[bool, typer.Option(help="highway: keep only samples with a fully observed future")] = False,
-    split: Annotated[str | None, typer.Option(help="vehicle-id (CS-LSTM) or stdan for highway; folder or ordered for Argoverse")] = None,
-    split_counts: Annotated[str, typer.Option(help="--split ordered: N_TRAIN,N_VAL scenes in sorted order")] = "1000,200",
-    neighbours: Annotated[str | None, typer.Option(help="grid (CS-LSTM 13x3, highway default) or radius (Argoverse default)")] = None,
-    neighbour_radius_m: Annotated[float, typer.Option(help="radius of --neighbours radius (m)")] = SamplesConfig.radius_m,
-    max_neighbours: Annotated[int, typer.Option(help="neighbours kept per sample, nearest first")] = SamplesConfig.max_neighbours,
-    train_targets: Annotated[str, typer.Option(help="Argoverse training scenes: agent, or moving (also every other complete, moving actor)")] = SamplesConfig.train_targets,
-    heading_steps: Annotated[int, typer.Option(help="Argoverse: the target frame's heading is the direction from step t - N to t (1: HiVT's)")] = SamplesConfig.heading_steps,
     chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file (default: 1 highway, 256 Argoverse)")] = None,
-    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    progress: Progress = True,
+    **opts,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
     from .pipeline.stages.preprocess import parse_shard, run_preprocess
 
-    cfg = _preprocess_config(**{k: v for k, v in locals().items() if k in PREPROCESS_CONFIG_ARGS})
+    cfg = build_config(ctx, opts, PREPROCESS_OPTIONS, PreprocessConfig, _recorded(config, "preprocess")["preprocess"])
     res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),
                          chunk_scenes=chunk_scenes, progress=progress)
-    rows = sum(c["rows"] for c in res["chunks"])
-    scenes = sum(len(c["scenes"]) for c in res["chunks"])
-    done = ", ".join(f"{st} {n}" for st, n in res["computed"].items())
-    typer.echo(f"{scenes} scenes, {rows} track rows in {out_dir} (chunks computed: {done})")
-    if res["manifest"] is None:
+    done = ", ".join(f"{st} {n}" for st, n in res.computed.items())
+    typer.echo(f"{res.n_scenes} scenes, {res.rows} track rows in {out_dir} (chunks computed: {done})")
+    if res.manifest is None:
         typer.echo(f"shard {shard} done; {out_dir}/manifest.json appears when every shard has finished")
 
 
-TRAIN_CONFIG_ARGS = ("epochs", "batch_size", "lr", "lr_final", "schedule", "lr_drop_at", "seed", "max_minutes",
-                     "weight_decay", "mirror", "ablation", "modes")
-
-
-def _train_configs(epochs, batch_size, lr, lr_final, schedule, lr_drop_at, seed, max_minutes, weight_decay, mirror,
-                   ablation, modes) -> tuple[ModelConfig, TrainConfig]:
-    """The model and training configs of ``mftraj train``'s options (shared with ``run`` and ``ablate``)."""
-    return ModelConfig(ablation=ablation, n_modes=modes), TrainConfig(
-        epochs=epochs, batch_size=batch_size, lr=lr, lr_final=lr_final, schedule=schedule, lr_drop_at=lr_drop_at,
-        seed=seed, max_minutes=max_minutes, weight_decay=weight_decay, mirror=mirror)
+def _train_configs(ctx: click.Context, opts: dict, config: Path | None) -> tuple[ModelConfig, TrainConfig]:
+    rec = _recorded(config, "model", "train")
+    return (build_config(ctx, opts, MODEL_OPTIONS, ModelConfig, rec["model"]),
+            build_config(ctx, opts, TRAIN_OPTIONS, TrainConfig, rec["train"]))
 
 
 @app.command()
 @_friendly
+@_with_options(MODEL_OPTIONS, TRAIN_OPTIONS)
 def train(
+    ctx: typer.Context,
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
     run: Annotated[str | None, typer.Option("--run", "--run-name", help="run name under OUT_DIR/runs/ (default: a timestamp); under torchrun write --run-name (torchrun takes --run for its own --run-path)")] = None,
-    epochs: Annotated[int, typer.Option(help="passes over the training split")] = TrainConfig.epochs,
-    batch_size: Annotated[int, typer.Option(help="samples per step (per process under torchrun)")] = TrainConfig.batch_size,
-    lr: Annotated[float, typer.Option(help="first learning rate")] = TrainConfig.lr,
-    lr_final: Annotated[float, typer.Option(help="second learning rate")] = TrainConfig.lr_final,
-    schedule: Annotated[str, typer.Option(help="step (lr, then lr-final after lr-drop-at of the epochs) or constant")] = TrainConfig.schedule,
-    lr_drop_at: Annotated[float, typer.Option(help="fraction of the epochs after which lr-final applies")] = TrainConfig.lr_drop_at,
-    seed: Annotated[int, typer.Option(help="random seed")] = TrainConfig.seed,
-    max_minutes: Annotated[float, typer.Option(help="stop after the epoch that crosses this wall time (0 = no limit)")] = 0.0,
-    weight_decay: Annotated[float, typer.Option(help="Adam's L2 penalty")] = TrainConfig.weight_decay,
-    mirror: Annotated[bool, typer.Option(help="augment: reflect a random half of each batch across the target's heading (y -> -y)")] = TrainConfig.mirror,
-    ablation: Annotated[str, typer.Option(help="paper Table 4: A no behavior, B absolute positions, C no GCN/Linformer, D no Linformer, E standard GCN, F full")] = "F",
-    modes: Annotated[int, typer.Option(help="predicted trajectories K")] = 1,
+    config: Annotated[Path | None, typer.Option("--config", help="start from the model and training configuration of a run's config.json (options given on the command line override it)")] = None,
     resume: Annotated[bool, typer.Option(help="continue the run from its last checkpoint")] = False,
-    device: Annotated[str, typer.Option(help="auto (GPU if there is one), cpu or cuda")] = "auto",
+    device: Device = "auto",
     print_model: Annotated[bool, typer.Option(help="print the parameter count per module and exit")] = False,
-    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    progress: Progress = True,
+    **opts,
 ) -> None:
     """Train MFTraj on a preprocessed folder (plain PyTorch; torchrun for several GPUs/processes)."""
     from .model.train import describe_model, run_train
 
-    model_cfg, cfg = _train_configs(**{k: v for k, v in locals().items() if k in TRAIN_CONFIG_ARGS})
+    model_cfg, cfg = _train_configs(ctx, opts, config)
     if print_model:
         from .model.reader import ShardReader
 
@@ -201,12 +266,13 @@ def train(
 def evaluate(
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed output folder")],
     run: Annotated[str | None, typer.Option(help="score this trained run beside the baselines")] = None,
-    checkpoint: Annotated[str, typer.Option(help="--run: best (lowest val minFDE) or last")] = "best",
+    checkpoint: Checkpoint = "best",
     baseline: Annotated[str | None, typer.Option(help="score only this baseline: cv or linear (default: both)")] = None,
     split: Annotated[str | None, typer.Option(help="train, val or test (default: test, or val when test has no futures)")] = None,
     name: Annotated[str | None, typer.Option(help="report folder under OUT_DIR/eval/ (default: baselines or the baseline)")] = None,
     hide: Annotated[list[str] | None, typer.Option(help="--run, diagnosis: score without neighbours or with the behavior features at their mean (repeatable)")] = None,
-    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    device: Device = "auto",
+    progress: Progress = True,
 ) -> None:
     """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
     from .model.evaluate import run_evaluate
@@ -221,9 +287,8 @@ def evaluate(
 
         if baseline:
             raise ValueError("--run and --baseline: give one of them")
-        if checkpoint not in ("best", "last"):
-            raise ValueError(f"--checkpoint must be best or last, got {checkpoint!r}")
-        res = evaluate_run(out_dir, run, checkpoint, split=split, hide=tuple(hide or ()), name=name, progress=progress)
+        res = evaluate_run(out_dir, run, checkpoint, split=split, hide=tuple(hide or ()), name=name, progress=progress,
+                           device=device)
         name = name or eval_name(run, checkpoint, tuple(hide or ()))
     else:
         name = name or (f"baseline-{baseline}" if baseline else "baselines")
@@ -240,66 +305,75 @@ def _ints(text: str, option: str) -> tuple[int, ...]:
         raise ValueError(f"{option} takes comma-separated integers, got {text!r}") from None
 
 
+MISSING_OPTIONS = config_options("missing", MissingConfig)
+
+
 @app.command("make-missing")
 @_friendly
+@_with_options(MISSING_OPTIONS)
 def make_missing(
+    ctx: typer.Context,
     out_dir: Annotated[Path | None, typer.Argument(help="a preprocessed folder (default: ./out if it holds one, else .)")] = None,
-    drop: Annotated[int, typer.Option(help="K: observed steps removed from every agent in every sample's window")] = ...,
-    seed: Annotated[int, typer.Option(help="seed of the drop choice")] = 0,
-    pattern: Annotated[str, typer.Option(help="random (K steps anywhere) or burst (one contiguous run of K)")] = "random",
-    splits: Annotated[str, typer.Option(help="comma-separated splits whose samples to derive")] = "train,val,test",
-    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    progress: Progress = True,
+    **opts,
 ) -> None:
     """Derive the missing-frame variant of a feature set: drop K steps per window, refill, recompute features."""
-    from .config import MissingConfig
     from .pipeline.stages.make_missing import find_out_dir, run_make_missing, summary
 
-    cfg = MissingConfig(drop=drop, pattern=pattern, seed=seed, splits=tuple(s.strip() for s in splits.split(",") if s.strip()))
+    cfg = MissingConfig(**{o.path[0]: o.value(opts[o.param.name]) for o in MISSING_OPTIONS})
     res = run_make_missing(find_out_dir(out_dir), cfg, progress=progress)
-    typer.echo(summary(res["manifest"]))
-    typer.echo(f"written: {res['folder']} ({res['computed']} chunks computed, {res['seconds']:.1f} s); "
+    typer.echo(summary(res.manifest))
+    typer.echo(f"written: {res.folder} ({res.computed} chunks computed, {res.seconds:.1f} s); "
                f"train or evaluate it like any preprocessed folder")
+
+
+# --epochs: per model of --train-per-level; --pattern and --seed: the drop choice of make-missing
+ROBUSTNESS_TRAIN = config_options("train", TrainConfig, only={"epochs"})
 
 
 @app.command()
 @_friendly
+@_with_options(config_options("missing", MissingConfig, only={"pattern", "seed"}), ROBUSTNESS_TRAIN)
 def robustness(
+    ctx: typer.Context,
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")],
     run: Annotated[str, typer.Option(help="the trained run to score (OUT_DIR/runs/RUN)")] = ...,
     drops: Annotated[str, typer.Option(help="comma-separated K values (0 = the preprocessed set)")] = "0,3,5,8,10",
-    pattern: Annotated[str, typer.Option(help="random or burst")] = "random",
-    seed: Annotated[int, typer.Option(help="seed of the drop choice")] = 0,
     split: Annotated[str | None, typer.Option(help="train, val or test (default: test, or val when test has no futures)")] = None,
-    checkpoint: Annotated[str, typer.Option(help="best or last")] = "best",
+    checkpoint: Checkpoint = "best",
     train_per_level: Annotated[bool, typer.Option(help="train one model per level (named RUN inside each level's folder) instead of scoring one")] = False,
-    epochs: Annotated[int, typer.Option(help="--train-per-level: epochs per model")] = TrainConfig.epochs,
-    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    device: Device = "auto",
+    progress: Progress = True,
+    **opts,
 ) -> None:
     """Score one model and the baselines across missing-frame levels: a table and a plot (paper Table 1)."""
     from .flows.robustness import run_robustness
 
-    if checkpoint not in ("best", "last"):
-        raise ValueError(f"--checkpoint must be best or last, got {checkpoint!r}")
-    res = run_robustness(out_dir, run, _ints(drops, "--drops"), pattern=pattern, seed=seed, split=split,
-                         checkpoint=checkpoint, train_per_level=train_per_level,
-                         train_cfg=TrainConfig(epochs=epochs), progress=progress)
-    typer.echo((res["folder"] / "robustness.md").read_text())
-    typer.echo(f"written: {res['folder']}/robustness.json, robustness.md, robustness.png")
+    train_cfg = build_config(ctx, opts, ROBUSTNESS_TRAIN, TrainConfig, None)
+    res = run_robustness(out_dir, run, _ints(drops, "--drops"), pattern=opts["pattern"], seed=opts["seed"], split=split,
+                         checkpoint=checkpoint, train_per_level=train_per_level, train_cfg=train_cfg,
+                         progress=progress, device=device)
+    typer.echo((res.folder / "robustness.md").read_text())
+    typer.echo(f"written: {res.folder}/robustness.json, robustness.md, robustness.png")
+
+
+CHECK_OPTIONS = config_options("parse", ParseConfig, only={"location"})
 
 
 @app.command()
 @_friendly
+@_with_options(CHECK_OPTIONS)
 def check(
+    ctx: typer.Context,
     dataset: Dataset,
     raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
-    location: Annotated[list[str] | None, typer.Option(help="NGSIM CSV: Location to keep (repeatable) (default: us-101, i-80)")] = None,
+    **opts,
 ) -> None:
     """Validate a raw folder against the dataset's data manifest and print what is missing or wrong."""
     from .pipeline.adapters import canonical_name
     from .pipeline.check import run_check
 
-    cfg = ParseConfig(dataset=canonical_name(dataset),
-                      ngsim_locations=tuple(location) if location else ParseConfig.ngsim_locations)
+    cfg = dataclasses.replace(build_config(ctx, opts, CHECK_OPTIONS, ParseConfig, None), dataset=canonical_name(dataset))
     problems = run_check(dataset, raw_dir, cfg)
     for p in problems:
         typer.echo(p)
@@ -352,12 +426,6 @@ def synth(
 # ---- chains of stages and looking at results ------------------------------------------------------
 
 
-def _options(fn, skip: set[str]) -> list[inspect.Parameter]:
-    """A command's parameters (keyword-only), for commands that chain several stages."""
-    return [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for n, p in inspect.signature(fn, eval_str=True).parameters.items()
-            if n not in skip]
-
-
 def _scores_table(metrics: dict) -> str:
     rows = [("MFTraj", metrics), ("linear", metrics["baseline_linear"]), ("constant velocity", metrics["baseline_cv"])]
     lines = ["predictor            minADE (m)  minFDE (m)  MR (%)  samples"]
@@ -366,34 +434,38 @@ def _scores_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def run(**opts) -> None:
+@app.command("run")
+@_friendly
+@_with_options(PREPROCESS_OPTIONS, MODEL_OPTIONS, TRAIN_OPTIONS)
+def run_command(
+    ctx: typer.Context,
+    dataset: Dataset,
+    raw_dir: Annotated[Path, typer.Argument(help="folder of raw files")],
+    out_dir: Annotated[Path, typer.Argument(help="output folder (created; reused as a cache)")],
+    config: Annotated[Path | None, typer.Option("--config", help="start from the configuration recorded in a manifest.json (preprocessing) or a run's config.json (preprocessing, model and training) (options given on the command line override it)")] = None,
+    run: Annotated[str, typer.Option(help="run name under OUT_DIR/runs/ (a finished run with the same options is reused)")] = "mftraj",
+    checkpoint: Checkpoint = "best",
+    workers: Annotated[int | None, typer.Option(help="processes working at once (default: all cores)")] = None,
+    chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file (default: 1 highway, 256 Argoverse)")] = None,
+    device: Device = "auto",
+    progress: Progress = True,
+    **opts,
+) -> None:
     """Raw data -> preprocess -> train -> evaluate in one command, every stage cached (same options as each stage)."""
     from .flows.run import run_chain
 
-    pcfg = _preprocess_config(**{k: opts[k] for k in PREPROCESS_CONFIG_ARGS})
-    model_cfg, cfg = _train_configs(**{k: opts[k] for k in TRAIN_CONFIG_ARGS})
-    res = run_chain(opts["dataset"], opts["raw_dir"], opts["out_dir"], pcfg, model_cfg, cfg, run=opts["run"],
-                    checkpoint=opts["checkpoint"], workers=opts["workers"], chunk_scenes=opts["chunk_scenes"],
-                    progress=opts["progress"])
-    t = res["train"]
-    typer.echo(f"run {opts['run']}: {'reused, ' if t['reused'] else ''}{len(t['epochs'])} epochs, best val minFDE "
-               f"{t['best']['val_minFDE']:.3f} (epoch {t['best']['epoch']})")
-    typer.echo(f"{res['metrics']['dataset']}, {res['metrics']['split']} split, {opts['checkpoint']} checkpoint:")
-    typer.echo(_scores_table(res["metrics"]))
-    typer.echo(f"written: {res['eval_folder']}/metrics.json, metrics.md, horizon.png")
-
-
-_run_params = (_options(preprocess, {"shard", "progress"})
-               + _options(train, {"out_dir", "run", "resume", "device", "print_model", "progress"})
-               + [inspect.Parameter("run", inspect.Parameter.KEYWORD_ONLY, default="mftraj",
-                                    annotation=Annotated[str, typer.Option(help="run name under OUT_DIR/runs/ (a finished run with the same options is reused)")]),
-                  inspect.Parameter("checkpoint", inspect.Parameter.KEYWORD_ONLY, default="best",
-                                    annotation=Annotated[str, typer.Option(help="checkpoint to score: best (val minFDE) or last")]),
-                  inspect.Parameter("progress", inspect.Parameter.KEYWORD_ONLY, default=True,
-                                    annotation=Annotated[bool, typer.Option(help="show progress bars")])])
-run.__signature__ = inspect.Signature(_run_params)
-run.__annotations__ = {p.name: p.annotation for p in _run_params}
-app.command("run")(_friendly(run))
+    rec = _recorded(config, "preprocess", "model", "train")
+    pcfg = build_config(ctx, opts, PREPROCESS_OPTIONS, PreprocessConfig, rec["preprocess"])
+    model_cfg = build_config(ctx, opts, MODEL_OPTIONS, ModelConfig, rec["model"])
+    cfg = build_config(ctx, opts, TRAIN_OPTIONS, TrainConfig, rec["train"])
+    res = run_chain(dataset, raw_dir, out_dir, pcfg, model_cfg, cfg, run=run, checkpoint=checkpoint, workers=workers,
+                    chunk_scenes=chunk_scenes, progress=progress, device=device)
+    t = res.train
+    typer.echo(f"run {run}: {'reused, ' if t.reused else ''}{len(t.epochs)} epochs, best val minFDE "
+               f"{t.best['val_minFDE']:.3f} (epoch {t.best['epoch']})")
+    typer.echo(f"{res.metrics['dataset']}, {res.metrics['split']} split, {checkpoint} checkpoint:")
+    typer.echo(_scores_table(res.metrics))
+    typer.echo(f"written: {res.eval_folder}/metrics.json, metrics.md, horizon.png")
 
 
 @app.command()
@@ -402,18 +474,19 @@ def demo(
     folder: Annotated[Path, typer.Argument(help="working folder (raw sample, outputs)")] = Path("mftraj-demo"),
     epochs: Annotated[int, typer.Option(help="training epochs")] = 8,
     max_minutes: Annotated[float, typer.Option(help="training time budget (min)")] = 5.0,
-    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    device: Device = "auto",
+    progress: Progress = True,
 ) -> None:
     """Generate a small NGSIM-like sample and run the whole chain on it: metrics side by side, plots."""
     from .flows.run import run_demo
 
-    res = run_demo(folder, epochs=epochs, max_minutes=max_minutes, progress=progress)
-    m = res["metrics"]
-    typer.echo(f"demo: {m['dataset']} (generated), {m['split']} split, {len(res['train']['epochs'])} epochs "
-               f"in {res['train_minutes']:.1f} min")
+    res = run_demo(folder, epochs=epochs, max_minutes=max_minutes, progress=progress, device=device)
+    m = res.chain.metrics
+    typer.echo(f"demo: {m['dataset']} (generated), {m['split']} split, {len(res.chain.train.epochs)} epochs "
+               f"in {res.minutes:.1f} min")
     typer.echo(_scores_table(m))
-    typer.echo(f"metrics: {res['eval_folder']}/metrics.md; plots: {res['plots']}/contact.png "
-               f"(and one PNG per sample); report: {res['report']}")
+    typer.echo(f"metrics: {res.chain.eval_folder}/metrics.md; plots: {res.plots}/contact.png "
+               f"(and one PNG per sample); report: {res.report}")
 
 
 @app.command()
@@ -425,13 +498,14 @@ def plot(
     select: Annotated[str, typer.Option(help="worst or best by the model's FDE, or lane-change")] = "worst",
     n: Annotated[int, typer.Option(help="--select: how many samples")] = 8,
     split: Annotated[str | None, typer.Option(help="split to choose from (default: test, or val when test has no futures)")] = None,
-    checkpoint: Annotated[str, typer.Option(help="best or last")] = "best",
+    checkpoint: Checkpoint = "best",
+    device: Device = "auto",
 ) -> None:
     """Pictures of predictions: target red, neighbours blue, ground truth, MFTraj and constant velocity, graph at t."""
     from .model.plot import run_plot
 
     res = run_plot(out_dir, run, checkpoint, ids=list(_ints(samples, "--samples")) if samples else None,
-                   select=select, n=n, split=split)
+                   select=select, n=n, split=split, device=device)
     typer.echo(f"samples {', '.join(map(str, res['samples']))}: {len(res['files']) - 1} figures and "
                f"{res['folder']}/contact.png")
 
@@ -444,42 +518,45 @@ def predict(
     dataset: Annotated[str | None, typer.Option(help="the raw files' dataset (default: the checkpoint's)")] = None,
     output: Annotated[Path, typer.Option("--output", "-o", help="predictions table (Parquet)")] = Path("predictions.parquet"),
     work_dir: Annotated[Path | None, typer.Option(help="keep the preprocessed scenes here (default: a temporary folder)")] = None,
-    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    device: Device = "auto",
+    progress: Progress = True,
 ) -> None:
     """Apply a trained model to raw scenes: same parsing, imputation and features; one row per target and step."""
     from .flows.predict import run_predict
 
-    table = run_predict(checkpoint, raw, output, dataset=dataset, work_dir=work_dir, progress=progress)
+    table = run_predict(checkpoint, raw, output, dataset=dataset, work_dir=work_dir, progress=progress, device=device)
     n = table.select("scene", "agent", "t_frame").n_unique()
     typer.echo(f"{n} targets, {table['step'].max()} future steps each: {table.height} rows in {output}")
 
 
+ABLATE_TRAIN = config_options("train", TrainConfig, only={"epochs", "max_minutes", "batch_size", "lr", "seed"})
+
+
 @app.command()
 @_friendly
+@_with_options(ABLATE_TRAIN)
 def ablate(
+    ctx: typer.Context,
     out_dir: Annotated[Path, typer.Argument(help="a preprocessed folder")],
-    variants: Annotated[str, typer.Option(help="comma-separated models of paper Table 4")] = "A,B,C,D,E,F",
-    epochs: Annotated[int, typer.Option(help="epochs per model")] = TrainConfig.epochs,
-    max_minutes: Annotated[float, typer.Option(help="time budget per model (min; 0 = none)")] = 0.0,
-    batch_size: Annotated[int, typer.Option(help="samples per step")] = TrainConfig.batch_size,
-    lr: Annotated[float, typer.Option(help="first learning rate")] = TrainConfig.lr,
-    seed: Annotated[int, typer.Option(help="the same seed for every model")] = TrainConfig.seed,
+    variants: Annotated[str, typer.Option(help="comma-separated models of paper Table 4 (the same training options for each)")] = "A,B,C,D,E,F",
     split: Annotated[str | None, typer.Option(help="split to score (default: test, or val when test has no futures)")] = None,
-    checkpoint: Annotated[str, typer.Option(help="best or last")] = "best",
-    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    checkpoint: Checkpoint = "best",
+    device: Device = "auto",
+    progress: Progress = True,
+    **opts,
 ) -> None:
     """Train and evaluate models A-F of the paper's Table 4 with one seed and budget; write the table."""
-    from .config import ABLATIONS
     from .flows.run import run_ablation
 
     chosen = tuple(v.strip().upper() for v in variants.split(",") if v.strip())
-    bad = [v for v in chosen if v not in ABLATIONS]
-    if bad or not chosen:
-        raise ValueError(f"--variants takes {', '.join(ABLATIONS)}, got {variants!r}")
-    cfg = TrainConfig(epochs=epochs, max_minutes=max_minutes, batch_size=batch_size, lr=lr, seed=seed)
-    res = run_ablation(out_dir, cfg, chosen, split=split, checkpoint=checkpoint, progress=progress)
-    typer.echo((res["folder"] / "ablation.md").read_text())
-    typer.echo(f"written: {res['folder']}/ablation.json, ablation.md")
+    if not chosen:
+        raise ValueError(f"--variants takes some of A, B, C, D, E, F, got {variants!r}")
+    models = [ModelConfig(ablation=v) for v in chosen]  # checks each name
+    cfg = build_config(ctx, opts, ABLATE_TRAIN, TrainConfig, None)
+    res = run_ablation(out_dir, cfg, tuple(m.ablation for m in models), split=split, checkpoint=checkpoint,
+                       progress=progress, device=device)
+    typer.echo((res.folder / "ablation.md").read_text())
+    typer.echo(f"written: {res.folder}/ablation.json, ablation.md")
 
 
 @app.command()

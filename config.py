@@ -1,9 +1,12 @@
 """The typed configuration of every stage: one frozen dataclass each, recorded next to its output.
 
-Every choice the paper leaves open is a named field here, never a literal in the code. A stage's
-cache key is the hash of its own config plus its inputs' keys, so changing a field redoes exactly
-the stages that read it. Fields that do not change outputs (workers, sharding) live outside these
-objects, in the arguments of the ``run_*`` functions.
+Every choice the paper leaves open is a named field here, never a literal in the code, and each
+option is declared once: its type (choices as ``Literal``), default, unit and help live in the
+field (see :func:`option`); ``mftraj``'s command-line options are derived from these fields and
+every check of a value is made here, in ``__post_init__``. A stage's cache key is the hash of its
+own config plus its inputs' keys, so changing a field redoes exactly the stages that read it.
+Fields that do not change outputs (workers, sharding) live outside these objects, in the
+arguments of the ``run_*`` functions.
 """
 
 from __future__ import annotations
@@ -13,26 +16,90 @@ import hashlib
 import json
 import typing
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, ClassVar, Literal
 
 DATASETS = ("ngsim", "highd", "argoverse1")
+
+
+def option(default: Any = dataclasses.MISSING, help: str = "", *, unit: str | None = None, flag: str | None = None,
+           cli: bool = True, ge: float | None = None, gt: float | None = None, lt: float | None = None,
+           le: float | None = None, key_name: str | None = None, key_if_set: bool = False) -> Any:
+    """A config field with everything the CLI and the checks need, declared in one place.
+
+    ``help`` and ``unit`` become the option's help; ``flag`` its name when the field's is not what
+    users type (``--location`` for ``ngsim_locations``); ``cli=False`` keeps it off the command
+    line. ``ge``/``gt``/``lt``/``le`` are bounds that ``__post_init__`` checks, as it checks a
+    ``Literal`` field's choices and a fixed-length tuple's length. ``key_name`` and ``key_if_set``
+    keep the cache keys of folders written before a field was renamed or added (see
+    :func:`key_form`).
+    """
+    meta = {"help": help, "unit": unit, "flag": flag, "cli": cli, "ge": ge, "gt": gt, "lt": lt, "le": le,
+            "key_name": key_name, "key_if_set": key_if_set}
+    return field(default=default, metadata=meta)
+
+
+def _check_fields(cfg: Any) -> None:
+    """The generic checks of a config dataclass: choices, tuple lengths, bounds (one ``ValueError``)."""
+    section = cfg.SECTION
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        v, hint, meta = getattr(cfg, f.name), hints[f.name], f.metadata
+        args = typing.get_args(hint)
+        if v is None and type(None) in args:
+            continue
+        inner = [a for a in args if a is not type(None)] if typing.get_origin(hint) in (typing.Union, _UnionType) else [hint]
+        base = inner[0] if len(inner) == 1 else hint
+        if typing.get_origin(base) is Literal and v not in typing.get_args(base):
+            raise ValueError(f"{section}: {f.name} must be one of {', '.join(map(str, typing.get_args(base)))}, got {v!r}")
+        if typing.get_origin(base) is tuple:
+            targs = typing.get_args(base)
+            fixed = not (len(targs) == 2 and targs[1] is Ellipsis)
+            if not isinstance(v, tuple) or (fixed and len(v) != len(targs)):
+                raise ValueError(f"{section}: {f.name} takes {len(targs) if fixed else 'some'} values, got {v!r}")
+            elem = targs[0]
+            if typing.get_origin(elem) is Literal:
+                bad = [x for x in v if x not in typing.get_args(elem)]
+                if bad or not v:
+                    raise ValueError(f"{section}: {f.name} takes {', '.join(typing.get_args(elem))}; got "
+                                     f"{','.join(map(str, v))!r}")
+        for bound, ok, word in (("ge", lambda a, b: a >= b, ">="), ("gt", lambda a, b: a > b, ">"),
+                                ("le", lambda a, b: a <= b, "<="), ("lt", lambda a, b: a < b, "<")):
+            if meta.get(bound) is not None and not ok(v, meta[bound]):
+                raise ValueError(f"{section}: {f.name} must be {word} {meta[bound]:g}, got {v}")
+
+
+_UnionType = type(int | None)
 
 
 @dataclass(frozen=True)
 class ParseConfig:
     """Raw files -> canonical table (``mftraj.pipeline.adapters``)."""
 
-    dataset: str = "ngsim"  # one of DATASETS
-    rate_hz: float | None = None  # canonical rate; None = the protocol's (5 Hz highway, 10 Hz Argoverse)
-    ngsim_locations: tuple[str, ...] = ("us-101", "i-80")  # CSV export: Location values kept
-    ngsim_merge_lanes_from: int = 6  # US-101: Lane_ID >= this is merged into it (CS-LSTM); 0 = off
+    SECTION: ClassVar[str] = "parse"
+
+    dataset: Literal[DATASETS] = option("ngsim", "the raw files' dataset", cli=False)
+    rate_hz: float | None = option(None, "canonical rate (default: 5 highway, 10 Argoverse)", unit="Hz", gt=0)
+    ngsim_locations: tuple[str, ...] = option(("us-101", "i-80"), "NGSIM CSV: Location to keep (repeatable) "
+                                              "(default: us-101, i-80)", flag="location")
+    ngsim_merge_lanes_from: int = option(6, "US-101: merge Lane_ID >= this into it, as CS-LSTM (0 = off)",
+                                         flag="merge_lanes_from", ge=0)
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
 
 
 @dataclass(frozen=True)
 class ImputeConfig:
     """Linear imputation of dropped frames (``mftraj.pipeline.impute``)."""
 
-    max_gap_s: float = 1.0  # a gap of missing frames longer than this splits the track (seconds)
+    SECTION: ClassVar[str] = "impute"
+
+    max_gap_s: float = option(1.0, "longest gap bridged by linear imputation; longer gaps split the track",
+                              unit="s", ge=0)
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
 
 
 WEIGHTINGS = ("distance", "inverse", "binary")
@@ -46,28 +113,29 @@ class FeaturesConfig:
     See ``docs/features.md`` for every formula, the paper's beside it, and why these defaults.
     """
 
-    radius_m: float = 30.0  # edge where two agents are at most this far apart (m); ~100 ft as HLTP
-    weighting: str = "distance"  # A_ij: "distance" (the paper's d_ij), "inverse" (1/d_ij), "binary"
-    d_min_m: float = 1.0  # distances below this count as this (m), so coincident agents stay finite
-    katz_alpha_rel: float = 0.5  # Katz alpha as a fraction of 1/lambda_max of the frame's graph
-    degree: str = "textbook"  # "textbook" |N_i| per frame, "paper" cumulative along the track
-    closeness: str = "textbook"  # "textbook" over shortest paths, "paper" over direct neighbours
-    eigenvector: str = "textbook"  # "textbook" Perron vector, "paper" sum_j d_ij / lambda
-    power: str = "textbook"  # "textbook" diag(exp(D^-1/2 A D^-1/2)), "paper" truncated sum_k A^k_ii / k!
-    power_terms: int = 20  # K of the paper's truncated power series
+    SECTION: ClassVar[str] = "features"
+
+    radius_m: float = option(30.0, "graph edge where two agents are at most this far apart (~100 ft as HLTP)",
+                             unit="m", gt=0)
+    weighting: Literal[WEIGHTINGS] = option("distance", "edge weight A_ij: distance (the paper's d_ij), "
+                                                        "inverse (1/d_ij) or binary")
+    d_min_m: float = option(1.0, "distances below this count as this, so coincident agents stay finite",
+                            unit="m", gt=0)
+    katz_alpha_rel: float = option(0.5, "Katz alpha as a fraction of 1/lambda_max of the frame's graph", gt=0, lt=1)
+    degree: Literal[VARIANTS] = option("textbook", "textbook (|N_i| per frame) or paper (cumulative along the track)")
+    closeness: Literal[VARIANTS] = option("textbook", "textbook (shortest paths) or paper (direct neighbours)")
+    eigenvector: Literal[VARIANTS] = option("textbook", "textbook (Perron vector) or paper (sum_j d_ij / lambda)")
+    power: Literal[VARIANTS] = option("textbook", "textbook (diag(exp(D^-1/2 A D^-1/2))) or paper "
+                                                  "(truncated sum_k A^k_ii / k!)")
+    power_terms: int = option(20, "K, terms of the paper's truncated power series", ge=1)
 
     def __post_init__(self) -> None:
-        if not self.radius_m > 0:
-            raise ValueError(f"features: radius_m must be > 0, got {self.radius_m}")
-        if self.weighting not in WEIGHTINGS:
-            raise ValueError(f"features: weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
-        for name in ("degree", "closeness", "eigenvector", "power"):
-            if getattr(self, name) not in VARIANTS:
-                raise ValueError(f"features: {name} must be one of {VARIANTS}, got {getattr(self, name)!r}")
-        if not 0 < self.katz_alpha_rel < 1:
-            raise ValueError(f"features: katz_alpha_rel must be in (0, 1), got {self.katz_alpha_rel}")
-        if not self.d_min_m > 0 or self.power_terms < 1:
-            raise ValueError("features: d_min_m must be > 0 and power_terms >= 1")
+        _check_fields(self)
+
+
+SPLITS = ("vehicle-id", "stdan", "folder", "ordered")
+WINDOWS = ("protocol", "paper")
+PAPER_WINDOWS_S = (2.0, 4.0)  # the paper's text for highway data: 2 s observed, 4 s predicted
 
 
 @dataclass(frozen=True)
@@ -78,36 +146,40 @@ class SamplesConfig:
     16 steps at 5 Hz including t, 5 s future, split by vehicle id at 0.7 / 0.8 of the largest id
     of each recording, neighbours in the 13 x 3 grid), Argoverse's for Argoverse 1 (2 s / 3 s at
     10 Hz, one sample per scenario with the AGENT as target, split by folder, neighbours within
-    50 m). See ``docs/samples.md``.
+    50 m). See ``docs/samples.md``. ``windows`` picks the defaults of ``history_s``/``future_s``
+    and is resolved with the dataset (:func:`mftraj.pipeline.samples.resolve`).
     """
 
-    history_s: float | None = None  # observed window including t (s); 3.0 highway, 2.0 Argoverse
-    future_s: float | None = None  # predicted window (s); 5.0 highway, 3.0 Argoverse
-    full_future: bool = False  # highway: keep only samples whose whole future is observed
-    split: str | None = None  # "vehicle-id" (CS-LSTM), "stdan" (rows, 70/10/20), "folder", "ordered"
-    split_fractions: tuple[float, float] = (0.7, 0.8)  # vehicle-id / stdan cut points
-    split_counts: tuple[int, int] = (1000, 200)  # "ordered": first N scenes train, next M val, rest test
-    neighbours: str | None = None  # "grid" (CS-LSTM, highway default) or "radius" (Argoverse default)
-    grid_half_length_m: float = 27.432  # grid reach along the road, 90 ft (13 cells of 15 ft)
-    radius_m: float = 50.0  # "radius" neighbours: distance at t at most this (m)
-    max_neighbours: int = 38  # cap, nearest first; 38 = the 13 x 3 grid's cells without the target's
-    stride: int = 1  # highway: a sample every `stride` frames of each target
-    train_targets: str = "agent"  # Argoverse training scenes: "agent" (the AGENT only) or "moving": also
-    #                               every other actor seen at all steps that travels > min_travel_m
-    min_travel_m: float = 2.0  # "moving": net displacement over the scenario (m); parked cars teach nothing
-    heading_steps: int = 1  # Argoverse: the target frame's +x is the direction from step t - heading_steps to t
-    #                         (1 = HiVT's t-1 -> t; more steps average out the sensor's position jitter)
-    seed: int = 0  # for the "stdan" row split
+    SECTION: ClassVar[str] = "samples"
+
+    windows: Literal[WINDOWS] = option("protocol", "window defaults: protocol (3 s / 5 s highway, 2 s / 3 s "
+                                                   "Argoverse) or paper (2 s / 4 s, highway only)", key_if_set=True)
+    history_s: float | None = option(None, "observed window including t (default: by --windows)", unit="s", gt=0)
+    future_s: float | None = option(None, "predicted window (default: by --windows)", unit="s", gt=0)
+    full_future: bool = option(False, "highway: keep only samples whose whole future is observed")
+    split: Literal[SPLITS] | None = option(None, "vehicle-id (CS-LSTM) or stdan (rows, 70/10/20) for highway; "
+                                                 "folder or ordered for Argoverse")
+    split_fractions: tuple[float, float] = option((0.7, 0.8), "vehicle-id / stdan: TRAIN,VAL cut points")
+    split_counts: tuple[int, int] = option((1000, 200), "--split ordered: N_TRAIN,N_VAL scenes in sorted order")
+    neighbours: Literal["grid", "radius"] | None = option(None, "grid (CS-LSTM 13x3, highway default) or radius "
+                                                                "(Argoverse default)")
+    grid_half_length_m: float = option(27.432, "grid reach along the road, 90 ft (13 cells of 15 ft)", unit="m", gt=0)
+    # the key keeps the name this field had before the graph radius and it were told apart
+    neighbour_radius_m: float = option(50.0, "--neighbours radius: distance at t at most this", unit="m", gt=0,
+                                       key_name="radius_m")
+    max_neighbours: int = option(38, "neighbours kept per sample, nearest first (38: the 13 x 3 grid's cells "
+                                     "without the target's)", ge=0)
+    stride: int = option(1, "highway: a sample every N frames of each target", ge=1)
+    train_targets: Literal["agent", "moving"] = option("agent", "Argoverse training scenes: agent (the AGENT only), "
+                                                                "or moving (also every other complete, moving actor)")
+    min_travel_m: float = option(2.0, "--train-targets moving: net displacement over the scenario "
+                                      "(parked cars teach nothing)", unit="m", ge=0)
+    heading_steps: int = option(1, "Argoverse: the target frame's heading is the direction from step t - N to t "
+                                   "(1: HiVT's; more steps average out the sensor's jitter)", ge=1)
+    seed: int = option(0, "seed of the stdan row split", flag="split_seed")
 
     def __post_init__(self) -> None:
-        if self.split not in (None, "vehicle-id", "stdan", "folder", "ordered"):
-            raise ValueError(f"samples: unknown split {self.split!r}")
-        if self.neighbours not in (None, "grid", "radius"):
-            raise ValueError(f"samples: neighbours must be grid or radius, got {self.neighbours!r}")
-        if self.train_targets not in ("agent", "moving"):
-            raise ValueError(f"samples: train_targets must be agent or moving, got {self.train_targets!r}")
-        if self.max_neighbours < 0 or self.stride < 1 or self.heading_steps < 1:
-            raise ValueError("samples: max_neighbours must be >= 0, stride and heading_steps >= 1")
+        _check_fields(self)
 
 
 @dataclass(frozen=True)
@@ -120,23 +192,23 @@ class PreprocessConfig:
     samples: SamplesConfig = field(default_factory=SamplesConfig)
 
 
+MISSING_SPLITS = Literal["train", "val", "test"]
+
+
 @dataclass(frozen=True)
 class MissingConfig:
     """``mftraj make-missing``: the paper's missing-frame protocol (``docs/missing.md``)."""
 
-    drop: int  # K, observed steps removed from every agent in every window
-    pattern: str = "random"  # random: K steps anywhere; burst: one contiguous run of K
-    seed: int = 0  # the drop choice is a hash of (seed, scene, t, agent[, frame])
-    splits: tuple[str, ...] = ("train", "val", "test")  # the samples (and windows) to derive
+    SECTION: ClassVar[str] = "make-missing"
+
+    drop: int = option(help="K: observed steps removed from every agent in every sample's window", ge=0)
+    pattern: Literal["random", "burst"] = option("random", "random (K steps anywhere) or burst (one contiguous run of K)")
+    seed: int = option(0, "seed of the drop choice: a hash of (seed, scene, t, agent[, frame])")
+    splits: tuple[MISSING_SPLITS, ...] = option(("train", "val", "test"), "the splits whose samples (and windows) "
+                                                                          "to derive")
 
     def __post_init__(self) -> None:
-        if self.drop < 0:
-            raise ValueError(f"make-missing: --drop must be >= 0, got {self.drop}")
-        if self.pattern not in ("random", "burst"):
-            raise ValueError(f"make-missing: --pattern must be random or burst, got {self.pattern!r}")
-        bad = [s for s in self.splits if s not in ("train", "val", "test")]
-        if bad or not self.splits:
-            raise ValueError(f"make-missing: --splits takes train, val, test; got {','.join(self.splits)!r}")
+        _check_fields(self)
 
     @property
     def folder(self) -> str:
@@ -150,35 +222,37 @@ ABLATIONS = ("A", "B", "C", "D", "E", "F")  # paper Table 4; "F" is the full mod
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Sizes and switches of :class:`MFTraj`; the defaults give ~1,961K parameters (paper Table 3)."""
+    """Sizes and switches of :class:`MFTraj`; the defaults give ~1,961K parameters (paper Table 3).
 
-    feat_dim: int = 18  # behavior features per agent and step (BMI, BTI, BCI of six centralities)
-    future_steps: int = 30  # F, predicted steps (30 Argoverse at 10 Hz, 25 highway at 5 Hz)
-    history_steps: int = 20  # H, observed steps including t (20 Argoverse, 16 highway); set by the trainer
-    linear_residual: bool = True  # the decoder's "linear residual": a linear map from the target's own
-    #                               observed history to its future, added to the projection (our reading)
-    n_modes: int = 1  # K, predicted trajectories (the paper reports K = 1)
-    d_behavior: int = 128  # width of O_behavior (the GRU after the VRNN)
-    d_position: int = 128  # width of O_position (the two-layer LSTM)
-    vrnn_hidden: int = 96  # VRNN recurrent state h_t and feature/latent embeddings
-    vrnn_latent: int = 16  # VRNN latent z_t
-    gcn_layers: int = 3  # adaptive structure-aware GCN layers (paper: k in [1, 3])
-    gcn_norm: bool = True  # LayerNorm after each GCN layer (not in the paper's equation; for stability)
-    n_heads: int = 4  # Linformer attention heads
-    lin_k: int = 16  # Linformer projection length over the agent axis
-    max_agents: int = 64  # agent slots the Linformer projections cover (A must not exceed it)
-    d_ff: int = 512  # Linformer feed-forward width
-    gn_groups: int = 8  # GroupNorm groups in the residual decoder
-    kl_weight: float = 1e-3  # weight of the VRNN KL term in the loss
-    recon_weight: float = 1e-3  # weight of the VRNN feature reconstruction term (0 = KL only)
-    ablation: str = "F"  # one of ABLATIONS: A no behavior, B absolute positions, C no GCN/Linformer,
-    #                      D no Linformer, E standard GCN, F full
+    Only the variant and the number of modes are command-line options; the sizes are the paper's.
+    """
+
+    SECTION: ClassVar[str] = "model"
+
+    feat_dim: int = option(18, "behavior features per agent and step (BMI, BTI, BCI of six centralities)", cli=False)
+    future_steps: int = option(30, "F, predicted steps (30 Argoverse at 10 Hz, 25 highway at 5 Hz)", cli=False, ge=1)
+    history_steps: int = option(20, "H, observed steps including t; set by the trainer", cli=False)
+    linear_residual: bool = option(True, "the decoder's linear residual: a linear map from the target's own "
+                                         "observed history to its future, added to the projection", cli=False)
+    n_modes: int = option(1, "K, predicted trajectories (the paper reports K = 1)", flag="modes", ge=1)
+    d_behavior: int = option(128, "width of O_behavior (the GRU after the VRNN)", cli=False)
+    d_position: int = option(128, "width of O_position (the two-layer LSTM)", cli=False)
+    vrnn_hidden: int = option(96, "VRNN recurrent state h_t and feature/latent embeddings", cli=False)
+    vrnn_latent: int = option(16, "VRNN latent z_t", cli=False)
+    gcn_layers: int = option(3, "adaptive structure-aware GCN layers (paper: k in [1, 3])", cli=False, ge=1)
+    gcn_norm: bool = option(True, "LayerNorm after each GCN layer (for stability; not in the paper)", cli=False)
+    n_heads: int = option(4, "Linformer attention heads", cli=False)
+    lin_k: int = option(16, "Linformer projection length over the agent axis", cli=False)
+    max_agents: int = option(64, "agent slots the Linformer projections cover", cli=False)
+    d_ff: int = option(512, "Linformer feed-forward width", cli=False)
+    gn_groups: int = option(8, "GroupNorm groups in the residual decoder", cli=False)
+    kl_weight: float = option(1e-3, "weight of the VRNN KL term in the loss", cli=False)
+    recon_weight: float = option(1e-3, "weight of the VRNN feature reconstruction term (0 = KL only)", cli=False)
+    ablation: Literal[ABLATIONS] = option("F", "paper Table 4: A no behavior, B absolute positions, C no "
+                                               "GCN/Linformer, D no Linformer, E standard GCN, F full")
 
     def __post_init__(self) -> None:
-        if self.ablation not in ABLATIONS:
-            raise ValueError(f"model: ablation must be one of {ABLATIONS}, got {self.ablation!r}")
-        if self.n_modes < 1 or self.future_steps < 1 or self.gcn_layers < 1:
-            raise ValueError("model: n_modes, future_steps and gcn_layers must be >= 1")
+        _check_fields(self)
         if self.node_dim % self.n_heads or self.node_dim % self.gn_groups:
             raise ValueError(f"model: node width {self.node_dim} must divide by n_heads and gn_groups")
 
@@ -192,24 +266,36 @@ class ModelConfig:
 class TrainConfig:
     """The optimisation; the paper's: Adam, batch 32, learning rates 1e-3 then 1e-4, smooth-L1."""
 
-    epochs: int = 30  # passes over the training split
-    batch_size: int = 32  # samples per step (per process under torchrun)
-    lr: float = 1e-3  # first learning rate
-    lr_final: float = 1e-4  # second learning rate (the paper's two rates)
-    schedule: str = "step"  # "step": lr, then lr_final after lr_drop_at of the epochs; "constant"
-    lr_drop_at: float = 0.7  # fraction of the epochs after which lr_final applies
-    weight_decay: float = 0.0  # Adam's L2 penalty
-    grad_clip: float = 5.0  # max global gradient norm (0 = off)
-    seed: int = 0  # weights, shuffles and the VRNN's sampling
-    max_minutes: float = 0.0  # stop after the epoch that crosses this wall time (0 = no limit)
-    bucket: bool = True  # batch samples of similar agent counts together (less padding), see epoch_order
-    mirror: bool = False  # reflect a random half of each batch across the target's heading axis (y -> -y)
+    SECTION: ClassVar[str] = "train"
+
+    epochs: int = option(30, "passes over the training split", ge=1)
+    batch_size: int = option(32, "samples per step (per process under torchrun)", ge=1)
+    lr: float = option(1e-3, "first learning rate", gt=0)
+    lr_final: float = option(1e-4, "second learning rate (the paper's two rates)", ge=0)
+    schedule: Literal["step", "constant"] = option("step", "step (lr, then lr-final after lr-drop-at of the "
+                                                           "epochs) or constant")
+    lr_drop_at: float = option(0.7, "fraction of the epochs after which lr-final applies", ge=0, le=1)
+    weight_decay: float = option(0.0, "Adam's L2 penalty", ge=0)
+    grad_clip: float = option(5.0, "max global gradient norm (0 = off)", ge=0)
+    seed: int = option(0, "seed of the weights, the shuffles and the VRNN's sampling")
+    max_minutes: float = option(0.0, "stop after the epoch that crosses this wall time (0 = no limit)",
+                                unit="min", ge=0)
+    bucket: bool = option(True, "batch samples of similar agent counts together (less padding)")
+    mirror: bool = option(False, "augment: reflect a random half of each batch across the target's heading (y -> -y)")
 
     def __post_init__(self) -> None:
-        if self.schedule not in ("step", "constant"):
-            raise ValueError(f"train: schedule must be step or constant, got {self.schedule!r}")
-        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
-            raise ValueError("train: epochs and batch_size must be >= 1 and lr > 0")
+        _check_fields(self)
+
+
+CHECKPOINTS = ("best", "last")  # best: lowest validation minFDE; last: the latest epoch
+DEVICES = ("auto", "cpu", "cuda")  # auto: the GPU when there is one
+
+
+def check_choice(value: str, choices: tuple[str, ...], option_name: str) -> str:
+    """``value`` if it is one of ``choices``; else a one-line error naming the option."""
+    if value not in choices:
+        raise ValueError(f"{option_name} must be one of {', '.join(choices)}, got {value!r}")
+    return value
 
 
 def to_dict(cfg: Any) -> dict:
@@ -217,22 +303,80 @@ def to_dict(cfg: Any) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
+def key_form(cfg: Any) -> Any:
+    """What a config contributes to a cache key: its dict, with two rules that keep old keys valid.
+
+    A field renamed after folders were written is hashed under its ``key_name``; a field added
+    later with ``key_if_set`` is hashed only when it differs from its default (its default gives
+    the outputs of before), so neither change recomputes what did not change.
+    """
+    if not dataclasses.is_dataclass(cfg):
+        return cfg
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if f.metadata.get("key_if_set") and v == f.default:
+            continue
+        out[f.metadata.get("key_name") or f.name] = key_form(v) if dataclasses.is_dataclass(v) else v
+    return json.loads(json.dumps(out))
+
+
 def config_hash(*parts: Any) -> str:
     """A short, stable SHA-256 of config dataclasses, dicts or strings (keys sorted)."""
-    blob = json.dumps([to_dict(p) if dataclasses.is_dataclass(p) else p for p in parts], sort_keys=True)
+    blob = json.dumps([key_form(p) for p in parts], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def from_dict(cls: type, d: dict) -> Any:
-    """Rebuild a config dataclass (nested ones included) from :func:`to_dict`'s output."""
+def from_dict(cls: type, d: dict, strict: bool = False) -> Any:
+    """Rebuild a config dataclass (nested ones included) from :func:`to_dict`'s output.
+
+    A field recorded under its former name (``key_name``: ``radius_m`` of the samples in
+    manifests written before the rename) is read as the field. ``strict``: an unknown key is an
+    error (files a user gives), not ignored (records of older versions).
+    """
     hints = typing.get_type_hints(cls)
+    fields = dataclasses.fields(cls)
+    names = {f.name for f in fields} | {f.metadata.get("key_name") for f in fields if f.metadata.get("key_name")}
+    unknown = sorted(set(d) - names)
+    if strict and unknown:
+        raise ValueError(f"{getattr(cls, 'SECTION', cls.__name__)}: unknown option {unknown[0]!r}")
     kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name in d:
-            v, hint = d[f.name], hints[f.name]
+    for f in fields:
+        key = f.name if f.name in d else f.metadata.get("key_name")
+        if key in d:
+            v, hint = d[key], hints[f.name]
             if dataclasses.is_dataclass(hint):
-                v = from_dict(hint, v)
+                v = from_dict(hint, v, strict)
             elif isinstance(v, list):
                 v = tuple(v)
             kwargs[f.name] = v
     return cls(**kwargs)
+
+
+def read_config_file(path: Path) -> dict[str, dict]:
+    """The configs recorded in ``path``, by section: ``preprocess``, ``model``, ``train`` (those present).
+
+    Takes the records the package writes, so any output can be reproduced from its own record:
+    a preprocessed folder's ``manifest.json`` (its ``config``), a run's ``runs/NAME/config.json``
+    (model, training and preprocessing configs), or a bare preprocessing config (``parse``,
+    ``impute``, ``features``, ``samples``).
+    """
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such config file") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: a config file holds a JSON object")
+    out = {}
+    if "chunks" in d and "config" in d:  # a manifest
+        out["preprocess"] = d["config"]
+    elif {"model_config", "train_config"} & set(d):  # a run record
+        out.update({k: d[f"{k}_config"] for k in ("preprocess", "model", "train") if f"{k}_config" in d})
+    elif set(d) <= {f.name for f in dataclasses.fields(PreprocessConfig)} and d:
+        out["preprocess"] = d
+    else:
+        raise ValueError(f"{path}: not a manifest.json, a run's config.json or a preprocessing config")
+    return out

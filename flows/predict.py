@@ -20,6 +20,7 @@ import polars as pl
 import torch
 
 from ..config import PreprocessConfig, from_dict
+from ..model.device import resolve_device
 from ..model.model import MFTraj
 from ..model.reader import ShardReader
 from ..model.train import load_checkpoint, model_predictor
@@ -41,7 +42,7 @@ def load_for_predict(path: Path, device: str | torch.device = "cpu") -> tuple[MF
     model, ck = load_checkpoint(path, device)
     if "preprocess_config" not in ck:  # runs trained before the options were recorded: their folder has them
         m = read_manifest(path.parents[2])
-        ck = {**ck, "preprocess_config": m["config"], "feature_stats": m["feature_stats"], "rate_hz": m["rate_hz"]}
+        ck = {**ck, "preprocess_config": m.config, "feature_stats": m.feature_stats, "rate_hz": m.rate_hz}
     return model.eval(), ck
 
 
@@ -59,9 +60,9 @@ def _raw_folder(raw: Path, tmp: Path) -> Path:
 
 
 def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None = None, work_dir: Path | None = None,
-                workers: int | None = None, progress: bool = True) -> pl.DataFrame:
+                workers: int | None = None, progress: bool = True, device: str = "auto") -> pl.DataFrame:
     """Predict every sample of the raw scenes in ``raw``; write and return the predictions table."""
-    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = resolve_device(device)
     model, ck = load_for_predict(checkpoint, dev)
     dataset = canonical_name(dataset or ck["dataset"])
     if dataset != ck["dataset"]:
@@ -73,12 +74,11 @@ def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None =
     try:
         work = Path(work_dir) if work_dir else tmp / "out"
         run_preprocess(dataset, _raw_folder(raw, tmp), work, pcfg, workers=workers, progress=progress)
-        reader = ShardReader(work)
+        # the checkpoint's standardisation: the model has only seen its training set's scale
+        reader = ShardReader(work, feature_stats=ck["feature_stats"])
         if (reader.protocol.history, reader.protocol.future) != (ck["protocol"]["history"], ck["protocol"]["future"]):
             raise ValueError(f"{raw}: windows of {reader.protocol.history}/{reader.protocol.future} steps, "
                              f"the model expects {ck['protocol']['history']}/{ck['protocol']['future']}")
-        reader.mean = np.asarray(ck["feature_stats"]["mean"], dtype=np.float32)
-        reader.std = np.asarray(ck["feature_stats"]["std"], dtype=np.float32)
         table = predict_folder(reader, model, dev, progress)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -90,8 +90,7 @@ def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None =
 def predict_folder(reader: ShardReader, model: MFTraj, dev: torch.device, progress: bool = False,
                    batch_size: int = 256) -> pl.DataFrame:
     """Predictions for every sample of a preprocessed folder, in the scene frame."""
-    samples = pl.concat([pl.read_parquet(reader.out_dir / c["outputs"]["samples"]).select("scene", "agent", "frame")
-                         for c in reader.manifest["chunks"]])
+    samples = reader.chunk_tables("samples", ["scene", "agent", "frame"])
     predict = model_predictor(model, dev, amp=dev.type == "cuda")
     parts = []
     for b in reader.batches(np.arange(reader.n_samples), batch_size):
@@ -115,6 +114,6 @@ def predict_folder(reader: ShardReader, model: MFTraj, dev: torch.device, progre
 
 def reader_source_ids(reader: ShardReader) -> pl.DataFrame:
     """(scene, agent) -> the dataset's own id of the agent (Argoverse TRACK_ID, NGSIM Vehicle_ID)."""
-    return pl.concat([pl.read_parquet(reader.out_dir / c["outputs"]["tracks"], columns=["scene", "agent", "source_id"])
-                      .unique(["scene", "agent"], keep="first") for c in reader.manifest["chunks"]])
+    return reader.chunk_tables("tracks", ["scene", "agent", "source_id"]).unique(["scene", "agent"], keep="first",
+                                                                                  maintain_order=True)
 

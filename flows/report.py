@@ -47,10 +47,10 @@ def folder_info(out_dir: Path) -> dict:
     m = read_manifest(out_dir)
     splits = describe(out_dir)
     info = {
-        "folder": str(out_dir), "dataset": m["dataset"], "rate_hz": m["rate_hz"], "chunks": len(m["chunks"]),
-        "rows": sum(c["rows"] for c in m["chunks"]), "samples": dict(sorted(splits.items())),
-        "stages": {st: {"folder": d["folder"], "size": _size(out_dir / d["folder"])} for st, d in m["stages"].items()},
-        "config": m["config"], "runs": _runs(out_dir), "missing": m.get("missing"),
+        "folder": str(out_dir), "dataset": m.dataset, "rate_hz": m.rate_hz, "chunks": len(m.chunks),
+        "rows": sum(c.rows for c in m.chunks), "samples": dict(sorted(splits.items())),
+        "stages": {st: {"folder": d["folder"], "size": _size(out_dir / d["folder"])} for st, d in m.stages.items()},
+        "config": m.config, "runs": _runs(out_dir), "missing": m.missing,
         "evaluations": sorted(p.parent.name for p in (out_dir / "eval").glob("*/metrics.json")),
         "derived": [],
     }

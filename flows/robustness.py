@@ -12,13 +12,14 @@ Output under ``OUT_DIR/robustness/<run>-<pattern>-seed<S>/``: ``robustness.json`
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ..config import MissingConfig, ModelConfig, TrainConfig
 from ..model.baselines import predict_cv
+from ..model.device import resolve_device
 from ..model.evaluate import default_split, fit_linear, score
 from ..model.reader import ShardReader
 from ..model.train import load_run, model_predictor, run_train
@@ -28,15 +29,23 @@ from ..pipeline.stages.make_missing import run_make_missing
 METRICS = ("minADE", "minFDE", "MR")
 
 
+@dataclass(frozen=True)
+class RobustnessResult:
+    """What :func:`run_robustness` wrote: ``table`` is ``robustness.json`` (one row per drop level)."""
+
+    folder: Path
+    table: dict
+
+
 def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8, 10), pattern: str = "random",
                    seed: int = 0, split: str | None = None, checkpoint: str = "best", train_per_level: bool = False,
                    model_cfg: ModelConfig | None = None, train_cfg: TrainConfig | None = None,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, device: str = "auto") -> RobustnessResult:
     """Score ``run`` (or one model per level) and the baselines at every drop level; write the table and plot."""
     out_dir = Path(out_dir)
     base = ShardReader(out_dir)
     split = split or default_split(base)
-    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = resolve_device(device)
     linear = fit_linear(base, progress=progress).predict
     model = None
     if not train_per_level:
@@ -48,11 +57,11 @@ def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8
         else:
             splits = ("train", "val", "test") if train_per_level else (split,)
             folder = run_make_missing(out_dir, MissingConfig(drop=k, pattern=pattern, seed=seed, splits=splits),
-                                      progress=progress)["folder"]
+                                      progress=progress).folder
         if train_per_level:
             if not (folder / "runs" / run / f"{checkpoint}.pt").exists():
                 run_train(folder, model_cfg, train_cfg, run=run, resume=(folder / "runs" / run / "last.pt").exists(),
-                          progress=progress)
+                          device=str(dev), progress=progress)
             model, _ = load_run(folder, run, checkpoint, dev)
         reader = ShardReader(folder)
         s = score(reader, reader.indices(split), {"model": model_predictor(model, dev, dev.type == "cuda"),
@@ -66,7 +75,7 @@ def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8
     store.atomic_write_json(folder / "robustness.json", result)
     store.atomic_write_bytes(folder / "robustness.md", markdown(result).encode())
     plot(result, folder / "robustness.png")
-    return {**result, "folder": folder}
+    return RobustnessResult(folder, result)
 
 
 def markdown(result: dict) -> str:

@@ -9,18 +9,46 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from ..config import ABLATIONS, ModelConfig, PreprocessConfig, TrainConfig
+from ..model.device import resolve_device
 from ..model.evaluate import run_evaluate
 from ..model.train import HIDEABLE, load_run, model_predictor, run_train
 from ..pipeline.stages import store
-from ..pipeline.stages.preprocess import run_preprocess
+from ..pipeline.stages.preprocess import PreprocessResult, run_preprocess
 
 
-def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run: str, progress: bool = True) -> dict:
+@dataclass(frozen=True)
+class TrainedRun:
+    """A training run, trained now or found finished (``reused``)."""
+
+    run: str
+    folder: Path
+    epochs: list[dict]  # the lines of metrics.jsonl
+    best: dict  # epoch and val_minFDE of best.pt
+    reused: bool
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What :func:`run_chain` did: each stage's result and the evaluation's metrics (``metrics.json``)."""
+
+    preprocess: PreprocessResult
+    train: TrainedRun
+    metrics: dict
+    eval_folder: Path
+
+
+def _trained(res: dict, reused: bool) -> TrainedRun:
+    return TrainedRun(res["run"], Path(res["folder"]), res["epochs"], res["best"], reused)
+
+
+def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run: str, progress: bool = True,
+                   device: str = "auto") -> TrainedRun:
     """Train ``run`` unless it has finished with these options; resume it if it was interrupted.
 
     A finished run is reused only if its recorded options equal the requested ones; otherwise
@@ -36,22 +64,25 @@ def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run:
         if want != have:
             raise ValueError(f"{folder}: a run with other options exists; choose another --run name")
         if ck.get("finished", ck["epoch"] + 1 >= cfg.epochs):
-            return {"run": run, "folder": folder, "epochs": ck["history"], "best": ck["best"], "reused": True}
-        return {**run_train(out_dir, model_cfg, cfg, run=run, resume=True, progress=progress), "reused": False}
-    return {**run_train(out_dir, model_cfg, cfg, run=run, progress=progress), "reused": False}
+            return TrainedRun(run, folder, ck["history"], ck["best"], reused=True)
+        return _trained(run_train(out_dir, model_cfg, cfg, run=run, resume=True, device=device, progress=progress),
+                        reused=False)
+    return _trained(run_train(out_dir, model_cfg, cfg, run=run, device=device, progress=progress), reused=False)
 
 
 def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str | None = None,
-                 hide: tuple[str, ...] = (), name: str | None = None, progress: bool = True) -> dict:
+                 hide: tuple[str, ...] = (), name: str | None = None, progress: bool = True,
+                 device: str = "auto") -> dict:
     """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/<run>-<checkpoint>[-no-<input>]/``).
 
     ``hide``: inputs the model is scored without (see :func:`mftraj.model.train.hide_inputs`).
     """
     if any(h not in HIDEABLE for h in hide):
         raise ValueError(f"--hide takes {' or '.join(HIDEABLE)}, got {', '.join(hide)}")
-    model, _ = load_run(out_dir, run, checkpoint)
+    dev = resolve_device(device)
+    model, _ = load_run(out_dir, run, checkpoint, dev)
     suffix = "".join(f"-no-{h}" for h in hide)
-    preds = {f"mftraj:{run}:{checkpoint}{suffix}": model_predictor(model, next(model.parameters()).device, hide=hide)}
+    preds = {f"mftraj:{run}:{checkpoint}{suffix}": model_predictor(model, dev, hide=hide)}
     return run_evaluate(out_dir, preds, split=split, name=name or eval_name(run, checkpoint, hide), progress=progress)
 
 
@@ -63,27 +94,34 @@ def eval_name(run: str, checkpoint: str, hide: tuple[str, ...] = ()) -> str:
 def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,
               model_cfg: ModelConfig | None = None, train_cfg: TrainConfig | None = None, run: str = "mftraj",
               checkpoint: str = "best", workers: int | None = None, chunk_scenes: int | None = None,
-              progress: bool = True) -> dict:
+              progress: bool = True, device: str = "auto") -> RunResult:
     """Preprocess, train and evaluate with each stage's defaults (or the given configs)."""
     pre = run_preprocess(dataset, raw_dir, out_dir, pcfg, workers=workers, chunk_scenes=chunk_scenes, progress=progress)
-    trained = train_or_reuse(out_dir, model_cfg or ModelConfig(), train_cfg or TrainConfig(), run, progress)
-    metrics = evaluate_run(out_dir, run, checkpoint, progress=progress)
-    return {"preprocess": pre, "train": trained, "metrics": metrics,
-            "eval_folder": Path(out_dir) / "eval" / eval_name(run, checkpoint)}
+    trained = train_or_reuse(out_dir, model_cfg or ModelConfig(), train_cfg or TrainConfig(), run, progress, device)
+    metrics = evaluate_run(out_dir, run, checkpoint, progress=progress, device=device)
+    return RunResult(pre, trained, metrics, Path(out_dir) / "eval" / eval_name(run, checkpoint))
+
+
+@dataclass(frozen=True)
+class AblationResult:
+    """What :func:`run_ablation` wrote: ``table`` is ``ablation.json`` (one row per variant)."""
+
+    folder: Path
+    table: dict
 
 
 def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...] = ABLATIONS,
                  model_cfg: ModelConfig | None = None, split: str | None = None, checkpoint: str = "best",
-                 progress: bool = True) -> dict:
+                 progress: bool = True, device: str = "auto") -> AblationResult:
     """Models A-F of the paper's Table 4, same seed and budget; the table in ``OUT_DIR/ablation/``."""
     rows = []
     for v in variants:
         cfg = dataclasses.replace(model_cfg or ModelConfig(), ablation=v)
-        trained = train_or_reuse(out_dir, cfg, train_cfg, f"ablation-{v}", progress)
-        m = evaluate_run(out_dir, f"ablation-{v}", checkpoint, split=split, progress=progress)
+        trained = train_or_reuse(out_dir, cfg, train_cfg, f"ablation-{v}", progress, device)
+        m = evaluate_run(out_dir, f"ablation-{v}", checkpoint, split=split, progress=progress, device=device)
         from ..model.model import MFTraj, param_counts
 
-        rows.append({"variant": v, "run": f"ablation-{v}", "epochs": len(trained["epochs"]),
+        rows.append({"variant": v, "run": f"ablation-{v}", "epochs": len(trained.epochs),
                      "parameters": param_counts(MFTraj(cfg))["total"],
                      **{k: m[k] for k in ("minADE", "minFDE", "MR")}, "rmse": m["rmse"],
                      "linear_minFDE": m["baseline_linear"]["minFDE"], "cv_minFDE": m["baseline_cv"]["minFDE"]})
@@ -92,7 +130,7 @@ def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...
     folder = Path(out_dir) / "ablation"
     store.atomic_write_json(folder / "ablation.json", result)
     store.atomic_write_bytes(folder / "ablation.md", ablation_markdown(result).encode())
-    return {**result, "folder": folder}
+    return AblationResult(folder, result)
 
 
 ABLATION_NAMES = {"A": "without the behavior module", "B": "absolute positions", "C": "without GCN and Linformer",
@@ -113,7 +151,18 @@ def ablation_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: bool = True) -> dict:
+@dataclass(frozen=True)
+class DemoResult:
+    """What :func:`run_demo` did: the chain's result, its wall time, the plots and the report."""
+
+    chain: RunResult
+    minutes: float  # preprocessing, training and evaluation
+    plots: Path
+    report: Path
+
+
+def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: bool = True,
+             device: str = "auto") -> DemoResult:
     """The whole chain on a small generated NGSIM-like recording (``mftraj synth ngsim``), then plots and a report.
 
     One 3-minute recording of the small preset (about 500 vehicles on 300 m of US-101-like road),
@@ -133,7 +182,7 @@ def run_demo(folder: Path, epochs: int = 8, max_minutes: float = 5.0, progress: 
         run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], duration_s=180.0))
     t0 = time.time()
     res = run_chain("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=3)), ModelConfig(),
-                    TrainConfig(epochs=epochs, max_minutes=max_minutes), run="demo", progress=progress)
+                    TrainConfig(epochs=epochs, max_minutes=max_minutes), run="demo", progress=progress, device=device)
     minutes = (time.time() - t0) / 60
-    plots = run_plot(out, "demo", select="worst", n=8)
-    return {**res, "train_minutes": minutes, "plots": plots["folder"], "report": write_report(out)}
+    plots = run_plot(out, "demo", select="worst", n=8, device=device)
+    return DemoResult(res, minutes, plots["folder"], write_report(out))

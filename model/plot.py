@@ -17,11 +17,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from ..config import PreprocessConfig, from_dict
 from ..pipeline.stages import store
 from .baselines import predict_cv
+from .device import resolve_device
 from .evaluate import default_split
 from .reader import ShardReader
 from .train import load_run, model_predictor
@@ -103,7 +102,7 @@ def draw(ax, batch: dict, j: int, model_xy: np.ndarray, cv_xy: np.ndarray, radiu
 
 
 def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] | None = None, select: str = "worst",
-             n: int = 8, split: str | None = None, name: str | None = None) -> dict:
+             n: int = 8, split: str | None = None, name: str | None = None, device: str = "auto") -> dict:
     """Figures of ``run``'s predictions; returns the folder and the files written."""
     import matplotlib
 
@@ -111,8 +110,9 @@ def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] |
     import matplotlib.pyplot as plt
 
     reader = ShardReader(out_dir)
-    model, _ = load_run(out_dir, run, checkpoint)
-    predict = model_predictor(model, torch.device("cpu"))
+    dev = resolve_device(device)
+    model, _ = load_run(out_dir, run, checkpoint, dev)
+    predict = model_predictor(model, dev)
     split = split or default_split(reader)
     if ids:
         bad = [i for i in ids if not 0 <= i < reader.n_samples]
@@ -123,7 +123,7 @@ def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] |
         chosen = choose(reader, split, predict, select, n)
     if len(chosen) == 0:
         raise ValueError(f"{out_dir}: no {split} samples to plot for --select {select}")
-    radius = from_dict(PreprocessConfig, reader.manifest["config"]).features.radius_m
+    radius = reader.manifest.preprocess_config.features.radius_m
     batch = reader.batch(chosen)
     r = _predict(reader, chosen, predict)
     folder = Path(out_dir) / "plots" / (name or f"{run}-{'ids' if ids else select}")

@@ -21,6 +21,7 @@ displacements, ``rel [B, A, H, 2]`` position relative to the target at the same 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from pathlib import Path
@@ -29,11 +30,11 @@ import numpy as np
 import polars as pl
 from numba import njit, prange
 
-from ..config import PreprocessConfig, config_hash, from_dict
+from ..config import config_hash
 from ..pipeline.features import FEATURE_COLUMNS
 from ..pipeline.samples import resolve
 from ..pipeline.stages import store
-from ..pipeline.stages.manifest import read_manifest
+from ..pipeline.stages.manifest import Manifest, read_manifest
 
 READER_VERSION = 2
 ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_span", "t_dense", "dense",
@@ -41,7 +42,7 @@ ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_s
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 
 
-def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
+def _build(out_dir: Path, manifest: Manifest, folder: Path) -> None:
     """Flatten the shards into arrays (one pass over chunks; memory bounded by one chunk + output)."""
     # a private temporary folder per process: DDP ranks (or two jobs) may build at the same moment
     tmp = folder.with_name(f"{folder.name}{store.TMP_MARK}{os.getpid()}")
@@ -49,10 +50,10 @@ def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
     tmp.mkdir(parents=True)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS}
     row0 = uid0 = dense0 = 0
-    for c in manifest["chunks"]:
-        tr = pl.read_parquet(out_dir / c["outputs"]["tracks"], columns=["scene", "agent", "frame", "x", "y", "available", "observed"])
-        fe = pl.read_parquet(out_dir / c["outputs"]["features"], columns=FEATURE_COLUMNS)
-        sa = pl.read_parquet(out_dir / c["outputs"]["samples"])
+    for c in manifest.chunks:
+        tr = pl.read_parquet(c.path(out_dir, "tracks"), columns=["scene", "agent", "frame", "x", "y", "available", "observed"])
+        fe = pl.read_parquet(c.path(out_dir, "features"), columns=FEATURE_COLUMNS)
+        sa = pl.read_parquet(c.path(out_dir, "samples"))
         tracks = tr.group_by("scene", "agent", maintain_order=True).agg(
             f0=pl.col("frame").min(), f1=pl.col("frame").max(), n=pl.len()
         ).with_row_index("uid", offset=uid0)
@@ -175,25 +176,31 @@ class ShardReader:
     Parameters
     ----------
     out_dir : a folder written by ``mftraj preprocess`` (its ``manifest.json`` must be complete).
+    feature_stats : the standardisation (``mean``, ``std`` per feature column); default: the
+        folder's own training statistics (``mftraj predict`` passes the checkpoint's).
+    heading_steps : Argoverse: the target frame's heading from step t - N to t; default: the
+        folder's samples option.
     """
 
-    def __init__(self, out_dir: Path):
+    def __init__(self, out_dir: Path, feature_stats: dict | None = None, heading_steps: int | None = None):
         self.out_dir = Path(out_dir)
         m = read_manifest(self.out_dir)
-        if not m["chunks"]:
+        if not m.chunks:
             raise ValueError(f"{self.out_dir}: the manifest lists no chunks")
         self.manifest = m
-        self.dataset = m["dataset"]
-        self.rate_hz = m["rate_hz"]
-        cfg = from_dict(PreprocessConfig, m["config"])
-        self.protocol = resolve(cfg.samples, self.dataset, self.rate_hz)
+        self.dataset = m.dataset
+        self.rate_hz = m.rate_hz
+        samples = m.preprocess_config.samples
+        if heading_steps is not None:
+            samples = dataclasses.replace(samples, heading_steps=heading_steps)
+        self.protocol = resolve(samples, self.dataset, self.rate_hz)
         self.rotate = self.protocol.per_scenario  # Argoverse is rotated into the target's heading
-        for c in m["chunks"]:
+        for c in m.chunks:
             for st in ("tracks", "features", "samples"):
-                if store.parquet_key(self.out_dir / c["outputs"][st]) != c["keys"][st]:
-                    raise ValueError(f"{self.out_dir / c['outputs'][st]}: missing or not the one the manifest "
+                if store.parquet_key(c.path(self.out_dir, st)) != c.keys[st]:
+                    raise ValueError(f"{c.path(self.out_dir, st)}: missing or not the one the manifest "
                                      f"lists; rerun mftraj preprocess (mftraj verify {self.out_dir} tells more)")
-        key = config_hash("reader", READER_VERSION, [[c["keys"][s] for s in ("tracks", "features", "samples")] for c in m["chunks"]])
+        key = config_hash("reader", READER_VERSION, [[c.keys[s] for s in ("tracks", "features", "samples")] for c in m.chunks])
         folder = self.out_dir / "reader" / key
         if not (folder / "s_nb.npy").exists():
             _build(self.out_dir, m, folder)
@@ -201,7 +208,7 @@ class ShardReader:
         self.a = a
         self._arrays = tuple(np.asarray(a[k]) for k in ("frame", "xy", "available", "observed", "feat",
                                                         "t_f0", "t_span", "t_dense", "dense"))
-        stats = m["feature_stats"]
+        stats = feature_stats or m.feature_stats
         self.mean = np.asarray(stats["mean"], dtype=np.float32)
         self.std = np.asarray(stats["std"], dtype=np.float32)
         self.n_samples = len(a["s_uid"])
@@ -242,11 +249,11 @@ class ShardReader:
             yield self.batch(idx[i : i + batch_size])
 
 
+    def chunk_tables(self, stage: str, columns: list[str] | None = None) -> pl.DataFrame:
+        """One stage's files of every chunk as one table, in the index's order (``samples``: row i = sample i)."""
+        return pl.concat([pl.read_parquet(c.path(self.out_dir, stage), columns=columns) for c in self.manifest.chunks])
+
+
 def describe(out_dir: Path) -> dict:
     """Counts of samples per split (for messages and ``mftraj info``)."""
-    m = read_manifest(Path(out_dir))
-    out: dict[str, int] = {}
-    for c in m["chunks"]:
-        for k, v in c.get("samples", {}).items():
-            out[k] = out.get(k, 0) + v
-    return out
+    return read_manifest(Path(out_dir)).split_counts()

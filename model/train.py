@@ -28,8 +28,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..config import ModelConfig, TrainConfig, config_hash, from_dict, to_dict
+from ..config import CHECKPOINTS, ModelConfig, TrainConfig, check_choice, config_hash, from_dict, to_dict
 from ..pipeline.stages import store
+from .device import resolve_device, rng_state, set_rng_state
 from .evaluate import score
 from .model import MFTraj, param_counts
 from .reader import ShardReader
@@ -134,7 +135,7 @@ def _save(path: Path, obj: dict) -> None:
 
 def load_run(out_dir: Path, run: str, which: str = "best", device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
     """The model of a run (``best`` or ``last`` checkpoint) rebuilt from the checkpoint alone."""
-    path = Path(out_dir) / "runs" / run / f"{which}.pt"
+    path = Path(out_dir) / "runs" / run / f"{check_choice(which, CHECKPOINTS, '--checkpoint')}.pt"
     if not path.exists():
         raise ValueError(f"{path}: no such checkpoint (runs: {', '.join(list_runs(out_dir)) or 'none'})")
     return load_checkpoint(path, device)
@@ -155,7 +156,7 @@ def list_runs(out_dir: Path) -> list[str]:
 
 def data_key(reader: ShardReader) -> str:
     """The cache keys of the shards a run trains on: a run never resumes on other data."""
-    return config_hash([c["keys"] for c in reader.manifest["chunks"]])
+    return config_hash([c.keys for c in reader.manifest.chunks])
 
 
 def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainConfig | None = None,
@@ -166,8 +167,7 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     """
     cfg = cfg or TrainConfig()
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if device == "auto" else device))
+    dev = resolve_device(device)
     if world > 1:
         import torch.distributed as dist
 
@@ -188,8 +188,8 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     record = {"model_config": to_dict(model_cfg), "train_config": to_dict(cfg), "data_key": data_key(reader),
               "dataset": reader.dataset, "protocol": dataclasses.asdict(reader.protocol), "world_size": world,
               # what `mftraj predict` needs to treat new raw scenes exactly like the training data
-              "rate_hz": reader.rate_hz, "preprocess_config": reader.manifest["config"],
-              "feature_stats": reader.manifest["feature_stats"]}
+              "rate_hz": reader.rate_hz, "preprocess_config": reader.manifest.config,
+              "feature_stats": reader.manifest.feature_stats}
 
     torch.manual_seed(cfg.seed)
     model = MFTraj(model_cfg).to(dev)
@@ -203,7 +203,7 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
             raise ValueError(f"{folder}: the checkpoint was made with other data or model options")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
-        torch.set_rng_state(ck["rng"])
+        set_rng_state(ck["rng"], dev)
         start, history, best = ck["epoch"] + 1, ck["history"], ck["best"]
     elif rank == 0:
         if (folder / "last.pt").exists():
@@ -258,7 +258,7 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
             history.append(line)
             # finished: every epoch done, or the time budget spent (a reused run is not extended)
             state = {**record, "model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
-                     "rng": torch.get_rng_state(), "history": history, "best": best,
+                     "rng": rng_state(dev), "history": history, "best": best,
                      "finished": epoch + 1 == cfg.epochs or out_of_time()}
             if line.get("val_minFDE", -epoch) <= best["val_minFDE"] or not len(val_idx):
                 best = {"epoch": epoch + 1, "val_minFDE": line.get("val_minFDE", float("nan"))}

@@ -28,7 +28,7 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from ..config import SamplesConfig
+from ..config import PAPER_WINDOWS_S, SamplesConfig
 from .neighbours import GRID, RADIUS, compute_neighbours
 
 SPLITS = ("train", "val", "test")
@@ -54,8 +54,12 @@ class Protocol:
 def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
     """The protocol for ``dataset``: the config's values where given, the dataset's defaults elsewhere."""
     argo = dataset == "argoverse1"
-    history_s = cfg.history_s if cfg.history_s is not None else (2.0 if argo else 3.0)
-    future_s = cfg.future_s if cfg.future_s is not None else (3.0 if argo else 5.0)
+    if argo and cfg.windows == "paper":
+        raise ValueError("samples: windows 'paper' (2 s / 4 s) is for highway data; Argoverse's scenarios hold "
+                         "2 s / 3 s (give history_s / future_s to change them)")
+    default = (2.0, 3.0) if argo else (PAPER_WINDOWS_S if cfg.windows == "paper" else (3.0, 5.0))
+    history_s = cfg.history_s if cfg.history_s is not None else default[0]
+    future_s = cfg.future_s if cfg.future_s is not None else default[1]
     # CS-LSTM counts t on top of 3 s (16 steps); Argoverse's 2 s are 20 steps including t.
     history = round(history_s * rate_hz) + (0 if argo else 1)
     future = round(future_s * rate_hz)
@@ -204,7 +208,7 @@ def _neighbours(tracks: pl.DataFrame, cand: pl.DataFrame, proto: Protocol, cfg: 
     rows = cand.select("scene", "agent", "frame").join(seen.select("scene", "agent", "frame", "_row"),
                                                         on=["scene", "agent", "frame"], how="left", maintain_order="left")
     target_row = rows["_row"].to_numpy().astype(np.int64)
-    mode, reach = (GRID, cfg.grid_half_length_m) if proto.neighbours == "grid" else (RADIUS, cfg.radius_m)
+    mode, reach = (GRID, cfg.grid_half_length_m) if proto.neighbours == "grid" else (RADIUS, cfg.neighbour_radius_m)
     nb, counts = compute_neighbours(
         offsets, target_row, frame_key[target_row], seen["x"].to_numpy(), seen["y"].to_numpy(),
         seen["lane"].fill_null(-1).to_numpy(), mode, reach, cfg.max_neighbours,

@@ -71,7 +71,7 @@ def test_grid_neighbours():
     cfg = SamplesConfig(split_fractions=(1.0, 1.0))
     s = compute_samples(tr, resolve(cfg, "ngsim", RATE), cfg).filter(pl.col("agent") == 1)
     assert s["neighbours"].to_list()[0] == [4, 2, 6]  # nearest first
-    cfg = SamplesConfig(neighbours="radius", radius_m=12.0, split_fractions=(1.0, 1.0))
+    cfg = SamplesConfig(neighbours="radius", neighbour_radius_m=12.0, split_fractions=(1.0, 1.0))
     s = compute_samples(tr, resolve(cfg, "ngsim", RATE), cfg).filter(pl.col("agent") == 1)
     assert s["neighbours"].to_list()[0] == [5, 4]
     cfg = SamplesConfig(max_neighbours=1, split_fractions=(1.0, 1.0))

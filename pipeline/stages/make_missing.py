@@ -19,19 +19,20 @@ statistics (a model trained on the base set sees its inputs on the same scale).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import polars as pl
 from tqdm import tqdm
 
 from ... import __version__
-from ...config import MissingConfig, PreprocessConfig, config_hash, from_dict, to_dict
+from ...config import MissingConfig, PreprocessConfig, config_hash, to_dict
 from ..features import FEATURE_COLUMNS, KERNEL_VERSION
 from ..missing import drop_and_refill, window_features, window_name, window_rows
 from ..samples import resolve
 from ..schema import TRACK_SCHEMA, frame_time
 from . import store
-from .manifest import MANIFEST, collect_garbage, read_manifest
+from .manifest import MANIFEST, ChunkRecord, Manifest, read_manifest, write_manifest
 
 MISSING_VERSION = 1
 STAGES = ("tracks", "features", "samples")
@@ -44,7 +45,7 @@ def find_out_dir(given: Path | None, cwd: Path | None = None) -> Path:
         return Path(given)
     cwd = Path(cwd or Path.cwd())
     for cand in (cwd / "out", cwd):
-        if (cand / MANIFEST).exists() and "missing" not in read_manifest(cand):
+        if (cand / MANIFEST).exists() and not read_manifest(cand).is_missing_set:
             return cand
     raise ValueError(f"no preprocessed folder in {cwd} or {cwd / 'out'}: give OUT_DIR, the folder "
                      "that mftraj preprocess wrote")
@@ -83,16 +84,21 @@ def _window_block(tracks: pl.DataFrame, samples: pl.DataFrame, cfg: MissingConfi
     return out, stats
 
 
-def _chunk(out_dir: Path, dst: Path, c: dict, cfg: MissingConfig, pcfg: PreprocessConfig, keys: dict,
-           history: int, future: int, rate_hz: float, block_windows: int) -> dict | None:
-    """Derive one chunk (streamed in blocks of windows); its record, or None if it has no samples to derive."""
-    paths = {st: dst / st / f"{c['name']}-{keys[st][:12]}.parquet" for st in STAGES}
+def _chunk(out_dir: Path, dst: Path, c: ChunkRecord, cfg: MissingConfig, pcfg: PreprocessConfig, keys: dict,
+           history: int, future: int, rate_hz: float, block_windows: int) -> tuple[ChunkRecord, bool] | None:
+    """Derive one chunk (streamed in blocks of windows).
+
+    Returns its record and whether it was computed now (else reused), or None if it has no
+    samples to derive. The record is kept in the samples file's metadata, so a reused chunk
+    gives the same manifest.
+    """
+    paths = {st: dst / st / f"{c.name}-{keys[st][:12]}.parquet" for st in STAGES}
     if all(store.is_current(paths[st], keys[st]) for st in STAGES):
-        return {**store.parquet_meta(paths["samples"]), "computed": False}
-    samples = pl.read_parquet(out_dir / c["outputs"]["samples"]).filter(pl.col("split").is_in(list(cfg.splits)))
+        return ChunkRecord.from_dict(store.parquet_meta(paths["samples"])), False
+    samples = pl.read_parquet(c.path(out_dir, "samples")).filter(pl.col("split").is_in(list(cfg.splits)))
     if samples.height == 0:
         return None
-    tracks = pl.read_parquet(out_dir / c["outputs"]["tracks"])
+    tracks = pl.read_parquet(c.path(out_dir, "tracks"))
     samples = samples.with_columns(_w=window_name(pl.col("scene"), pl.col("frame"))).sort("_w", "agent")
     names = samples["_w"].unique(maintain_order=True)
     totals = {"windows": 0, "agent_windows": 0, "dropped_rows": 0, "short_agent_windows": 0, "rows": 0}
@@ -112,13 +118,24 @@ def _chunk(out_dir: Path, dst: Path, c: dict, cfg: MissingConfig, pcfg: Preproce
             totals["rows"] += rows.height
     derived = samples.with_columns(scene=pl.col("_w")).drop("_w").sort("scene", "agent", "frame")
     counts = derived.group_by("split").len().sort("split")
-    record = {"name": c["name"], "keys": keys, "outputs": {st: str(p.relative_to(dst)) for st, p in paths.items()},
-              "samples": {r["split"]: r["len"] for r in counts.iter_rows(named=True)}, **totals}
-    store.write_parquet(derived, paths["samples"], keys["samples"], record)
-    return {**record, "computed": True}
+    record = ChunkRecord(name=c.name, keys=keys, outputs={st: str(p.relative_to(dst)) for st, p in paths.items()},
+                         samples={r["split"]: r["len"] for r in counts.iter_rows(named=True)}, **totals)
+    store.write_parquet(derived, paths["samples"], keys["samples"], record.to_dict())
+    return record, True
 
 
-def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True, block_windows: int = 256) -> dict:
+@dataclass(frozen=True)
+class MissingResult:
+    """What :func:`run_make_missing` did."""
+
+    folder: Path  # the derived set
+    manifest: Manifest  # its manifest
+    computed: int  # chunks computed now (the others were reused)
+    seconds: float
+
+
+def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True,
+                     block_windows: int = 256) -> MissingResult:
     """Derive (or bring up to date) the missing-frame set of ``out_dir``; returns its manifest and timings.
 
     A chunk is recomputed only when its base files, the options or the code version changed; the
@@ -127,10 +144,10 @@ def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True, b
     """
     out_dir = Path(out_dir)
     base = read_manifest(out_dir)
-    if "missing" in base:
+    if base.is_missing_set:
         raise ValueError(f"{out_dir}: already a missing-frame set; give the preprocessed folder it came from")
-    pcfg = from_dict(PreprocessConfig, base["config"])
-    proto = resolve(pcfg.samples, base["dataset"], base["rate_hz"])
+    pcfg = base.preprocess_config
+    proto = resolve(pcfg.samples, base.dataset, base.rate_hz)
     if cfg.drop >= proto.history:
         raise ValueError(f"make-missing: --drop {cfg.drop} must be below the window length H = {proto.history} "
                          "steps (the target's step at t is never dropped)")
@@ -138,37 +155,34 @@ def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True, b
     store.remove_temporaries(dst)
     t0 = time.time()
     chunks, computed = [], 0
-    for c in tqdm(base["chunks"], desc=f"make-missing drop {cfg.drop}", unit="chunk", disable=not progress):
+    for c in tqdm(base.chunks, desc=f"make-missing drop {cfg.drop}", unit="chunk", disable=not progress):
         key = config_hash("missing", MISSING_VERSION, KERNEL_VERSION, to_dict(cfg), to_dict(pcfg.features),
-                          proto.history, proto.future, c["keys"]["tracks"], c["keys"]["samples"])
+                          proto.history, proto.future, c.keys["tracks"], c.keys["samples"])
         keys = {st: config_hash(key, st) for st in STAGES}
-        rec = _chunk(out_dir, dst, c, cfg, pcfg, keys, proto.history, proto.future, base["rate_hz"], block_windows)
-        if rec is not None:
-            computed += rec.pop("computed")
-            chunks.append(rec)
+        res = _chunk(out_dir, dst, c, cfg, pcfg, keys, proto.history, proto.future, base.rate_hz, block_windows)
+        if res is not None:
+            chunks.append(res[0])
+            computed += res[1]
     if not chunks:
         raise ValueError(f"{out_dir}: no samples in the splits {', '.join(cfg.splits)} to derive")
-    manifest = {
-        "dataset": base["dataset"], "rate_hz": base["rate_hz"], "config": base["config"],
-        "config_hash": base["config_hash"], "mftraj_version": __version__, "base": {"folder": "..", "plan_key": base["plan_key"]},
-        "missing": {**to_dict(cfg), "version": MISSING_VERSION, "history": proto.history},
-        "stages": {st: {"folder": st, "version": MISSING_VERSION} for st in STAGES},
-        "chunks": chunks, "n_chunks": len(chunks), "feature_stats": base["feature_stats"],
-    }
-    store.atomic_write_json(dst / "features" / "stats.json", base["feature_stats"])
-    store.atomic_write_json(dst / MANIFEST, manifest)
-    collect_garbage(dst, manifest)
-    return {"folder": dst, "manifest": manifest, "computed": computed, "seconds": time.time() - t0}
+    manifest = Manifest(
+        dataset=base.dataset, rate_hz=base.rate_hz, config=base.config, config_hash=base.config_hash,
+        mftraj_version=__version__, base={"folder": "..", "plan_key": base.plan_key},
+        missing={**to_dict(cfg), "version": MISSING_VERSION, "history": proto.history},
+        stages={st: {"folder": st, "version": MISSING_VERSION} for st in STAGES},
+        chunks=tuple(chunks), n_chunks=len(chunks), feature_stats=base.feature_stats,
+    )
+    store.atomic_write_json(dst / "features" / "stats.json", base.feature_stats)
+    write_manifest(dst, manifest)
+    return MissingResult(dst, manifest, computed, time.time() - t0)
 
 
-def summary(manifest: dict) -> str:
+def summary(manifest: Manifest) -> str:
     """One line for the CLI."""
-    tot = {k: sum(c[k] for c in manifest["chunks"]) for k in ("windows", "agent_windows", "dropped_rows", "short_agent_windows")}
-    n = {}
-    for c in manifest["chunks"]:
-        for k, v in c["samples"].items():
-            n[k] = n.get(k, 0) + v
-    m = manifest["missing"]
+    tot = {k: sum(getattr(c, k) for c in manifest.chunks)
+           for k in ("windows", "agent_windows", "dropped_rows", "short_agent_windows")}
+    n = manifest.split_counts()
+    m = manifest.missing
     return (f"drop {m['drop']} of {m['history']} steps ({m['pattern']}, seed {m['seed']}): {tot['windows']} windows, "
             f"{tot['dropped_rows']} steps dropped, {tot['short_agent_windows']} of {tot['agent_windows']} agent-windows "
             f"had fewer than {m['drop']} to drop; samples " + ", ".join(f"{k} {v}" for k, v in sorted(n.items())))

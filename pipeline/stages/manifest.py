@@ -10,55 +10,150 @@ single-machine run writes. Later stages read only ``manifest.json``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
+from ...config import PreprocessConfig, from_dict
 from . import store
 
 MANIFEST = "manifest.json"
 PARTS = "manifest.d"
 
 
+def _drop_none(obj) -> dict:
+    return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if getattr(obj, f.name) is not None}
+
+
+@dataclass(frozen=True)
+class ChunkRecord:
+    """One chunk of a preprocessed folder (or of a missing-frame set): its files, keys and counts.
+
+    Fields that only one kind of folder records are None in the other and absent from its JSON.
+    """
+
+    name: str  # part-00003
+    keys: dict[str, str]  # stage -> cache key of the chunk's file
+    outputs: dict[str, str]  # stage -> file, relative to the folder
+    samples: dict[str, int]  # split -> samples
+    rows: int  # track rows
+    # preprocess
+    scenes: dict[str, dict] | None = None  # scene -> its raw files and parse statistics
+    agents: int | None = None
+    segments: int | None = None
+    imputed_rows: int | None = None
+    train_feature_stats: dict | None = None  # n, sum, sumsq of each feature over the training split
+    # make-missing
+    windows: int | None = None
+    agent_windows: int | None = None
+    dropped_rows: int | None = None
+    short_agent_windows: int | None = None
+
+    def path(self, folder: Path, stage: str) -> Path:
+        """The chunk's file of ``stage`` inside ``folder``."""
+        return Path(folder) / self.outputs[stage]
+
+    def to_dict(self) -> dict:
+        return _drop_none(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ChunkRecord:
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """``manifest.json``: what a preprocessed folder (or a missing-frame set inside one) holds.
+
+    ``config`` is the preprocessing config as recorded (:func:`mftraj.config.to_dict`);
+    :attr:`preprocess_config` is it typed. Fields that only one kind of folder (or a shard's
+    partial record, which has no ``feature_stats`` yet) records are None.
+    """
+
+    mftraj_version: str
+    dataset: str
+    rate_hz: float
+    config: dict
+    config_hash: str
+    stages: dict[str, dict]  # stage -> {"folder", "version"}
+    chunks: tuple[ChunkRecord, ...]
+    n_chunks: int
+    feature_stats: dict | None = None  # columns, n_rows, mean, std over the training split
+    # preprocess
+    raw_dir: str | None = None  # relative to the folder
+    plan_key: str | None = None
+    raw_files: dict[str, dict] | None = None  # file -> size, sha256
+    # make-missing
+    base: dict | None = None
+    missing: dict | None = None
+
+    @property
+    def preprocess_config(self) -> PreprocessConfig:
+        return from_dict(PreprocessConfig, self.config)
+
+    @property
+    def is_missing_set(self) -> bool:
+        return self.missing is not None
+
+    def split_counts(self) -> dict[str, int]:
+        """Samples per split over all chunks."""
+        out: dict[str, int] = {}
+        for c in self.chunks:
+            for k, v in c.samples.items():
+                out[k] = out.get(k, 0) + v
+        return out
+
+    def to_dict(self) -> dict:
+        d = _drop_none(self)
+        d["chunks"] = [c.to_dict() for c in self.chunks]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Manifest:
+        d = {k: v for k, v in d.items() if k != "shard"}
+        return cls(**{**d, "chunks": tuple(ChunkRecord.from_dict(c) for c in d["chunks"])})
+
+
 def _part_path(out_dir: Path, shard: tuple[int, int]) -> Path:
     return out_dir / PARTS / f"shard-{shard[0]}-of-{shard[1]}.json"
 
 
-def write_shard_manifest(out_dir: Path, part: dict, shard: tuple[int, int]) -> Path | None:
+def write_shard_manifest(out_dir: Path, part: Manifest, shard: tuple[int, int]) -> Path | None:
     """Record one shard's work; write ``manifest.json`` once all shards of the plan are there.
 
     Returns the path of ``manifest.json`` if it is now complete, else None.
     """
     if shard[1] == 1:
         return _finish(out_dir, part)
-    store.atomic_write_json(_part_path(out_dir, shard), {**part, "shard": list(shard)})
-    parts = _parts_of(out_dir, part["plan_key"], shard[1])
+    store.atomic_write_json(_part_path(out_dir, shard), {**part.to_dict(), "shard": list(shard)})
+    parts = _parts_of(out_dir, part.plan_key, shard[1])
     if len(parts) < shard[1]:
         return None
-    merged = dict(part)
-    merged["chunks"] = sorted((c for p in parts for c in p["chunks"]), key=lambda c: c["name"])
-    merged["raw_files"] = {f: fp for p in parts for f, fp in p["raw_files"].items()}
-    merged["raw_files"] = dict(sorted(merged["raw_files"].items()))
-    return _finish(out_dir, merged)
+    chunks = tuple(sorted((c for p in parts for c in p.chunks), key=lambda c: c.name))
+    raw_files = dict(sorted({f: fp for p in parts for f, fp in p.raw_files.items()}.items()))
+    return _finish(out_dir, dataclasses.replace(part, chunks=chunks, raw_files=raw_files))
 
 
-def _parts_of(out_dir: Path, plan_key: str, n: int) -> list[dict]:
+def _parts_of(out_dir: Path, plan_key: str, n: int) -> list[Manifest]:
     found = []
     for i in range(n):
         p = _part_path(out_dir, (i, n))
         if p.exists():
             d = json.loads(p.read_text())
             if d.get("plan_key") == plan_key:
-                found.append({k: v for k, v in d.items() if k != "shard"})
+                found.append(Manifest.from_dict(d))
     return found
 
 
-def feature_stats(chunks: list[dict]) -> dict:
+def feature_stats(chunks: tuple[ChunkRecord, ...] | list[ChunkRecord]) -> dict:
     """Mean and standard deviation of every feature column over the training split, from chunk sums."""
-    n = sum(c["train_feature_stats"]["n"] for c in chunks)
-    width = len(chunks[0]["train_feature_stats"]["sum"]) if chunks else 0
-    total = [sum(c["train_feature_stats"]["sum"][i] for c in chunks) for i in range(width)]
-    sq = [sum(c["train_feature_stats"]["sumsq"][i] for c in chunks) for i in range(width)]
+    sums = [c.train_feature_stats for c in chunks]
+    n = sum(s["n"] for s in sums)
+    width = len(sums[0]["sum"]) if sums else 0
+    total = [sum(s["sum"][i] for s in sums) for i in range(width)]
+    sq = [sum(s["sumsq"][i] for s in sums) for i in range(width)]
     mean = [v / n if n else 0.0 for v in total]
     var = [max(q / n - m * m, 0.0) if n else 1.0 for q, m in zip(sq, mean)]
     # a constant column (e.g. all zero) is left unscaled rather than divided by ~0
@@ -66,22 +161,27 @@ def feature_stats(chunks: list[dict]) -> dict:
     return {"n_rows": n, "mean": mean, "std": std}
 
 
-def _finish(out_dir: Path, manifest: dict) -> Path:
+def _finish(out_dir: Path, manifest: Manifest) -> Path:
     from ..features import FEATURE_COLUMNS
 
-    stats = {"columns": FEATURE_COLUMNS, **feature_stats(manifest["chunks"])}
+    stats = {"columns": FEATURE_COLUMNS, **feature_stats(manifest.chunks)}
     store.atomic_write_json(out_dir / "features" / "stats.json", stats)
-    manifest = {**manifest, "feature_stats": stats}
-    path = out_dir / MANIFEST
-    store.atomic_write_json(path, manifest)
-    collect_garbage(out_dir, manifest)
+    manifest = dataclasses.replace(manifest, feature_stats=stats)
+    return write_manifest(out_dir, manifest)
+
+
+def write_manifest(out_dir: Path, manifest: Manifest) -> Path:
+    """Write the complete ``manifest.json`` of ``out_dir`` and drop the files it no longer lists."""
+    path = Path(out_dir) / MANIFEST
+    store.atomic_write_json(path, manifest.to_dict())
+    collect_garbage(Path(out_dir), manifest)
     return path
 
 
-def collect_garbage(out_dir: Path, manifest: dict) -> None:
+def collect_garbage(out_dir: Path, manifest: Manifest) -> None:
     """Remove stage files no longer referenced by the complete manifest, and stale shard records."""
-    keep = {out_dir / o for c in manifest["chunks"] for o in c["outputs"].values()}
-    for st in manifest["stages"].values():
+    keep = {c.path(out_dir, st) for c in manifest.chunks for st in c.outputs}
+    for st in manifest.stages.values():
         folder = out_dir / st["folder"]
         if folder.exists():
             for p in folder.glob("*.parquet"):
@@ -97,13 +197,13 @@ def collect_garbage(out_dir: Path, manifest: dict) -> None:
             pass
 
 
-def read_manifest(out_dir: Path) -> dict:
+def read_manifest(out_dir: Path) -> Manifest:
     """The complete manifest of a preprocessed folder; a clear error if there is none yet."""
     path = Path(out_dir) / MANIFEST
     if not path.exists():
         missing = verify(Path(out_dir))
         raise ValueError(f"{path}: no complete manifest" + (f" ({missing[0]})" if missing else ""))
-    return json.loads(path.read_text())
+    return Manifest.from_dict(json.loads(path.read_text()))
 
 
 def verify(out_dir: Path) -> list[str]:
@@ -127,13 +227,13 @@ def verify(out_dir: Path) -> list[str]:
             missing = [str(i) for i in range(n) if i not in done]
             problems.append(f"{out_dir}: shards {', '.join(missing)} of {n} have not finished (done: {len(done)}/{n})")
         return problems
-    manifest = json.loads(path.read_text())
+    manifest = Manifest.from_dict(json.loads(path.read_text()))
     problems = []
-    for c in manifest["chunks"]:
-        for stage, rel in c["outputs"].items():
-            p = out_dir / rel
+    for c in manifest.chunks:
+        for stage in c.outputs:
+            p = c.path(out_dir, stage)
             if not p.exists():
-                problems.append(f"{p}: missing ({stage} of {c['name']})")
-            elif store.parquet_key(p) != c["keys"][stage]:
-                problems.append(f"{p}: cache key does not match the manifest ({stage} of {c['name']})")
+                problems.append(f"{p}: missing ({stage} of {c.name})")
+            elif store.parquet_key(p) != c.keys[stage]:
+                problems.append(f"{p}: cache key does not match the manifest ({stage} of {c.name})")
     return problems

@@ -37,6 +37,7 @@ from ..samples import compute_samples, scene_splits, train_feature_stats
 from ..samples import resolve as resolve_protocol
 from ..schema import InputError, validate_tracks
 from . import store
+from .manifest import ChunkRecord, Manifest, write_shard_manifest
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +60,23 @@ class Chunk:
     @property
     def files(self) -> list[str]:
         return sorted({f for s in self.scenes for f in s.files})
+
+
+@dataclass(frozen=True)
+class PreprocessResult:
+    """What :func:`run_preprocess` did."""
+
+    manifest: Path | None  # manifest.json; None until every shard of the job has finished
+    chunks: tuple[ChunkRecord, ...]  # this shard's chunks
+    computed: dict[str, int]  # stage -> chunks computed now (the others were reused)
+
+    @property
+    def rows(self) -> int:
+        return sum(c.rows for c in self.chunks)
+
+    @property
+    def n_scenes(self) -> int:
+        return sum(len(c.scenes) for c in self.chunks)
 
 
 def plan_chunks(scenes: list[SceneRef], chunk_scenes: int) -> list[Chunk]:
@@ -115,8 +133,10 @@ def _output(out_dir: Path, stage: str, chunk: Chunk, key: str) -> Path:
 
 
 def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys: dict, cfg: PreprocessConfig,
-                  splits: dict[str, str] | None = None) -> dict:
-    """Bring one chunk's ``parsed``, ``tracks``, ``features`` and ``samples`` files up to date; return its record.
+                  splits: dict[str, str] | None = None) -> tuple[ChunkRecord, list[str]]:
+    """Bring one chunk's ``parsed``, ``tracks``, ``features`` and ``samples`` files up to date.
+
+    Returns its record and the stages computed now (the rest were reused).
 
     Runs in a worker process. A stage is computed only if its file with the current key is absent,
     and its input is read from disk when that is current. The record is the same whether the files
@@ -176,17 +196,17 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
         agents=pl.struct("scene", "agent").n_unique(),
         segments=pl.struct("scene", "agent", "segment").n_unique(),
     ).collect().row(0, named=True)
-    return {
-        "name": chunk.name,
-        "scenes": {s.name: {"files": list(s.files), **meta["scenes"].get(s.name, {})} for s in chunk.scenes},
-        "keys": dict(keys),
-        "outputs": {st: str(p.relative_to(out_dir)) for st, p in paths.items()},
+    record = ChunkRecord(
+        name=chunk.name,
+        scenes={s.name: {"files": list(s.files), **meta["scenes"].get(s.name, {})} for s in chunk.scenes},
+        keys=dict(keys),
+        outputs={st: str(p.relative_to(out_dir)) for st, p in paths.items()},
         **counts,
-        "imputed_rows": meta["imputed"],
-        "samples": {r["split"]: r["len"] for r in sample_counts.sort("split").iter_rows(named=True)},
-        "train_feature_stats": store.parquet_meta(paths["samples"])["train_feature_stats"],
-        "computed": computed,  # dropped from the manifest; tells callers (and tests) what ran
-    }
+        imputed_rows=meta["imputed"],
+        samples={r["split"]: r["len"] for r in sample_counts.sort("split").iter_rows(named=True)},
+        train_feature_stats=store.parquet_meta(paths["samples"])["train_feature_stats"],
+    )
+    return record, computed
 
 
 def _worker_init(threads: int) -> None:
@@ -206,7 +226,7 @@ def run_preprocess(
     shard: tuple[int, int] = (0, 1),
     chunk_scenes: int | None = None,
     progress: bool = True,
-) -> dict:
+) -> PreprocessResult:
     """Run every preprocessing stage on this shard's chunks and return what it did.
 
     Parameters
@@ -222,7 +242,8 @@ def run_preprocess(
 
     Returns
     -------
-    ``{"manifest": path or None, "chunks": [...records...], "computed": {stage: n_chunks}}``.
+    The manifest's path (None until every shard has finished), this shard's chunk records and
+    how many chunks each stage computed (the others were reused).
     """
     dataset = canonical_name(dataset)
     cfg = cfg or PreprocessConfig()
@@ -253,7 +274,7 @@ def run_preprocess(
         jobs.append((c, {"parse": pkey, "tracks": tkey, "features": fkey, "samples": skey}, c_splits))
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
-    records: list[dict] = []
+    records: list[tuple[ChunkRecord, list[str]]] = []
     bar = tqdm(total=len(jobs), desc=f"preprocess {dataset}", unit="chunk", disable=not progress)
     if workers == 1:
         for c, keys, c_splits in jobs:
@@ -271,24 +292,22 @@ def run_preprocess(
                 records.append(fut.result())
                 bar.update()
     bar.close()
-    records.sort(key=lambda r: r["name"])
-    computed = {st: sum(st in r["computed"] for r in records) for st in STAGES}
+    records.sort(key=lambda r: r[0].name)
+    computed = {st: sum(st in ran for _, ran in records) for st in STAGES}
 
     plan_key = config_hash("plan", dataset, cfg, [[s.name for s in c.scenes] for c in chunks])
-    part = {
-        "mftraj_version": __version__,
-        "dataset": dataset,
-        "raw_dir": os.path.relpath(raw_dir.resolve(), out_dir.resolve()),
-        "rate_hz": cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ,
-        "config": to_dict(cfg),
-        "config_hash": config_hash(cfg),
-        "plan_key": plan_key,
-        "n_chunks": len(chunks),
-        "stages": {st: {"folder": folder, "version": STAGE_VERSION[st]} for st, folder in STAGES.items()},
-        "raw_files": fingerprints,
-        "chunks": [{k: v for k, v in r.items() if k != "computed"} for r in records],
-    }
-    from .manifest import write_shard_manifest
-
+    part = Manifest(
+        mftraj_version=__version__,
+        dataset=dataset,
+        raw_dir=os.path.relpath(raw_dir.resolve(), out_dir.resolve()),
+        rate_hz=cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ,
+        config=to_dict(cfg),
+        config_hash=config_hash(cfg),
+        plan_key=plan_key,
+        n_chunks=len(chunks),
+        stages={st: {"folder": folder, "version": STAGE_VERSION[st]} for st, folder in STAGES.items()},
+        raw_files=fingerprints,
+        chunks=tuple(r for r, _ in records),
+    )
     manifest_path = write_shard_manifest(out_dir, part, shard)
-    return {"manifest": manifest_path, "chunks": records, "computed": computed}
+    return PreprocessResult(manifest_path, part.chunks, computed)
