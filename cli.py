@@ -85,7 +85,7 @@ class _Option:
         base = _strip_none(self.hint)
         if typing.get_origin(base) is not tuple or raw is None:
             return raw
-        if isinstance(raw, list):  # a repeatable option
+        if isinstance(raw, (list, tuple)):  # a repeatable option
             return tuple(raw)
         args = typing.get_args(base)
         elem = str if typing.get_origin(args[0]) is Literal else args[0]
@@ -172,7 +172,9 @@ def _with_options(*groups: list[_Option]):
 
 
 def _given(ctx: click.Context, name: str) -> bool:
-    return ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)
+    """Whether the user gave option ``name`` (on the command line or in the environment), not its default."""
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name not in ("DEFAULT", "DEFAULT_MAP")
 
 
 def _replace(cfg: Any, path: tuple[str, ...], value: Any) -> Any:

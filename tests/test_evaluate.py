@@ -109,12 +109,12 @@ def test_reader_matches_the_obvious_gather(ngsim_out):
     _, out = ngsim_out
     r = ShardReader(out)
     m = json.loads((out / "manifest.json").read_text())
-    c = m["chunks"][0]
-    tracks = pl.read_parquet(out / c["outputs"]["tracks"])
-    feats = pl.read_parquet(out / c["outputs"]["features"])
-    samples = pl.read_parquet(out / c["outputs"]["samples"])
+    c = m.chunks[0]
+    tracks = pl.read_parquet(c.path(out, "tracks"))
+    feats = pl.read_parquet(c.path(out, "features"))
+    samples = pl.read_parquet(c.path(out, "samples"))
     assert (~tracks["observed"]).sum() > 0
-    stats = m["feature_stats"]
+    stats = m.feature_stats
     pick = np.random.default_rng(1).choice(samples.height, 12, replace=False)
     b = r.batch(pick)
     for j, i in enumerate(pick):
@@ -148,14 +148,13 @@ def test_perturbing_every_observation_after_t_changes_no_input(ngsim_out, tmp_pa
     f.write_text("\n".join(lines))
     out2 = tmp_path / "out"
     run_preprocess("ngsim", raw2, out2, workers=1, progress=False)
-    r2 = ShardReader(out2)
+    # the standardisation statistics sum over the whole training split (later frames too): they
+    # are dataset constants, not inputs of one sample; use the same ones for both
+    r2 = ShardReader(out2, feature_stats=r.manifest.feature_stats)
     s2 = pl.read_parquet(next((out2 / "samples").glob("*.parquet")))
     at_t = samples.with_row_index("i").filter(pl.col("frame") == t)
     at_t2 = s2.with_row_index("i").filter(pl.col("frame") == t)
     assert at_t.drop("i", "n_future").equals(at_t2.drop("i", "n_future")) and at_t.height > 0
-    # the standardisation statistics sum over the whole training split (later frames too): they
-    # are dataset constants, not inputs of one sample; use the same ones for both
-    r2.mean, r2.std = r.mean, r.std
     b1, b2 = r.batch(at_t["i"].to_numpy()), r2.batch(at_t2["i"].to_numpy())
     for k in ("hist", "disp", "rel", "feat", "mask", "agent_mask"):
         np.testing.assert_array_equal(b1[k], b2[k], err_msg=k)
@@ -217,24 +216,22 @@ def test_bad_inputs_are_one_line_errors(ngsim_out, tmp_path, argo_out):
     run_preprocess("ngsim", ngsim_out[0], other, PreprocessConfig(features=FeaturesConfig(radius_m=10.0)),
                    workers=1, progress=False)
     mo = json.loads((other / "manifest.json").read_text())
-    shutil.copy(other / mo["chunks"][0]["outputs"]["features"], copy / m["chunks"][0]["outputs"]["features"])
+    shutil.copy(mo.chunks[0].path(other, "features"), m.chunks[0].path(copy, "features"))
     shutil.rmtree(copy / "reader", ignore_errors=True)
     with pytest.raises(ValueError, match="not the one the manifest lists"):
         ShardReader(copy)
-    (copy / m["chunks"][0]["outputs"]["samples"]).unlink()
+    m.chunks[0].path(copy, "samples").unlink()
     with pytest.raises(ValueError, match="missing"):
         ShardReader(copy)
 
 
 @pytest.mark.parametrize("k", [1, 5])
 def test_argoverse_frame_heads_from_t_minus_k_to_t(argo_out, k):
-    reader = ShardReader(argo_out)
-    reader.protocol = dataclasses.replace(reader.protocol, heading_steps=k)
+    reader = ShardReader(argo_out, heading_steps=k)
     idx = reader.indices("val")[:40]
     b = reader.batch(idx)
-    samples = pl.concat([pl.read_parquet(argo_out / c["outputs"]["samples"]) for c in reader.manifest["chunks"]])
-    tracks = pl.concat([pl.read_parquet(argo_out / c["outputs"]["tracks"], columns=["scene", "agent", "frame", "x", "y"])
-                        for c in reader.manifest["chunks"]])
+    samples = reader.chunk_tables("samples")
+    tracks = reader.chunk_tables("tracks", ["scene", "agent", "frame", "x", "y"])
     for j, i in enumerate(idx):
         s = samples[int(i)]
         tr = tracks.filter((pl.col("scene") == s["scene"][0]) & (pl.col("agent") == s["agent"][0])).sort("frame")

@@ -9,7 +9,7 @@ import polars as pl
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from mftraj.config import MissingConfig, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig, from_dict
+from mftraj.config import MissingConfig, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
 from mftraj.pipeline.missing import drop_and_refill, window_rows
 from mftraj.pipeline.stages.make_missing import _window_block, find_out_dir, run_make_missing
 from mftraj.pipeline.stages.preprocess import run_preprocess
@@ -129,26 +129,26 @@ def _base(out):
     import json
 
     m = json.loads((out / "manifest.json").read_text())
-    c = m["chunks"][0]
-    return pl.read_parquet(out / c["outputs"]["tracks"]), pl.read_parquet(out / c["outputs"]["samples"]), m
+    c = m.chunks[0]
+    return pl.read_parquet(c.path(out, "tracks")), pl.read_parquet(c.path(out, "samples")), m
 
 
 @pytest.mark.parametrize("which", ["argo", "highway"])
 def test_nothing_after_t_is_used(which, argo_out, highway):
     out = argo_out if which == "argo" else highway
     tracks, samples, m = _base(out)
-    pcfg = from_dict(PreprocessConfig, m["config"])
+    pcfg = m.preprocess_config
     history, future = (20, 30) if which == "argo" else (16, 25)
     t0 = 19 if which == "argo" else int(samples["frame"].median())
     samples = samples.filter(pl.col("frame") <= t0)
     if which == "argo":
         samples = samples.filter(pl.col("scene").is_in(samples["scene"].unique().sort()[:40].implode()))
     cfg = MissingConfig(drop=5, seed=1)
-    a, _ = _window_block(tracks, samples, cfg, pcfg, history, future, m["rate_hz"])
+    a, _ = _window_block(tracks, samples, cfg, pcfg, history, future, m.rate_hz)
     later = pl.col("frame") > t0
     shaken = tracks.with_columns(x=pl.when(later).then(pl.col("x") + 7.0).otherwise(pl.col("x")),
                                  y=pl.when(later).then(-pl.col("y")).otherwise(pl.col("y")))
-    b, _ = _window_block(shaken, samples, cfg, pcfg, history, future, m["rate_hz"])
+    b, _ = _window_block(shaken, samples, cfg, pcfg, history, future, m.rate_hz)
     fed = pl.col("available") <= pl.col("scene").str.split("@").list.last().cast(pl.Int64)
     a_fed, b_fed = a.filter(fed), b.filter(fed)
     assert a_fed.height > 1000 and a_fed.equals(b_fed)
@@ -158,8 +158,8 @@ def test_nothing_after_t_is_used(which, argo_out, highway):
 def test_derived_argoverse_set(argo_out):
     cfg = MissingConfig(drop=8, seed=2, splits=("val",))
     res = run_make_missing(argo_out, cfg, progress=False)
-    folder = res["folder"]
-    assert folder == argo_out / "missing-drop8-random-seed2-val" and res["computed"] == len(res["manifest"]["chunks"])
+    folder = res.folder
+    assert folder == argo_out / "missing-drop8-random-seed2-val" and res.computed == len(res.manifest.chunks)
     tracks = pl.concat([pl.read_parquet(p) for p in sorted((folder / "tracks").glob("*.parquet"))])
     samples = pl.concat([pl.read_parquet(p) for p in sorted((folder / "samples").glob("*.parquet"))])
     assert samples.height == 200 and set(samples["split"]) == {"val"}
@@ -169,7 +169,7 @@ def test_derived_argoverse_set(argo_out):
     assert (per["n"] == 12).all() and per["last"].all() and (per["rows"] == 20).all()
     blobs = {p.name: p.read_bytes() for p in folder.rglob("*.parquet")}
     again = run_make_missing(argo_out, cfg, progress=False)
-    assert again["computed"] == 0  # cached
+    assert again.computed == 0  # cached
     shutil.rmtree(folder)
     run_make_missing(argo_out, cfg, progress=False)
     assert {p.name: p.read_bytes() for p in folder.rglob("*.parquet")} == blobs  # same seed, same bytes
@@ -188,7 +188,7 @@ def test_highway_windows_and_training(highway):
     from mftraj.model.train import run_train
 
     res = run_make_missing(highway, MissingConfig(drop=3, pattern="burst"), progress=False)
-    folder = res["folder"]
+    folder = res.folder
     tracks = pl.concat([pl.read_parquet(p) for p in sorted((folder / "tracks").glob("*.parquet"))])
     samples = pl.concat([pl.read_parquet(p) for p in sorted((folder / "samples").glob("*.parquet"))])
     base = _base(highway)[1]
@@ -227,13 +227,14 @@ def test_robustness_table_and_plot(highway):
     small = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32, gn_groups=4)
     run_train(highway, small, TrainConfig(epochs=1, batch_size=16), run="rb", progress=False)
     res = run_robustness(highway, "rb", drops=(0, 2, 4), progress=False)
-    assert [r["drop"] for r in res["rows"]] == [0, 2, 4]
-    assert len({r["n_samples"] for r in res["rows"]}) == 1  # the same samples at every level
-    assert res["rows"][1]["folder"] == "missing-drop2-random-seed0-test"
+    rows = res.table["rows"]
+    assert [r["drop"] for r in rows] == [0, 2, 4]
+    assert len({r["n_samples"] for r in rows}) == 1  # the same samples at every level
+    assert rows[1]["folder"] == "missing-drop2-random-seed0-test"
     for f in ("robustness.json", "robustness.md", "robustness.png"):
-        assert (res["folder"] / f).stat().st_size > 0
-    assert "| 4 |" in (res["folder"] / "robustness.md").read_text()
+        assert (res.folder / f).stat().st_size > 0
+    assert "| 4 |" in (res.folder / "robustness.md").read_text()
     per = run_robustness(highway, "rb", drops=(0, 2), train_per_level=True, model_cfg=small,
                          train_cfg=TrainConfig(epochs=1, batch_size=16), progress=False)
     assert (highway / "missing-drop2-random-seed0" / "runs" / "rb" / "best.pt").exists()
-    assert per["rows"][0]["model_minFDE"] == res["rows"][0]["model_minFDE"]  # level 0 reuses the base run
+    assert per.table["rows"][0]["model_minFDE"] == rows[0]["model_minFDE"]  # level 0 reuses the base run

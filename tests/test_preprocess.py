@@ -56,17 +56,17 @@ def snapshot(out: Path) -> dict[str, bytes]:
 def test_outputs_are_canonical_and_recorded(ngsim_raw, tmp_path):
     res = run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
     m = read_manifest(tmp_path)
-    assert m["dataset"] == "ngsim" and m["mftraj_version"] and m["config"]["impute"]["max_gap_s"] == 1.0
-    assert sorted(m["raw_files"]) == sorted(p.name for p in ngsim_raw.iterdir())
-    for fp in m["raw_files"].values():
+    assert m.dataset == "ngsim" and m.mftraj_version and m.config["impute"]["max_gap_s"] == 1.0
+    assert sorted(m.raw_files) == sorted(p.name for p in ngsim_raw.iterdir())
+    for fp in m.raw_files.values():
         assert len(fp["sha256"]) == 64 and fp["size"] > 0
-    assert len(m["chunks"]) == 3 and res["computed"] == ALL
-    for c in m["chunks"]:
-        df = pl.read_parquet(tmp_path / c["outputs"]["tracks"])
+    assert len(m.chunks) == 3 and res.computed == ALL
+    for c in m.chunks:
+        df = pl.read_parquet(c.path(tmp_path, "tracks"))
         assert df.columns == TRACK_COLUMNS and df.height == c["rows"] > 0
         assert df["observed"].all() or not df["observed"].all()  # imputed rows allowed
     assert verify(tmp_path) == []
-    assert not os.path.isabs(m["raw_dir"])
+    assert not os.path.isabs(m.raw_dir)
 
 
 def test_rerun_does_no_work(ngsim_raw, tmp_path):
@@ -74,7 +74,7 @@ def test_rerun_does_no_work(ngsim_raw, tmp_path):
     before = snapshot(tmp_path)
     mtimes = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")}
     res = run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False)
-    assert res["computed"] == NONE
+    assert res.computed == NONE
     assert snapshot(tmp_path) == before
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.parquet")} == mtimes
 
@@ -84,10 +84,10 @@ def test_changed_option_redoes_only_dependent_stages(ngsim_raw, tmp_path):
     parsed_before = {p.name: p.read_bytes() for p in (tmp_path / "parsed").iterdir()}
     cfg = PreprocessConfig(impute=ImputeConfig(max_gap_s=0.0))
     res = run_preprocess("ngsim", ngsim_raw, tmp_path, cfg, workers=1, progress=False)
-    assert res["computed"] == {"parse": 0, "tracks": 3, "features": 3, "samples": 3}
+    assert res.computed == {"parse": 0, "tracks": 3, "features": 3, "samples": 3}
     assert {p.name: p.read_bytes() for p in (tmp_path / "parsed").iterdir()} == parsed_before
     m = read_manifest(tmp_path)
-    assert m["config"]["impute"]["max_gap_s"] == 0.0
+    assert m.config["impute"]["max_gap_s"] == 0.0
     assert len(list((tmp_path / "tracks").iterdir())) == 3  # the stale tracks are gone
     assert verify(tmp_path) == []
 
@@ -98,12 +98,12 @@ def test_changed_radius_or_weighting_redoes_only_features(ngsim_raw, tmp_path):
     old = {p.name for p in (tmp_path / "features").glob("*.parquet")}
     for features in (FeaturesConfig(radius_m=12.0), FeaturesConfig(radius_m=12.0, weighting="binary")):
         res = run_preprocess("ngsim", ngsim_raw, tmp_path, PreprocessConfig(features=features), workers=1, progress=False)
-        assert res["computed"] == {"parse": 0, "tracks": 0, "features": 3, "samples": 3}
+        assert res.computed == {"parse": 0, "tracks": 0, "features": 3, "samples": 3}
         assert {p.relative_to(tmp_path): p.read_bytes() for d in ("parsed", "tracks") for p in (tmp_path / d).iterdir()} == upstream
         new = {p.name for p in (tmp_path / "features").glob("*.parquet")}
         assert len(new) == 3 and not new & old
         old = new
-    assert read_manifest(tmp_path)["config"]["features"]["weighting"] == "binary"
+    assert read_manifest(tmp_path).preprocess_config.features.weighting == "binary"
 
 
 def test_changed_raw_file_redoes_only_its_scene(ngsim_raw, tmp_path):
@@ -114,8 +114,8 @@ def test_changed_raw_file_redoes_only_its_scene(ngsim_raw, tmp_path):
     lines = victim.read_text().split("\n")
     victim.write_text("\n".join(lines[: len(lines) // 2]))  # drop the second half of one recording
     res = run_preprocess("ngsim", raw, out, workers=1, progress=False)
-    assert res["computed"] == {"parse": 1, "tracks": 1, "features": 1, "samples": 1}
-    assert read_manifest(out)["raw_files"][victim.name]["size"] == victim.stat().st_size
+    assert res.computed == {"parse": 1, "tracks": 1, "features": 1, "samples": 1}
+    assert read_manifest(out).raw_files[victim.name]["size"] == victim.stat().st_size
 
 
 def test_output_is_byte_identical_whatever_the_workers(argo_raw, tmp_path):
@@ -129,12 +129,12 @@ def test_shards_union_equals_one_machine(argo_raw, tmp_path):
     one, many = tmp_path / "one", tmp_path / "many"
     run_preprocess("argoverse1", argo_raw, one, ARGO, workers=1, chunk_scenes=4, progress=False)
     r0 = run_preprocess("argoverse1", argo_raw, many, ARGO, workers=1, chunk_scenes=4, shard=(0, 3), progress=False)
-    assert r0["manifest"] is None and not (many / "manifest.json").exists()
+    assert r0.manifest is None and not (many / "manifest.json").exists()
     assert "shards 1, 2 of 3 have not finished" in verify(many)[0]
     run_preprocess("argoverse1", argo_raw, many, ARGO, workers=1, chunk_scenes=4, shard=(2, 3), progress=False)
     assert "shards 1 of 3" in verify(many)[0]
     r1 = run_preprocess("argoverse1", argo_raw, many, ARGO, workers=1, chunk_scenes=4, shard=(1, 3), progress=False)
-    assert r1["manifest"] == many / "manifest.json"
+    assert r1.manifest == many / "manifest.json"
     assert snapshot(one) == snapshot(many)
     assert verify(many) == []
     rows_one = pl.concat([pl.read_parquet(p) for p in sorted((one / "tracks").iterdir())])
@@ -179,7 +179,7 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(argo_raw, tmp_path):
     assert 3 <= n_done < 24, "the kill should land in the middle of the run"
     assert not (out / "manifest.json").exists()
     res = run_preprocess("argoverse1", argo_raw, out, ARGO, workers=1, chunk_scenes=1, progress=False)
-    assert res["computed"]["tracks"] <= 24 - n_done + 1
+    assert res.computed["tracks"] <= 24 - n_done + 1
     assert snapshot(out) == snapshot(ref)
 
 
@@ -199,3 +199,61 @@ def test_cli_bad_input_is_one_line(tmp_path):
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and out.stderr.startswith("error: ") and "raw" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_cli_options_come_from_the_config_fields_and_config_file_reproduces(ngsim_raw, tmp_path):
+    from typer.testing import CliRunner
+
+    from mftraj.cli import app
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    r = CliRunner().invoke(app, ["preprocess", "ngsim", str(ngsim_raw), str(a), "--workers", "1", "--no-progress",
+                                 "--radius-m", "12", "--neighbour-radius-m", "40", "--neighbours", "radius",
+                                 "--windows", "paper", "--location", "us-101", "--location", "i-80",
+                                 "--max-gap-s", "0.4", "--stride", "4"])
+    assert r.exit_code == 0, r.output
+    cfg = read_manifest(a).preprocess_config
+    assert (cfg.features.radius_m, cfg.samples.neighbour_radius_m, cfg.samples.windows) == (12.0, 40.0, "paper")
+    assert cfg.parse.ngsim_locations == ("us-101", "i-80") and cfg.impute.max_gap_s == 0.4
+    # the recorded configuration alone reproduces the folder: the same cache keys, stage by stage
+    r = CliRunner().invoke(app, ["preprocess", "ngsim", str(ngsim_raw), str(b), "--workers", "1", "--no-progress",
+                                 "--config", str(a / "manifest.json")])
+    assert r.exit_code == 0, r.output
+    assert [c.keys for c in read_manifest(b).chunks] == [c.keys for c in read_manifest(a).chunks]
+    # a flag given on the command line overrides the file; only the stages that read it change
+    c = tmp_path / "c"
+    r = CliRunner().invoke(app, ["preprocess", "ngsim", str(ngsim_raw), str(c), "--workers", "1", "--no-progress",
+                                 "--config", str(a / "manifest.json"), "--neighbour-radius-m", "30"])
+    assert r.exit_code == 0, r.output
+    ka, kc = read_manifest(a).chunks[0].keys, read_manifest(c).chunks[0].keys
+    assert ka["features"] == kc["features"] and ka["samples"] != kc["samples"]
+    assert read_manifest(c).preprocess_config.samples.neighbour_radius_m == 30.0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--windows", "paper"], "windows 'paper' (2 s / 4 s) is for highway data"),
+    (["--weighting", "cosine"], "features: weighting must be one of distance, inverse, binary, got 'cosine'"),
+    (["--split-counts", "1000"], "samples: split_counts takes 2 values"),
+    (["--split-counts", "a,b"], "--split-counts takes comma-separated int values"),
+    (["--radius-m", "0"], "features: radius_m must be > 0"),
+])
+def test_cli_option_checks_live_in_the_configs(argo_raw, tmp_path, args, message):
+    from typer.testing import CliRunner
+
+    from mftraj.cli import app
+
+    r = CliRunner().invoke(app, ["preprocess", "argoverse1", str(argo_raw), str(tmp_path / "o"), "--workers", "1",
+                                 "--no-progress", "--split", "ordered", *args])
+    assert r.exit_code == 2 and message in r.output, r.output
+
+
+def test_old_manifest_with_samples_radius_m_reads_as_neighbour_radius(tmp_path):
+    from mftraj.config import config_hash, from_dict, to_dict
+
+    old = to_dict(PreprocessConfig())
+    old["samples"]["radius_m"] = old["samples"].pop("neighbour_radius_m") + 5.0
+    old["samples"].pop("windows")  # manifests written before the field
+    cfg = from_dict(PreprocessConfig, old)
+    assert cfg.samples.neighbour_radius_m == 55.0 and cfg.samples.windows == "protocol"
+    # the cache keys hash the former name and leave out a default windows: old folders stay current
+    assert config_hash(cfg.samples) == config_hash(old["samples"])

@@ -37,13 +37,13 @@ def chain(tmp_path_factory):
 
 def test_run_chains_every_stage_and_reuses_the_cache(chain):
     raw, out, res = chain
-    assert set(res["preprocess"]["computed"].values()) == {1}
-    m = res["metrics"]
+    assert set(res.preprocess.computed.values()) == {1}
+    m = res.metrics
     assert m["n_samples"] == m["baseline_cv"]["n_samples"] > 0 and np.isfinite(m["minFDE"])
-    assert (res["eval_folder"] / "metrics.md").exists() and len(res["train"]["epochs"]) == 2
+    assert (res.eval_folder / "metrics.md").exists() and len(res.train.epochs) == 2
     again = run_chain("ngsim", raw, out, TINY, SMALL, TrainConfig(epochs=2, batch_size=16), run="e2e", progress=False)
-    assert set(again["preprocess"]["computed"].values()) == {0} and again["train"]["reused"]
-    assert again["metrics"]["minFDE"] == m["minFDE"]
+    assert set(again.preprocess.computed.values()) == {0} and again.train.reused
+    assert again.metrics["minFDE"] == m["minFDE"]
     with pytest.raises(ValueError, match="other options"):
         run_chain("ngsim", raw, out, TINY, SMALL, TrainConfig(epochs=3, batch_size=16), run="e2e", progress=False)
 
@@ -57,7 +57,7 @@ def test_run_command_line(chain, tmp_path):
                                  "--run", "cli", "--no-progress"])
     assert r.exit_code == 0, r.output
     assert "MFTraj" in r.output and "constant velocity" in r.output
-    assert ShardReader(out).manifest["config"]["samples"]["max_neighbours"] == 4  # a preprocess option got through
+    assert ShardReader(out).manifest.preprocess_config.samples.max_neighbours == 4  # a preprocess option got through
 
 
 def test_plots(chain):
@@ -78,9 +78,9 @@ def test_plots(chain):
 def test_ablate_info_report(chain):
     _, out, _ = chain
     res = run_ablation(out, TrainConfig(epochs=1, batch_size=16), ("A", "F"), model_cfg=SMALL, progress=False)
-    rows = {r["variant"]: r for r in res["rows"]}
+    rows = {r["variant"]: r for r in res.table["rows"]}
     assert rows["A"]["parameters"] < rows["F"]["parameters"]
-    assert "| A | without the behavior module |" in (res["folder"] / "ablation.md").read_text()
+    assert "| A | without the behavior module |" in (res.folder / "ablation.md").read_text()
     text = format_info(folder_info(out))
     assert "ngsim" in text and "ablation-A" in text and "e2e" in text and "samples: test" in text
     md = write_report(out).read_text()
@@ -91,7 +91,7 @@ def test_predict_unseen_argoverse_scenario_matches_evaluate(argo_out, tmp_path):
     run_train(argo_out, SMALL, TrainConfig(epochs=1, batch_size=32), run="for-predict", progress=False)
     reader = ShardReader(argo_out)
     val = reader.indices("val")
-    samples = pl.concat([pl.read_parquet(argo_out / c["outputs"]["samples"]) for c in reader.manifest["chunks"]])
+    samples = reader.chunk_tables("samples")
     i = int(val[7])
     scene = samples["scene"][i]
     table = run_predict(argo_out / "runs" / "for-predict" / "best.pt", ARGO_REAL / f"{scene}.csv",
