@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import polars as pl
-from mftraj.config import MissingConfig, PreprocessConfig, SamplesConfig, from_dict
+from mftraj.config import MissingConfig, PreprocessConfig, SamplesConfig
 from mftraj.pipeline.samples import resolve
 from mftraj.pipeline.stages.make_missing import _window_block, run_make_missing
 from mftraj.pipeline.stages.manifest import read_manifest
@@ -45,22 +45,22 @@ def derive(out: Path, cfg: MissingConfig) -> dict:
     t0 = time.perf_counter()
     res = run_make_missing(out, cfg, progress=False)
     wall = time.perf_counter() - t0
-    m = res["manifest"]
-    return {"wall": wall, "rows": sum(c["rows"] for c in m["chunks"]), "windows": sum(c["windows"] for c in m["chunks"]),
-            "samples": sum(sum(c["samples"].values()) for c in m["chunks"]), "bytes": folder_bytes(res["folder"])}
+    m = res.manifest
+    return {"wall": wall, "rows": sum(c.rows for c in m.chunks), "windows": sum(c.windows for c in m.chunks),
+            "samples": sum(m.split_counts().values()), "bytes": folder_bytes(res.folder)}
 
 
 def side_by_side(out: Path, cfg: MissingConfig, n_windows: int) -> tuple[float, float, int]:
     """Seconds for the first ``n_windows`` windows of chunk 0: ours (one call) and naive (one per sample)."""
     m = read_manifest(out)
-    pcfg = from_dict(PreprocessConfig, m["config"])
-    proto = resolve(pcfg.samples, m["dataset"], m["rate_hz"])
-    c = m["chunks"][0]
-    tracks = pl.read_parquet(out / c["outputs"]["tracks"])
-    samples = pl.read_parquet(out / c["outputs"]["samples"]).sort("scene", "frame", "agent")
+    pcfg = m.preprocess_config
+    proto = resolve(pcfg.samples, m.dataset, m.rate_hz)
+    c = m.chunks[0]
+    tracks = pl.read_parquet(c.path(out, "tracks"))
+    samples = pl.read_parquet(c.path(out, "samples")).sort("scene", "frame", "agent")
     keys = samples.select("scene", "frame").unique(maintain_order=True).head(n_windows)
     samples = samples.join(keys, on=["scene", "frame"], how="semi")
-    args = (cfg, pcfg, proto.history, proto.future, m["rate_hz"])
+    args = (cfg, pcfg, proto.history, proto.future, m.rate_hz)
     _window_block(tracks, samples.head(2), *args)  # compile / warm up
     t0 = time.perf_counter()
     _window_block(tracks, samples, *args)

@@ -126,9 +126,9 @@ def highway(tmp_path_factory):
 
 
 def _base(out):
-    import json
+    from mftraj.pipeline.stages.manifest import read_manifest
 
-    m = json.loads((out / "manifest.json").read_text())
+    m = read_manifest(out)
     c = m.chunks[0]
     return pl.read_parquet(c.path(out, "tracks")), pl.read_parquet(c.path(out, "samples")), m
 

@@ -202,9 +202,8 @@ def test_cli_bad_input_is_one_line(tmp_path):
 
 
 def test_cli_options_come_from_the_config_fields_and_config_file_reproduces(ngsim_raw, tmp_path):
-    from typer.testing import CliRunner
-
     from mftraj.cli import app
+    from typer.testing import CliRunner
 
     a, b = tmp_path / "a", tmp_path / "b"
     r = CliRunner().invoke(app, ["preprocess", "ngsim", str(ngsim_raw), str(a), "--workers", "1", "--no-progress",
@@ -238,9 +237,8 @@ def test_cli_options_come_from_the_config_fields_and_config_file_reproduces(ngsi
     (["--radius-m", "0"], "features: radius_m must be > 0"),
 ])
 def test_cli_option_checks_live_in_the_configs(argo_raw, tmp_path, args, message):
-    from typer.testing import CliRunner
-
     from mftraj.cli import app
+    from typer.testing import CliRunner
 
     r = CliRunner().invoke(app, ["preprocess", "argoverse1", str(argo_raw), str(tmp_path / "o"), "--workers", "1",
                                  "--no-progress", "--split", "ordered", *args])
