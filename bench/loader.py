@@ -66,12 +66,11 @@ def main() -> None:
                 n += len(b["index"])
         rates[bs] = n / (time.perf_counter() - t0)
         print(f"reader  batch {bs:>3}: {rates[bs]:>10,.0f} samples/s")
-    import json
+    from mftraj.pipeline.stages.manifest import read_manifest
 
-    m = json.loads((out / "manifest.json").read_text())
-    c = m["chunks"][0]
-    tracks = pl.read_parquet(out / c["outputs"]["tracks"])
-    samples = pl.read_parquet(out / c["outputs"]["samples"])
+    c = read_manifest(out).chunks[0]
+    tracks = pl.read_parquet(c.path(out, "tracks"))
+    samples = pl.read_parquet(c.path(out, "samples"))
     k = 32 if args.quick else 128
     t0 = time.perf_counter()
     naive_batch(tracks, samples, np.arange(min(k, samples.height)), reader.protocol.history, reader.protocol.future)

@@ -1,7 +1,6 @@
 """Reader, metrics, baselines and `mftraj evaluate`: hand-checked values, causality, real Argoverse."""
 
 import dataclasses
-import json
 import shutil
 
 import numpy as np
@@ -12,6 +11,7 @@ from mftraj.model.baselines import LinearBaseline, predict_cv
 from mftraj.model.evaluate import run_evaluate, score
 from mftraj.model.metrics import l2_errors, min_ade_fde, rmse_at_seconds, rmse_by_step
 from mftraj.model.reader import ShardReader
+from mftraj.pipeline.stages.manifest import read_manifest
 from mftraj.pipeline.stages.preprocess import run_preprocess
 from mftraj.pipeline.synth.highway import PRESETS, run_synth
 
@@ -108,7 +108,7 @@ def ngsim_out(tmp_path_factory):
 def test_reader_matches_the_obvious_gather(ngsim_out):
     _, out = ngsim_out
     r = ShardReader(out)
-    m = json.loads((out / "manifest.json").read_text())
+    m = read_manifest(out)
     c = m.chunks[0]
     tracks = pl.read_parquet(c.path(out, "tracks"))
     feats = pl.read_parquet(c.path(out, "features"))
@@ -211,11 +211,11 @@ def test_bad_inputs_are_one_line_errors(ngsim_out, tmp_path, argo_out):
     # a feature shard from other options than the sample index
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
-    m = json.loads((copy / "manifest.json").read_text())
+    m = read_manifest(copy)
     other = tmp_path / "other"
     run_preprocess("ngsim", ngsim_out[0], other, PreprocessConfig(features=FeaturesConfig(radius_m=10.0)),
                    workers=1, progress=False)
-    mo = json.loads((other / "manifest.json").read_text())
+    mo = read_manifest(other)
     shutil.copy(mo.chunks[0].path(other, "features"), m.chunks[0].path(copy, "features"))
     shutil.rmtree(copy / "reader", ignore_errors=True)
     with pytest.raises(ValueError, match="not the one the manifest lists"):
