@@ -31,7 +31,7 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from ..config import SamplesConfig
+from ..config import PAPER_WINDOWS_S, SamplesConfig
 from .neighbours import GRID, RADIUS, compute_neighbours
 
 SPLITS = ("train", "val", "test")
@@ -62,7 +62,11 @@ PER_SCENARIO = {"argoverse1": (2.0, 3.0, "agent"), "argoverse2": (5.0, 6.0, "foc
 def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
     """The protocol for ``dataset``: the config's values where given, the dataset's defaults elsewhere."""
     argo = dataset in PER_SCENARIO
-    hist_default, fut_default, role = PER_SCENARIO.get(dataset, (3.0, 5.0, "agent"))
+    if argo and cfg.windows == "paper":
+        raise ValueError("samples: windows 'paper' (2 s / 4 s) is for highway data; Argoverse's scenarios have "
+                         "their own windows (give history_s / future_s to change them)")
+    hist_default, fut_default, role = PER_SCENARIO.get(dataset, (*(PAPER_WINDOWS_S if cfg.windows == "paper"
+                                                                   else (3.0, 5.0)), "agent"))
     history_s = cfg.history_s if cfg.history_s is not None else hist_default
     future_s = cfg.future_s if cfg.future_s is not None else fut_default
     if cfg.train_targets == "scored" and dataset != "argoverse2":
@@ -223,7 +227,7 @@ def _neighbours(tracks: pl.DataFrame, cand: pl.DataFrame, proto: Protocol, cfg: 
     rows = cand.select("scene", "agent", "frame").join(seen.select("scene", "agent", "frame", "_row"),
                                                         on=["scene", "agent", "frame"], how="left", maintain_order="left")
     target_row = rows["_row"].to_numpy().astype(np.int64)
-    mode, reach = (GRID, cfg.grid_half_length_m) if proto.neighbours == "grid" else (RADIUS, cfg.radius_m)
+    mode, reach = (GRID, cfg.grid_half_length_m) if proto.neighbours == "grid" else (RADIUS, cfg.neighbour_radius_m)
     nb, counts = compute_neighbours(
         offsets, target_row, frame_key[target_row], seen["x"].to_numpy(), seen["y"].to_numpy(),
         seen["lane"].fill_null(-1).to_numpy(), mode, reach, cfg.max_neighbours,
