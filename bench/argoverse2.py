@@ -33,7 +33,7 @@ from mftraj.pipeline.stages.preprocess import run_preprocess
 raw, out, workers, chunk = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]) or None
 t = time.perf_counter()
 res = run_preprocess("argoverse2", raw, out, workers=workers, chunk_scenes=chunk, progress=False)
-print(time.perf_counter() - t, sum(len(c["scenes"]) for c in res["chunks"]))
+print(time.perf_counter() - t, res.n_scenes)
 """
 
 

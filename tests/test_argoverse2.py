@@ -326,7 +326,7 @@ def test_generated_folder_has_the_layout_and_preprocesses(tmp_path, real_table) 
     assert 45 <= per_scene["tracks"].mean() <= 70 and 18 <= per_scene["rows"].mean() / 110 <= 26
     out = tmp_path / "out"
     done = run_preprocess("argoverse2", raw, out, workers=2, progress=False)
-    counts = {k: sum(c["samples"].get(k, 0) for c in done["chunks"]) for k in ("train", "val", "test")}
+    counts = {k: sum(c.samples.get(k, 0) for c in done.chunks) for k in ("train", "val", "test")}
     assert sum(counts.values()) == 300 and min(counts.values()) > 0
     assert json.loads((out / "manifest.json").read_text())["dataset"] == "argoverse2"
     shutil.rmtree(out)

@@ -156,7 +156,7 @@ def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True,
     t0 = time.time()
     chunks, computed = [], 0
     for c in tqdm(base.chunks, desc=f"make-missing drop {cfg.drop}", unit="chunk", disable=not progress):
-        key = config_hash("missing", MISSING_VERSION, KERNEL_VERSION, to_dict(cfg), to_dict(pcfg.features),
+        key = config_hash("missing", MISSING_VERSION, KERNEL_VERSION, cfg, pcfg.features,
                           proto.history, proto.future, c.keys["tracks"], c.keys["samples"])
         keys = {st: config_hash(key, st) for st in STAGES}
         res = _chunk(out_dir, dst, c, cfg, pcfg, keys, proto.history, proto.future, base.rate_hz, block_windows)
