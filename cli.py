@@ -130,13 +130,15 @@ def preprocess(
     heading_steps: Annotated[int, typer.Option(help="Argoverse: the target frame's heading is the direction from step t - N to t (1: HiVT's)")] = SamplesConfig.heading_steps,
     chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file (default: 1 highway, 256 Argoverse)")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
+    executor: Annotated[str, typer.Option(help='local (processes here) or ray (one Ray task per chunk; pip install "mftraj[ray]")')] = "local",
+    address: Annotated[str | None, typer.Option(help="--executor ray: the cluster's address (default: RAY_ADDRESS, else a cluster on this machine, else a new local one)")] = None,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
     from .pipeline.stages.preprocess import parse_shard, run_preprocess
 
     cfg = _preprocess_config(**{k: v for k, v in locals().items() if k in PREPROCESS_CONFIG_ARGS})
     res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),
-                         chunk_scenes=chunk_scenes, progress=progress)
+                         chunk_scenes=chunk_scenes, progress=progress, executor=executor, address=address)
     rows = sum(c["rows"] for c in res["chunks"])
     scenes = sum(len(c["scenes"]) for c in res["chunks"])
     done = ", ".join(f"{st} {n}" for st, n in res["computed"].items())
@@ -383,7 +385,7 @@ def run(**opts) -> None:
     typer.echo(f"written: {res['eval_folder']}/metrics.json, metrics.md, horizon.png")
 
 
-_run_params = (_options(preprocess, {"shard", "progress"})
+_run_params = (_options(preprocess, {"shard", "progress", "executor", "address"})
                + _options(train, {"out_dir", "run", "resume", "device", "print_model", "progress"})
                + [inspect.Parameter("run", inspect.Parameter.KEYWORD_ONLY, default="mftraj",
                                     annotation=Annotated[str, typer.Option(help="run name under OUT_DIR/runs/ (a finished run with the same options is reused)")]),

@@ -206,6 +206,8 @@ def run_preprocess(
     shard: tuple[int, int] = (0, 1),
     chunk_scenes: int | None = None,
     progress: bool = True,
+    executor: str = "local",
+    address: str | None = None,
 ) -> dict:
     """Run every preprocessing stage on this shard's chunks and return what it did.
 
@@ -219,11 +221,17 @@ def run_preprocess(
     shard : (I, N): process only the chunks with index I modulo N.
     chunk_scenes : scenes per chunk (default per dataset); part of the plan, so keep it equal across
         the shards of one job.
+    executor : ``local`` (processes on this machine) or ``ray`` (one Ray task per chunk, on the cluster
+        at ``address``; see :mod:`.executors`); outputs do not depend on it.
 
     Returns
     -------
-    ``{"manifest": path or None, "chunks": [...records...], "computed": {stage: n_chunks}}``.
+    ``{"manifest": path or None, "chunks": [...records...], "computed": {stage: n_chunks}}``, and with
+    ``executor="ray"`` ``"placement"``: {chunk name: where its task ran}.
     """
+    from .executors import check_executor
+
+    check_executor(executor, address, workers)
     dataset = canonical_name(dataset)
     cfg = cfg or PreprocessConfig()
     cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset))
@@ -254,8 +262,14 @@ def run_preprocess(
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
     records: list[dict] = []
+    placement: dict[str, dict] = {}
     bar = tqdm(total=len(jobs), desc=f"preprocess {dataset}", unit="chunk", disable=not progress)
-    if workers == 1:
+    if executor == "ray":
+        from .executors import run_on_ray
+
+        records, placement = run_on_ray([(dataset, raw_dir, out_dir, c, keys, cfg, c_splits) for c, keys, c_splits in jobs],
+                                        address, echo=tqdm.write, on_done=bar.update)
+    elif workers == 1:
         for c, keys, c_splits in jobs:
             records.append(process_chunk(dataset, raw_dir, out_dir, c, keys, cfg, c_splits))
             bar.update()
@@ -291,4 +305,5 @@ def run_preprocess(
     from .manifest import write_shard_manifest
 
     manifest_path = write_shard_manifest(out_dir, part, shard)
-    return {"manifest": manifest_path, "chunks": records, "computed": computed}
+    res = {"manifest": manifest_path, "chunks": records, "computed": computed}
+    return {**res, "placement": placement} if executor == "ray" else res

@@ -1,0 +1,106 @@
+"""Where ``mftraj preprocess`` runs its chunks when not in local processes: a Ray cluster.
+
+The driver (the ``mftraj preprocess`` process) plans the chunks, keeps this shard's ones (``--shard
+I/N`` as on one machine), fingerprints the raw files and, at the end, writes the shard record or
+the manifest; each chunk is one Ray task running :func:`~.preprocess.process_chunk` on whichever
+node Ray picks. The task writes its stage files straight into the output folder with the same
+atomic writes as a local worker, so the folder is the same file for file whichever executor ran it.
+
+Every node must see the output folder and the raw folder at the same absolute paths (a shared file
+system) and have mftraj installed; Ray ships only the task's arguments, never the data.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from ...optional import require
+
+EXECUTORS = ("local", "ray")
+# A worker process that dies (node lost, OOM-killed) is a system failure: Ray reruns its task up to
+# this many times. Errors raised by the chunk itself (bad input) are not retried: they would fail again.
+MAX_RETRIES = 3
+
+
+def check_executor(executor: str, address: str | None, workers: int | None) -> None:
+    """Reject an unknown executor or options that do not apply to it, before any work starts."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if executor == "local" and address is not None:
+        raise ValueError("--address needs --executor ray")
+    if executor == "ray":
+        if workers is not None:
+            raise ValueError("--workers is for --executor local; on Ray each chunk is a one-CPU task, "
+                             "as many at once as the cluster has CPUs")
+        require("ray", "ray", "--executor ray")
+
+
+def _remove_chunk_temporaries(out_dir: Path, folders: Iterable[str], chunk_name: str) -> None:
+    # A killed earlier attempt of this task may have left a half-written temporary of this chunk. No
+    # other task writes this chunk's files (the chunks of one plan are disjoint), so only such leftovers
+    # can match; the run-start cleanup in run_preprocess cannot see them, the retry happens within the run.
+    from . import store
+
+    for folder in folders:
+        for p in (out_dir / folder).glob(f"{chunk_name}-*{store.TMP_MARK}*"):
+            p.unlink(missing_ok=True)
+
+
+def _chunk_task(args: tuple) -> tuple[dict, dict]:
+    """One chunk on a Ray worker: its record, and where it ran."""
+    # Like a local worker of a full machine: one thread for polars and the kernels per one-CPU task.
+    # Set before this worker first imports polars (the import below), kept if the worker is reused.
+    os.environ.setdefault("POLARS_MAX_THREADS", "1")
+    import ray
+
+    from .preprocess import STAGES, _worker_init, process_chunk
+
+    _worker_init(1)
+    dataset, raw_dir, out_dir, chunk, keys, cfg, splits = args
+    _remove_chunk_temporaries(out_dir, STAGES.values(), chunk.name)
+    record = process_chunk(dataset, raw_dir, out_dir, chunk, keys, cfg, splits)
+    ctx = ray.get_runtime_context()
+    where = {"host": socket.gethostname(), "ip": ray.util.get_node_ip_address(), "node": ctx.get_node_id(),
+             "pid": os.getpid()}
+    return record, where
+
+
+def run_on_ray(jobs: list[tuple], address: str | None, echo: Callable[[str], None],
+               on_done: Callable[[], None] = lambda: None) -> tuple[list[dict], dict[str, dict]]:
+    """Run each job (``process_chunk``'s arguments) as one Ray task; return the records and where each ran.
+
+    Connects to the cluster at ``address`` (``ray.init``'s rules when None: ``RAY_ADDRESS``, a cluster
+    started on this machine, else a new local one), or uses the connection this process already has.
+    ``echo`` gets one line per finished task naming its host, node and process.
+    """
+    ray = require("ray", "ray", "--executor ray")
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_chunk_task)
+        pending = {task.remote((dataset, Path(raw_dir).resolve(), Path(out_dir).resolve(), c, keys, cfg, splits)): c.name
+                   for dataset, raw_dir, out_dir, c, keys, cfg, splits in jobs}
+        records, placement = [], {}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            name = pending.pop(ready[0])
+            try:
+                record, where = ray.get(ready[0])
+            except ray.exceptions.RayTaskError as e:
+                # The chunk's own error (e.g. InputError naming the raw file and row), not Ray's wrapper.
+                for ref in pending:  # the job fails; the other chunks' tasks need not run on
+                    ray.cancel(ref)
+                cause = e.cause if isinstance(e.cause, BaseException) else e
+                raise cause from None
+            records.append(record)
+            placement[name] = where
+            echo(f"{name}: ran on {where['host']} ({where['ip']}, node {where['node'][:12]}, pid {where['pid']})")
+            on_done()
+        return records, placement
+    finally:
+        if started:
+            ray.shutdown()
