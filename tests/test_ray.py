@@ -158,3 +158,21 @@ def test_executor_options_are_checked_before_any_work(raw, tmp_path):
         res = CliRunner().invoke(app, ["preprocess", "argoverse1", str(raw), str(tmp_path / "o"), *args])
         assert res.exit_code == 2 and msg in res.output, (args, res.output)
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_bad_input_in_a_task_is_the_local_one_line_error(cluster, raw, tmp_path):
+    """A chunk's own error comes back as itself (file, row, column), not as Ray's wrapped traceback."""
+    bad = tmp_path / "raw"
+    shutil.copytree(raw, bad)
+    victim = sorted(bad.iterdir())[-1]
+    lines = victim.read_text().split("\n")
+    lines[3] = lines[3].replace(lines[3].split(",")[3], "abc", 1)
+    victim.write_text("\n".join(lines))
+    with pytest.raises(ValueError) as local:
+        run_preprocess("argoverse1", bad, tmp_path / "local", CFG, workers=1, chunk_scenes=CHUNK_SCENES, progress=False)
+    with pytest.raises(ValueError) as on_ray:
+        run_preprocess("argoverse1", bad, tmp_path / "ray", CFG, chunk_scenes=CHUNK_SCENES, progress=False,
+                       executor="ray")
+    assert victim.name in str(local.value) and str(on_ray.value) == str(local.value)
+    assert type(on_ray.value) is type(local.value)

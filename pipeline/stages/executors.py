@@ -79,7 +79,7 @@ def run_on_ray(jobs: list[tuple], address: str | None, echo: Callable[[str], Non
     ray = require("ray", "ray", "--executor ray")
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        ray.init(address=address, include_dashboard=False, configure_logging=False)
     try:
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_chunk_task)
         pending = {task.remote((dataset, Path(raw_dir).resolve(), Path(out_dir).resolve(), c, keys, cfg, splits)): c.name
