@@ -130,7 +130,7 @@ def preprocess(
     heading_steps: Annotated[int, typer.Option(help="Argoverse: the target frame's heading is the direction from step t - N to t (1: HiVT's)")] = SamplesConfig.heading_steps,
     chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file (default: 1 highway, 256 Argoverse)")] = None,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
-    executor: Annotated[str, typer.Option(help='local (processes here) or ray (one Ray task per chunk; pip install "mftraj[ray]")')] = "local",
+    executor: Annotated[str, typer.Option(help='local (processes here) or ray (one Ray task per chunk; needs the ray extra of mftraj)')] = "local",
     address: Annotated[str | None, typer.Option(help="--executor ray: the cluster's address (default: RAY_ADDRESS, else a cluster on this machine, else a new local one)")] = None,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
