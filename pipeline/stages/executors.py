@@ -77,6 +77,8 @@ def run_on_ray(jobs: list[tuple], address: str | None, echo: Callable[[str], Non
     ``echo`` gets one line per finished task naming its host, node and process.
     """
     ray = require("ray", "ray", "--executor ray")
+    if not jobs:  # a shard with no chunks (N above the chunk count): no cluster needed
+        return [], {}
     started = not ray.is_initialized()
     if started:
         ray.init(address=address, include_dashboard=False, configure_logging=False)
