@@ -212,6 +212,8 @@ def preprocess(
     shard: Annotated[str, typer.Option(help="I/N: process only the I-th of N parts of the scenes")] = "0/1",
     chunk_scenes: Annotated[int | None, typer.Option(help="scenes per output file (default: 1 highway, 256 Argoverse)")] = None,
     progress: Progress = True,
+    executor: Annotated[str, typer.Option(help="local (processes here) or ray (one Ray task per chunk; needs the ray extra of mftraj)")] = "local",
+    address: Annotated[str | None, typer.Option(help="--executor ray: the cluster's address (default: RAY_ADDRESS, else a cluster on this machine, else a new local one)")] = None,
     **opts,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
@@ -219,7 +221,7 @@ def preprocess(
 
     cfg = build_config(ctx, opts, PREPROCESS_OPTIONS, PreprocessConfig, _recorded(config, "preprocess")["preprocess"])
     res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=workers, shard=parse_shard(shard),
-                         chunk_scenes=chunk_scenes, progress=progress)
+                         chunk_scenes=chunk_scenes, progress=progress, executor=executor, address=address)
     done = ", ".join(f"{st} {n}" for st, n in res.computed.items())
     typer.echo(f"{res.n_scenes} scenes, {res.rows} track rows in {out_dir} (chunks computed: {done})")
     if res.manifest is None:

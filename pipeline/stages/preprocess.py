@@ -22,7 +22,7 @@ import logging
 import os
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import polars as pl
@@ -70,6 +70,7 @@ class PreprocessResult:
     manifest: Path | None  # manifest.json; None until every shard of the job has finished
     chunks: tuple[ChunkRecord, ...]  # this shard's chunks
     computed: dict[str, int]  # stage -> chunks computed now (the others were reused)
+    placement: dict[str, dict] = field(default_factory=dict)  # --executor ray: chunk -> where its task ran
 
     @property
     def rows(self) -> int:
@@ -219,6 +220,8 @@ def run_preprocess(
     shard: tuple[int, int] = (0, 1),
     chunk_scenes: int | None = None,
     progress: bool = True,
+    executor: str = "local",
+    address: str | None = None,
 ) -> PreprocessResult:
     """Run every preprocessing stage on this shard's chunks and return what it did.
 
@@ -232,12 +235,18 @@ def run_preprocess(
     shard : (I, N): process only the chunks with index I modulo N.
     chunk_scenes : scenes per chunk (default per dataset); part of the plan, so keep it equal across
         the shards of one job.
+    executor : ``local`` (processes on this machine) or ``ray`` (one Ray task per chunk, on the cluster
+        at ``address``; see :mod:`.executors`); outputs do not depend on it.
 
     Returns
     -------
-    The manifest's path (None until every shard has finished), this shard's chunk records and
-    how many chunks each stage computed (the others were reused).
+    The manifest's path (None until every shard has finished), this shard's chunk records,
+    how many chunks each stage computed (the others were reused) and, with ``executor="ray"``,
+    where each chunk's task ran.
     """
+    from .executors import check_executor
+
+    check_executor(executor, address, workers)
     dataset = canonical_name(dataset)
     cfg = cfg or PreprocessConfig()
     cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset))
@@ -268,8 +277,14 @@ def run_preprocess(
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
     records: list[tuple[ChunkRecord, list[str]]] = []
+    placement: dict[str, dict] = {}
     bar = tqdm(total=len(jobs), desc=f"preprocess {dataset}", unit="chunk", disable=not progress)
-    if workers == 1:
+    if executor == "ray":
+        from .executors import run_on_ray
+
+        records, placement = run_on_ray([(dataset, raw_dir, out_dir, c, keys, cfg, c_splits) for c, keys, c_splits in jobs],
+                                        address, echo=tqdm.write, on_done=bar.update)
+    elif workers == 1:
         for c, keys, c_splits in jobs:
             records.append(process_chunk(dataset, raw_dir, out_dir, c, keys, cfg, c_splits))
             bar.update()
@@ -303,4 +318,4 @@ def run_preprocess(
         chunks=tuple(r for r, _ in records),
     )
     manifest_path = write_shard_manifest(out_dir, part, shard)
-    return PreprocessResult(manifest_path, part.chunks, computed)
+    return PreprocessResult(manifest_path, part.chunks, computed, placement)
