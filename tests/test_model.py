@@ -361,6 +361,9 @@ def test_numpy_batch(models):
     torch.testing.assert_close(got, ref, rtol=0, atol=0)
 
 
+# The trainer uses autocast only on CUDA; on CPU, oneDNN runs a bfloat16 LSTM only where the
+# processor has bfloat16 instructions (torch's own check), which CI's AMD EPYC does not.
+@pytest.mark.skipif(not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="CPU without bfloat16 support in oneDNN")
 def test_cpu_autocast():
     model, batch = build(n_modes=2), make_batch(b=4, a=6)
     with torch.autocast("cpu", dtype=torch.bfloat16):
