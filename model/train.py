@@ -96,6 +96,7 @@ def mirror_batch(batch: dict, flip: torch.Tensor) -> dict:
 
 
 HIDEABLE = ("neighbours", "features")
+AGENT_AXIS = ("hist", "disp", "rel", "feat", "mask", "agent_mask")  # batch entries with the [B, A] axes
 
 
 def hide_inputs(batch: dict, hide: tuple[str, ...]) -> dict:
@@ -114,19 +115,41 @@ def hide_inputs(batch: dict, hide: tuple[str, ...]) -> dict:
     return out
 
 
-def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide: tuple[str, ...] = (),
-                    probabilities: bool = False):
-    """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`;
-    with ``probabilities``, ``batch -> (pred [B, K, F, 2], prob [B, K])`` (prob 1 for K = 1)."""
+PREDICT_CHUNK = 32  # samples per forward in model_predictor: the training batch, whose padding is bucketed too
 
-    @torch.no_grad()
+
+def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide: tuple[str, ...] = (),
+                    probabilities: bool = False, chunk: int = PREDICT_CHUNK):
+    """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`;
+    with ``probabilities``, ``batch -> (pred [B, K, F, 2], prob [B, K])`` (prob 1 for K = 1).
+
+    The batch is run in forwards of ``chunk`` samples of similar agent counts, each cut to its own
+    widest sample, and put back in the batch's order. A batch in index order pads every sample to
+    its widest one; the interaction's [B, A, A, 2D] tensors then hold 4-5x the real pairs on
+    Argoverse and, at evaluate's 256 samples, run to hundreds of MB per layer, freshly
+    page-faulted on every call (the system time). Absent slots change no sum (the model masks
+    them and the Linformer pads to max_agents), so the trimming changes no prediction.
+    """
+
+    @torch.inference_mode()
     def predict(batch: dict):
         model.eval()
         batch = hide_inputs(batch, hide) if hide else batch
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-            out = model(to_torch({k: v for k, v in batch.items() if isinstance(v, np.ndarray)}, device))
-        pred = out["pred"].float().cpu().numpy()
-        return (pred, out["prob"].float().cpu().numpy()) if probabilities else pred
+        arrays = {k: v for k, v in batch.items() if isinstance(v, np.ndarray)}
+        width = arrays["agent_mask"].sum(1)  # present slots come first: slot 0, then the neighbours
+        order = np.argsort(width, kind="stable")
+        preds, probs = [], []
+        for i in range(0, len(order), chunk):
+            part = order[i : i + chunk]
+            a = max(1, int(width[part].max()))
+            sub = {k: (v[part, :a] if v.ndim >= 2 and k in AGENT_AXIS else v[part]) for k, v in arrays.items()}
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                out = model(to_torch(sub, device))
+            preds.append(out["pred"].float().cpu().numpy())
+            probs.append(out["prob"].float().cpu().numpy())
+        back = np.argsort(order, kind="stable")
+        pred, prob = np.concatenate(preds)[back], np.concatenate(probs)[back]
+        return (pred, prob) if probabilities else pred
 
     return predict
 
