@@ -15,7 +15,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig, SamplesConfig, config_hash
+from mftraj.config import FeaturesConfig, ImputeConfig, ParseConfig, SamplesConfig, config_hash, key_form
 from mftraj.pipeline.adapters import argoverse2 as av2
 from mftraj.pipeline.adapters import canonical_name
 from mftraj.pipeline.features import compute_centralities, compute_features
@@ -250,7 +250,8 @@ def test_node_types_leave_other_datasets_and_their_keys_unchanged(argo_out) -> N
     tracks = pl.read_parquet(sorted((argo_out / "tracks").glob("*.parquet"))[0])
     assert compute_features(tracks, FeaturesConfig()).equals(compute_features(tracks, FeaturesConfig(node_types="all")))
     # the default is left out of the cache key: outputs cached before the option existed stay valid
-    assert "node_types" not in json.dumps(config_hash.__globals__["to_dict"](FeaturesConfig()))
+    assert "node_types" not in json.dumps(key_form(FeaturesConfig()))
+    assert "node_types" in json.dumps(key_form(FeaturesConfig(node_types="all")))
     assert config_hash(FeaturesConfig()) != config_hash(FeaturesConfig(node_types="all"))
 
 

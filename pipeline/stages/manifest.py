@@ -67,7 +67,7 @@ class ChunkRecord:
 class Manifest:
     """``manifest.json``: what a preprocessed folder (or a missing-frame set inside one) holds.
 
-    ``config`` is the preprocessing config as recorded (:func:`mftraj.config.to_dict`);
+    ``config`` is the preprocessing config as recorded (:func:`mftraj.config.key_form`, read back by ``from_dict``);
     :attr:`preprocess_config` is it typed. Fields that only one kind of folder (or a shard's
     partial record, which has no ``feature_stats`` yet) records are None.
     """

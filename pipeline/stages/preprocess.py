@@ -29,7 +29,7 @@ import polars as pl
 from tqdm import tqdm
 
 from ... import __version__
-from ...config import PreprocessConfig, config_hash, to_dict
+from ...config import PreprocessConfig, config_hash, key_form
 from ..adapters import SceneRef, canonical_name, get_adapter
 from ..features import FEATURE_COLUMNS, KERNEL_VERSION, compute_features
 from ..impute import compute_imputed
@@ -309,7 +309,7 @@ def run_preprocess(
         dataset=dataset,
         raw_dir=os.path.relpath(raw_dir.resolve(), out_dir.resolve()),
         rate_hz=cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ,
-        config=to_dict(cfg),
+        config=key_form(cfg),  # as hashed: folders written before a field was added or renamed keep their bytes
         config_hash=config_hash(cfg),
         plan_key=plan_key,
         n_chunks=len(chunks),
