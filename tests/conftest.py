@@ -1,25 +1,52 @@
 """Shared fixtures: the real data folders (read from ../shared/data, never copied) and one
-preprocessed copy of the real Argoverse scenarios that several test files read."""
+preprocessed copy of the real Argoverse scenarios that several test files read.
+
+The real-data paths are defined here once; test files import them (``from conftest import ...``:
+pytest puts this folder on sys.path, as the tests folder has no ``__init__.py``)."""
 
 import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does: BLAS threads fight numba's
 
+import shutil
 from pathlib import Path
 
 import pytest
 from mftraj.config import PreprocessConfig, SamplesConfig
+from mftraj.model.reader import ShardReader
 from mftraj.pipeline.stages.preprocess import run_preprocess
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-ARGO_REAL = SHARED / "argoverse1"
+# shared/ lies beside the repository (the worktree, or CI's fresh clone); licensed data, read only.
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+ARGO_REAL = SHARED_DATA / "argoverse1"
+NGSIM_REAL = SHARED_DATA / "ngsim"
 # The 1,200 real scenarios sit in one flat folder: the documented split is the first 1,000 in
 # sorted order for training, the next 200 for validation.
 ARGO_SPLIT = SamplesConfig(split="ordered", split_counts=(1000, 200))
 
 
+def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
 @pytest.fixture(scope="session")
 def argo_out(tmp_path_factory) -> Path:
+    """The real scenarios preprocessed once, read by many tests: READ ONLY. A test that writes into
+    a preprocessed folder (evaluate, train, make-missing) takes ``argo_out_copy`` instead; at the
+    end of the session this fixture fails if anything in the folder was added, changed or removed
+    (running as root, file modes cannot enforce that)."""
     out = tmp_path_factory.mktemp("argo-real-out")
     run_preprocess("argoverse1", ARGO_REAL, out, PreprocessConfig(samples=ARGO_SPLIT), progress=False)
-    return out
+    ShardReader(out)  # builds the reader's cache now, not in whichever test reads first
+    before = _snapshot(out)
+    yield out
+    after = _snapshot(out)
+    changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+    assert not changed, f"a test wrote into the shared argo_out folder {out}: {changed[:10]}"
+
+
+@pytest.fixture
+def argo_out_copy(argo_out, tmp_path) -> Path:
+    """A private copy of ``argo_out`` for a test that writes into it."""
+    return Path(shutil.copytree(argo_out, tmp_path / "argo-out"))

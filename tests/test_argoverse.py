@@ -9,12 +9,13 @@ import numpy as np
 import polars as pl
 import pyarrow.csv as pacsv
 import pytest
+from conftest import ARGO_REAL
 from mftraj.config import ParseConfig
 from mftraj.pipeline.adapters import argoverse1 as av
 from mftraj.pipeline.schema import TRACK_COLUMNS, InputError, validate_tracks
+from mftraj.pipeline.synth import highway as synth
 
-ROOT = Path(__file__).resolve().parents[1]
-REAL = ROOT.parent / "shared" / "data" / "argoverse1"
+REAL = ARGO_REAL
 CFG = ParseConfig(dataset="argoverse1")
 HEADER = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME"
 
@@ -279,7 +280,6 @@ def test_step_count(tmp_path: Path) -> None:
 
 def test_synth_output_parses(tmp_path: Path) -> None:
     """The simulator's Argoverse-layout scenarios (mftraj.pipeline.synth.highway) parse without a problem."""
-    synth = pytest.importorskip("mftraj.pipeline.synth.highway")
     files = synth.run_synth(
         "argoverse", tmp_path, synth.SynthConfig(n_scenarios=4, duration_s=10.0, warmup_s=20.0)
     )

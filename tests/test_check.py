@@ -7,11 +7,12 @@ import shutil
 from pathlib import Path
 
 import pytest
+from conftest import ARGO_REAL
 from mftraj.pipeline.check import identify_header, load_manifest, manifest_names, run_check
 
 TESTS = Path(__file__).resolve().parent
 HIGHD = TESTS / "data" / "highd"
-REAL_AV = TESTS.parent.parent / "shared" / "data" / "argoverse1"
+REAL_AV = ARGO_REAL
 AV_HEADER = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME"
 NGSIM_24 = (
     "Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y,Global_X,Global_Y,v_length,v_Width,"
@@ -225,14 +226,12 @@ def test_ngsim_headers(tmp_path: Path) -> None:
 
 
 def test_ngsim_ok_through_adapter(tmp_path: Path) -> None:
-    pytest.importorskip("mftraj.pipeline.adapters.ngsim")
     write(tmp_path / "NGSIM.csv", ngsim_rows("us-101"))
     write(tmp_path / "site" / "veh.csv", ngsim_rows(None))  # 24 columns: Location is optional
     assert run_check("ngsim", tmp_path) == []
 
 
 def test_mocad_bring_your_own(tmp_path: Path) -> None:
-    pytest.importorskip("mftraj.pipeline.adapters.ngsim")
     write(tmp_path / "recording-a.csv", ngsim_rows(None))
     assert run_check("mocad", tmp_path) == []
     write(tmp_path / "recording-b.csv", ngsim_rows("i-80"))

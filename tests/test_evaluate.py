@@ -194,7 +194,8 @@ def test_evaluate_writes_reports(ngsim_out):
     assert "baseline_linear" in (folder / "metrics.md").read_text()
 
 
-def test_constant_velocity_on_real_argoverse_is_plausible(argo_out):
+def test_constant_velocity_on_real_argoverse_is_plausible(argo_out_copy):
+    argo_out = argo_out_copy  # evaluate writes eval/ into the folder
     res = run_evaluate(argo_out, split="val", progress=False)
     cv, lin = res["baseline_cv"], res["baseline_linear"]
     assert cv["n_samples"] == 200 and cv["n_scored"] == 200

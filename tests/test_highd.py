@@ -13,6 +13,7 @@ import pytest
 from mftraj.config import ParseConfig
 from mftraj.pipeline.adapters import highd
 from mftraj.pipeline.schema import TRACK_COLUMNS, InputError, validate_tracks
+from mftraj.pipeline.synth import highway as synth
 
 DATA = Path(__file__).resolve().parent / "data" / "highd"
 CFG = ParseConfig(dataset="highd")
@@ -118,7 +119,6 @@ def test_lane_change_and_classes() -> None:
 
 def test_synth_output_parses(tmp_path: Path) -> None:
     """The simulator's highD triple (mftraj.pipeline.synth.highway) goes through the adapter unchanged."""
-    synth = pytest.importorskip("mftraj.pipeline.synth.highway")
     synth.run_synth("highd", tmp_path, synth.SynthConfig(duration_s=8.0, warmup_s=20.0))
     got = scenes(tmp_path)
     assert sorted(got) == ["01-lower", "01-upper"]

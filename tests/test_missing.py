@@ -155,7 +155,8 @@ def test_nothing_after_t_is_used(which, argo_out, highway):
     assert (a.filter(~fed)["frame"] > a.filter(~fed)["scene"].str.split("@").list.last().cast(pl.Int64)).all()
 
 
-def test_derived_argoverse_set(argo_out):
+def test_derived_argoverse_set(argo_out_copy):
+    argo_out = argo_out_copy  # the derived set is written inside the folder
     cfg = MissingConfig(drop=8, seed=2, splits=("val",))
     res = run_make_missing(argo_out, cfg, progress=False)
     folder = res["folder"]

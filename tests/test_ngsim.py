@@ -12,12 +12,13 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
+from conftest import NGSIM_REAL
 from mftraj.config import ParseConfig
 from mftraj.pipeline.adapters import get_adapter, ngsim, ngsim_txt
 from mftraj.pipeline.schema import FEET_TO_M, SORT_KEY, TRACK_COLUMNS, InputError, validate_tracks
 
 HERE = Path(__file__).resolve().parent
-SHARED = (HERE.parent / ".." / "shared" / "data" / "ngsim").resolve()
+SHARED = NGSIM_REAL
 FIX = HERE / "data" / "ngsim"
 I80 = SHARED / "i80-txt-excerpt"
 LANK = SHARED / "lankershim-dirty"

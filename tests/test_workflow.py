@@ -2,12 +2,12 @@
 plots, `predict` on a real Argoverse scenario the model has not seen, `ablate`, `info`, `report`."""
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import polars as pl
 import pytest
 import torch
+from conftest import ARGO_REAL
 from mftraj.cli import app
 from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
 from mftraj.flows.predict import run_predict
@@ -18,8 +18,6 @@ from mftraj.model.reader import ShardReader
 from mftraj.model.train import load_run, model_predictor, run_train
 from mftraj.pipeline.synth.highway import PRESETS, run_synth
 from typer.testing import CliRunner
-
-ARGO_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse1"
 
 SMALL = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
                     gn_groups=4)
@@ -64,11 +62,8 @@ def test_plots(chain):
     _, out, _ = chain
     for kw in ({"select": "worst", "n": 3}, {"select": "best", "n": 2}, {"select": "lane-change", "n": 2},
                {"ids": [0, 5]}):
-        try:
-            res = run_plot(out, "e2e", **kw)
-        except ValueError as e:  # a 30 s recording may hold no lane change in its test split
-            assert kw.get("select") == "lane-change" and "no" in str(e)
-            continue
+        # the seeded 30 s recording holds lane changes (> 2 m lateral) in its test split: none is a failure
+        res = run_plot(out, "e2e", **kw)
         assert (res["folder"] / "contact.png").stat().st_size > 10_000
         assert len(res["files"]) == len(res["samples"]) + 1 and all(f.stat().st_size > 5_000 for f in res["files"])
     with pytest.raises(ValueError, match="no sample"):
@@ -87,7 +82,8 @@ def test_ablate_info_report(chain):
     assert "## Evaluation e2e-best" in md and "## Ablation" in md and "![" in md
 
 
-def test_predict_unseen_argoverse_scenario_matches_evaluate(argo_out, tmp_path):
+def test_predict_unseen_argoverse_scenario_matches_evaluate(argo_out_copy, tmp_path):
+    argo_out = argo_out_copy  # training writes a run into the folder
     run_train(argo_out, SMALL, TrainConfig(epochs=1, batch_size=32), run="for-predict", progress=False)
     reader = ShardReader(argo_out)
     val = reader.indices("val")
