@@ -25,6 +25,15 @@ NGSIM_REAL = SHARED_DATA / "ngsim"
 ARGO_SPLIT = SamplesConfig(split="ordered", split_counts=(1000, 200))
 
 
+def pytest_collection_modifyitems(config, items):
+    """Preprocessing the full real folder takes minutes on 2 cores: whatever reads it is ``slow``,
+    so that ``-m "not slow"`` never builds it."""
+    unmarked = [it.nodeid for it in items
+                if {"argo_out", "argo_out_copy"} & set(getattr(it, "fixturenames", ())) and not it.get_closest_marker("slow")]
+    if unmarked:
+        raise pytest.UsageError(f"tests reading the full real Argoverse folder must be marked slow: {unmarked}")
+
+
 def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
     return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
             for p in sorted(folder.rglob("*")) if p.is_file()}

@@ -36,6 +36,7 @@ def test_real_listing() -> None:
     assert all(r.files == (f"{r.name}.csv",) for r in refs)
 
 
+@pytest.mark.slow
 def test_real_files_match_source(parsed) -> None:
     """Every one of the 1,200 files, row by row, against an independent read (pyarrow + numpy)."""
     role_of = np.array(["agent", "av", "other"], dtype=object)

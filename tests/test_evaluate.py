@@ -194,6 +194,7 @@ def test_evaluate_writes_reports(ngsim_out):
     assert "baseline_linear" in (folder / "metrics.md").read_text()
 
 
+@pytest.mark.slow
 def test_constant_velocity_on_real_argoverse_is_plausible(argo_out_copy):
     argo_out = argo_out_copy  # evaluate writes eval/ into the folder
     res = run_evaluate(argo_out, split="val", progress=False)
@@ -204,6 +205,7 @@ def test_constant_velocity_on_real_argoverse_is_plausible(argo_out_copy):
     assert lin["minFDE"] < cv["minFDE"]
 
 
+@pytest.mark.slow
 def test_bad_inputs_are_one_line_errors(ngsim_out, tmp_path, argo_out):
     _, out = ngsim_out
     with pytest.raises(ValueError, match="no complete manifest"):
@@ -227,6 +229,7 @@ def test_bad_inputs_are_one_line_errors(ngsim_out, tmp_path, argo_out):
         ShardReader(copy)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("k", [1, 5])
 def test_argoverse_frame_heads_from_t_minus_k_to_t(argo_out, k):
     reader = ShardReader(argo_out)

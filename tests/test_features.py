@@ -68,6 +68,7 @@ def test_imputed_agents_are_not_graph_nodes_and_are_interpolated(ngsim_tracks):
     assert min(fa, fb) - 1e-6 <= fi <= max(fa, fb) + 1e-6
 
 
+@pytest.mark.slow
 def test_real_argoverse_scenarios_have_finite_features(argo_out):
     """All 1,200 real scenarios: the default features (from the preprocessed folder) and the
     paper-literal variants at the largest radius are finite and non-negative."""

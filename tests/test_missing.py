@@ -133,9 +133,10 @@ def _base(out):
     return pl.read_parquet(out / c["outputs"]["tracks"]), pl.read_parquet(out / c["outputs"]["samples"]), m
 
 
-@pytest.mark.parametrize("which", ["argo", "highway"])
-def test_nothing_after_t_is_used(which, argo_out, highway):
-    out = argo_out if which == "argo" else highway
+@pytest.mark.parametrize("which", [pytest.param("argo", marks=pytest.mark.slow), "highway"])
+def test_nothing_after_t_is_used(which, request, highway):
+    # the real folder only for the (slow) argo case: the highway case must not preprocess it
+    out = request.getfixturevalue("argo_out") if which == "argo" else highway
     tracks, samples, m = _base(out)
     pcfg = from_dict(PreprocessConfig, m["config"])
     history, future = (20, 30) if which == "argo" else (16, 25)
@@ -155,6 +156,7 @@ def test_nothing_after_t_is_used(which, argo_out, highway):
     assert (a.filter(~fed)["frame"] > a.filter(~fed)["scene"].str.split("@").list.last().cast(pl.Int64)).all()
 
 
+@pytest.mark.slow
 def test_derived_argoverse_set(argo_out_copy):
     argo_out = argo_out_copy  # the derived set is written inside the folder
     cfg = MissingConfig(drop=8, seed=2, splits=("val",))
@@ -180,11 +182,13 @@ def test_derived_argoverse_set(argo_out_copy):
     assert r["baseline_cv"]["n_samples"] == 200
 
 
+@pytest.mark.slow
 def test_drop_too_large_is_a_clear_error(argo_out):
     with pytest.raises(ValueError, match="must be below the window length H = 20"):
         run_make_missing(argo_out, MissingConfig(drop=20), progress=False)
 
 
+@pytest.mark.slow
 def test_highway_windows_and_training(highway):
     from mftraj.model.train import run_train
 
@@ -221,6 +225,7 @@ def test_find_out_dir(tmp_path, highway):
     assert find_out_dir(tmp_path / "x", tmp_path) == tmp_path / "x"
 
 
+@pytest.mark.slow
 def test_robustness_table_and_plot(highway):
     from mftraj.flows.robustness import run_robustness
     from mftraj.model.train import run_train

@@ -99,6 +99,7 @@ def test_scene_splits_by_folder_and_order():
         {"a": "train", "b": "val", "c": "test"}
 
 
+@pytest.mark.slow
 def test_real_argoverse_index(argo_out):
     s = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "samples").glob("*.parquet"))])
     assert s.height == 1200 and s["scene"].n_unique() == 1200  # one sample per scenario
@@ -119,6 +120,7 @@ def test_real_argoverse_index(argo_out):
     assert s["neighbours"].list.len().max() <= 38
 
 
+@pytest.mark.slow
 def test_moving_training_targets_on_real_argoverse(argo_out):
     """--train-targets moving: extra targets only in training scenes, each complete and moving."""
     tracks = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "tracks").glob("*.parquet"))])

@@ -50,6 +50,7 @@ def weights(out, run, which="last"):
     return torch.load(out / "runs" / run / f"{which}.pt", weights_only=False)["model"]
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_equals_uninterrupted(data):
     torch.set_num_threads(1)
     run_train(data, SMALL, TrainConfig(epochs=4, batch_size=16), run="straight", progress=False)
@@ -91,6 +92,7 @@ def test_one_step_lowers_the_loss_and_evaluate_scores_the_run(data):
     assert "paired bootstrap" in (data / "eval" / "straight" / "metrics.md").read_text()
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes_agree_and_only_rank0_writes(data, tmp_path):
     path = tmp_path / "ddp.py"
     path.write_text(script(data, "ddp", 1))

@@ -19,6 +19,9 @@ from mftraj.model.train import load_run, model_predictor, run_train
 from mftraj.pipeline.synth.highway import PRESETS, run_synth
 from typer.testing import CliRunner
 
+# every test here trains (the chain, ablate, predict) or reads the full real Argoverse folder
+pytestmark = pytest.mark.slow
+
 SMALL = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
                     gn_groups=4)
 TINY = PreprocessConfig(samples=SamplesConfig(stride=5))
