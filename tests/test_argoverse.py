@@ -9,13 +9,13 @@ import numpy as np
 import polars as pl
 import pyarrow.csv as pacsv
 import pytest
+from conftest import ARGO_REAL
 from mftraj.config import ParseConfig
 from mftraj.pipeline.adapters import argoverse1 as av
 from mftraj.pipeline.schema import TRACK_COLUMNS, InputError, validate_tracks
 from mftraj.pipeline.synth import SynthConfig, run_synth
 
-ROOT = Path(__file__).resolve().parents[1]
-REAL = ROOT.parent / "shared" / "data" / "argoverse1"
+REAL = ARGO_REAL
 CFG = ParseConfig(dataset="argoverse1")
 HEADER = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME"
 
@@ -36,6 +36,7 @@ def test_real_listing() -> None:
     assert all(r.files == (f"{r.name}.csv",) for r in refs)
 
 
+@pytest.mark.slow
 def test_real_files_match_source(parsed) -> None:
     """Every one of the 1,200 files, row by row, against an independent read (pyarrow + numpy)."""
     role_of = np.array(["agent", "av", "other"], dtype=object)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import polars as pl
 import pytest
+from conftest import ARGO_REAL
 from mftraj.config import SamplesConfig
 from mftraj.pipeline import formats
 from mftraj.pipeline.adapters import argoverse1 as av1
@@ -18,7 +19,7 @@ from mftraj.pipeline.schema import FEET_TO_M
 
 TESTS = Path(__file__).resolve().parent
 HIGHD = TESTS / "data" / "highd"
-REAL_AV = TESTS.parent.parent / "shared" / "data" / "argoverse1"
+REAL_AV = ARGO_REAL
 AV_HEADER = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME"
 NGSIM_24 = (
     "Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y,Global_X,Global_Y,v_length,v_Width,"

@@ -284,7 +284,9 @@ def test_evaluate_writes_reports(ngsim_out):
     assert json.loads((folder / "metrics.json").read_text())["baseline_linear_features"]["n_samples"] > 0
 
 
-def test_constant_velocity_on_real_argoverse_is_plausible(argo_out):
+@pytest.mark.slow
+def test_constant_velocity_on_real_argoverse_is_plausible(argo_out_copy):
+    argo_out = argo_out_copy  # evaluate writes eval/ into the folder
     res = run_evaluate(argo_out, split="val", progress=False)
     cv, lin = res["baseline_cv"], res["baseline_linear"]
     assert cv["n_samples"] == 200 and cv["n_scored"] == 200
@@ -293,6 +295,7 @@ def test_constant_velocity_on_real_argoverse_is_plausible(argo_out):
     assert lin["minFDE"] < cv["minFDE"]
 
 
+@pytest.mark.slow
 def test_bad_inputs_are_one_line_errors(ngsim_out, tmp_path, argo_out):
     _, out = ngsim_out
     with pytest.raises(ValueError, match="no complete manifest"):
@@ -316,6 +319,7 @@ def test_bad_inputs_are_one_line_errors(ngsim_out, tmp_path, argo_out):
         ShardReader(copy)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("k", [1, 5])
 def test_argoverse_frame_heads_from_t_minus_k_to_t(argo_out, k):
     reader = ShardReader(argo_out, heading_steps=k)
