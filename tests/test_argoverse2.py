@@ -246,6 +246,7 @@ def test_graph_nodes_are_the_dynamic_agents_and_match_networkx(tmp_path) -> None
     assert np.any(every.select("bci_degree").to_numpy()[static] != 0)
 
 
+@pytest.mark.slow
 def test_node_types_leave_other_datasets_and_their_keys_unchanged(argo_out) -> None:
     tracks = pl.read_parquet(sorted((argo_out / "tracks").glob("*.parquet"))[0])
     assert compute_features(tracks, FeaturesConfig()).equals(compute_features(tracks, FeaturesConfig(node_types="all")))

@@ -16,7 +16,7 @@ from mftraj.config import PreprocessConfig, SamplesConfig
 from mftraj.optional import MissingExtra
 from mftraj.pipeline.stages.manifest import verify
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 from typer.testing import CliRunner
 
 SPLIT = ["--split", "ordered", "--split-counts", "6,2"]  # synth folders are flat
@@ -38,7 +38,7 @@ def digests(out: Path) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def raw(tmp_path_factory) -> Path:
     raw = tmp_path_factory.mktemp("argo-raw")
-    run_synth("argoverse", raw, dataclasses.replace(PRESETS["small"], n_scenarios=8, seed=5))
+    run_synth("argoverse1", raw, dataclasses.replace(PRESETS["small"], n_scenarios=8, seed=5))
     return raw
 
 
