@@ -35,10 +35,54 @@ from ..pipeline.samples import resolve
 from ..pipeline.stages import store
 from ..pipeline.stages.manifest import read_manifest
 
-READER_VERSION = 2
+READER_VERSION = 3
 ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_span", "t_dense", "dense",
           "s_uid", "s_t", "s_split", "s_nb")
+# a derived missing-frame set (layout "history") stores only its windows' history rows; the
+# targets' futures come from the base set's tracks, indexed the same way under these names
+FUTURE_ARRAYS = ("f_xy", "f_observed", "f_f0", "f_span", "f_dense_base", "f_dense", "s_fuid")
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
+
+
+def history_only(manifest: dict) -> bool:
+    """True for a derived set whose tracks hold only the windows' history (futures in the base set)."""
+    return manifest.get("missing", {}).get("layout") == "history"
+
+
+def _index(tr: pl.DataFrame, row0: int, uid0: int, dense0: int):
+    """Tracks (scene, agent; rows sorted by frame) of ``tr`` with their uid, and the dense (track, frame) -> row table."""
+    tracks = tr.group_by("scene", "agent", maintain_order=True).agg(
+        f0=pl.col("frame").min(), f1=pl.col("frame").max(), n=pl.len()
+    ).with_row_index("uid", offset=uid0)
+    frame = tr["frame"].to_numpy()
+    n = tracks["n"].to_numpy()
+    base = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+    f0 = tracks["f0"].to_numpy()
+    span = tracks["f1"].to_numpy() - f0 + 1
+    dense_base = np.concatenate([[0], np.cumsum(span)[:-1]]).astype(np.int64)
+    dense = np.full(int(span.sum()), -1, dtype=np.int64)
+    owner = np.repeat(np.arange(len(n)), n)
+    dense[dense_base[owner] + frame - f0[owner]] = np.arange(tr.height) + row0
+    return tracks, base + row0, f0.astype(np.int64), span.astype(np.int64), dense_base + dense0, dense
+
+
+def _futures(base_dir: Path, c: dict, sa: pl.DataFrame, row0: int, uid0: int, dense0: int):
+    """The observed base rows of the targets of derived samples ``sa``: index arrays and each sample's track uid."""
+    path = base_dir / c["base"]["tracks"]
+    if store.parquet_key(path) != c["base"]["key"]:
+        raise ValueError(f"{path}: missing or not the base tracks this missing-frame set was derived from; "
+                         "rerun mftraj make-missing")
+    base_scene = pl.col("scene").str.replace(r"@\d+$", "")
+    targets = sa.select(base_scene, "agent").unique()
+    tr = (pl.read_parquet(path, columns=["scene", "agent", "frame", "x", "y", "observed"])
+          .filter(pl.col("observed")).join(targets, on=["scene", "agent"], how="semi", maintain_order="left"))
+    tracks, _, f0, span, dense_base, dense = _index(tr, row0, uid0, dense0)
+    fuid = sa.select(base_scene, "agent").join(tracks.select("scene", "agent", "uid"), on=["scene", "agent"],
+                                               how="left", maintain_order="left")
+    return tr.height, {"f_xy": tr.select("x", "y").to_numpy().astype(np.float64),
+                       "f_observed": np.ones(tr.height, np.bool_), "f_f0": f0, "f_span": span,
+                       "f_dense_base": dense_base, "f_dense": dense,
+                       "s_fuid": fuid["uid"].fill_null(-1).to_numpy().astype(np.int64)}
 
 
 def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
@@ -47,24 +91,15 @@ def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
     tmp = folder.with_name(f"{folder.name}{store.TMP_MARK}{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS}
-    row0 = uid0 = dense0 = 0
+    derived = history_only(manifest)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS + (FUTURE_ARRAYS if derived else ())}
+    row0 = uid0 = dense0 = frow0 = fuid0 = fdense0 = 0
     for c in manifest["chunks"]:
-        tr = pl.read_parquet(out_dir / c["outputs"]["tracks"], columns=["scene", "agent", "frame", "x", "y", "available", "observed"])
+        cols = ["scene", "agent", "frame", "x", "y"] + ([] if derived else ["available", "observed"])
+        tr = pl.read_parquet(out_dir / c["outputs"]["tracks"], columns=cols)
         fe = pl.read_parquet(out_dir / c["outputs"]["features"], columns=FEATURE_COLUMNS)
         sa = pl.read_parquet(out_dir / c["outputs"]["samples"])
-        tracks = tr.group_by("scene", "agent", maintain_order=True).agg(
-            f0=pl.col("frame").min(), f1=pl.col("frame").max(), n=pl.len()
-        ).with_row_index("uid", offset=uid0)
-        frame = tr["frame"].to_numpy()
-        n = tracks["n"].to_numpy()
-        base = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
-        f0 = tracks["f0"].to_numpy()
-        span = tracks["f1"].to_numpy() - f0 + 1
-        dense_base = np.concatenate([[0], np.cumsum(span)[:-1]]).astype(np.int64)
-        dense = np.full(int(span.sum()), -1, dtype=np.int64)
-        owner = np.repeat(np.arange(len(n)), n)
-        dense[dense_base[owner] + frame - f0[owner]] = np.arange(tr.height) + row0
+        tracks, base, f0, span, dense_base, dense = _index(tr, row0, uid0, dense0)
         uid_of = tracks.select("scene", "agent", "uid")
         s = sa.join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
         nb = (sa.select("scene", pl.col("neighbours").alias("agent")).with_row_index("i").explode("agent")
@@ -77,16 +112,22 @@ def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
             i = nb["i"].to_numpy()
             slot = nb.with_columns(k=pl.int_range(pl.len()).over("i"))["k"].to_numpy()
             s_nb[i, slot] = nb["uid"].to_numpy()
-        parts["frame"].append(frame.astype(np.int64))
+        if not derived:  # a derived window's rows are all available at its t and never scored
+            parts["frame"].append(tr["frame"].to_numpy().astype(np.int64))
+            parts["available"].append(tr["available"].to_numpy().astype(np.int64))
+            parts["observed"].append(tr["observed"].to_numpy())
         parts["xy"].append(tr.select("x", "y").to_numpy().astype(np.float64))
-        parts["available"].append(tr["available"].to_numpy().astype(np.int64))
-        parts["observed"].append(tr["observed"].to_numpy())
         parts["feat"].append(fe.to_numpy().astype(np.float32))
-        parts["t_base"].append(base + row0)
-        parts["t_f0"].append(f0.astype(np.int64))
-        parts["t_span"].append(span.astype(np.int64))
-        parts["t_dense"].append(dense_base + dense0)
+        parts["t_base"].append(base)
+        parts["t_f0"].append(f0)
+        parts["t_span"].append(span)
+        parts["t_dense"].append(dense_base)
         parts["dense"].append(dense)
+        if derived:
+            n_rows, fut = _futures(out_dir / manifest["base"]["folder"], c, sa, frow0, fuid0, fdense0)
+            for k, v in fut.items():
+                parts[k].append(v)
+            frow0, fuid0, fdense0 = frow0 + n_rows, fuid0 + len(fut["f_f0"]), fdense0 + fut["f_dense"].size
         parts["s_uid"].append(s["uid"].to_numpy().astype(np.int64))
         parts["s_t"].append(sa["frame"].to_numpy().astype(np.int64))
         parts["s_split"].append(sa["split"].replace_strict(SPLIT_CODES, return_dtype=pl.Int8).to_numpy())
@@ -117,10 +158,16 @@ def _row(uid, frame, t_f0, t_span, t_dense, dense):
 
 
 @njit(cache=True, parallel=True)
-def _gather(agents, t, arrays, mean, std, rotate, heading, H, F, hist, disp, rel, feat, mask, fut, fut_mask, origin,
-            rotation):
-    """Fill one batch in place; each sample b writes only its own slices (any thread count)."""
-    _, xy, available, observed, feats, t_f0, t_span, t_dense, dense = arrays
+def _gather(agents, fuid, t, arrays, future, causal, mean, std, rotate, heading, H, F, hist, disp, rel, feat, mask,
+            fut, fut_mask, origin, rotation):
+    """Fill one batch in place; each sample b writes only its own slices (any thread count).
+
+    ``future`` indexes the rows the targets' futures are read from (track ``fuid[b]``): the same
+    arrays as the history for a preprocessed folder, the base set's for a derived one, where
+    ``causal`` is False because every window row is available at the window's t.
+    """
+    xy, available, feats, t_f0, t_span, t_dense, dense = arrays
+    f_xy, f_observed, f_f0, f_span, f_dense_base, f_dense = future
     B, A = agents.shape
     for b in prange(B):
         tb = t[b]
@@ -132,9 +179,9 @@ def _gather(agents, t, arrays, mean, std, rotate, heading, H, F, hist, disp, rel
             r1 = -1
             for k in range(heading, 0, -1):
                 r1 = _row(agents[b, 0], tb - k, t_f0, t_span, t_dense, dense)
-                if r1 >= 0 and available[r1] <= tb:
+                if r1 >= 0 and (not causal or available[r1] <= tb):
                     break
-            if r1 >= 0 and available[r1] <= tb:
+            if r1 >= 0 and (not causal or available[r1] <= tb):
                 dx, dy = ox - xy[r1, 0], oy - xy[r1, 1]
                 n = np.sqrt(dx * dx + dy * dy)
                 if n > 1e-3:
@@ -144,7 +191,7 @@ def _gather(agents, t, arrays, mean, std, rotate, heading, H, F, hist, disp, rel
         for ai in range(A):
             for h in range(H):
                 r = _row(agents[b, ai], tb - H + 1 + h, t_f0, t_span, t_dense, dense)
-                if r < 0 or available[r] > tb:
+                if r < 0 or (causal and available[r] > tb):
                     continue
                 mask[b, ai, h] = True
                 px, py = xy[r, 0] - ox, xy[r, 1] - oy
@@ -161,10 +208,10 @@ def _gather(agents, t, arrays, mean, std, rotate, heading, H, F, hist, disp, rel
                     rel[b, ai, h, 0] = hist[b, ai, h, 0] - hist[b, 0, h, 0]
                     rel[b, ai, h, 1] = hist[b, ai, h, 1] - hist[b, 0, h, 1]
         for f in range(F):
-            r = _row(agents[b, 0], tb + 1 + f, t_f0, t_span, t_dense, dense)
-            if r >= 0 and observed[r]:
+            r = _row(fuid[b], tb + 1 + f, f_f0, f_span, f_dense_base, f_dense)
+            if r >= 0 and f_observed[r]:
                 fut_mask[b, f] = True
-                px, py = xy[r, 0] - ox, xy[r, 1] - oy
+                px, py = f_xy[r, 0] - ox, f_xy[r, 1] - oy
                 fut[b, f, 0] = px * c + py * s
                 fut[b, f, 1] = -px * s + py * c
 
@@ -197,10 +244,13 @@ class ShardReader:
         folder = self.out_dir / "reader" / key
         if not (folder / "s_nb.npy").exists():
             _build(self.out_dir, m, folder)
-        a = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in ARRAYS}
+        self.derived = history_only(m)
+        a = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in ARRAYS + (FUTURE_ARRAYS if self.derived else ())}
         self.a = a
-        self._arrays = tuple(np.asarray(a[k]) for k in ("frame", "xy", "available", "observed", "feat",
-                                                        "t_f0", "t_span", "t_dense", "dense"))
+        self._arrays = tuple(np.asarray(a[k]) for k in ("xy", "available", "feat", "t_f0", "t_span", "t_dense", "dense"))
+        fut = FUTURE_ARRAYS[:-1] if self.derived else ("xy", "observed", "t_f0", "t_span", "t_dense", "dense")
+        self._future = tuple(np.asarray(a[k]) for k in fut)
+        self._fuid = a["s_fuid"] if self.derived else a["s_uid"]
         stats = m["feature_stats"]
         self.mean = np.asarray(stats["mean"], dtype=np.float32)
         self.std = np.asarray(stats["std"], dtype=np.float32)
@@ -226,7 +276,8 @@ class ShardReader:
             "mask": np.zeros((B, A, H), np.bool_), "fut": np.zeros((B, F, 2), np.float32),
             "fut_mask": np.zeros((B, F), np.bool_), "origin": np.zeros((B, 2)), "rotation": np.zeros((B, 2, 2)),
         }
-        _gather(agents, a["s_t"][idx], self._arrays, self.mean, self.std, self.rotate, self.protocol.heading_steps, H, F,
+        _gather(agents, np.ascontiguousarray(self._fuid[idx]), a["s_t"][idx], self._arrays, self._future, not self.derived,
+                self.mean, self.std, self.rotate, self.protocol.heading_steps, H, F,
                 out["hist"], out["disp"], out["rel"], out["feat"], out["mask"], out["fut"], out["fut_mask"],
                 out["origin"], out["rotation"])
         out["agent_mask"] = agents >= 0

@@ -138,21 +138,20 @@ def test_nothing_after_t_is_used(which, argo_out, highway):
     out = argo_out if which == "argo" else highway
     tracks, samples, m = _base(out)
     pcfg = from_dict(PreprocessConfig, m["config"])
-    history, future = (20, 30) if which == "argo" else (16, 25)
+    history = 20 if which == "argo" else 16
     t0 = 19 if which == "argo" else int(samples["frame"].median())
     samples = samples.filter(pl.col("frame") <= t0)
     if which == "argo":
         samples = samples.filter(pl.col("scene").is_in(samples["scene"].unique().sort()[:40].implode()))
     cfg = MissingConfig(drop=5, seed=1)
-    a, _ = _window_block(tracks, samples, cfg, pcfg, history, future, m["rate_hz"])
+    a, _ = _window_block(tracks, samples, cfg, pcfg, history, m["rate_hz"])
     later = pl.col("frame") > t0
     shaken = tracks.with_columns(x=pl.when(later).then(pl.col("x") + 7.0).otherwise(pl.col("x")),
                                  y=pl.when(later).then(-pl.col("y")).otherwise(pl.col("y")))
-    b, _ = _window_block(shaken, samples, cfg, pcfg, history, future, m["rate_hz"])
-    fed = pl.col("available") <= pl.col("scene").str.split("@").list.last().cast(pl.Int64)
-    a_fed, b_fed = a.filter(fed), b.filter(fed)
-    assert a_fed.height > 1000 and a_fed.equals(b_fed)
-    assert (a.filter(~fed)["frame"] > a.filter(~fed)["scene"].str.split("@").list.last().cast(pl.Int64)).all()
+    b, _ = _window_block(shaken, samples, cfg, pcfg, history, m["rate_hz"])
+    # a derived set stores only what is fed (its windows' history); the futures stay in the base set
+    t = a["scene"].str.split("@").list.last().cast(pl.Int64)
+    assert a.height > 1000 and a.equals(b) and (a["available"] == t).all() and (a["frame"] <= t).all()
 
 
 def test_derived_argoverse_set(argo_out):
@@ -237,3 +236,87 @@ def test_robustness_table_and_plot(highway):
                          train_cfg=TrainConfig(epochs=1, batch_size=16), progress=False)
     assert (highway / "missing-drop2-random-seed0" / "runs" / "rb" / "best.pt").exists()
     assert per["rows"][0]["model_minFDE"] == res["rows"][0]["model_minFDE"]  # level 0 reuses the base run
+
+
+# ---- the history-only layout (version 2) feeds the model exactly what version 1 did --------------
+
+
+def _v1_window_block(tracks, samples, cfg, pcfg, history, future, rate_hz):
+    """Version 1's window rows, as main derived them: history rows plus each target's future rows,
+    with the base attributes, in the full track schema (the reference for the bit-for-bit test)."""
+    from mftraj.pipeline.features import FEATURE_COLUMNS
+    from mftraj.pipeline.missing import window_features, window_name
+    from mftraj.pipeline.schema import frame_time
+
+    attributes = ["dataset", "source_id", "agent_type", "role", "lane", "length", "width"]
+    windows = samples.select("scene", t="frame", agent="agent")
+    filled = drop_and_refill(window_rows(tracks, windows, history), cfg)
+    feats = window_features(filled, rate_hz, pcfg.features)
+    win = (
+        filled.join(tracks.select("scene", "agent", "frame", *attributes), on=["scene", "agent", "frame"], how="left")
+        .with_columns(lane=pl.when(pl.col("kept")).then(pl.col("lane")), available=pl.col("t"),
+                      scene=window_name(pl.col("scene"), pl.col("t")))
+        .rename({"kept": "observed"}).sort("scene", "agent", "frame")
+    )
+    win = pl.concat([win, feats.select(FEATURE_COLUMNS)], how="horizontal")
+    fut = (
+        windows.with_columns(frame=pl.int_ranges(pl.col("t") + 1, pl.col("t") + future + 1)).explode("frame")
+        .join(tracks.filter(pl.col("observed")).select("scene", "agent", "frame", "x", "y", "segment", *attributes),
+              on=["scene", "agent", "frame"])
+        .with_columns(*[pl.lit(0.0).alias(c) for c in FEATURE_COLUMNS], scene=window_name(pl.col("scene"), pl.col("t")),
+                      observed=pl.lit(True), available=pl.col("frame"))
+    )
+    out = pl.concat([win.drop("t"), fut.drop("t").select(win.drop("t").columns)], how="vertical_relaxed")
+    return out.with_columns(t=frame_time(pl.col("frame"), rate_hz)).sort("scene", "agent", "frame")
+
+
+def _v1_set(base_out, derived, dst, cfg):
+    """``derived`` rewritten in the version-1 layout (every window's futures inline) under ``dst``."""
+    import json
+
+    from mftraj.pipeline.features import FEATURE_COLUMNS
+    from mftraj.pipeline.samples import resolve
+    from mftraj.pipeline.schema import TRACK_SCHEMA
+    from mftraj.pipeline.stages import store
+
+    base = json.loads((base_out / "manifest.json").read_text())
+    m = json.loads((derived / "manifest.json").read_text())
+    pcfg = from_dict(PreprocessConfig, base["config"])
+    proto = resolve(pcfg.samples, base["dataset"], base["rate_hz"])
+    by_name = {c["name"]: c for c in base["chunks"]}
+    chunks = []
+    for c in m["chunks"]:
+        tracks = pl.read_parquet(base_out / by_name[c["name"]]["outputs"]["tracks"])
+        samples = pl.read_parquet(derived / c["outputs"]["samples"])
+        rows = _v1_window_block(tracks, samples.with_columns(pl.col("scene").str.replace(r"@\d+$", "")), cfg, pcfg,
+                                proto.history, proto.future, base["rate_hz"])
+        keys = {st: f"v1-{k}" for st, k in c["keys"].items()}
+        store.write_parquet(rows.select([pl.col(k).cast(v) for k, v in TRACK_SCHEMA.items()]), dst / c["outputs"]["tracks"], keys["tracks"])
+        store.write_parquet(rows.select("scene", "agent", "frame", "available", *[pl.col(f).cast(pl.Float32) for f in FEATURE_COLUMNS]),
+                            dst / c["outputs"]["features"], keys["features"])
+        store.write_parquet(samples, dst / c["outputs"]["samples"], keys["samples"])
+        chunks.append({**c, "keys": keys})
+    missing = {k: v for k, v in m["missing"].items() if k != "layout"}
+    store.atomic_write_json(dst / "manifest.json", {**m, "chunks": chunks, "missing": {**missing, "version": 1}})
+    return dst
+
+
+@pytest.mark.parametrize("which", ["argo", "highway"])
+def test_history_only_layout_gives_the_same_batches(which, argo_out, highway, tmp_path):
+    from mftraj.model.reader import ShardReader
+
+    out = argo_out if which == "argo" else highway
+    cfg = MissingConfig(drop=5, seed=4, pattern="random" if which == "argo" else "burst", splits=("val", "test"))
+    folder = run_make_missing(out, cfg, progress=False)["folder"]
+    new, old = ShardReader(folder), ShardReader(_v1_set(out, folder, tmp_path / "v1", cfg))
+    assert new.derived and not old.derived and new.n_samples == old.n_samples > 50
+    # the new layout stores no future rows: the windows' rows are their history only
+    n_new = sum(pl.scan_parquet(folder / c["outputs"]["tracks"]).select(pl.len()).collect().item() for c in new.manifest["chunks"])
+    assert n_new == len(new.a["xy"]) < len(old.a["xy"])
+    idx = np.arange(new.n_samples)
+    for lo in range(0, len(idx), 97):
+        a, b = new.batch(idx[lo : lo + 97]), old.batch(idx[lo : lo + 97])
+        assert a.keys() == b.keys()
+        for k in a:
+            assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
+        assert b["fut_mask"].any() and b["mask"].any()

@@ -4,11 +4,15 @@ The derived set lives in ``OUT_DIR/missing-drop{K}-{pattern}-seed{S}[-splits]/``
 layout of a preprocessed folder (``manifest.json``, ``tracks/``, ``features/``, ``samples/``),
 so ``mftraj train`` and ``mftraj evaluate`` take it as it is. Its scenes are windows
 (``<scene>@<t>``, see :mod:`mftraj.pipeline.missing`): each holds the refilled rows of every
-agent seen in that window, plus the observed future of the window's targets (scored, never fed).
+agent seen in that window and their recomputed features. That is all the drop changes, so it is
+all that is stored: the targets' observed futures (scored, never fed) and the agents' attributes
+are the base set's, and the batch reader reads the futures from ``..`` (``manifest["base"]``).
+The derived ``tracks`` files hold only ``WINDOW_COLUMNS``; the ``features`` files only the
+criteria, row for row in the order of ``tracks``.
 
 Storage stays bounded because windows, not samples, are stored: all targets at one (scene, t)
-share one window, so a highway recording costs about H + F times its own rows (16 history and 25
-future steps) whatever its number of targets per frame. Each chunk is processed in blocks of windows and
+share one window, so a highway recording costs about H times its own rows (16 history steps)
+whatever its number of targets per frame. Each chunk is processed in blocks of windows and
 streamed to disk, so memory does not grow with the recording either.
 
 The samples keep their base identity (target, t, split, neighbour list), so the drop levels are
@@ -29,13 +33,14 @@ from ...config import MissingConfig, PreprocessConfig, config_hash, from_dict, t
 from ..features import FEATURE_COLUMNS, KERNEL_VERSION
 from ..missing import drop_and_refill, window_features, window_name, window_rows
 from ..samples import resolve
-from ..schema import TRACK_SCHEMA, frame_time
 from . import store
 from .manifest import MANIFEST, collect_garbage, read_manifest
 
-MISSING_VERSION = 1
+# 2: windows hold only their history rows; futures and attributes are read from the base set
+MISSING_VERSION = 2
 STAGES = ("tracks", "features", "samples")
-ATTRIBUTES = ["dataset", "source_id", "agent_type", "role", "lane", "length", "width"]
+WINDOW_COLUMNS = {"scene": pl.String(), "agent": pl.Int64(), "frame": pl.Int64(), "x": pl.Float64(),
+                  "y": pl.Float64(), "observed": pl.Boolean(), "available": pl.Int64(), "segment": pl.Int32()}
 
 
 def find_out_dir(given: Path | None, cwd: Path | None = None) -> Path:
@@ -51,32 +56,24 @@ def find_out_dir(given: Path | None, cwd: Path | None = None) -> Path:
 
 
 def _window_block(tracks: pl.DataFrame, samples: pl.DataFrame, cfg: MissingConfig, pcfg: PreprocessConfig,
-                  history: int, future: int, rate_hz: float) -> tuple[pl.DataFrame, dict]:
-    """Derived track rows (with their features) of the windows of ``samples``, sorted by (scene, agent, frame)."""
+                  history: int, rate_hz: float) -> tuple[pl.DataFrame, dict]:
+    """The refilled history rows (with their features) of the windows of ``samples``, sorted by (scene, agent, frame).
+
+    Only what the drop changes is returned: each window's positions and recomputed features. The
+    targets' futures and the agents' attributes are the base set's and are read from there.
+    """
     windows = samples.select("scene", t="frame", agent="agent")
     rows = window_rows(tracks, windows, history)
     filled = drop_and_refill(rows, cfg)
     feats = window_features(filled, rate_hz, pcfg.features)
-    attrs = tracks.select("scene", "agent", "frame", *ATTRIBUTES)
-    win = (
-        filled.join(attrs, on=["scene", "agent", "frame"], how="left")
-        .with_columns(lane=pl.when(pl.col("kept")).then(pl.col("lane")), available=pl.col("t"),
-                      scene=window_name(pl.col("scene"), pl.col("t")))
+    out = (
+        filled.with_columns(available=pl.col("t"), scene=window_name(pl.col("scene"), pl.col("t")))
         .rename({"kept": "observed"})
+        .drop("t")
         .sort("scene", "agent", "frame")
     )
-    win = pl.concat([win, feats.select(FEATURE_COLUMNS)], how="horizontal")  # same order (both sorted)
-    # the observed future of each window's targets: what a sample is scored on, never fed to it
-    fut = (
-        windows.with_columns(frame=pl.int_ranges(pl.col("t") + 1, pl.col("t") + future + 1)).explode("frame")
-        .join(tracks.filter(pl.col("observed")).select("scene", "agent", "frame", "x", "y", "segment", *ATTRIBUTES),
-              on=["scene", "agent", "frame"])
-        .with_columns(*[pl.lit(0.0).alias(c) for c in FEATURE_COLUMNS], scene=window_name(pl.col("scene"), pl.col("t")),
-                      observed=pl.lit(True), available=pl.col("frame"))
-    )
-    out = pl.concat([win.drop("t"), fut.drop("t").select(win.drop("t").columns)], how="vertical_relaxed")
-    out = out.with_columns(t=frame_time(pl.col("frame"), rate_hz)).sort("scene", "agent", "frame")
-    n_obs = rows.group_by("scene", "t", "agent").agg(n=pl.len(), e=(~(pl.col("is_target") & (pl.col("frame") == pl.col("t")))).sum())
+    out = pl.concat([out, feats.select(FEATURE_COLUMNS)], how="horizontal")  # same order (both sorted)
+    n_obs = rows.group_by("scene", "t", "agent").agg(e=(~(pl.col("is_target") & (pl.col("frame") == pl.col("t")))).sum())
     stats = {"windows": int(windows.select("scene", "t").n_unique()), "agent_windows": n_obs.height,
              "dropped_rows": int(rows.height - filled["kept"].sum()),
              "short_agent_windows": int((n_obs["e"] < cfg.drop).sum())}
@@ -84,7 +81,7 @@ def _window_block(tracks: pl.DataFrame, samples: pl.DataFrame, cfg: MissingConfi
 
 
 def _chunk(out_dir: Path, dst: Path, c: dict, cfg: MissingConfig, pcfg: PreprocessConfig, keys: dict,
-           history: int, future: int, rate_hz: float, block_windows: int) -> dict | None:
+           history: int, rate_hz: float, block_windows: int) -> dict | None:
     """Derive one chunk (streamed in blocks of windows); its record, or None if it has no samples to derive."""
     paths = {st: dst / st / f"{c['name']}-{keys[st][:12]}.parquet" for st in STAGES}
     if all(store.is_current(paths[st], keys[st]) for st in STAGES):
@@ -92,7 +89,7 @@ def _chunk(out_dir: Path, dst: Path, c: dict, cfg: MissingConfig, pcfg: Preproce
     samples = pl.read_parquet(out_dir / c["outputs"]["samples"]).filter(pl.col("split").is_in(list(cfg.splits)))
     if samples.height == 0:
         return None
-    tracks = pl.read_parquet(out_dir / c["outputs"]["tracks"])
+    tracks = pl.read_parquet(out_dir / c["outputs"]["tracks"], columns=["scene", "agent", "frame", "x", "y", "segment", "observed"])
     samples = samples.with_columns(_w=window_name(pl.col("scene"), pl.col("frame"))).sort("_w", "agent")
     names = samples["_w"].unique(maintain_order=True)
     totals = {"windows": 0, "agent_windows": 0, "dropped_rows": 0, "short_agent_windows": 0, "rows": 0}
@@ -100,19 +97,20 @@ def _chunk(out_dir: Path, dst: Path, c: dict, cfg: MissingConfig, pcfg: Preproce
             store.ParquetStream(paths["features"], keys["features"]) as fw:
         for b in range(0, len(names), block_windows):
             block = samples.filter(pl.col("_w").is_in(names[b : b + block_windows].implode()))
-            lo, hi = int(block["frame"].min()) - history + 1, int(block["frame"].max()) + future
+            lo, hi = int(block["frame"].min()) - history + 1, int(block["frame"].max())
             part = tracks.filter(pl.col("scene").is_in(block["scene"].unique().implode())
                                  & pl.col("frame").is_between(lo, hi))
-            rows, stats = _window_block(part, block.drop("_w"), cfg, pcfg, history, future, rate_hz)
-            tw.write(rows.select([pl.col(k).cast(v) for k, v in TRACK_SCHEMA.items()]))
-            fw.write(rows.select("scene", "agent", "frame", "available",
-                                 *[pl.col(f).cast(pl.Float32) for f in FEATURE_COLUMNS]))
+            rows, stats = _window_block(part, block.drop("_w"), cfg, pcfg, history, rate_hz)
+            tw.write(rows.select([pl.col(k).cast(v) for k, v in WINDOW_COLUMNS.items()]))
+            fw.write(rows.select([pl.col(f).cast(pl.Float32) for f in FEATURE_COLUMNS]))
             for k, v in stats.items():
                 totals[k] += v
             totals["rows"] += rows.height
     derived = samples.with_columns(scene=pl.col("_w")).drop("_w").sort("scene", "agent", "frame")
     counts = derived.group_by("split").len().sort("split")
     record = {"name": c["name"], "keys": keys, "outputs": {st: str(p.relative_to(dst)) for st, p in paths.items()},
+              # where the reader finds the targets' futures (relative to the base folder)
+              "base": {"tracks": c["outputs"]["tracks"], "key": c["keys"]["tracks"]},
               "samples": {r["split"]: r["len"] for r in counts.iter_rows(named=True)}, **totals}
     store.write_parquet(derived, paths["samples"], keys["samples"], record)
     return {**record, "computed": True}
@@ -142,7 +140,7 @@ def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True, b
         key = config_hash("missing", MISSING_VERSION, KERNEL_VERSION, to_dict(cfg), to_dict(pcfg.features),
                           proto.history, proto.future, c["keys"]["tracks"], c["keys"]["samples"])
         keys = {st: config_hash(key, st) for st in STAGES}
-        rec = _chunk(out_dir, dst, c, cfg, pcfg, keys, proto.history, proto.future, base["rate_hz"], block_windows)
+        rec = _chunk(out_dir, dst, c, cfg, pcfg, keys, proto.history, base["rate_hz"], block_windows)
         if rec is not None:
             computed += rec.pop("computed")
             chunks.append(rec)
@@ -151,7 +149,7 @@ def run_make_missing(out_dir: Path, cfg: MissingConfig, progress: bool = True, b
     manifest = {
         "dataset": base["dataset"], "rate_hz": base["rate_hz"], "config": base["config"],
         "config_hash": base["config_hash"], "mftraj_version": __version__, "base": {"folder": "..", "plan_key": base["plan_key"]},
-        "missing": {**to_dict(cfg), "version": MISSING_VERSION, "history": proto.history},
+        "missing": {**to_dict(cfg), "version": MISSING_VERSION, "history": proto.history, "layout": "history"},
         "stages": {st: {"folder": st, "version": MISSING_VERSION} for st in STAGES},
         "chunks": chunks, "n_chunks": len(chunks), "feature_stats": base["feature_stats"],
     }
