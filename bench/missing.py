@@ -1,15 +1,20 @@
-"""Speed and size of ``mftraj make-missing`` against the naive per-sample derivation.
+"""Size and speed of ``mftraj make-missing``: the version-1 layout (main before issue 13) against ours.
 
-Ours derives one window per (scene, t), shared by every target at that t. The naive alternative
-derives each sample on its own (the same drop, refill and graph code, called once per sample),
-which is what a per-sample data loader would do. Both run side by side on the same windows.
+Version 1 stored every window's future rows again and its reader arrays held all of them; ours
+stores only what the drop changes (each window's refilled history and its features) and reads the
+futures from the base set. Both derive the same ``--drop 5`` set from the same preprocessed folder,
+each in its own process, alternating old and new ``--repeat`` times (the machine is shared). The
+old code is imported from ``--old`` (default ``/work/base-pp``, a folder whose ``mftraj`` is that
+checkout).
 
-    python bench/missing.py --quick      # the real Argoverse folder only (< 1 min)
-    python bench/missing.py              # + one generated full-scale NGSIM recording (~10 min)
+    python bench/missing.py --quick            # the real Argoverse folder only (< 2 min)
+    python bench/missing.py                    # + one generated full-scale NGSIM recording
+    python bench/missing.py --recording-s 120  # the same traffic, a 2-minute recording
 
-Prints wall time, rows and bytes of each derived set, the size extrapolated to full NGSIM (the
-six 15-minute US-101 and I-80 recordings), and last ``ratio vs naive: N`` (per-window cost of
-the naive derivation over ours, on the highway recording when it runs, else Argoverse).
+Prints per set and layout: derivation seconds, reader build seconds, MB on disk of the derived
+set and of its reader arrays; then the disk of the paper's four drop levels (3, 5, 8, 10) on full
+NGSIM (six 15-minute recordings), scaled from the recording measured. ``--naive`` adds the
+per-sample derivation (what a per-sample loader would do) against ours on a few windows.
 """
 
 import os
@@ -18,49 +23,93 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import dataclasses
-import shutil
+import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import polars as pl
-from mftraj.config import MissingConfig, PreprocessConfig, SamplesConfig, from_dict
-from mftraj.pipeline.samples import resolve
-from mftraj.pipeline.stages.make_missing import _window_block, run_make_missing
-from mftraj.pipeline.stages.manifest import read_manifest
-from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
-
 ROOT = Path(__file__).resolve().parents[1]
 ARGO = ROOT.parent / "shared" / "data" / "argoverse1"
 TMP = Path(tempfile.gettempdir())
+FOLDER = "missing-drop5-random-seed0"
+
+# run in a child process with either checkout on PYTHONPATH: derive, then build the reader arrays
+CHILD = r"""
+import json, shutil, sys, time
+from pathlib import Path
+from mftraj.config import MissingConfig
+try:
+    from mftraj.pipeline.stages.make_missing import run_make_missing
+except ImportError:  # the layout before the re-layout
+    from mftraj.pipeline.make_missing import run_make_missing
+from mftraj.model.reader import ShardReader
+out = Path(sys.argv[1])
+shutil.rmtree(out / sys.argv[2], ignore_errors=True)
+t0 = time.perf_counter()
+res = run_make_missing(out, MissingConfig(drop=5), progress=False)
+t1 = time.perf_counter()
+r = ShardReader(res["folder"])
+t2 = time.perf_counter()
+size = lambda ps: sum(p.stat().st_size for p in ps)
+f = res["folder"]
+print(json.dumps({"derive": t1 - t0, "reader": t2 - t1, "samples": int(r.n_samples),
+                  "set": size(p for st in ("tracks", "features", "samples") for p in (f / st).glob("*.parquet")),
+                  "arrays": size((f / "reader").rglob("*.npy"))}))
+"""
 
 
-def folder_bytes(folder: Path) -> int:
-    return sum(p.stat().st_size for st in ("tracks", "features", "samples") for p in (folder / st).glob("*.parquet"))
+def old_view(out: Path) -> Path:
+    """A folder whose stage folders link to ``out``'s, so the old code's derived set does not overwrite ours."""
+    view = out.with_name(out.name + "-v1")
+    view.mkdir(exist_ok=True)
+    for name in ("manifest.json", "tracks", "features", "samples"):
+        if not (view / name).exists():
+            (view / name).symlink_to(out / name)
+    return view
 
 
-def derive(out: Path, cfg: MissingConfig) -> dict:
-    shutil.rmtree(out / cfg.folder, ignore_errors=True)
-    t0 = time.perf_counter()
-    res = run_make_missing(out, cfg, progress=False)
-    wall = time.perf_counter() - t0
-    m = res["manifest"]
-    return {"wall": wall, "rows": sum(c["rows"] for c in m["chunks"]), "windows": sum(c["windows"] for c in m["chunks"]),
-            "samples": sum(sum(c["samples"].values()) for c in m["chunks"]), "bytes": folder_bytes(res["folder"])}
+def derive(out: Path, pythonpath: str) -> dict:
+    env = {**os.environ, "PYTHONPATH": pythonpath}
+    p = subprocess.run([sys.executable, "-c", CHILD, str(out), FOLDER], env=env, capture_output=True, text=True)
+    if p.returncode:
+        sys.exit(f"derivation in {out} with PYTHONPATH={pythonpath} failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def side_by_side(out: Path, cfg: MissingConfig, n_windows: int) -> tuple[float, float, int]:
-    """Seconds for the first ``n_windows`` windows of chunk 0: ours (one call) and naive (one per sample)."""
+def compare(name: str, out: Path, old_pp: str, repeat: int) -> dict:
+    ours = os.environ.get("PYTHONPATH", "")
+    runs = {"old": [], "new": []}
+    for _ in range(repeat):  # alternate, so both see the same load on a shared machine
+        runs["old"].append(derive(old_view(out), old_pp))
+        runs["new"].append(derive(out, ours))
+    print(f"\n{name} ({runs['new'][0]['samples']:,} samples), make-missing --drop 5:")
+    print(f"  {'layout':<22} {'derive s':>16} {'reader s':>9} {'set MB':>9} {'arrays MB':>10} {'total MB':>9}")
+    for k, label in (("old", "v1 (futures inline)"), ("new", "v2 (history only)")):
+        r = runs[k]
+        times = " / ".join(f"{x['derive']:.1f}" for x in r)
+        print(f"  {label:<22} {times:>16} {min(x['reader'] for x in r):>9.1f} "
+              f"{r[-1]['set'] / 1e6:>9.1f} {r[-1]['arrays'] / 1e6:>10.1f} {(r[-1]['set'] + r[-1]['arrays']) / 1e6:>9.1f}")
+    return runs
+
+
+def naive(out: Path, n_windows: int) -> None:
+    """Seconds for the first ``n_windows`` windows of chunk 0: ours (one call) and one call per sample."""
+    import polars as pl
+    from mftraj.config import MissingConfig, PreprocessConfig, from_dict
+    from mftraj.pipeline.samples import resolve
+    from mftraj.pipeline.stages.make_missing import _window_block
+    from mftraj.pipeline.stages.manifest import read_manifest
+
     m = read_manifest(out)
     pcfg = from_dict(PreprocessConfig, m["config"])
     proto = resolve(pcfg.samples, m["dataset"], m["rate_hz"])
     c = m["chunks"][0]
     tracks = pl.read_parquet(out / c["outputs"]["tracks"])
     samples = pl.read_parquet(out / c["outputs"]["samples"]).sort("scene", "frame", "agent")
-    keys = samples.select("scene", "frame").unique(maintain_order=True).head(n_windows)
-    samples = samples.join(keys, on=["scene", "frame"], how="semi")
-    args = (cfg, pcfg, proto.history, proto.future, m["rate_hz"])
+    samples = samples.join(samples.select("scene", "frame").unique(maintain_order=True).head(n_windows), on=["scene", "frame"], how="semi")
+    args = (MissingConfig(drop=5), pcfg, proto.history, m["rate_hz"])
     _window_block(tracks, samples.head(2), *args)  # compile / warm up
     t0 = time.perf_counter()
     _window_block(tracks, samples, *args)
@@ -68,46 +117,48 @@ def side_by_side(out: Path, cfg: MissingConfig, n_windows: int) -> tuple[float, 
     t0 = time.perf_counter()
     for i in range(samples.height):
         s = samples[i]
-        part = tracks.filter((pl.col("scene") == s["scene"][0])
-                             & pl.col("frame").is_between(s["frame"][0] - proto.history + 1, s["frame"][0] + proto.future))
+        part = tracks.filter((pl.col("scene") == s["scene"][0]) & pl.col("frame").is_between(s["frame"][0] - proto.history + 1, s["frame"][0]))
         _window_block(part, s, *args)
-    naive = time.perf_counter() - t0
-    return ours, naive, samples.height
-
-
-def report(name: str, r: dict) -> None:
-    print(f"{name}: make-missing --drop 5 in {r['wall']:.1f} s: {r['windows']:,} windows, {r['samples']:,} samples, "
-          f"{r['rows']:,} rows, {r['bytes'] / 1e6:.1f} MB on disk")
+    print(f"  {n_windows} windows ({samples.height} samples): ours {ours:.2f} s, naive per sample {time.perf_counter() - t0:.2f} s")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the Argoverse folder only")
+    ap.add_argument("--recording-s", type=float, default=900.0, help="length of the generated NGSIM recording")
+    ap.add_argument("--repeat", type=int, default=2, help="alternating old/new derivations per set")
+    ap.add_argument("--old", default="/work/base-pp", help="PYTHONPATH of the version-1 checkout")
+    ap.add_argument("--naive", action="store_true", help="also time the per-sample derivation")
     args = ap.parse_args()
-    cfg = MissingConfig(drop=5)
+    from mftraj.config import PreprocessConfig, SamplesConfig
+    from mftraj.pipeline.stages.preprocess import run_preprocess
+    from mftraj.pipeline.synth.highway import PRESETS, run_synth
 
     argo = TMP / "mftraj-bench-missing-argo"
     if not (argo / "manifest.json").exists():
         run_preprocess("argoverse1", ARGO, argo, PreprocessConfig(samples=SamplesConfig(
             split="ordered", split_counts=(1000, 200), train_targets="moving")), progress=False)
-    report("argoverse (1,200 real scenarios)", derive(argo, cfg))
-    ours, naive, n = side_by_side(argo, cfg, 100)
-    print(f"argoverse, 100 windows ({n} samples): ours {ours:.2f} s, naive per sample {naive:.2f} s "
-          f"-> {naive / ours:.1f}x")
-    ratio = naive / ours
-    if not args.quick:
-        raw, out = TMP / "mftraj-bench-recording", TMP / "mftraj-bench-missing-ngsim"
-        if not any(raw.glob("*.txt")):
-            run_synth("ngsim", raw, dataclasses.replace(PRESETS["full"], n_recordings=1), layout="txt")
-        if not (out / "manifest.json").exists():
-            run_preprocess("ngsim", raw, out, PreprocessConfig(), workers=1, progress=False)
-        r = derive(out, cfg)
-        report("ngsim (one generated full-scale 15-min recording)", r)
-        print(f"full NGSIM (6 such recordings): ~{6 * r['bytes'] / 1e9:.1f} GB, ~{6 * r['wall'] / 60:.0f} min on this machine")
-        ours, naive, n = side_by_side(out, cfg, 5)
-        print(f"ngsim, 5 windows ({n} samples): ours {ours:.2f} s, naive per sample {naive:.2f} s -> {naive / ours:.1f}x")
-        ratio = naive / ours
-    print(f"ratio vs naive: {ratio:.0f}")
+    compare("argoverse (1,200 real scenarios)", argo, args.old, args.repeat)
+    if args.naive:
+        naive(argo, 100)
+    if args.quick:
+        return
+    tag = int(args.recording_s)
+    raw, out = TMP / f"mftraj-bench-recording-{tag}", TMP / f"mftraj-bench-missing-ngsim-{tag}"
+    if not any(raw.glob("*.txt")):
+        run_synth("ngsim", raw, dataclasses.replace(PRESETS["full"], n_recordings=1, duration_s=args.recording_s), layout="txt")
+    if not (out / "manifest.json").exists():
+        run_preprocess("ngsim", raw, out, PreprocessConfig(), workers=1, progress=False)
+    runs = compare(f"ngsim (one generated full-scale recording, {args.recording_s:.0f} s)", out, args.old, args.repeat)
+    if args.naive:
+        naive(out, 5)
+    # the derived set grows with the windows (one per frame) and the drop level barely changes it
+    scale = 6 * 900.0 / args.recording_s
+    for k, label in (("old", "v1"), ("new", "v2")):
+        r = runs[k][-1]
+        per = (r["set"] + r["arrays"]) * scale
+        print(f"projected full NGSIM (6 recordings), {label}: {per / 1e9:.1f} GB per drop level, "
+              f"{4 * per / 1e9:.1f} GB for drops 3, 5, 8, 10; derivation ~{min(x['derive'] for x in runs[k]) * scale / 60:.0f} min per level")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,10 @@ It then memory-maps them: a batch is gathered with vectorised lookups through a 
 (track, frame) -> row table, never with graph code or a Python loop over samples or agents.
 
 A sample sees a row only if ``available <= t`` (the causality rule of the pipeline), and its
-future only where the target was really observed.
+future only where the target was really observed. A derived missing-frame set (manifest
+``missing.layout == "history"``) holds only its windows' history rows, all available at the
+window's t; its targets' futures are indexed from the base set's tracks (``manifest["base"]``,
+observed rows of the targets only), so the batches equal those of a set that stored them inline.
 
 Batch (numpy; ``B`` samples, ``A`` agent slots, slot 0 the target; ``H`` history, ``F`` future):
 ``hist [B, A, H, 2]`` positions relative to the target at t (Argoverse: rotated so the target's
