@@ -50,10 +50,10 @@ shutil.rmtree(out / sys.argv[2], ignore_errors=True)
 t0 = time.perf_counter()
 res = run_make_missing(out, MissingConfig(drop=5), progress=False)
 t1 = time.perf_counter()
-r = ShardReader(res["folder"])
+f = res["folder"] if isinstance(res, dict) else res.folder  # the old code returns a dict
+r = ShardReader(f)
 t2 = time.perf_counter()
 size = lambda ps: sum(p.stat().st_size for p in ps)
-f = res["folder"]
 print(json.dumps({"derive": t1 - t0, "reader": t2 - t1, "samples": int(r.n_samples),
                   "set": size(p for st in ("tracks", "features", "samples") for p in (f / st).glob("*.parquet")),
                   "arrays": size((f / "reader").rglob("*.npy"))}))
@@ -97,19 +97,20 @@ def compare(name: str, out: Path, old_pp: str, repeat: int) -> dict:
 def naive(out: Path, n_windows: int) -> None:
     """Seconds for the first ``n_windows`` windows of chunk 0: ours (one call) and one call per sample."""
     import polars as pl
-    from mftraj.config import MissingConfig, PreprocessConfig, from_dict
+    from mftraj.config import MissingConfig
     from mftraj.pipeline.samples import resolve
     from mftraj.pipeline.stages.make_missing import _window_block
     from mftraj.pipeline.stages.manifest import read_manifest
 
     m = read_manifest(out)
-    pcfg = from_dict(PreprocessConfig, m["config"])
-    proto = resolve(pcfg.samples, m["dataset"], m["rate_hz"])
-    c = m["chunks"][0]
-    tracks = pl.read_parquet(out / c["outputs"]["tracks"])
-    samples = pl.read_parquet(out / c["outputs"]["samples"]).sort("scene", "frame", "agent")
-    samples = samples.join(samples.select("scene", "frame").unique(maintain_order=True).head(n_windows), on=["scene", "frame"], how="semi")
-    args = (MissingConfig(drop=5), pcfg, proto.history, m["rate_hz"])
+    pcfg = m.preprocess_config
+    proto = resolve(pcfg.samples, m.dataset, m.rate_hz)
+    c = m.chunks[0]
+    tracks = pl.read_parquet(c.path(out, "tracks"))
+    samples = pl.read_parquet(c.path(out, "samples")).sort("scene", "frame", "agent")
+    keys = samples.select("scene", "frame").unique(maintain_order=True).head(n_windows)
+    samples = samples.join(keys, on=["scene", "frame"], how="semi")
+    args = (MissingConfig(drop=5), pcfg, proto.history, m.rate_hz)
     _window_block(tracks, samples.head(2), *args)  # compile / warm up
     t0 = time.perf_counter()
     _window_block(tracks, samples, *args)
@@ -132,7 +133,7 @@ def main() -> None:
     args = ap.parse_args()
     from mftraj.config import PreprocessConfig, SamplesConfig
     from mftraj.pipeline.stages.preprocess import run_preprocess
-    from mftraj.pipeline.synth.highway import PRESETS, run_synth
+    from mftraj.pipeline.synth import PRESETS, run_synth
 
     argo = TMP / "mftraj-bench-missing-argo"
     if not (argo / "manifest.json").exists():

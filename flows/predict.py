@@ -5,7 +5,8 @@ data, with the options recorded in the checkpoint, into a working folder (tempor
 ``work_dir`` is given, where it is cached like any preprocessed folder). Features are standardised
 with the checkpoint's training statistics. Every sample of every split is predicted (Argoverse:
 the AGENT of each scenario). Positions are written in the scene's own frame (Argoverse: the city
-frame; highway data: the canonical metric road frame), one row per target, mode and future step.
+frame; highway data: the canonical metric road frame), one row per target, mode and future step,
+with the mode's ``probability`` (the score head's softmax; 1 for a one-mode model) on each row.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import polars as pl
 import torch
 
 from ..config import PreprocessConfig, from_dict
+from ..model.device import resolve_device
 from ..model.model import MFTraj
 from ..model.reader import ShardReader
 from ..model.train import load_checkpoint, model_predictor
@@ -30,7 +32,7 @@ from ..pipeline.stages.preprocess import run_preprocess
 
 PREDICTION_SCHEMA = {"scene": pl.String, "agent": pl.Int64, "source_id": pl.String, "t_frame": pl.Int64,
                      "mode": pl.Int32, "step": pl.Int32, "frame": pl.Int64, "time_s": pl.Float64,
-                     "x": pl.Float64, "y": pl.Float64}
+                     "x": pl.Float64, "y": pl.Float64, "probability": pl.Float64}
 
 
 def load_for_predict(path: Path, device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
@@ -41,7 +43,7 @@ def load_for_predict(path: Path, device: str | torch.device = "cpu") -> tuple[MF
     model, ck = load_checkpoint(path, device)
     if "preprocess_config" not in ck:  # runs trained before the options were recorded: their folder has them
         m = read_manifest(path.parents[2])
-        ck = {**ck, "preprocess_config": m["config"], "feature_stats": m["feature_stats"], "rate_hz": m["rate_hz"]}
+        ck = {**ck, "preprocess_config": m.config, "feature_stats": m.feature_stats, "rate_hz": m.rate_hz}
     return model.eval(), ck
 
 
@@ -59,26 +61,25 @@ def _raw_folder(raw: Path, tmp: Path) -> Path:
 
 
 def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None = None, work_dir: Path | None = None,
-                workers: int | None = None, progress: bool = True) -> pl.DataFrame:
+                workers: int | None = None, progress: bool = True, device: str = "auto") -> pl.DataFrame:
     """Predict every sample of the raw scenes in ``raw``; write and return the predictions table."""
-    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = resolve_device(device)
     model, ck = load_for_predict(checkpoint, dev)
     dataset = canonical_name(dataset or ck["dataset"])
     if dataset != ck["dataset"]:
         raise ValueError(f"{checkpoint}: trained on {ck['dataset']}, not {dataset} (give --dataset {ck['dataset']})")
     pcfg = from_dict(PreprocessConfig, ck["preprocess_config"])
-    if dataset == "argoverse1":  # new scenarios sit in any folder: no split to infer, all are predicted
+    if dataset in ("argoverse1", "argoverse2"):  # new scenarios sit in any folder: no split to infer, all are predicted
         pcfg = dataclasses.replace(pcfg, samples=dataclasses.replace(pcfg.samples, split="ordered", split_counts=(0, 0)))
     tmp = Path(tempfile.mkdtemp(prefix="mftraj-predict-"))
     try:
         work = Path(work_dir) if work_dir else tmp / "out"
         run_preprocess(dataset, _raw_folder(raw, tmp), work, pcfg, workers=workers, progress=progress)
-        reader = ShardReader(work)
+        # the checkpoint's standardisation: the model has only seen its training set's scale
+        reader = ShardReader(work, feature_stats=ck["feature_stats"])
         if (reader.protocol.history, reader.protocol.future) != (ck["protocol"]["history"], ck["protocol"]["future"]):
             raise ValueError(f"{raw}: windows of {reader.protocol.history}/{reader.protocol.future} steps, "
                              f"the model expects {ck['protocol']['history']}/{ck['protocol']['future']}")
-        reader.mean = np.asarray(ck["feature_stats"]["mean"], dtype=np.float32)
-        reader.std = np.asarray(ck["feature_stats"]["std"], dtype=np.float32)
         table = predict_folder(reader, model, dev, progress)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -90,14 +91,14 @@ def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None =
 def predict_folder(reader: ShardReader, model: MFTraj, dev: torch.device, progress: bool = False,
                    batch_size: int = 256) -> pl.DataFrame:
     """Predictions for every sample of a preprocessed folder, in the scene frame."""
-    samples = pl.concat([pl.read_parquet(reader.out_dir / c["outputs"]["samples"]).select("scene", "agent", "frame")
-                         for c in reader.manifest["chunks"]])
-    predict = model_predictor(model, dev, amp=dev.type == "cuda")
-    parts = []
+    samples = reader.chunk_tables("samples", ["scene", "agent", "frame"])
+    predict = model_predictor(model, dev, amp=dev.type == "cuda", probabilities=True)
+    parts, probs = [], []
     for b in reader.batches(np.arange(reader.n_samples), batch_size):
-        local = predict({k: v for k, v in b.items() if k not in ("fut", "fut_mask")}).astype(np.float64)
-        scene = b["origin"][:, None, None, :] + np.einsum("bkfj,bij->bkfi", local, b["rotation"])
+        local, prob = predict({k: v for k, v in b.items() if k not in ("fut", "fut_mask")})
+        scene = b["origin"][:, None, None, :] + np.einsum("bkfj,bij->bkfi", local.astype(np.float64), b["rotation"])
         parts.append(scene)
+        probs.append(prob.astype(np.float64))
     xy = np.concatenate(parts)  # [N, K, F, 2]
     n, k, f, _ = xy.shape
     ids = reader_source_ids(reader)
@@ -110,11 +111,12 @@ def predict_folder(reader: ShardReader, model: MFTraj, dev: torch.device, progre
         "source_id": rows["source_id"].to_numpy()[i], "t_frame": t, "mode": np.tile(np.repeat(np.arange(k), f), n),
         "step": step, "frame": t + step, "time_s": (t + step) / reader.rate_hz,
         "x": xy[..., 0].reshape(-1), "y": xy[..., 1].reshape(-1),
+        "probability": np.repeat(np.concatenate(probs).reshape(-1), f),
     }, schema=PREDICTION_SCHEMA)
 
 
 def reader_source_ids(reader: ShardReader) -> pl.DataFrame:
     """(scene, agent) -> the dataset's own id of the agent (Argoverse TRACK_ID, NGSIM Vehicle_ID)."""
-    return pl.concat([pl.read_parquet(reader.out_dir / c["outputs"]["tracks"], columns=["scene", "agent", "source_id"])
-                      .unique(["scene", "agent"], keep="first") for c in reader.manifest["chunks"]])
+    return reader.chunk_tables("tracks", ["scene", "agent", "source_id"]).unique(["scene", "agent"], keep="first",
+                                                                                  maintain_order=True)
 

@@ -9,7 +9,7 @@ It then memory-maps them: a batch is gathered with vectorised lookups through a 
 A sample sees a row only if ``available <= t`` (the causality rule of the pipeline), and its
 future only where the target was really observed. A derived missing-frame set (manifest
 ``missing.layout == "history"``) holds only its windows' history rows, all available at the
-window's t; its targets' futures are indexed from the base set's tracks (``manifest["base"]``,
+window's t; its targets' futures are indexed from the base set's tracks (``Manifest.base``,
 observed rows of the targets only), so the batches equal those of a set that stored them inline.
 
 Batch (numpy; ``B`` samples, ``A`` agent slots, slot 0 the target; ``H`` history, ``F`` future):
@@ -24,6 +24,7 @@ displacements, ``rel [B, A, H, 2]`` position relative to the target at the same 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from pathlib import Path
@@ -32,11 +33,11 @@ import numpy as np
 import polars as pl
 from numba import njit, prange
 
-from ..config import PreprocessConfig, config_hash, from_dict
+from ..config import config_hash
 from ..pipeline.features import FEATURE_COLUMNS
 from ..pipeline.samples import resolve
 from ..pipeline.stages import store
-from ..pipeline.stages.manifest import read_manifest
+from ..pipeline.stages.manifest import ChunkRecord, Manifest, read_manifest
 
 READER_VERSION = 3
 ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_span", "t_dense", "dense",
@@ -47,9 +48,9 @@ FUTURE_ARRAYS = ("f_xy", "f_observed", "f_f0", "f_span", "f_dense_base", "f_dens
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 
 
-def history_only(manifest: dict) -> bool:
+def history_only(manifest: Manifest) -> bool:
     """True for a derived set whose tracks hold only the windows' history (futures in the base set)."""
-    return manifest.get("missing", {}).get("layout") == "history"
+    return (manifest.missing or {}).get("layout") == "history"
 
 
 def _index(tr: pl.DataFrame, row0: int, uid0: int, dense0: int):
@@ -69,10 +70,10 @@ def _index(tr: pl.DataFrame, row0: int, uid0: int, dense0: int):
     return tracks, base + row0, f0.astype(np.int64), span.astype(np.int64), dense_base + dense0, dense
 
 
-def _futures(base_dir: Path, c: dict, sa: pl.DataFrame, row0: int, uid0: int, dense0: int):
+def _futures(base_dir: Path, c: ChunkRecord, sa: pl.DataFrame, row0: int, uid0: int, dense0: int):
     """The observed base rows of the targets of derived samples ``sa``: index arrays and each sample's track uid."""
-    path = base_dir / c["base"]["tracks"]
-    if store.parquet_key(path) != c["base"]["key"]:
+    path = base_dir / c.base["tracks"]
+    if store.parquet_key(path) != c.base["key"]:
         raise ValueError(f"{path}: missing or not the base tracks this missing-frame set was derived from; "
                          "rerun mftraj make-missing")
     base_scene = pl.col("scene").str.replace(r"@\d+$", "")
@@ -88,7 +89,7 @@ def _futures(base_dir: Path, c: dict, sa: pl.DataFrame, row0: int, uid0: int, de
                        "s_fuid": fuid["uid"].fill_null(-1).to_numpy().astype(np.int64)}
 
 
-def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
+def _build(out_dir: Path, manifest: Manifest, folder: Path) -> None:
     """Flatten the shards into arrays (one pass over chunks; memory bounded by one chunk + output)."""
     # a private temporary folder per process: DDP ranks (or two jobs) may build at the same moment
     tmp = folder.with_name(f"{folder.name}{store.TMP_MARK}{os.getpid()}")
@@ -97,11 +98,11 @@ def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
     derived = history_only(manifest)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS + (FUTURE_ARRAYS if derived else ())}
     row0 = uid0 = dense0 = frow0 = fuid0 = fdense0 = 0
-    for c in manifest["chunks"]:
+    for c in manifest.chunks:
         cols = ["scene", "agent", "frame", "x", "y"] + ([] if derived else ["available", "observed"])
-        tr = pl.read_parquet(out_dir / c["outputs"]["tracks"], columns=cols)
-        fe = pl.read_parquet(out_dir / c["outputs"]["features"], columns=FEATURE_COLUMNS)
-        sa = pl.read_parquet(out_dir / c["outputs"]["samples"])
+        tr = pl.read_parquet(c.path(out_dir, "tracks"), columns=cols)
+        fe = pl.read_parquet(c.path(out_dir, "features"), columns=FEATURE_COLUMNS)
+        sa = pl.read_parquet(c.path(out_dir, "samples"))
         tracks, base, f0, span, dense_base, dense = _index(tr, row0, uid0, dense0)
         uid_of = tracks.select("scene", "agent", "uid")
         s = sa.join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
@@ -127,7 +128,7 @@ def _build(out_dir: Path, manifest: dict, folder: Path) -> None:
         parts["t_dense"].append(dense_base)
         parts["dense"].append(dense)
         if derived:
-            n_rows, fut = _futures(out_dir / manifest["base"]["folder"], c, sa, frow0, fuid0, fdense0)
+            n_rows, fut = _futures(out_dir / manifest.base["folder"], c, sa, frow0, fuid0, fdense0)
             for k, v in fut.items():
                 parts[k].append(v)
             frow0, fuid0, fdense0 = frow0 + n_rows, fuid0 + len(fut["f_f0"]), fdense0 + fut["f_dense"].size
@@ -225,25 +226,31 @@ class ShardReader:
     Parameters
     ----------
     out_dir : a folder written by ``mftraj preprocess`` (its ``manifest.json`` must be complete).
+    feature_stats : the standardisation (``mean``, ``std`` per feature column); default: the
+        folder's own training statistics (``mftraj predict`` passes the checkpoint's).
+    heading_steps : Argoverse: the target frame's heading from step t - N to t; default: the
+        folder's samples option.
     """
 
-    def __init__(self, out_dir: Path):
+    def __init__(self, out_dir: Path, feature_stats: dict | None = None, heading_steps: int | None = None):
         self.out_dir = Path(out_dir)
         m = read_manifest(self.out_dir)
-        if not m["chunks"]:
+        if not m.chunks:
             raise ValueError(f"{self.out_dir}: the manifest lists no chunks")
         self.manifest = m
-        self.dataset = m["dataset"]
-        self.rate_hz = m["rate_hz"]
-        cfg = from_dict(PreprocessConfig, m["config"])
-        self.protocol = resolve(cfg.samples, self.dataset, self.rate_hz)
+        self.dataset = m.dataset
+        self.rate_hz = m.rate_hz
+        samples = m.preprocess_config.samples
+        if heading_steps is not None:
+            samples = dataclasses.replace(samples, heading_steps=heading_steps)
+        self.protocol = resolve(samples, self.dataset, self.rate_hz)
         self.rotate = self.protocol.per_scenario  # Argoverse is rotated into the target's heading
-        for c in m["chunks"]:
+        for c in m.chunks:
             for st in ("tracks", "features", "samples"):
-                if store.parquet_key(self.out_dir / c["outputs"][st]) != c["keys"][st]:
-                    raise ValueError(f"{self.out_dir / c['outputs'][st]}: missing or not the one the manifest "
+                if store.parquet_key(c.path(self.out_dir, st)) != c.keys[st]:
+                    raise ValueError(f"{c.path(self.out_dir, st)}: missing or not the one the manifest "
                                      f"lists; rerun mftraj preprocess (mftraj verify {self.out_dir} tells more)")
-        key = config_hash("reader", READER_VERSION, [[c["keys"][s] for s in ("tracks", "features", "samples")] for c in m["chunks"]])
+        key = config_hash("reader", READER_VERSION, [[c.keys[s] for s in ("tracks", "features", "samples")] for c in m.chunks])
         folder = self.out_dir / "reader" / key
         if not (folder / "s_nb.npy").exists():
             _build(self.out_dir, m, folder)
@@ -254,7 +261,7 @@ class ShardReader:
         fut = FUTURE_ARRAYS[:-1] if self.derived else ("xy", "observed", "t_f0", "t_span", "t_dense", "dense")
         self._future = tuple(np.asarray(a[k]) for k in fut)
         self._fuid = a["s_fuid"] if self.derived else a["s_uid"]
-        stats = m["feature_stats"]
+        stats = feature_stats or m.feature_stats
         self.mean = np.asarray(stats["mean"], dtype=np.float32)
         self.std = np.asarray(stats["std"], dtype=np.float32)
         self.n_samples = len(a["s_uid"])
@@ -296,11 +303,11 @@ class ShardReader:
             yield self.batch(idx[i : i + batch_size])
 
 
+    def chunk_tables(self, stage: str, columns: list[str] | None = None) -> pl.DataFrame:
+        """One stage's files of every chunk as one table, in the index's order (``samples``: row i = sample i)."""
+        return pl.concat([pl.read_parquet(c.path(self.out_dir, stage), columns=columns) for c in self.manifest.chunks])
+
+
 def describe(out_dir: Path) -> dict:
     """Counts of samples per split (for messages and ``mftraj info``)."""
-    m = read_manifest(Path(out_dir))
-    out: dict[str, int] = {}
-    for c in m["chunks"]:
-        for k, v in c.get("samples", {}).items():
-            out[k] = out.get(k, 0) + v
-    return out
+    return read_manifest(Path(out_dir)).split_counts()

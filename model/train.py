@@ -28,15 +28,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..config import ModelConfig, TrainConfig, config_hash, from_dict, to_dict
+from ..config import CHECKPOINTS, ModelConfig, TrainConfig, check_choice, config_hash, from_dict, to_dict
 from ..pipeline.stages import store
-from .evaluate import score
+from .device import resolve_device, rng_state, set_rng_state
+from .evaluate import fit_linear, score
 from .model import MFTraj, param_counts
 from .reader import ShardReader
 
 
-def lr_at(cfg: TrainConfig, epoch: int) -> float:
-    """Learning rate of epoch ``epoch`` (0-based)."""
+def lr_at(cfg: TrainConfig, epoch: int, progress: float = 0.0) -> float:
+    """Learning rate of epoch ``epoch`` (0-based); ``cosine``: at ``progress`` in [0, 1] of the run."""
+    if cfg.schedule == "cosine":
+        return cfg.lr_final + (cfg.lr - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
     if cfg.schedule == "step" and epoch >= math.ceil(cfg.lr_drop_at * cfg.epochs):
         return cfg.lr_final
     return cfg.lr
@@ -94,6 +97,7 @@ def mirror_batch(batch: dict, flip: torch.Tensor) -> dict:
 
 
 HIDEABLE = ("neighbours", "features")
+AGENT_AXIS = ("hist", "disp", "rel", "feat", "mask", "agent_mask")  # batch entries with the [B, A] axes
 
 
 def hide_inputs(batch: dict, hide: tuple[str, ...]) -> dict:
@@ -112,16 +116,41 @@ def hide_inputs(batch: dict, hide: tuple[str, ...]) -> dict:
     return out
 
 
-def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide: tuple[str, ...] = ()):
-    """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`."""
+PREDICT_CHUNK = 32  # samples per forward in model_predictor: the training batch, whose padding is bucketed too
 
-    @torch.no_grad()
-    def predict(batch: dict) -> np.ndarray:
+
+def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide: tuple[str, ...] = (),
+                    probabilities: bool = False, chunk: int = PREDICT_CHUNK):
+    """``batch -> [B, K, F, 2]`` numpy, in eval mode, for :func:`mftraj.model.evaluate.score`;
+    with ``probabilities``, ``batch -> (pred [B, K, F, 2], prob [B, K])`` (prob 1 for K = 1).
+
+    The batch is run in forwards of ``chunk`` samples of similar agent counts, each cut to its own
+    widest sample, and put back in the batch's order. A batch in index order pads every sample to
+    its widest one; the interaction's [B, A, A, 2D] tensors then hold 4-5x the real pairs on
+    Argoverse and, at evaluate's 256 samples, run to hundreds of MB per layer, freshly
+    page-faulted on every call (the system time). Absent slots change no sum (the model masks
+    them and the Linformer pads to max_agents), so the trimming changes no prediction.
+    """
+
+    @torch.inference_mode()
+    def predict(batch: dict):
         model.eval()
         batch = hide_inputs(batch, hide) if hide else batch
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-            out = model(to_torch({k: v for k, v in batch.items() if isinstance(v, np.ndarray)}, device))
-        return out["pred"].float().cpu().numpy()
+        arrays = {k: v for k, v in batch.items() if isinstance(v, np.ndarray)}
+        width = arrays["agent_mask"].sum(1)  # present slots come first: slot 0, then the neighbours
+        order = np.argsort(width, kind="stable")
+        preds, probs = [], []
+        for i in range(0, len(order), chunk):
+            part = order[i : i + chunk]
+            a = max(1, int(width[part].max()))
+            sub = {k: (v[part, :a] if v.ndim >= 2 and k in AGENT_AXIS else v[part]) for k, v in arrays.items()}
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                out = model(to_torch(sub, device))
+            preds.append(out["pred"].float().cpu().numpy())
+            probs.append(out["prob"].float().cpu().numpy())
+        back = np.argsort(order, kind="stable")
+        pred, prob = np.concatenate(preds)[back], np.concatenate(probs)[back]
+        return (pred, prob) if probabilities else pred
 
     return predict
 
@@ -134,7 +163,7 @@ def _save(path: Path, obj: dict) -> None:
 
 def load_run(out_dir: Path, run: str, which: str = "best", device: str | torch.device = "cpu") -> tuple[MFTraj, dict]:
     """The model of a run (``best`` or ``last`` checkpoint) rebuilt from the checkpoint alone."""
-    path = Path(out_dir) / "runs" / run / f"{which}.pt"
+    path = Path(out_dir) / "runs" / run / f"{check_choice(which, CHECKPOINTS, '--checkpoint')}.pt"
     if not path.exists():
         raise ValueError(f"{path}: no such checkpoint (runs: {', '.join(list_runs(out_dir)) or 'none'})")
     return load_checkpoint(path, device)
@@ -144,6 +173,9 @@ def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[MFT
     """The model of a checkpoint file, rebuilt from the file alone, and the file's record."""
     ck = torch.load(path, map_location=device, weights_only=False)
     model = MFTraj(from_dict(ModelConfig, ck["model_config"]))
+    if model.score is not None and not any(k.startswith("score.") for k in ck["model"]):
+        raise ValueError(f"{path}: a {model.cfg.n_modes}-mode checkpoint from before the score head; "
+                         "retrain it (mftraj train --modes)")
     model.load_state_dict(ck["model"])
     return model.to(device), ck
 
@@ -155,7 +187,7 @@ def list_runs(out_dir: Path) -> list[str]:
 
 def data_key(reader: ShardReader) -> str:
     """The cache keys of the shards a run trains on: a run never resumes on other data."""
-    return config_hash([c["keys"] for c in reader.manifest["chunks"]])
+    return config_hash([c.keys for c in reader.manifest.chunks])
 
 
 def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainConfig | None = None,
@@ -166,8 +198,7 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     """
     cfg = cfg or TrainConfig()
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if device == "auto" else device))
+    dev = resolve_device(device)
     if world > 1:
         import torch.distributed as dist
 
@@ -188,22 +219,25 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     record = {"model_config": to_dict(model_cfg), "train_config": to_dict(cfg), "data_key": data_key(reader),
               "dataset": reader.dataset, "protocol": dataclasses.asdict(reader.protocol), "world_size": world,
               # what `mftraj predict` needs to treat new raw scenes exactly like the training data
-              "rate_hz": reader.rate_hz, "preprocess_config": reader.manifest["config"],
-              "feature_stats": reader.manifest["feature_stats"]}
+              "rate_hz": reader.rate_hz, "preprocess_config": reader.manifest.config,
+              "feature_stats": reader.manifest.feature_stats}
 
     torch.manual_seed(cfg.seed)
     model = MFTraj(model_cfg).to(dev)
+    if cfg.linear_init and model.residual is not None and not resume:
+        linear_init(model, reader)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, history, best = 0, [], {"epoch": -1, "val_minFDE": float("inf")}
     if resume:
         if not (folder / "last.pt").exists():
             raise ValueError(f"{folder}: nothing to resume (no last.pt)")
         ck = torch.load(folder / "last.pt", map_location=dev, weights_only=False)
-        if ck["data_key"] != record["data_key"] or ck["model_config"] != record["model_config"]:
+        # compared as configs: a field added since the checkpoint was written takes its default
+        if ck["data_key"] != record["data_key"] or from_dict(ModelConfig, ck["model_config"]) != model_cfg:
             raise ValueError(f"{folder}: the checkpoint was made with other data or model options")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
-        torch.set_rng_state(ck["rng"])
+        set_rng_state(ck["rng"], dev)
         start, history, best = ck["epoch"] + 1, ck["history"], ck["best"]
     elif rank == 0:
         if (folder / "last.pt").exists():
@@ -230,6 +264,11 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
         t0, total, n, wait = time.time(), 0.0, 0, 0.0
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress or rank != 0)
         for s in bar:
+            if cfg.schedule == "cosine":  # the share of the epochs or of the time budget done, whichever is more
+                done = max((epoch * steps + s) / (cfg.epochs * steps),
+                           (time.time() - t_begin) / 60 / cfg.max_minutes if cfg.max_minutes else 0.0)
+                for g in opt.param_groups:
+                    g["lr"] = lr_at(cfg, epoch, done)
             tw = time.perf_counter()
             batch = to_torch(reader.batch(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]), dev)
             if cfg.mirror:  # drawn from (seed, epoch, step): a resumed run flips the same samples
@@ -247,18 +286,20 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
             total += float(loss.detach()) * len(batch["index"])
             n += len(batch["index"])
             bar.set_postfix(loss=f"{total / n:.3f}", samples_s=f"{n / (time.time() - t0):.0f}")
-        line = {"epoch": epoch + 1, "lr": lr_at(cfg, epoch), "train_loss": total / n,
+        line = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"], "train_loss": total / n,
                 "samples_per_s": n * world / (time.time() - t0), "data_wait_share": wait / (time.time() - t0)}
         if world > 1:
             line["ranks_agree"] = _ranks_agree(model)
         if rank == 0:
             if len(val_idx):
-                v = score(reader, val_idx, {"model": model_predictor(model, dev, amp)})["model"]
+                v = score(reader, val_idx, {"model": model_predictor(model, dev, amp, probabilities=True)})["model"]
                 line.update({f"val_{k}": v[k] for k in ("minADE", "minFDE", "MR")}, val_rmse=v["rmse"])
+                if model_cfg.n_modes > 1:  # the leaderboard's view; at K = 1 it repeats the keys above
+                    line.update({f"val_{k}": v[k] for k in ("minFDE_k1", "minFDE_k6", "MR_k6", "brier_minFDE_k6")})
             history.append(line)
             # finished: every epoch done, or the time budget spent (a reused run is not extended)
             state = {**record, "model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
-                     "rng": torch.get_rng_state(), "history": history, "best": best,
+                     "rng": rng_state(dev), "history": history, "best": best,
                      "finished": epoch + 1 == cfg.epochs or out_of_time()}
             if line.get("val_minFDE", -epoch) <= best["val_minFDE"] or not len(val_idx):
                 best = {"epoch": epoch + 1, "val_minFDE": line.get("val_minFDE", float("nan"))}
@@ -280,6 +321,20 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     if world > 1:
         torch.distributed.destroy_process_group()
     return {"run": run, "folder": folder, "epochs": history, "best": best}
+
+
+def linear_init(model: MFTraj, reader: ShardReader) -> None:
+    """Set the linear residual to the ridge fit of the training split (the linear baseline's weights).
+
+    Both map the same inputs (the target's history positions and mask) to the future, so the model
+    starts at the baseline and its network only has the scene's correction to learn.
+    """
+    w = fit_linear(reader).w  # [F, 3H + 1, 2]: history positions and mask, then the constant
+    k = model.cfg.n_modes
+    weight = np.tile(w[:, :-1].transpose(0, 2, 1).reshape(-1, w.shape[1] - 1), (k, 1))  # row (k, f, xy)
+    with torch.no_grad():
+        model.residual.weight.copy_(torch.from_numpy(weight))
+        model.residual.bias.copy_(torch.from_numpy(np.tile(w[:, -1].reshape(-1), k)))
 
 
 def _ranks_agree(model: torch.nn.Module) -> bool:

@@ -9,12 +9,13 @@ import numpy as np
 import polars as pl
 import pyarrow.csv as pacsv
 import pytest
+from conftest import ARGO_REAL
 from mftraj.config import ParseConfig
 from mftraj.pipeline.adapters import argoverse1 as av
 from mftraj.pipeline.schema import TRACK_COLUMNS, InputError, validate_tracks
+from mftraj.pipeline.synth import SynthConfig, run_synth
 
-ROOT = Path(__file__).resolve().parents[1]
-REAL = ROOT.parent / "shared" / "data" / "argoverse1"
+REAL = ARGO_REAL
 CFG = ParseConfig(dataset="argoverse1")
 HEADER = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME"
 
@@ -35,6 +36,7 @@ def test_real_listing() -> None:
     assert all(r.files == (f"{r.name}.csv",) for r in refs)
 
 
+@pytest.mark.slow
 def test_real_files_match_source(parsed) -> None:
     """Every one of the 1,200 files, row by row, against an independent read (pyarrow + numpy)."""
     role_of = np.array(["agent", "av", "other"], dtype=object)
@@ -227,11 +229,24 @@ def test_truncated_last_line(tmp_path: Path) -> None:
     one_line_error(write(tmp_path / "b.csv", cut), f"line {n}: 3 fields, expected 6")
 
 
-def test_time_going_back(tmp_path: Path) -> None:
-    lines = scenario()
-    lines[10], lines[20] = lines[20], lines[10]  # a later timestamp moved earlier in the file
-    msg = one_line_error(write(tmp_path / "a.csv", lines), "column TIMESTAMP")
-    assert "line 12," in msg and "time goes back" in msg  # the first row smaller than the one before
+def test_rows_out_of_time_order_are_sorted(tmp_path: Path) -> None:
+    """A real scenario with its rows shuffled reads as the same canonical table and stats."""
+    src = sorted(REAL.glob("*.csv"))[7]
+    lines = src.read_text().splitlines()
+    rows = lines[1:]
+    order = np.random.default_rng(0).permutation(len(rows))
+    shuffled = write(tmp_path / src.name, [lines[0]] + [rows[i] for i in order])
+    assert shuffled.read_bytes() != src.read_bytes()
+    want, want_stats = av.read_argoverse(src, src.stem)
+    got, got_stats = av.read_argoverse(shuffled, src.stem)
+    assert got.equals(want) and got_stats == want_stats
+    # of a duplicated (TRACK_ID, TIMESTAMP) the first in the file is kept, wherever it sits
+    dup = rows[order[-1]].split(",")
+    dup[3] = "999.0"
+    mixed = [rows[i] for i in order]
+    mixed.insert(0, ",".join(dup))  # the altered copy first: it wins over the true row
+    got, stats = read(write(tmp_path / "dup.csv", [lines[0]] + mixed))
+    assert stats["duplicates_dropped"] == 1 and 999.0 in got["x"].to_list()
 
 
 def test_nan_and_inf(tmp_path: Path) -> None:
@@ -278,10 +293,9 @@ def test_step_count(tmp_path: Path) -> None:
 
 
 def test_synth_output_parses(tmp_path: Path) -> None:
-    """The simulator's Argoverse-layout scenarios (mftraj.pipeline.synth.highway) parse without a problem."""
-    synth = pytest.importorskip("mftraj.pipeline.synth.highway")
-    files = synth.run_synth(
-        "argoverse", tmp_path, synth.SynthConfig(n_scenarios=4, duration_s=10.0, warmup_s=20.0)
+    """The simulator's Argoverse-layout scenarios (mftraj.pipeline.synth) parse without a problem."""
+    files = run_synth(
+        "argoverse1", tmp_path, SynthConfig(n_scenarios=4, duration_s=10.0, warmup_s=20.0)
     )
     refs = av.list_scenes(tmp_path, CFG)
     assert sorted(r.name for r in refs) == sorted(f.stem for f in files)

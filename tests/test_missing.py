@@ -9,11 +9,11 @@ import polars as pl
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from mftraj.config import MissingConfig, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig, from_dict
+from mftraj.config import MissingConfig, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
 from mftraj.pipeline.missing import drop_and_refill, window_rows
 from mftraj.pipeline.stages.make_missing import _window_block, find_out_dir, run_make_missing
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 
 def _tracks(present: np.ndarray, rng: np.random.Generator, straight: bool = False) -> pl.DataFrame:
@@ -126,39 +126,42 @@ def highway(tmp_path_factory):
 
 
 def _base(out):
-    import json
+    from mftraj.pipeline.stages.manifest import read_manifest
 
-    m = json.loads((out / "manifest.json").read_text())
-    c = m["chunks"][0]
-    return pl.read_parquet(out / c["outputs"]["tracks"]), pl.read_parquet(out / c["outputs"]["samples"]), m
+    m = read_manifest(out)
+    c = m.chunks[0]
+    return pl.read_parquet(c.path(out, "tracks")), pl.read_parquet(c.path(out, "samples")), m
 
 
-@pytest.mark.parametrize("which", ["argo", "highway"])
-def test_nothing_after_t_is_used(which, argo_out, highway):
-    out = argo_out if which == "argo" else highway
+@pytest.mark.parametrize("which", [pytest.param("argo", marks=pytest.mark.slow), "highway"])
+def test_nothing_after_t_is_used(which, request, highway):
+    # the real folder only for the (slow) argo case: the highway case must not preprocess it
+    out = request.getfixturevalue("argo_out") if which == "argo" else highway
     tracks, samples, m = _base(out)
-    pcfg = from_dict(PreprocessConfig, m["config"])
+    pcfg = m.preprocess_config
     history = 20 if which == "argo" else 16
     t0 = 19 if which == "argo" else int(samples["frame"].median())
     samples = samples.filter(pl.col("frame") <= t0)
     if which == "argo":
         samples = samples.filter(pl.col("scene").is_in(samples["scene"].unique().sort()[:40].implode()))
     cfg = MissingConfig(drop=5, seed=1)
-    a, _ = _window_block(tracks, samples, cfg, pcfg, history, m["rate_hz"])
+    a, _ = _window_block(tracks, samples, cfg, pcfg, history, m.rate_hz)
     later = pl.col("frame") > t0
     shaken = tracks.with_columns(x=pl.when(later).then(pl.col("x") + 7.0).otherwise(pl.col("x")),
                                  y=pl.when(later).then(-pl.col("y")).otherwise(pl.col("y")))
-    b, _ = _window_block(shaken, samples, cfg, pcfg, history, m["rate_hz"])
+    b, _ = _window_block(shaken, samples, cfg, pcfg, history, m.rate_hz)
     # a derived set stores only what is fed (its windows' history); the futures stay in the base set
     t = a["scene"].str.split("@").list.last().cast(pl.Int64)
     assert a.height > 1000 and a.equals(b) and (a["available"] == t).all() and (a["frame"] <= t).all()
 
 
-def test_derived_argoverse_set(argo_out):
+@pytest.mark.slow
+def test_derived_argoverse_set(argo_out_copy):
+    argo_out = argo_out_copy  # the derived set is written inside the folder
     cfg = MissingConfig(drop=8, seed=2, splits=("val",))
     res = run_make_missing(argo_out, cfg, progress=False)
-    folder = res["folder"]
-    assert folder == argo_out / "missing-drop8-random-seed2-val" and res["computed"] == len(res["manifest"]["chunks"])
+    folder = res.folder
+    assert folder == argo_out / "missing-drop8-random-seed2-val" and res.computed == len(res.manifest.chunks)
     tracks = pl.concat([pl.read_parquet(p) for p in sorted((folder / "tracks").glob("*.parquet"))])
     samples = pl.concat([pl.read_parquet(p) for p in sorted((folder / "samples").glob("*.parquet"))])
     assert samples.height == 200 and set(samples["split"]) == {"val"}
@@ -168,7 +171,7 @@ def test_derived_argoverse_set(argo_out):
     assert (per["n"] == 12).all() and per["last"].all() and (per["rows"] == 20).all()
     blobs = {p.name: p.read_bytes() for p in folder.rglob("*.parquet")}
     again = run_make_missing(argo_out, cfg, progress=False)
-    assert again["computed"] == 0  # cached
+    assert again.computed == 0  # cached
     shutil.rmtree(folder)
     run_make_missing(argo_out, cfg, progress=False)
     assert {p.name: p.read_bytes() for p in folder.rglob("*.parquet")} == blobs  # same seed, same bytes
@@ -178,16 +181,18 @@ def test_derived_argoverse_set(argo_out):
     assert r["baseline_cv"]["n_samples"] == 200
 
 
+@pytest.mark.slow
 def test_drop_too_large_is_a_clear_error(argo_out):
     with pytest.raises(ValueError, match="must be below the window length H = 20"):
         run_make_missing(argo_out, MissingConfig(drop=20), progress=False)
 
 
+@pytest.mark.slow
 def test_highway_windows_and_training(highway):
     from mftraj.model.train import run_train
 
     res = run_make_missing(highway, MissingConfig(drop=3, pattern="burst"), progress=False)
-    folder = res["folder"]
+    folder = res.folder
     tracks = pl.concat([pl.read_parquet(p) for p in sorted((folder / "tracks").glob("*.parquet"))])
     samples = pl.concat([pl.read_parquet(p) for p in sorted((folder / "samples").glob("*.parquet"))])
     base = _base(highway)[1]
@@ -219,6 +224,7 @@ def test_find_out_dir(tmp_path, highway):
     assert find_out_dir(tmp_path / "x", tmp_path) == tmp_path / "x"
 
 
+@pytest.mark.slow
 def test_robustness_table_and_plot(highway):
     from mftraj.flows.robustness import run_robustness
     from mftraj.model.train import run_train
@@ -226,16 +232,17 @@ def test_robustness_table_and_plot(highway):
     small = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32, gn_groups=4)
     run_train(highway, small, TrainConfig(epochs=1, batch_size=16), run="rb", progress=False)
     res = run_robustness(highway, "rb", drops=(0, 2, 4), progress=False)
-    assert [r["drop"] for r in res["rows"]] == [0, 2, 4]
-    assert len({r["n_samples"] for r in res["rows"]}) == 1  # the same samples at every level
-    assert res["rows"][1]["folder"] == "missing-drop2-random-seed0-test"
+    rows = res.table["rows"]
+    assert [r["drop"] for r in rows] == [0, 2, 4]
+    assert len({r["n_samples"] for r in rows}) == 1  # the same samples at every level
+    assert rows[1]["folder"] == "missing-drop2-random-seed0-test"
     for f in ("robustness.json", "robustness.md", "robustness.png"):
-        assert (res["folder"] / f).stat().st_size > 0
-    assert "| 4 |" in (res["folder"] / "robustness.md").read_text()
+        assert (res.folder / f).stat().st_size > 0
+    assert "| 4 |" in (res.folder / "robustness.md").read_text()
     per = run_robustness(highway, "rb", drops=(0, 2), train_per_level=True, model_cfg=small,
                          train_cfg=TrainConfig(epochs=1, batch_size=16), progress=False)
     assert (highway / "missing-drop2-random-seed0" / "runs" / "rb" / "best.pt").exists()
-    assert per["rows"][0]["model_minFDE"] == res["rows"][0]["model_minFDE"]  # level 0 reuses the base run
+    assert per.table["rows"][0]["model_minFDE"] == rows[0]["model_minFDE"]  # level 0 reuses the base run
 
 
 # ---- the history-only layout (version 2) feeds the model exactly what version 1 did --------------
@@ -272,46 +279,46 @@ def _v1_window_block(tracks, samples, cfg, pcfg, history, future, rate_hz):
 
 def _v1_set(base_out, derived, dst, cfg):
     """``derived`` rewritten in the version-1 layout (every window's futures inline) under ``dst``."""
-    import json
-
     from mftraj.pipeline.features import FEATURE_COLUMNS
     from mftraj.pipeline.samples import resolve
     from mftraj.pipeline.schema import TRACK_SCHEMA
     from mftraj.pipeline.stages import store
+    from mftraj.pipeline.stages.manifest import read_manifest
 
-    base = json.loads((base_out / "manifest.json").read_text())
-    m = json.loads((derived / "manifest.json").read_text())
-    pcfg = from_dict(PreprocessConfig, base["config"])
-    proto = resolve(pcfg.samples, base["dataset"], base["rate_hz"])
-    by_name = {c["name"]: c for c in base["chunks"]}
+    base, m = read_manifest(base_out), read_manifest(derived)
+    pcfg = base.preprocess_config
+    proto = resolve(pcfg.samples, base.dataset, base.rate_hz)
+    by_name = {c.name: c for c in base.chunks}
     chunks = []
-    for c in m["chunks"]:
-        tracks = pl.read_parquet(base_out / by_name[c["name"]]["outputs"]["tracks"])
-        samples = pl.read_parquet(derived / c["outputs"]["samples"])
+    for c in m.chunks:
+        tracks = pl.read_parquet(by_name[c.name].path(base_out, "tracks"))
+        samples = pl.read_parquet(c.path(derived, "samples"))
         rows = _v1_window_block(tracks, samples.with_columns(pl.col("scene").str.replace(r"@\d+$", "")), cfg, pcfg,
-                                proto.history, proto.future, base["rate_hz"])
-        keys = {st: f"v1-{k}" for st, k in c["keys"].items()}
-        store.write_parquet(rows.select([pl.col(k).cast(v) for k, v in TRACK_SCHEMA.items()]), dst / c["outputs"]["tracks"], keys["tracks"])
+                                proto.history, proto.future, base.rate_hz)
+        keys = {st: f"v1-{k}" for st, k in c.keys.items()}
+        store.write_parquet(rows.select([pl.col(k).cast(v) for k, v in TRACK_SCHEMA.items()]), c.path(dst, "tracks"), keys["tracks"])
         store.write_parquet(rows.select("scene", "agent", "frame", "available", *[pl.col(f).cast(pl.Float32) for f in FEATURE_COLUMNS]),
-                            dst / c["outputs"]["features"], keys["features"])
-        store.write_parquet(samples, dst / c["outputs"]["samples"], keys["samples"])
-        chunks.append({**c, "keys": keys})
-    missing = {k: v for k, v in m["missing"].items() if k != "layout"}
-    store.atomic_write_json(dst / "manifest.json", {**m, "chunks": chunks, "missing": {**missing, "version": 1}})
+                            c.path(dst, "features"), keys["features"])
+        store.write_parquet(samples, c.path(dst, "samples"), keys["samples"])
+        chunks.append(dataclasses.replace(c, keys=keys, base=None))
+    missing = {k: v for k, v in m.missing.items() if k != "layout"}
+    v1 = dataclasses.replace(m, chunks=tuple(chunks), missing={**missing, "version": 1})
+    store.atomic_write_json(dst / "manifest.json", v1.to_dict())
     return dst
 
 
-@pytest.mark.parametrize("which", ["argo", "highway"])
-def test_history_only_layout_gives_the_same_batches(which, argo_out, highway, tmp_path):
+@pytest.mark.parametrize("which", [pytest.param("argo", marks=pytest.mark.slow), "highway"])
+def test_history_only_layout_gives_the_same_batches(which, request, highway, tmp_path):
     from mftraj.model.reader import ShardReader
 
-    out = argo_out if which == "argo" else highway
+    # the derived set is written inside the folder: the real one only as a private copy (slow)
+    out = request.getfixturevalue("argo_out_copy") if which == "argo" else highway
     cfg = MissingConfig(drop=5, seed=4, pattern="random" if which == "argo" else "burst", splits=("val", "test"))
-    folder = run_make_missing(out, cfg, progress=False)["folder"]
+    folder = run_make_missing(out, cfg, progress=False).folder
     new, old = ShardReader(folder), ShardReader(_v1_set(out, folder, tmp_path / "v1", cfg))
     assert new.derived and not old.derived and new.n_samples == old.n_samples > 50
     # the new layout stores no future rows: the windows' rows are their history only
-    n_new = sum(pl.scan_parquet(folder / c["outputs"]["tracks"]).select(pl.len()).collect().item() for c in new.manifest["chunks"])
+    n_new = sum(pl.scan_parquet(c.path(folder, "tracks")).select(pl.len()).collect().item() for c in new.manifest.chunks)
     assert n_new == len(new.a["xy"]) < len(old.a["xy"])
     idx = np.arange(new.n_samples)
     for lo in range(0, len(idx), 97):

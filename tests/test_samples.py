@@ -71,7 +71,7 @@ def test_grid_neighbours():
     cfg = SamplesConfig(split_fractions=(1.0, 1.0))
     s = compute_samples(tr, resolve(cfg, "ngsim", RATE), cfg).filter(pl.col("agent") == 1)
     assert s["neighbours"].to_list()[0] == [4, 2, 6]  # nearest first
-    cfg = SamplesConfig(neighbours="radius", radius_m=12.0, split_fractions=(1.0, 1.0))
+    cfg = SamplesConfig(neighbours="radius", neighbour_radius_m=12.0, split_fractions=(1.0, 1.0))
     s = compute_samples(tr, resolve(cfg, "ngsim", RATE), cfg).filter(pl.col("agent") == 1)
     assert s["neighbours"].to_list()[0] == [5, 4]
     cfg = SamplesConfig(max_neighbours=1, split_fractions=(1.0, 1.0))
@@ -99,6 +99,7 @@ def test_scene_splits_by_folder_and_order():
         {"a": "train", "b": "val", "c": "test"}
 
 
+@pytest.mark.slow
 def test_real_argoverse_index(argo_out):
     s = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "samples").glob("*.parquet"))])
     assert s.height == 1200 and s["scene"].n_unique() == 1200  # one sample per scenario
@@ -119,6 +120,7 @@ def test_real_argoverse_index(argo_out):
     assert s["neighbours"].list.len().max() <= 38
 
 
+@pytest.mark.slow
 def test_moving_training_targets_on_real_argoverse(argo_out):
     """--train-targets moving: extra targets only in training scenes, each complete and moving."""
     tracks = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "tracks").glob("*.parquet"))])

@@ -10,13 +10,14 @@ import textwrap
 import time
 
 import numpy as np
+import polars as pl
 import pytest
 import torch
 from mftraj.config import ModelConfig, TrainConfig
 from mftraj.model.evaluate import run_evaluate
 from mftraj.model.train import load_run, model_predictor, run_train
 from mftraj.pipeline.stages.preprocess import run_preprocess
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 
 SMALL = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
                     gn_groups=4)
@@ -50,6 +51,7 @@ def weights(out, run, which="last"):
     return torch.load(out / "runs" / run / f"{which}.pt", weights_only=False)["model"]
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_equals_uninterrupted(data):
     torch.set_num_threads(1)
     run_train(data, SMALL, TrainConfig(epochs=4, batch_size=16), run="straight", progress=False)
@@ -91,6 +93,7 @@ def test_one_step_lowers_the_loss_and_evaluate_scores_the_run(data):
     assert "paired bootstrap" in (data / "eval" / "straight" / "metrics.md").read_text()
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes_agree_and_only_rank0_writes(data, tmp_path):
     path = tmp_path / "ddp.py"
     path.write_text(script(data, "ddp", 1))
@@ -163,3 +166,42 @@ def test_hiding_neighbours_equals_a_target_only_batch(data):
     assert not np.allclose(full, hidden, atol=1e-5)
     no_feat = model_predictor(model, torch.device("cpu"), hide=("features",))(b)
     assert not np.allclose(full, no_feat, atol=1e-6)
+
+
+def test_six_modes_train_evaluate_predict_and_info(data):
+    """`--modes 6` on the small generated set: two epochs, then every leaderboard key in evaluate's
+    JSON, K = 6 no worse than K = 1, the three baselines with K = 1 keys only; predict writes the six
+    trajectories with probabilities summing to 1; `mftraj info` shows K and the K = 6 metrics."""
+    from mftraj.flows.predict import predict_folder
+    from mftraj.flows.report import folder_info, format_info
+    from mftraj.flows.run import evaluate_run
+    from mftraj.model.reader import ShardReader
+
+    torch.set_num_threads(1)
+    six = dataclasses.replace(SMALL, n_modes=6)
+    res = run_train(data, six, TrainConfig(epochs=2, batch_size=32), run="six", progress=False)
+    assert {"val_minFDE_k1", "val_minFDE_k6", "val_brier_minFDE_k6"} <= set(res["epochs"][-1])
+    m = evaluate_run(data, "six", progress=False)
+    keys = ("minADE_k1", "minFDE_k1", "MR_k1", "minADE_k6", "minFDE_k6", "MR_k6", "brier_minFDE_k6")
+    assert all(k in m and np.isfinite(m[k]) for k in keys) and m["k"] == 6
+    assert m["minFDE_k6"] <= m["minFDE_k1"] and m["minFDE_k6"] <= m["brier_minFDE_k6"] <= m["minFDE_k6"] + 1
+    assert {"minADE", "minFDE", "MR", "rmse"} <= set(m)  # today's keys beside the new ones
+    for b in ("baseline_cv", "baseline_linear", "baseline_linear_features"):
+        assert {"minADE_k1", "minFDE_k1", "MR_k1"} <= set(m[b]) and not any(k.endswith("_k6") for k in m[b])
+    md = (data / "eval" / "six-best" / "metrics.md").read_text()
+    assert "brier-minFDE K=6" in md and "baseline_linear_features" in md
+
+    model, _ = load_run(data, "six")
+    reader = ShardReader(data)
+    table = predict_folder(reader, model, torch.device("cpu"))
+    assert table["mode"].n_unique() == 6 and table.height == reader.n_samples * 6 * reader.protocol.future
+    sums = table.group_by("scene", "agent", "t_frame", "step").agg(p=pl.col("probability").sum())
+    np.testing.assert_allclose(sums["p"].to_numpy(), 1.0, atol=1e-5)
+    # the probability is the mode's, the same on each of its steps
+    assert table.group_by("scene", "agent", "t_frame", "mode").agg(n=pl.col("probability").n_unique())["n"].max() == 1
+
+    text = format_info(folder_info(data))
+    row = next(line for line in text.splitlines() if line.startswith("six "))
+    assert row.split()[2] == "6" and f"{res['best']['val_minFDE']:.3f}" in row
+    ev = next(line for line in text.splitlines() if line.startswith("six-best"))
+    assert f"{m['minFDE_k6']:.3f}" in ev and f"{m['brier_minFDE_k6']:.3f}" in ev

@@ -2,12 +2,12 @@
 plots, `predict` on a real Argoverse scenario the model has not seen, `ablate`, `info`, `report`."""
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import polars as pl
 import pytest
 import torch
+from conftest import ARGO_REAL
 from mftraj.cli import app
 from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
 from mftraj.flows.predict import run_predict
@@ -16,10 +16,11 @@ from mftraj.flows.run import run_ablation, run_chain
 from mftraj.model.plot import run_plot
 from mftraj.model.reader import ShardReader
 from mftraj.model.train import load_run, model_predictor, run_train
-from mftraj.pipeline.synth.highway import PRESETS, run_synth
+from mftraj.pipeline.synth import PRESETS, run_synth
 from typer.testing import CliRunner
 
-ARGO_REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse1"
+# every test here trains (the chain, ablate, predict) or reads the full real Argoverse folder
+pytestmark = pytest.mark.slow
 
 SMALL = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
                     gn_groups=4)
@@ -37,13 +38,13 @@ def chain(tmp_path_factory):
 
 def test_run_chains_every_stage_and_reuses_the_cache(chain):
     raw, out, res = chain
-    assert set(res["preprocess"]["computed"].values()) == {1}
-    m = res["metrics"]
+    assert set(res.preprocess.computed.values()) == {1}
+    m = res.metrics
     assert m["n_samples"] == m["baseline_cv"]["n_samples"] > 0 and np.isfinite(m["minFDE"])
-    assert (res["eval_folder"] / "metrics.md").exists() and len(res["train"]["epochs"]) == 2
+    assert (res.eval_folder / "metrics.md").exists() and len(res.train.epochs) == 2
     again = run_chain("ngsim", raw, out, TINY, SMALL, TrainConfig(epochs=2, batch_size=16), run="e2e", progress=False)
-    assert set(again["preprocess"]["computed"].values()) == {0} and again["train"]["reused"]
-    assert again["metrics"]["minFDE"] == m["minFDE"]
+    assert set(again.preprocess.computed.values()) == {0} and again.train.reused
+    assert again.metrics["minFDE"] == m["minFDE"]
     with pytest.raises(ValueError, match="other options"):
         run_chain("ngsim", raw, out, TINY, SMALL, TrainConfig(epochs=3, batch_size=16), run="e2e", progress=False)
 
@@ -57,18 +58,15 @@ def test_run_command_line(chain, tmp_path):
                                  "--run", "cli", "--no-progress"])
     assert r.exit_code == 0, r.output
     assert "MFTraj" in r.output and "constant velocity" in r.output
-    assert ShardReader(out).manifest["config"]["samples"]["max_neighbours"] == 4  # a preprocess option got through
+    assert ShardReader(out).manifest.preprocess_config.samples.max_neighbours == 4  # a preprocess option got through
 
 
 def test_plots(chain):
     _, out, _ = chain
     for kw in ({"select": "worst", "n": 3}, {"select": "best", "n": 2}, {"select": "lane-change", "n": 2},
                {"ids": [0, 5]}):
-        try:
-            res = run_plot(out, "e2e", **kw)
-        except ValueError as e:  # a 30 s recording may hold no lane change in its test split
-            assert kw.get("select") == "lane-change" and "no" in str(e)
-            continue
+        # the seeded 30 s recording holds lane changes (> 2 m lateral) in its test split: none is a failure
+        res = run_plot(out, "e2e", **kw)
         assert (res["folder"] / "contact.png").stat().st_size > 10_000
         assert len(res["files"]) == len(res["samples"]) + 1 and all(f.stat().st_size > 5_000 for f in res["files"])
     with pytest.raises(ValueError, match="no sample"):
@@ -78,20 +76,21 @@ def test_plots(chain):
 def test_ablate_info_report(chain):
     _, out, _ = chain
     res = run_ablation(out, TrainConfig(epochs=1, batch_size=16), ("A", "F"), model_cfg=SMALL, progress=False)
-    rows = {r["variant"]: r for r in res["rows"]}
+    rows = {r["variant"]: r for r in res.table["rows"]}
     assert rows["A"]["parameters"] < rows["F"]["parameters"]
-    assert "| A | without the behavior module |" in (res["folder"] / "ablation.md").read_text()
+    assert "| A | without the behavior module |" in (res.folder / "ablation.md").read_text()
     text = format_info(folder_info(out))
     assert "ngsim" in text and "ablation-A" in text and "e2e" in text and "samples: test" in text
     md = write_report(out).read_text()
     assert "## Evaluation e2e-best" in md and "## Ablation" in md and "![" in md
 
 
-def test_predict_unseen_argoverse_scenario_matches_evaluate(argo_out, tmp_path):
+def test_predict_unseen_argoverse_scenario_matches_evaluate(argo_out_copy, tmp_path):
+    argo_out = argo_out_copy  # training writes a run into the folder
     run_train(argo_out, SMALL, TrainConfig(epochs=1, batch_size=32), run="for-predict", progress=False)
     reader = ShardReader(argo_out)
     val = reader.indices("val")
-    samples = pl.concat([pl.read_parquet(argo_out / c["outputs"]["samples"]) for c in reader.manifest["chunks"]])
+    samples = reader.chunk_tables("samples")
     i = int(val[7])
     scene = samples["scene"][i]
     table = run_predict(argo_out / "runs" / "for-predict" / "best.pt", ARGO_REAL / f"{scene}.csv",

@@ -22,27 +22,29 @@ import logging
 import os
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import polars as pl
 from tqdm import tqdm
 
 from ... import __version__
-from ...config import PreprocessConfig, config_hash, to_dict
+from ...config import PreprocessConfig, config_hash, key_form
 from ..adapters import SceneRef, canonical_name, get_adapter
 from ..features import FEATURE_COLUMNS, KERNEL_VERSION, compute_features
 from ..impute import compute_imputed
+from ..rawio import walk_raw
 from ..samples import compute_samples, scene_splits, train_feature_stats
 from ..samples import resolve as resolve_protocol
 from ..schema import InputError, validate_tracks
 from . import store
+from .manifest import ChunkRecord, Manifest, write_shard_manifest
 
 log = logging.getLogger(__name__)
 
 STAGES = {"parse": "parsed", "tracks": "tracks", "features": "features", "samples": "samples"}  # in order
 STAGE_VERSION = {"parse": 1, "tracks": 1, "features": KERNEL_VERSION, "samples": 1}  # bump on output change
-DEFAULT_CHUNK_SCENES = {"ngsim": 1, "highd": 1, "argoverse1": 256}
+DEFAULT_CHUNK_SCENES = {"ngsim": 1, "highd": 1, "argoverse1": 256, "argoverse2": 256}
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,24 @@ class Chunk:
     @property
     def files(self) -> list[str]:
         return sorted({f for s in self.scenes for f in s.files})
+
+
+@dataclass(frozen=True)
+class PreprocessResult:
+    """What :func:`run_preprocess` did."""
+
+    manifest: Path | None  # manifest.json; None until every shard of the job has finished
+    chunks: tuple[ChunkRecord, ...]  # this shard's chunks
+    computed: dict[str, int]  # stage -> chunks computed now (the others were reused)
+    placement: dict[str, dict] = field(default_factory=dict)  # --executor ray: chunk -> where its task ran
+
+    @property
+    def rows(self) -> int:
+        return sum(c.rows for c in self.chunks)
+
+    @property
+    def n_scenes(self) -> int:
+        return sum(len(c.scenes) for c in self.chunks)
 
 
 def plan_chunks(scenes: list[SceneRef], chunk_scenes: int) -> list[Chunk]:
@@ -82,19 +102,11 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
-def _list_files(raw_dir: Path) -> list[str]:
-    return sorted(
-        str(p.relative_to(raw_dir))
-        for p in raw_dir.rglob("*")
-        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(raw_dir).parts)
-    )
-
-
 def list_scenes_cached(dataset: str, raw_dir: Path, cfg: PreprocessConfig, cache_dir: Path) -> list[SceneRef]:
     """The adapter's scene list, cached on the folder's listing (names, sizes, mtimes) and options."""
     if not raw_dir.is_dir():
         raise InputError(f"{raw_dir}: raw folder does not exist")
-    files = _list_files(raw_dir)
+    files = walk_raw(raw_dir)
     if not files:
         raise InputError(f"{raw_dir}: raw folder is empty")
     stats = [(raw_dir / f).stat() for f in files]
@@ -115,8 +127,10 @@ def _output(out_dir: Path, stage: str, chunk: Chunk, key: str) -> Path:
 
 
 def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys: dict, cfg: PreprocessConfig,
-                  splits: dict[str, str] | None = None) -> dict:
-    """Bring one chunk's ``parsed``, ``tracks``, ``features`` and ``samples`` files up to date; return its record.
+                  splits: dict[str, str] | None = None) -> tuple[ChunkRecord, list[str]]:
+    """Bring one chunk's ``parsed``, ``tracks``, ``features`` and ``samples`` files up to date.
+
+    Returns its record and the stages computed now (the rest were reused).
 
     Runs in a worker process. A stage is computed only if its file with the current key is absent,
     and its input is read from disk when that is current. The record is the same whether the files
@@ -176,17 +190,17 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
         agents=pl.struct("scene", "agent").n_unique(),
         segments=pl.struct("scene", "agent", "segment").n_unique(),
     ).collect().row(0, named=True)
-    return {
-        "name": chunk.name,
-        "scenes": {s.name: {"files": list(s.files), **meta["scenes"].get(s.name, {})} for s in chunk.scenes},
-        "keys": dict(keys),
-        "outputs": {st: str(p.relative_to(out_dir)) for st, p in paths.items()},
+    record = ChunkRecord(
+        name=chunk.name,
+        scenes={s.name: {"files": list(s.files), **meta["scenes"].get(s.name, {})} for s in chunk.scenes},
+        keys=dict(keys),
+        outputs={st: str(p.relative_to(out_dir)) for st, p in paths.items()},
         **counts,
-        "imputed_rows": meta["imputed"],
-        "samples": {r["split"]: r["len"] for r in sample_counts.sort("split").iter_rows(named=True)},
-        "train_feature_stats": store.parquet_meta(paths["samples"])["train_feature_stats"],
-        "computed": computed,  # dropped from the manifest; tells callers (and tests) what ran
-    }
+        imputed_rows=meta["imputed"],
+        samples={r["split"]: r["len"] for r in sample_counts.sort("split").iter_rows(named=True)},
+        train_feature_stats=store.parquet_meta(paths["samples"])["train_feature_stats"],
+    )
+    return record, computed
 
 
 def _worker_init(threads: int) -> None:
@@ -206,12 +220,14 @@ def run_preprocess(
     shard: tuple[int, int] = (0, 1),
     chunk_scenes: int | None = None,
     progress: bool = True,
-) -> dict:
+    executor: str = "local",
+    address: str | None = None,
+) -> PreprocessResult:
     """Run every preprocessing stage on this shard's chunks and return what it did.
 
     Parameters
     ----------
-    dataset : ``ngsim``, ``highd`` or ``argoverse1``.
+    dataset : ``ngsim``, ``highd``, ``argoverse1`` or ``argoverse2``.
     raw_dir, out_dir : the raw folder and the output folder (created if needed).
     cfg : the stage configs (defaults if None); ``cfg.parse.dataset`` is overwritten by ``dataset``.
     workers : processes working on chunks at once (default: the machine's cores); outputs do not
@@ -219,11 +235,18 @@ def run_preprocess(
     shard : (I, N): process only the chunks with index I modulo N.
     chunk_scenes : scenes per chunk (default per dataset); part of the plan, so keep it equal across
         the shards of one job.
+    executor : ``local`` (processes on this machine) or ``ray`` (one Ray task per chunk, on the cluster
+        at ``address``; see :mod:`.executors`); outputs do not depend on it.
 
     Returns
     -------
-    ``{"manifest": path or None, "chunks": [...records...], "computed": {stage: n_chunks}}``.
+    The manifest's path (None until every shard has finished), this shard's chunk records,
+    how many chunks each stage computed (the others were reused) and, with ``executor="ray"``,
+    where each chunk's task ran.
     """
+    from .executors import check_executor
+
+    check_executor(executor, address, workers)
     dataset = canonical_name(dataset)
     cfg = cfg or PreprocessConfig()
     cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset))
@@ -253,9 +276,15 @@ def run_preprocess(
         jobs.append((c, {"parse": pkey, "tracks": tkey, "features": fkey, "samples": skey}, c_splits))
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
-    records: list[dict] = []
+    records: list[tuple[ChunkRecord, list[str]]] = []
+    placement: dict[str, dict] = {}
     bar = tqdm(total=len(jobs), desc=f"preprocess {dataset}", unit="chunk", disable=not progress)
-    if workers == 1:
+    if executor == "ray":
+        from .executors import run_on_ray
+
+        records, placement = run_on_ray([(dataset, raw_dir, out_dir, c, keys, cfg, c_splits) for c, keys, c_splits in jobs],
+                                        address, echo=tqdm.write, on_done=bar.update)
+    elif workers == 1:
         for c, keys, c_splits in jobs:
             records.append(process_chunk(dataset, raw_dir, out_dir, c, keys, cfg, c_splits))
             bar.update()
@@ -271,24 +300,22 @@ def run_preprocess(
                 records.append(fut.result())
                 bar.update()
     bar.close()
-    records.sort(key=lambda r: r["name"])
-    computed = {st: sum(st in r["computed"] for r in records) for st in STAGES}
+    records.sort(key=lambda r: r[0].name)
+    computed = {st: sum(st in ran for _, ran in records) for st in STAGES}
 
     plan_key = config_hash("plan", dataset, cfg, [[s.name for s in c.scenes] for c in chunks])
-    part = {
-        "mftraj_version": __version__,
-        "dataset": dataset,
-        "raw_dir": os.path.relpath(raw_dir.resolve(), out_dir.resolve()),
-        "rate_hz": cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ,
-        "config": to_dict(cfg),
-        "config_hash": config_hash(cfg),
-        "plan_key": plan_key,
-        "n_chunks": len(chunks),
-        "stages": {st: {"folder": folder, "version": STAGE_VERSION[st]} for st, folder in STAGES.items()},
-        "raw_files": fingerprints,
-        "chunks": [{k: v for k, v in r.items() if k != "computed"} for r in records],
-    }
-    from .manifest import write_shard_manifest
-
+    part = Manifest(
+        mftraj_version=__version__,
+        dataset=dataset,
+        raw_dir=os.path.relpath(raw_dir.resolve(), out_dir.resolve()),
+        rate_hz=cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ,
+        config=key_form(cfg),  # as hashed: folders written before a field was added or renamed keep their bytes
+        config_hash=config_hash(cfg),
+        plan_key=plan_key,
+        n_chunks=len(chunks),
+        stages={st: {"folder": folder, "version": STAGE_VERSION[st]} for st, folder in STAGES.items()},
+        raw_files=fingerprints,
+        chunks=tuple(r for r, _ in records),
+    )
     manifest_path = write_shard_manifest(out_dir, part, shard)
-    return {"manifest": manifest_path, "chunks": records, "computed": computed}
+    return PreprocessResult(manifest_path, part.chunks, computed, placement)
