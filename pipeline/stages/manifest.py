@@ -50,6 +50,7 @@ class ChunkRecord:
     agent_windows: int | None = None
     dropped_rows: int | None = None
     short_agent_windows: int | None = None
+    base: dict | None = None  # the base set's tracks file and key its futures are read from (history layout)
 
     def path(self, folder: Path, stage: str) -> Path:
         """The chunk's file of ``stage`` inside ``folder``."""
