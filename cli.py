@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import click
 import typer
 
 from .config import (
@@ -171,7 +170,7 @@ def _with_options(*groups: list[_Option]):
     return deco
 
 
-def _given(ctx: click.Context, name: str) -> bool:
+def _given(ctx: typer.Context, name: str) -> bool:
     """Whether the user gave option ``name`` (on the command line or in the environment), not its default."""
     source = ctx.get_parameter_source(name)
     return source is not None and source.name not in ("DEFAULT", "DEFAULT_MAP")
@@ -183,7 +182,7 @@ def _replace(cfg: Any, path: tuple[str, ...], value: Any) -> Any:
     return dataclasses.replace(cfg, **{path[0]: _replace(getattr(cfg, path[0]), path[1:], value)})
 
 
-def build_config(ctx: click.Context, opts: dict, options: list[_Option], cls: type, recorded: dict | None) -> Any:
+def build_config(ctx: typer.Context, opts: dict, options: list[_Option], cls: type, recorded: dict | None) -> Any:
     """``cls`` from a recorded config (or its defaults), with the options given on the command line applied."""
     cfg = from_dict(cls, recorded, strict=True) if recorded is not None else cls()
     for o in options:
@@ -228,7 +227,7 @@ def preprocess(
         typer.echo(f"shard {shard} done; {out_dir}/manifest.json appears when every shard has finished")
 
 
-def _train_configs(ctx: click.Context, opts: dict, config: Path | None) -> tuple[ModelConfig, TrainConfig]:
+def _train_configs(ctx: typer.Context, opts: dict, config: Path | None) -> tuple[ModelConfig, TrainConfig]:
     rec = _recorded(config, "model", "train")
     return (build_config(ctx, opts, MODEL_OPTIONS, ModelConfig, rec["model"]),
             build_config(ctx, opts, TRAIN_OPTIONS, TrainConfig, rec["train"]))
