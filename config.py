@@ -45,28 +45,29 @@ def _check_fields(cfg: Any) -> None:
     hints = typing.get_type_hints(type(cfg))
     for f in dataclasses.fields(cfg):
         v, hint, meta = getattr(cfg, f.name), hints[f.name], f.metadata
+        name = f"{f.name} (--{meta.get('flag') or f.name.replace('_', '-')})" if meta.get("cli") else f.name
         args = typing.get_args(hint)
         if v is None and type(None) in args:
             continue
         inner = [a for a in args if a is not type(None)] if typing.get_origin(hint) in (typing.Union, _UnionType) else [hint]
         base = inner[0] if len(inner) == 1 else hint
         if typing.get_origin(base) is Literal and v not in typing.get_args(base):
-            raise ValueError(f"{section}: {f.name} must be one of {', '.join(map(str, typing.get_args(base)))}, got {v!r}")
+            raise ValueError(f"{section}: {name} must be one of {', '.join(map(str, typing.get_args(base)))}, got {v!r}")
         if typing.get_origin(base) is tuple:
             targs = typing.get_args(base)
             fixed = not (len(targs) == 2 and targs[1] is Ellipsis)
             if not isinstance(v, tuple) or (fixed and len(v) != len(targs)):
-                raise ValueError(f"{section}: {f.name} takes {len(targs) if fixed else 'some'} values, got {v!r}")
+                raise ValueError(f"{section}: {name} takes {len(targs) if fixed else 'some'} values, got {v!r}")
             elem = targs[0]
             if typing.get_origin(elem) is Literal:
                 bad = [x for x in v if x not in typing.get_args(elem)]
                 if bad or not v:
-                    raise ValueError(f"{section}: {f.name} takes {', '.join(typing.get_args(elem))}; got "
+                    raise ValueError(f"{section}: {name} takes {', '.join(typing.get_args(elem))}; got "
                                      f"{','.join(map(str, v))!r}")
         for bound, ok, word in (("ge", lambda a, b: a >= b, ">="), ("gt", lambda a, b: a > b, ">"),
                                 ("le", lambda a, b: a <= b, "<="), ("lt", lambda a, b: a < b, "<")):
             if meta.get(bound) is not None and not ok(v, meta[bound]):
-                raise ValueError(f"{section}: {f.name} must be {word} {meta[bound]:g}, got {v}")
+                raise ValueError(f"{section}: {name} must be {word} {meta[bound]:g}, got {v}")
 
 
 _UnionType = type(int | None)
@@ -286,7 +287,8 @@ class TrainConfig:
     weight_decay: float = option(0.0, "Adam's L2 penalty", ge=0)
     grad_clip: float = option(5.0, "max global gradient norm (0 = off)", ge=0)
     seed: int = option(0, "seed of the weights, the shuffles and the VRNN's sampling")
-    max_minutes: float = option(0.0, "stop after the epoch that crosses this wall time (0 = no limit)",
+    max_minutes: float = option(0.0, "stop when this wall time is spent (0 = no limit): one process ends the epoch "
+                                     "in progress there, torchrun's ranks at the end of that epoch",
                                 unit="min", ge=0)
     bucket: bool = option(True, "batch samples of similar agent counts together (less padding)")
     linear_init: bool = option(False, "start the model's linear residual at the ridge fit of the training split")

@@ -286,8 +286,15 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
             total += float(loss.detach()) * len(batch["index"])
             n += len(batch["index"])
             bar.set_postfix(loss=f"{total / n:.3f}", samples_s=f"{n / (time.time() - t0):.0f}")
+            # One process ends the epoch where the budget runs out (the cosine rate is at its floor
+            # by then), so a slow machine does not run a whole epoch past it; under torchrun the
+            # ranks would have to agree at every step, so they stop at the epoch's end instead.
+            if world == 1 and out_of_time():
+                break
         line = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"], "train_loss": total / n,
                 "samples_per_s": n * world / (time.time() - t0), "data_wait_share": wait / (time.time() - t0)}
+        if n < steps * cfg.batch_size * world:
+            line["steps"] = n // cfg.batch_size  # cut by the time budget
         if world > 1:
             line["ranks_agree"] = _ranks_agree(model)
         if rank == 0:

@@ -10,6 +10,7 @@ descriptions; ``tests/test_check.py`` fails when the two disagree.
 from __future__ import annotations
 
 import polars as pl
+import pyarrow as pa
 
 _F, _I, _S = pl.Float64(), pl.Int64(), pl.String()
 
@@ -69,3 +70,34 @@ ARGOVERSE1: dict[str, pl.DataType] = {
     "CITY_NAME": _S,
 }
 ARGOVERSE1_RATE_HZ = 10.0  # nominal; the adapter snaps the irregular timestamps to this grid
+
+# ------------------------------------------------------------------------------ Argoverse 2
+
+# ``scenario_<id>.parquet`` as released (Arrow types as the files store them); the last two
+# columns are not in every release. The adapter checks kinds (any integer, float or string type),
+# ``synth argoverse2`` writes exactly this schema.
+ARGOVERSE2: pa.Schema = pa.schema([
+    ("observed", pa.bool_()),  # timestep < 50; redundant with timestep and not kept
+    ("track_id", pa.string()), ("object_type", pa.string()), ("object_category", pa.int64()),
+    ("timestep", pa.int64()),
+    ("position_x", pa.float64()), ("position_y", pa.float64()),  # m, city frame
+    ("heading", pa.float64()),  # rad
+    ("velocity_x", pa.float64()), ("velocity_y", pa.float64()),  # m/s
+    ("scenario_id", pa.string()),
+    ("start_timestamp", pa.float64()), ("end_timestamp", pa.float64()),  # ns
+    ("num_timestamps", pa.int64()), ("focal_track_id", pa.string()), ("city", pa.string()),
+    ("map_id", pa.uint64()), ("slice_id", pa.string()),
+])  # fmt: skip
+ARGOVERSE2_OPTIONAL: tuple[str, ...] = ("map_id", "slice_id")
+ARGOVERSE2_RATE_HZ = 10.0  # timestep is already a regular 10 Hz grid
+
+
+def arrow_kind(t: pa.DataType) -> str:
+    """The kind a column of an Arrow type has in a manifest and in the adapters' checks."""
+    if pa.types.is_boolean(t):
+        return "bool"
+    if pa.types.is_integer(t):
+        return "int"
+    if pa.types.is_floating(t):
+        return "float"
+    return "str" if pa.types.is_string(t) or pa.types.is_large_string(t) else str(t)

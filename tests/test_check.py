@@ -12,10 +12,12 @@ from conftest import ARGO_REAL
 from mftraj.config import SamplesConfig
 from mftraj.pipeline import formats
 from mftraj.pipeline.adapters import argoverse1 as av1
+from mftraj.pipeline.adapters import argoverse2 as av2
 from mftraj.pipeline.adapters import get_adapter, highd, ngsim
 from mftraj.pipeline.check import identify_header, load_manifest, manifest_names, run_check
 from mftraj.pipeline.samples import resolve
 from mftraj.pipeline.schema import FEET_TO_M
+from mftraj.pipeline.synth import argoverse2 as av2_synth
 
 TESTS = Path(__file__).resolve().parent
 HIGHD = TESTS / "data" / "highd"
@@ -116,6 +118,12 @@ def test_manifests_match_the_code() -> None:
         assert {c["name"]: _TYPE[c["type"]] for c in cols} == schema, (name, role)
         assert [c["name"] for c in cols] == list(schema), (name, role)  # the same order too
     assert highd.TRACKS_SCHEMA is formats.HIGHD_TRACKS and av1.SCHEMA is formats.ARGOVERSE1
+    # Argoverse 2: the manifest's columns are the released schema, in order, with its optional two
+    av2_cols = _columns("argoverse2", "scenario")
+    assert [(c["name"], c["type"]) for c in av2_cols] == [(f.name, formats.arrow_kind(f.type)) for f in formats.ARGOVERSE2]
+    assert [c["name"] for c in av2_cols if c.get("optional")] == list(formats.ARGOVERSE2_OPTIONAL)
+    assert {c["name"]: c["type"] for c in av2_cols} == {**av2.COLUMNS, **av2.OPTIONAL_COLUMNS}
+    assert av2_synth.SCHEMA is formats.ARGOVERSE2
     assert tuple(s["glob"][len("**/*") :] for lay in load_manifest("highd")["layouts"] for s in lay["files"]) == (
         formats.HIGHD_SUFFIXES
     )
@@ -129,11 +137,13 @@ def test_manifests_match_the_code() -> None:
     units = {c["name"]: c["unit"] for c in txt}
     assert FEET_TO_M == 0.3048 and all(units[c] == "ft" for c in ("Local_X", "Local_Y", "v_Length", "v_Width"))
     assert units["Frame_ID"] == f"frame ({1 / ngsim.NATIVE_HZ:g} s)" and units["Global_Time"] == "ms"
-    for name, role in (("highd", "tracks"), ("argoverse1", "scenario")):
-        assert {c["unit"] for c in _columns(name, role) if c["name"].lower() in ("x", "y")} == {"m"}
+    for name, role, xy in (("highd", "tracks", ("x", "y")), ("argoverse1", "scenario", ("x", "y")),
+                           ("argoverse2", "scenario", ("position_x", "position_y"))):
+        assert {c["unit"] for c in _columns(name, role) if c["name"].lower() in xy} == {"m"}
     # rates: the raw rate the code assumes, the canonical rate of each adapter and its protocol
-    adapters = {"ngsim": ngsim, "highd": highd, "argoverse1": av1, "mocad": ngsim}
-    raw = {"ngsim": formats.NGSIM_RATE_HZ, "highd": formats.HIGHD_RATE_HZ, "argoverse1": formats.ARGOVERSE1_RATE_HZ}
+    adapters = {"ngsim": ngsim, "highd": highd, "argoverse1": av1, "argoverse2": av2, "mocad": ngsim}
+    raw = {"ngsim": formats.NGSIM_RATE_HZ, "highd": formats.HIGHD_RATE_HZ, "argoverse1": formats.ARGOVERSE1_RATE_HZ,
+           "argoverse2": formats.ARGOVERSE2_RATE_HZ}
     for name in manifest_names():
         m = load_manifest(name)
         assert get_adapter(m["adapter"]) is adapters[name]
@@ -142,7 +152,7 @@ def test_manifests_match_the_code() -> None:
         # the protocol windows and split the sample stage uses by default
         p = m["protocol"]
         proto = resolve(SamplesConfig(), m["adapter"], m["canonical_rate_hz"])
-        if m["adapter"] == "argoverse1":
+        if m["adapter"] in ("argoverse1", "argoverse2"):
             assert (p["observed_steps"], p["predicted_steps"]) == (proto.history, proto.future)
             assert p["observed_s"] * p["rate_hz"] == proto.history and proto.split == "folder"
             assert (p["split"]["folders"]["train"], p["split"]["folders"]["val"]) == ("train", "val")

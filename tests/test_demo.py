@@ -68,7 +68,7 @@ def test_uncompiled_kernels_lists_kernels_without_a_cache(tmp_path):
 
 
 def test_highway_sample_figures_have_an_error_panel_and_a_stretched_lateral_axis(out, monkeypatch):
-    from mftraj.pipeline import store
+    from mftraj.pipeline.stages import store
 
     run_train(out, SMALL, TrainConfig(epochs=1, batch_size=16), run="plot", progress=False)
     figures, save = [], store.atomic_savefig

@@ -258,7 +258,9 @@ def _v1_window_block(tracks, samples, cfg, pcfg, history, future, rate_hz):
     attributes = ["dataset", "source_id", "agent_type", "role", "lane", "length", "width"]
     windows = samples.select("scene", t="frame", agent="agent")
     filled = drop_and_refill(window_rows(tracks, windows, history), cfg)
-    feats = window_features(filled, rate_hz, pcfg.features)
+    types = tracks.select("scene", "agent", "agent_type").unique(["scene", "agent"], keep="first")
+    feats = window_features(filled.join(types, on=["scene", "agent"], how="left", maintain_order="left"), rate_hz,
+                            pcfg.features)
     win = (
         filled.join(tracks.select("scene", "agent", "frame", *attributes), on=["scene", "agent", "frame"], how="left")
         .with_columns(lane=pl.when(pl.col("kept")).then(pl.col("lane")), available=pl.col("t"),

@@ -63,7 +63,7 @@ def test_outputs_are_canonical_and_recorded(ngsim_raw, tmp_path):
     assert len(m.chunks) == 3 and res.computed == ALL
     for c in m.chunks:
         df = pl.read_parquet(c.path(tmp_path, "tracks"))
-        assert df.columns == TRACK_COLUMNS and df.height == c["rows"] > 0
+        assert df.columns == TRACK_COLUMNS and df.height == c.rows > 0
         assert df["observed"].all() or not df["observed"].all()  # imputed rows allowed
     assert verify(tmp_path) == []
     assert not os.path.isabs(m.raw_dir)
@@ -231,10 +231,10 @@ def test_cli_options_come_from_the_config_fields_and_config_file_reproduces(ngsi
 
 @pytest.mark.parametrize("args, message", [
     (["--windows", "paper"], "windows 'paper' (2 s / 4 s) is for highway data"),
-    (["--weighting", "cosine"], "features: weighting must be one of distance, inverse, binary, got 'cosine'"),
-    (["--split-counts", "1000"], "samples: split_counts takes 2 values"),
+    (["--weighting", "cosine"], "features: weighting (--weighting) must be one of distance, inverse, binary, got 'cosine'"),
+    (["--split-counts", "1000"], "samples: split_counts (--split-counts) takes 2 values"),
     (["--split-counts", "a,b"], "--split-counts takes comma-separated int values"),
-    (["--radius-m", "0"], "features: radius_m must be > 0"),
+    (["--radius-m", "0"], "features: radius_m (--radius-m) must be > 0"),
 ])
 def test_cli_option_checks_live_in_the_configs(argo_raw, tmp_path, args, message):
     from mftraj.cli import app

@@ -35,6 +35,13 @@ def data(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def straight(data):
+    """An uninterrupted 4-epoch run, ``runs/straight``, that the tests below read."""
+    torch.set_num_threads(1)
+    return run_train(data, SMALL, TrainConfig(epochs=4, batch_size=16), run="straight", progress=False)
+
+
 def script(out, run, epochs, extra=""):
     return textwrap.dedent(f"""
         import torch
@@ -52,9 +59,7 @@ def weights(out, run, which="last"):
 
 
 @pytest.mark.slow
-def test_resume_after_sigkill_equals_uninterrupted(data):
-    torch.set_num_threads(1)
-    run_train(data, SMALL, TrainConfig(epochs=4, batch_size=16), run="straight", progress=False)
+def test_resume_after_sigkill_equals_uninterrupted(data, straight):
     proc = subprocess.Popen([sys.executable, "-c", script(data, "killed", 4)], stderr=subprocess.DEVNULL)
     log = data / "runs" / "killed" / "metrics.jsonl"
     deadline = time.time() + 300
@@ -74,14 +79,14 @@ def test_resume_after_sigkill_equals_uninterrupted(data):
     assert [x["val_minFDE"] for x in la] == [x["val_minFDE"] for x in lb]
 
 
-def test_run_refuses_to_overwrite_and_records_config(data):
+def test_run_refuses_to_overwrite_and_records_config(data, straight):
     with pytest.raises(ValueError, match="run exists"):
         run_train(data, SMALL, TrainConfig(epochs=1), run="straight", progress=False)
     cfg = json.loads((data / "runs" / "straight" / "config.json").read_text())
     assert cfg["model_config"]["d_behavior"] == 16 and cfg["train_config"]["epochs"] == 4 and cfg["data_key"]
 
 
-def test_one_step_lowers_the_loss_and_evaluate_scores_the_run(data):
+def test_training_lowers_the_loss_and_evaluate_scores_the_run(data, straight):
     model, ck = load_run(data, "straight")
     hist = [json.loads(x) for x in (data / "runs" / "straight" / "metrics.jsonl").read_text().splitlines()]
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]
@@ -205,3 +210,13 @@ def test_six_modes_train_evaluate_predict_and_info(data):
     assert row.split()[2] == "6" and f"{res['best']['val_minFDE']:.3f}" in row
     ev = next(line for line in text.splitlines() if line.startswith("six-best"))
     assert f"{m['minFDE_k6']:.3f}" in ev and f"{m['brier_minFDE_k6']:.3f}" in ev
+
+
+def test_time_budget_ends_the_epoch_in_progress(data):
+    """One process stops at the step where ``max_minutes`` runs out, not at the end of its epoch."""
+    cfg = TrainConfig(epochs=3, batch_size=16, max_minutes=1e-4, schedule="cosine")  # 6 ms: spent by step 1
+    res = run_train(data, SMALL, cfg, run="budget", progress=False)
+    (line,) = res["epochs"]
+    assert 1 <= line["steps"] < 5  # the epoch has dozens of steps
+    ck = torch.load(data / "runs" / "budget" / "last.pt", weights_only=False)
+    assert ck["finished"] and line["lr"] < cfg.lr  # the cosine rate follows the budget

@@ -25,35 +25,19 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ...config import ParseConfig
+from ..formats import ARGOVERSE2, ARGOVERSE2_OPTIONAL, ARGOVERSE2_RATE_HZ, arrow_kind
 from ..rawio import check_columns, identify_header
 from ..schema import InputError, conform, frame_time, validate_tracks
 from . import SceneRef
 
-RATE_HZ = 10.0
+RATE_HZ = ARGOVERSE2_RATE_HZ
 DATASET = "argoverse2"
 LABEL = "Argoverse 2 scenario"  # = manifest title + file role
 OBSERVED_STEPS = 50  # 5 s of history: what every focal track has in full
 TOTAL_STEPS = 110  # 11 s in train/val; test files hold the first OBSERVED_STEPS only
 # The columns of a scenario file, with the kind of dtype each must have ("float" accepts integers).
-COLUMNS: dict[str, str] = {
-    "observed": "bool",  # timestep < 50; redundant with timestep and not kept
-    "track_id": "str",
-    "object_type": "str",
-    "object_category": "int",
-    "timestep": "int",
-    "position_x": "float",  # m, city frame
-    "position_y": "float",
-    "heading": "float",  # rad
-    "velocity_x": "float",  # m/s
-    "velocity_y": "float",
-    "scenario_id": "str",
-    "start_timestamp": "float",  # ns
-    "end_timestamp": "float",  # ns
-    "num_timestamps": "int",
-    "focal_track_id": "str",
-    "city": "str",
-}
-OPTIONAL_COLUMNS: dict[str, str] = {"map_id": "int", "slice_id": "str"}  # not in every release
+COLUMNS: dict[str, str] = {f.name: arrow_kind(f.type) for f in ARGOVERSE2 if f.name not in ARGOVERSE2_OPTIONAL}
+OPTIONAL_COLUMNS: dict[str, str] = {n: arrow_kind(ARGOVERSE2.field(n).type) for n in ARGOVERSE2_OPTIONAL}
 OBJECT_TYPES = ("vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
                 "construction", "riderless_bicycle", "unknown")
 ROLE = {0: "fragment", 1: "unscored", 2: "scored", 3: "focal"}  # object_category -> role

@@ -21,6 +21,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..formats import ARGOVERSE2
+
 STEPS, OBSERVED, DT_S = 110, 50, 0.1
 N_SCENARIOS = {"small": 200, "full": 2000}  # per --preset
 SPLIT_SHARES = (0.8, 0.1, 0.1)  # train / val / test, as the release (199,908 / 24,988 / 24,988)
@@ -32,14 +34,7 @@ FRAGMENT_TYPES = {"vehicle": 0.55, "pedestrian": 0.2, "static": 0.08, "riderless
 SPEED_MPS = {"vehicle": (0.0, 14.0), "bus": (0.0, 10.0), "pedestrian": (0.5, 1.8), "cyclist": (2.0, 6.0),
              "motorcyclist": (4.0, 14.0), "riderless_bicycle": (0.0, 0.0), "static": (0.0, 0.0),
              "background": (0.0, 0.0), "construction": (0.0, 0.0), "unknown": (0.0, 2.0)}
-SCHEMA = pa.schema([
-    ("observed", pa.bool_()), ("track_id", pa.string()), ("object_type", pa.string()),
-    ("object_category", pa.int64()), ("timestep", pa.int64()), ("position_x", pa.float64()),
-    ("position_y", pa.float64()), ("heading", pa.float64()), ("velocity_x", pa.float64()),
-    ("velocity_y", pa.float64()), ("scenario_id", pa.string()), ("start_timestamp", pa.float64()),
-    ("end_timestamp", pa.float64()), ("num_timestamps", pa.int64()), ("focal_track_id", pa.string()),
-    ("city", pa.string()), ("map_id", pa.uint64()), ("slice_id", pa.string()),
-])  # fmt: skip
+SCHEMA = ARGOVERSE2  # every column of the released files, with their dtypes
 
 
 def _kinematics(rng: np.random.Generator, n: int, speed: np.ndarray, heading0: np.ndarray,
