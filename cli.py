@@ -483,7 +483,7 @@ def run_command(
 def demo(
     folder: Annotated[Path, typer.Argument(help="working folder (raw sample, outputs)")] = Path("mftraj-demo"),
     epochs: Annotated[int, typer.Option(help="training epochs")] = 2,
-    max_minutes: Annotated[float, typer.Option(help="training time budget (min)")] = 3.5,
+    max_minutes: Annotated[float, typer.Option(help="training time budget (min)")] = 3.0,
     device: Device = "auto",
     progress: Progress = True,
 ) -> None:

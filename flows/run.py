@@ -204,7 +204,7 @@ class DemoResult:
     report: Path
 
 
-def run_demo(folder: Path, epochs: int = 2, max_minutes: float = 3.5, progress: bool = True,
+def run_demo(folder: Path, epochs: int = 2, max_minutes: float = 3.0, progress: bool = True,
              device: str = "auto") -> DemoResult:
     """The whole chain on a small generated NGSIM-like recording (``mftraj synth ngsim``), then plots and a report.
 
