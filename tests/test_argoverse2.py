@@ -308,6 +308,7 @@ def test_real_scenario_preprocesses_and_evaluates(tmp_path) -> None:
     assert res.exit_code == 0 and res.output.strip().endswith("OK"), res.output
 
 
+@pytest.mark.slow
 def test_generated_folder_has_the_layout_and_preprocesses(tmp_path, real_table) -> None:
     from mftraj.cli import app
     from typer.testing import CliRunner

@@ -47,6 +47,7 @@ def test_linear_init_starts_every_mode_at_the_linear_fit(out, modes):
     np.testing.assert_allclose(got, np.repeat(want, modes, 1), atol=1e-3)
 
 
+@pytest.mark.slow
 def test_cosine_schedule_runs_from_lr_to_lr_final_over_the_run(out):
     cfg = TrainConfig(epochs=2, batch_size=16, lr=1e-3, lr_final=1e-5, schedule="cosine", linear_init=True)
     assert lr_at(cfg, 0, 0.0) == pytest.approx(1e-3) and lr_at(cfg, 1, 1.0) == pytest.approx(1e-5)
@@ -56,6 +57,7 @@ def test_cosine_schedule_runs_from_lr_to_lr_final_over_the_run(out):
     assert 1e-3 > lrs[0] > lrs[1] and lrs[1] < 2e-5
 
 
+@pytest.mark.slow
 def test_uncompiled_kernels_lists_kernels_without_a_cache(tmp_path):
     code = ("import mftraj.flows.run as w, mftraj.pipeline.synth.highway; "
             "print(sorted(k for k in w.uncompiled_kernels() if '.synth.' in k))")
@@ -67,6 +69,7 @@ def test_uncompiled_kernels_lists_kernels_without_a_cache(tmp_path):
     assert warm.stdout.strip() == "[]"  # compiled (by this test's synth at the latest): nothing listed
 
 
+@pytest.mark.slow
 def test_highway_sample_figures_have_an_error_panel_and_a_stretched_lateral_axis(out, monkeypatch):
     from mftraj.pipeline.stages import store
 

@@ -268,6 +268,7 @@ def test_predictors_never_see_the_future(ngsim_out):
     score(ShardReader(out), ShardReader(out).indices("test"), {"spy": spy})
 
 
+@pytest.mark.slow
 def test_evaluate_writes_reports(ngsim_out):
     _, out = ngsim_out
     res = run_evaluate(out, progress=False)

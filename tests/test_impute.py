@@ -2,6 +2,7 @@
 
 import numpy as np
 import polars as pl
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mftraj.config import ImputeConfig
@@ -61,6 +62,7 @@ tracks = st.dictionaries(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None)
 @given(tracks=tracks, max_gap_s=st.sampled_from([0.0, 0.4, 1.0, 3.0]), seed=st.integers(0, 1000))
 def test_causal_rule_imputing_the_past_only_gives_the_same_visible_rows(tracks, max_gap_s, seed):

@@ -247,6 +247,7 @@ def check_against_oracle(frames_group, weighting, katz_alpha_rel):
 ORACLE = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("weighting", WEIGHTINGS, ids=WEIGHTING_NAMES)
 @ORACLE
 @given(frames=st.lists(lattice_frame(), min_size=1, max_size=4), katz=st.sampled_from([0.5, 0.1, 0.95]))
@@ -254,6 +255,7 @@ def test_lattice_frames_match_networkx(weighting, frames, katz):
     check_against_oracle(frames, weighting, katz)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("weighting", WEIGHTINGS, ids=WEIGHTING_NAMES)
 @ORACLE
 @given(frames=st.lists(continuous_frame(), min_size=1, max_size=4), katz=st.sampled_from([0.5, 0.1, 0.95, 0.0]))

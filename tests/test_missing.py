@@ -47,6 +47,7 @@ def _windows(present, ts, rng):
     return pl.DataFrame(rows, schema={"scene": pl.String, "t": pl.Int64, "agent": pl.Int64})
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(scenes(), st.integers(0, 11), st.sampled_from(["random", "burst"]))
 def test_exactly_k_dropped_per_agent_and_window(scene, k, pattern):

@@ -118,6 +118,7 @@ def test_changed_raw_file_redoes_only_its_scene(ngsim_raw, tmp_path):
     assert read_manifest(out).raw_files[victim.name]["size"] == victim.stat().st_size
 
 
+@pytest.mark.slow
 def test_output_is_byte_identical_whatever_the_workers(argo_raw, tmp_path):
     run_preprocess("argoverse1", argo_raw, tmp_path / "w1", ARGO, workers=1, chunk_scenes=5, progress=False)
     run_preprocess("argoverse1", argo_raw, tmp_path / "w2", ARGO, workers=2, chunk_scenes=5, progress=False)
@@ -161,6 +162,7 @@ def test_bad_input_leaves_earlier_outputs_intact(ngsim_raw, tmp_path):
             assert after[path] == before[path]
 
 
+@pytest.mark.slow
 def test_sigkill_mid_run_then_resume_equals_uninterrupted(argo_raw, tmp_path):
     ref, out = tmp_path / "ref", tmp_path / "out"
     run_preprocess("argoverse1", argo_raw, ref, ARGO, workers=1, chunk_scenes=1, progress=False)
@@ -183,6 +185,7 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(argo_raw, tmp_path):
     assert snapshot(out) == snapshot(ref)
 
 
+@pytest.mark.slow
 def test_cli_help_lists_every_command():
     out = subprocess.run([sys.executable, "-m", "mftraj.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0

@@ -79,6 +79,7 @@ def test_resume_after_sigkill_equals_uninterrupted(data, straight):
     assert [x["val_minFDE"] for x in la] == [x["val_minFDE"] for x in lb]
 
 
+@pytest.mark.slow
 def test_run_refuses_to_overwrite_and_records_config(data, straight):
     with pytest.raises(ValueError, match="run exists"):
         run_train(data, SMALL, TrainConfig(epochs=1), run="straight", progress=False)
@@ -86,6 +87,7 @@ def test_run_refuses_to_overwrite_and_records_config(data, straight):
     assert cfg["model_config"]["d_behavior"] == 16 and cfg["train_config"]["epochs"] == 4 and cfg["data_key"]
 
 
+@pytest.mark.slow
 def test_training_lowers_the_loss_and_evaluate_scores_the_run(data, straight):
     model, ck = load_run(data, "straight")
     hist = [json.loads(x) for x in (data / "runs" / "straight" / "metrics.jsonl").read_text().splitlines()]
@@ -114,6 +116,7 @@ def test_ddp_two_cpu_processes_agree_and_only_rank0_writes(data, tmp_path):
     assert json.loads((folder / "config.json").read_text())["world_size"] == 2
 
 
+@pytest.mark.slow
 def test_print_model_lists_modules_and_total(data):
     out = subprocess.run([sys.executable, "-m", "mftraj.cli", "train", str(data), "--print-model"],
                          capture_output=True, text=True)
@@ -127,6 +130,7 @@ def test_print_model_lists_modules_and_total(data):
     assert int(out_c.stdout.strip().splitlines()[-1].split()[-1]) < int(last.split()[-1])
 
 
+@pytest.mark.slow
 def test_reader_builds_at_the_same_moment_do_not_collide(data, tmp_path):
     """DDP ranks open the reader at the same time: concurrent first builds must all succeed."""
     import shutil
@@ -173,6 +177,7 @@ def test_hiding_neighbours_equals_a_target_only_batch(data):
     assert not np.allclose(full, no_feat, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_six_modes_train_evaluate_predict_and_info(data):
     """`--modes 6` on the small generated set: two epochs, then every leaderboard key in evaluate's
     JSON, K = 6 no worse than K = 1, the three baselines with K = 1 keys only; predict writes the six
