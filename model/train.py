@@ -293,7 +293,7 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
                 break
         line = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"], "train_loss": total / n,
                 "samples_per_s": n * world / (time.time() - t0), "data_wait_share": wait / (time.time() - t0)}
-        if n < steps * cfg.batch_size * world:
+        if n < steps * cfg.batch_size:  # n and steps are this rank's
             line["steps"] = n // cfg.batch_size  # cut by the time budget
         if world > 1:
             line["ranks_agree"] = _ranks_agree(model)
