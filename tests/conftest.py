@@ -7,6 +7,9 @@ pytest puts this folder on sys.path, as the tests folder has no ``__init__.py``)
 import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does: BLAS threads fight numba's
+# The suite runs on one pytest-xdist worker per core (pyproject's addopts), so each worker's torch
+# gets one thread: two OpenMP threads per worker on 2 cores made a 9 s training test take 14-60 s.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import shutil
 from pathlib import Path

@@ -246,9 +246,13 @@ def test_graph_nodes_are_the_dynamic_agents_and_match_networkx(tmp_path) -> None
     assert np.any(every.select("bci_degree").to_numpy()[static] != 0)
 
 
-@pytest.mark.slow
-def test_node_types_leave_other_datasets_and_their_keys_unchanged(argo_out) -> None:
-    tracks = pl.read_parquet(sorted((argo_out / "tracks").glob("*.parquet"))[0])
+def test_node_types_leave_other_datasets_and_their_keys_unchanged() -> None:
+    from conftest import ARGO_REAL
+    from mftraj.pipeline.adapters import argoverse1
+
+    refs = argoverse1.list_scenes(ARGO_REAL, ParseConfig())[:15]  # real Argoverse 1 scenes, no node types
+    parsed = pl.concat([argoverse1.read_scene(ARGO_REAL, r, ParseConfig())[0] for r in refs])
+    tracks = compute_imputed(parsed, ImputeConfig(), argoverse1.RATE_HZ)
     assert compute_features(tracks, FeaturesConfig()).equals(compute_features(tracks, FeaturesConfig(node_types="all")))
     # the default is left out of the cache key: outputs cached before the option existed stay valid
     assert "node_types" not in json.dumps(key_form(FeaturesConfig()))
@@ -314,10 +318,10 @@ def test_generated_folder_has_the_layout_and_preprocesses(tmp_path, real_table) 
     from typer.testing import CliRunner
 
     raw = tmp_path / "raw"
-    res = CliRunner().invoke(app, ["synth", "argoverse2", str(raw), "--scenarios", "300", "--seed", "5"])
+    res = CliRunner().invoke(app, ["synth", "argoverse2", str(raw), "--scenarios", "150", "--seed", "5"])
     assert res.exit_code == 0, res.output
     files = sorted(raw.glob("*/*/scenario_*.parquet"))
-    assert len(files) == 300 and {f.parent.parent.name for f in files} == {"train", "val", "test"}
+    assert len(files) == 150 and {f.parent.parent.name for f in files} == {"train", "val", "test"}
     for f in files[:20]:
         sid = f.parent.name
         assert f.name == f"scenario_{sid}.parquet" and (f.parent / f"log_map_archive_{sid}.json").is_file()
@@ -330,6 +334,6 @@ def test_generated_folder_has_the_layout_and_preprocesses(tmp_path, real_table) 
     out = tmp_path / "out"
     done = run_preprocess("argoverse2", raw, out, workers=2, progress=False)
     counts = {k: sum(c.samples.get(k, 0) for c in done.chunks) for k in ("train", "val", "test")}
-    assert sum(counts.values()) == 300 and min(counts.values()) > 0
+    assert sum(counts.values()) == 150 and min(counts.values()) > 0
     assert json.loads((out / "manifest.json").read_text())["dataset"] == "argoverse2"
     shutil.rmtree(out)

@@ -28,7 +28,7 @@ def out(tmp_path_factory):
     raw = tmp_path_factory.mktemp("raw")
     run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], duration_s=30.0, seed=3))
     out = tmp_path_factory.mktemp("out")
-    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=5)), progress=False)
+    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=15)), progress=False)
     return out
 
 
@@ -73,7 +73,7 @@ def test_uncompiled_kernels_lists_kernels_without_a_cache(tmp_path):
 def test_highway_sample_figures_have_an_error_panel_and_a_stretched_lateral_axis(out, monkeypatch):
     from mftraj.pipeline.stages import store
 
-    run_train(out, SMALL, TrainConfig(epochs=1, batch_size=16), run="plot", progress=False)
+    run_train(out, SMALL, TrainConfig(epochs=1, batch_size=16, max_minutes=0.01), run="plot", progress=False)
     figures, save = [], store.atomic_savefig
     monkeypatch.setattr(store, "atomic_savefig", lambda fig, path: (figures.append(fig), save(fig, path))[1])
     res = run_plot(out, "plot", select="worst", n=2)

@@ -122,7 +122,7 @@ def highway(tmp_path_factory):
     raw = tmp_path_factory.mktemp("raw")
     run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], n_recordings=1, duration_s=40.0, seed=9))
     out = tmp_path_factory.mktemp("out")
-    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=5)), workers=1, progress=False)
+    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=15)), workers=1, progress=False)
     return out
 
 
@@ -212,7 +212,7 @@ def test_highway_windows_and_training(highway):
     assert both.height == samples.height
     assert ((both["n0"] - both["n"]) == np.minimum(3, both["n0"] - 1)).all()
     small = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32, gn_groups=4)
-    r = run_train(folder, small, TrainConfig(epochs=1, batch_size=16), run="on-missing", progress=False)
+    r = run_train(folder, small, TrainConfig(epochs=1, batch_size=16, max_minutes=0.01), run="on-missing", progress=False)
     assert r["epochs"] and np.isfinite(r["epochs"][0]["train_loss"])
 
 
@@ -231,7 +231,8 @@ def test_robustness_table_and_plot(highway):
     from mftraj.model.train import run_train
 
     small = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32, gn_groups=4)
-    run_train(highway, small, TrainConfig(epochs=1, batch_size=16), run="rb", progress=False)
+    quick = TrainConfig(epochs=1, batch_size=16, max_minutes=0.01)  # a checkpoint in a few steps: the budget cuts the epoch
+    run_train(highway, small, quick, run="rb", progress=False)
     res = run_robustness(highway, "rb", drops=(0, 2, 4), progress=False)
     rows = res.table["rows"]
     assert [r["drop"] for r in rows] == [0, 2, 4]
@@ -241,7 +242,7 @@ def test_robustness_table_and_plot(highway):
         assert (res.folder / f).stat().st_size > 0
     assert "| 4 |" in (res.folder / "robustness.md").read_text()
     per = run_robustness(highway, "rb", drops=(0, 2), train_per_level=True, model_cfg=small,
-                         train_cfg=TrainConfig(epochs=1, batch_size=16), progress=False)
+                         train_cfg=quick, progress=False)
     assert (highway / "missing-drop2-random-seed0" / "runs" / "rb" / "best.pt").exists()
     assert per.table["rows"][0]["model_minFDE"] == rows[0]["model_minFDE"]  # level 0 reuses the base run
 

@@ -30,8 +30,8 @@ def data(tmp_path_factory):
     out = tmp_path_factory.mktemp("out")
     from mftraj.config import PreprocessConfig, SamplesConfig
 
-    # a sample every 5 frames keeps the epochs short
-    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=5)), workers=1, progress=False)
+    # a sample every 15 frames keeps the epochs short
+    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=15)), workers=1, progress=False)
     return out
 
 

@@ -2,6 +2,7 @@
 plots, `predict` on a real Argoverse scenario the model has not seen, `ablate`, `info`, `report`."""
 
 import dataclasses
+import json
 
 import numpy as np
 import polars as pl
@@ -9,7 +10,7 @@ import pytest
 import torch
 from conftest import ARGO_REAL
 from mftraj.cli import app
-from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
+from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig, to_dict
 from mftraj.flows.predict import run_predict
 from mftraj.flows.report import folder_info, format_info, write_report
 from mftraj.flows.run import run_ablation, run_chain
@@ -24,7 +25,7 @@ pytestmark = pytest.mark.slow
 
 SMALL = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
                     gn_groups=4)
-TINY = PreprocessConfig(samples=SamplesConfig(stride=5))
+TINY = PreprocessConfig(samples=SamplesConfig(stride=15))
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +55,13 @@ def test_run_command_line(chain, tmp_path):
     out = tmp_path / "cli-out"
     r = CliRunner().invoke(app, ["run", "ngsim", str(raw), str(out), "--epochs", "1", "--stride-placeholder"])
     assert r.exit_code == 2  # an unknown option is refused, not ignored
-    r = CliRunner().invoke(app, ["run", "ngsim", str(raw), str(out), "--epochs", "1", "--max-neighbours", "4",
-                                 "--run", "cli", "--no-progress"])
+    # the small network through --config (a run record's format); a preprocess option on the line beside it
+    record = tmp_path / "small.json"
+    record.write_text(json.dumps({"model_config": to_dict(SMALL)}))
+    r = CliRunner().invoke(app, ["run", "ngsim", str(raw), str(out), "--config", str(record), "--epochs", "1",
+                                 "--max-neighbours", "4", "--run", "cli", "--no-progress"])
     assert r.exit_code == 0, r.output
+    assert json.loads((out / "runs" / "cli" / "config.json").read_text())["model_config"]["d_behavior"] == 16
     assert "MFTraj" in r.output and "constant velocity" in r.output
     assert ShardReader(out).manifest.preprocess_config.samples.max_neighbours == 4  # a preprocess option got through
 
@@ -75,7 +80,7 @@ def test_plots(chain):
 
 def test_ablate_info_report(chain):
     _, out, _ = chain
-    res = run_ablation(out, TrainConfig(epochs=1, batch_size=16), ("A", "F"), model_cfg=SMALL, progress=False)
+    res = run_ablation(out, TrainConfig(epochs=1, batch_size=16, max_minutes=0.01), ("A", "F"), model_cfg=SMALL, progress=False)
     rows = {r["variant"]: r for r in res.table["rows"]}
     assert rows["A"]["parameters"] < rows["F"]["parameters"]
     assert "| A | without the behavior module |" in (res.folder / "ablation.md").read_text()
@@ -87,7 +92,9 @@ def test_ablate_info_report(chain):
 
 def test_predict_unseen_argoverse_scenario_matches_evaluate(argo_out_copy, tmp_path):
     argo_out = argo_out_copy  # training writes a run into the folder
-    run_train(argo_out, SMALL, TrainConfig(epochs=1, batch_size=32), run="for-predict", progress=False)
+    # a checkpoint is all predict needs: the time budget ends the epoch after a few steps
+    run_train(argo_out, SMALL, TrainConfig(epochs=1, batch_size=32, max_minutes=0.01), run="for-predict",
+              progress=False)
     reader = ShardReader(argo_out)
     val = reader.indices("val")
     samples = reader.chunk_tables("samples")
