@@ -179,9 +179,16 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
                 computed.append(stage)
         return data[stage]
 
-    for stage in STAGES:
-        if not store.is_current(paths[stage], keys[stage]):
-            get(stage)
+    try:
+        for stage in STAGES:
+            if not store.is_current(paths[stage], keys[stage]):
+                get(stage)
+    finally:
+        # get() and the stage closures refer to each other: a reference cycle that keeps this
+        # chunk's tables alive until Python's cyclic GC runs, which it seldom does for a few large
+        # objects. Freed here, a worker's memory stays at one chunk (it grew by a chunk's tables
+        # with every chunk).
+        data.clear()
 
     meta = store.parquet_meta(paths["tracks"])
     sample_counts = pl.scan_parquet(paths["samples"]).group_by("split").len().collect()
