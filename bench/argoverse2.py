@@ -6,7 +6,7 @@ each, and prints scenarios per second (wall time of the whole preprocess, numba'
 warmed first) and the peak RSS summed over the process and its workers, sampled every 50 ms.
 The last line projects the full release (249,876 scenarios) from the larger size's rate.
 
-    python bench/argoverse2.py [--quick] [--workers N] [--sizes 500,1000]
+    python bench/argoverse2.py [--quick] [--workers N] [--sizes 1024,2048]
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def main() -> None:
                     help="scenes per chunk (default: the preprocess default, 256; --quick: 25, so that both "
                          "sizes span several chunks per worker and the memory bound shows)")
     args = ap.parse_args()
-    sizes = [int(v) for v in (args.sizes or ("100,200" if args.quick else "600,1200")).split(",")]
+    sizes = [int(v) for v in (args.sizes or ("100,200" if args.quick else "1024,2048")).split(",")]
     chunk = args.chunk_scenes or (25 if args.quick else 0)
 
     from mftraj.pipeline.synth.argoverse2 import write_argoverse2
