@@ -35,6 +35,12 @@ def pytest_collection_modifyitems(config, items):
                 if {"argo_out", "argo_out_copy"} & set(getattr(it, "fixturenames", ())) and not it.get_closest_marker("slow")]
     if unmarked:
         raise pytest.UsageError(f"tests reading the full real Argoverse folder must be marked slow: {unmarked}")
+    # pytest-xdist (--dist loadgroup) sends each group to one worker, so that a module- or
+    # session-scoped fixture is built once, not once per worker: the real folder's preprocessing
+    # alone is ~45 s of CPU, a module's training set or Ray cluster 10-20 s.
+    for it in items:
+        uses_real = {"argo_out", "argo_out_copy"} & set(getattr(it, "fixturenames", ()))
+        it.add_marker(pytest.mark.xdist_group("argo_real" if uses_real else it.path.stem))
 
 
 def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
