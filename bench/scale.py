@@ -176,7 +176,8 @@ for s in range(steps + 1):  # step 0 warms up
     opt.zero_grad(set_to_none=True); loss.backward(); opt.step()
     if s:
         total += time.perf_counter() - t; n += len(batch["index"])
-    rss.append(me.memory_info().rss)
+    mi = me.memory_info()
+    rss.append((mi.rss, mi.rss - mi.shared))  # all resident pages; those not backed by a file (heap)
 pred = model_predictor(model, torch.device("cpu"))
 val = reader.indices("val")[:n_inf]
 pred({k: v for k, v in reader.batch(val[:32]).items() if k not in ("fut", "fut_mask")})  # warm-up
@@ -185,8 +186,9 @@ for b in reader.batches(val, 256):
     pred({k: v for k, v in b.items() if k not in ("fut", "fut_mask")}); m += len(b["index"])
 inf = time.perf_counter() - t; inf_cpu = time.process_time() - c
 print(json.dumps({"samples": reader.n_samples, "train_samples": len(idx), "build_s": build, "build_cpu_s": build_cpu,
-                  "train_sps": n / total, "steps": steps, "rss_first_mb": rss[0] / 2**20, "rss_last_mb": rss[-1] / 2**20,
-                  "rss_max_mb": max(rss) / 2**20, "infer_sps": m / inf, "infer_n": m, "infer_cpu_per_wall": inf_cpu / inf,
+                  "train_sps": n / total, "steps": steps, "rss_first_mb": rss[0][0] / 2**20, "rss_last_mb": rss[-1][0] / 2**20,
+                  "rss_max_mb": max(r for r, _ in rss) / 2**20, "anon_first_mb": rss[0][1] / 2**20,
+                  "anon_last_mb": rss[-1][1] / 2**20, "infer_sps": m / inf, "infer_n": m, "infer_cpu_per_wall": inf_cpu / inf,
                   "torch_threads": torch.get_num_threads(),
                   "reader_bytes": sum(p.stat().st_size for p in (out / "reader").rglob("*") if p.is_file())}))
 """
@@ -239,6 +241,8 @@ def main() -> None:
         ngsim.update(n=n_ngsim, raw=folder_bytes(raw))
     largest = args.work / f"out-argoverse-{sizes[-1]}"
     tr = train_and_infer(largest, steps, 512 if args.quick else 2048)
+    # the same steps on the smallest folder: the trainer's memory must not grow with the folder
+    tr0 = train_and_infer(args.work / f"out-argoverse-{sizes[0]}", steps, 512 if args.quick else 2048)
 
     ncpu = os.cpu_count()
     print()
@@ -264,7 +268,12 @@ def main() -> None:
           f"({tr['build_cpu_s']:.1f} s cpu), arrays {mb(tr['reader_bytes'])} MB")
     print(f"training (batch 32, {tr['steps']} steps, torch threads {tr['torch_threads']}): {tr['train_sps']:.1f} samples/s; "
           f"RSS {tr['rss_first_mb']:.0f} MB after the first step, {tr['rss_last_mb']:.0f} MB after the last "
-          f"(max {tr['rss_max_mb']:.0f} MB)")
+          f"(max {tr['rss_max_mb']:.0f} MB); of which not file-backed (heap; the rest is pages of the "
+          f"memory-mapped reader arrays, which the kernel drops under pressure): {tr['anon_first_mb']:.0f} MB "
+          f"-> {tr['anon_last_mb']:.0f} MB")
+    print(f"the same on {sizes[0]} scenarios: RSS {tr0['rss_first_mb']:.0f} -> {tr0['rss_last_mb']:.0f} MB, "
+          f"not file-backed {tr0['anon_first_mb']:.0f} -> {tr0['anon_last_mb']:.0f} MB; heap after the last step, "
+          f"largest vs smallest folder: {100 * (tr['anon_last_mb'] / tr0['anon_last_mb'] - 1):+.1f} %")
     print(f"inference (batch 256, {tr['infer_n']} samples): {tr['infer_sps']:.1f} samples/s = "
           f"{tr['infer_sps'] / tr['train_sps']:.1f}x training (target >= 3x)")
     # Projection from the largest size: wall time per scenario on this machine as it was loaded,

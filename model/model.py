@@ -58,27 +58,34 @@ class VRNN(nn.Module):
         self.dec = nn.Sequential(nn.Linear(2 * h_dim, h_dim), nn.ReLU(), nn.Linear(h_dim, x_dim))
         self.rnn = nn.GRUCell(2 * h_dim, h_dim)
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor):
-        """x [N, H, X], m bool [N, H] -> outputs [N, H, 2h], KL [N], reconstruction NLL [N]."""
+    def forward(self, x: torch.Tensor, m: torch.Tensor, losses: bool = True):
+        """x [N, H, X], m bool [N, H] -> outputs [N, H, 2h], KL [N], reconstruction NLL [N].
+
+        ``losses=False`` (inference) skips the prior and the decoder, which only the KL and the
+        reconstruction read: the outputs are the same, KL and NLL are zeros.
+        """
         n, steps, _ = x.shape
         h = x.new_zeros(n, self.h_dim)
         kl, nll, outs = x.new_zeros(n), x.new_zeros(n), []
         for t in range(steps):
             mt = m[:, t, None]  # [N, 1]
             px = self.phi_x(x[:, t])
-            pr = self.prior(h)
-            p_mu, p_sd = self.prior_mean(pr), F.softplus(self.prior_std(pr)) + 1e-4
             en = self.enc(torch.cat([px, h], -1))
-            q_mu, q_sd = self.enc_mean(en), F.softplus(self.enc_std(en)) + 1e-4
-            # reparameterised sample in training; the posterior mean in eval (x_t is an input there too)
-            z = q_mu + q_sd * torch.randn_like(q_sd) if self.training else q_mu
+            q_mu = z = self.enc_mean(en)  # the posterior mean in eval (x_t is an input there too)
+            if losses:
+                q_sd = F.softplus(self.enc_std(en)) + 1e-4
+                if self.training:  # reparameterised sample
+                    z = q_mu + q_sd * torch.randn_like(q_sd)
             pz = self.phi_z(z)
-            x_hat = self.dec(torch.cat([pz, h], -1))
-            q_mu, q_sd, p_mu, p_sd = q_mu.float(), q_sd.float(), p_mu.float(), p_sd.float()
-            kl_t = (torch.log(p_sd / q_sd) + (q_sd**2 + (q_mu - p_mu) ** 2) / (2 * p_sd**2) - 0.5).sum(-1)
-            nll_t = 0.5 * ((x_hat.float() - x[:, t].float()) ** 2).sum(-1)
-            kl = kl + torch.where(mt[:, 0], kl_t, 0.0)
-            nll = nll + torch.where(mt[:, 0], nll_t, 0.0)
+            if losses:
+                pr = self.prior(h)
+                p_mu, p_sd = self.prior_mean(pr), F.softplus(self.prior_std(pr)) + 1e-4
+                x_hat = self.dec(torch.cat([pz, h], -1))
+                q_mu, q_sd, p_mu, p_sd = q_mu.float(), q_sd.float(), p_mu.float(), p_sd.float()
+                kl_t = (torch.log(p_sd / q_sd) + (q_sd**2 + (q_mu - p_mu) ** 2) / (2 * p_sd**2) - 0.5).sum(-1)
+                nll_t = 0.5 * ((x_hat.float() - x[:, t].float()) ** 2).sum(-1)
+                kl = kl + torch.where(mt[:, 0], kl_t, 0.0)
+                nll = nll + torch.where(mt[:, 0], nll_t, 0.0)
             h = _masked_step(self.rnn(torch.cat([px, pz], -1), h), h, mt)
             outs.append(torch.cat([pz, h.to(pz.dtype)], -1))
         return torch.stack(outs, 1), kl, nll
@@ -93,9 +100,9 @@ class BehaviorEncoder(nn.Module):
         self.gru = nn.GRUCell(2 * cfg.vrnn_hidden, cfg.d_behavior)
         self.d = cfg.d_behavior
 
-    def forward(self, feat: torch.Tensor, m: torch.Tensor):
+    def forward(self, feat: torch.Tensor, m: torch.Tensor, losses: bool = True):
         """feat [N, H, X], m bool [N, H] -> O_behavior [N, D], KL [N], reconstruction NLL [N]."""
-        o, kl, nll = self.vrnn(feat, m)  # [N, H, 2h]
+        o, kl, nll = self.vrnn(feat, m, losses)  # [N, H, 2h]
         h = feat.new_zeros(feat.shape[0], self.d)
         for t in range(feat.shape[1]):
             h = _masked_step(self.gru(o[:, t], h), h, m[:, t, None])
@@ -235,8 +242,13 @@ class MFTraj(nn.Module):
             nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.n_modes)) if cfg.n_modes > 1 else None
         )
 
-    def forward(self, batch: dict) -> dict:
-        """batch of tensors (``fut`` never read) -> {"pred" [B, K, F, 2], "kl" [], "recon" []}."""
+    def forward(self, batch: dict, losses: bool = True) -> dict:
+        """batch of tensors (``fut`` never read) -> {"pred" [B, K, F, 2], "kl" [], "recon" []}.
+
+        ``losses=False`` (inference in eval mode) leaves out what only the training terms read: the
+        same predictions, ``kl`` and ``recon`` zero."""
+        if not losses and self.training:
+            raise ValueError("model: losses=False is for inference (eval mode): the VRNN samples z in training")
         dev = self.decoder.proj.weight.device
         get = lambda k, dt=torch.float32: torch.as_tensor(batch[k], device=dev).to(dt)
         am = get("agent_mask", torch.bool)  # [B, A]
@@ -251,7 +263,7 @@ class MFTraj(nn.Module):
         nodes = [self.position(x.reshape(b * a, steps, -1), mf).view(b, a, -1)]  # [B, A, Dp]
         kl = recon = hist.new_zeros(())
         if self.behavior is not None:
-            ob, kl_a, nll_a = self.behavior(clean(get("feat")).reshape(b * a, steps, -1), mf)
+            ob, kl_a, nll_a = self.behavior(clean(get("feat")).reshape(b * a, steps, -1), mf, losses)
             nodes.insert(0, ob.view(b, a, -1))  # [B, A, Db]
             w = am.reshape(-1).float()
             kl, recon = (kl_a * w).sum() / w.sum(), (nll_a * w).sum() / w.sum()

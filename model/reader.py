@@ -39,7 +39,7 @@ from ..pipeline.samples import resolve
 from ..pipeline.stages import store
 from ..pipeline.stages.manifest import ChunkRecord, Manifest, read_manifest
 
-READER_VERSION = 3
+READER_VERSION = 3  # the arrays' layout; bump when it changes (not when only the way they are written does)
 ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_span", "t_dense", "dense",
           "s_uid", "s_t", "s_split", "s_nb")
 # a derived missing-frame set (layout "history") stores only its windows' history rows; the
@@ -89,14 +89,47 @@ def _futures(base_dir: Path, c: ChunkRecord, sa: pl.DataFrame, row0: int, uid0: 
                        "s_fuid": fuid["uid"].fill_null(-1).to_numpy().astype(np.int64)}
 
 
+class _NpyWriter:
+    """One ``.npy`` file written chunk by chunk: rows appended, the header's shape filled in at the end.
+
+    The header is given a fixed 128 bytes (the format pads it with spaces to a multiple of 64), so
+    the final shape is written over the placeholder without moving the data: the build never holds
+    more than one chunk of a folder whose arrays may be several GB.
+    """
+
+    HEADER = 128
+
+    def __init__(self, path: Path):
+        self.path, self.f, self.dtype, self.tail, self.rows = path, open(path, "wb"), None, (), 0
+        self.f.write(b"\0" * self.HEADER)
+
+    def append(self, a: np.ndarray) -> None:
+        if self.dtype is None:
+            self.dtype, self.tail = a.dtype, a.shape[1:]
+        self.f.write(np.ascontiguousarray(a, dtype=self.dtype).tobytes())
+        self.rows += len(a)
+
+    def close(self) -> None:
+        dtype = self.dtype if self.dtype is not None else np.dtype(np.float64)
+        d = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": (self.rows, *self.tail)}
+        header = repr(d).encode("latin1")
+        self.f.seek(0)
+        self.f.write(b"\x93NUMPY\x01\x00" + (self.HEADER - 10).to_bytes(2, "little")
+                     + header.ljust(self.HEADER - 11) + b"\n")
+        self.f.close()
+
+
 def _build(out_dir: Path, manifest: Manifest, folder: Path) -> None:
-    """Flatten the shards into arrays (one pass over chunks; memory bounded by one chunk + output)."""
+    """Flatten the shards into arrays, one chunk at a time (memory: one chunk and the sample arrays)."""
     # a private temporary folder per process: DDP ranks (or two jobs) may build at the same moment
     tmp = folder.with_name(f"{folder.name}{store.TMP_MARK}{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     derived = history_only(manifest)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS + (FUTURE_ARRAYS if derived else ())}
+    names = ARRAYS + (FUTURE_ARRAYS if derived else ())
+    skip = {"frame", "available", "observed"} if derived else set()  # a derived window's rows are all available at its t
+    out = {k: _NpyWriter(tmp / f"{k}.npy") for k in names if k != "s_nb" and k not in skip}
+    s_nb_parts = []  # padded to the widest chunk's neighbour count at the end (samples are few)
     row0 = uid0 = dense0 = frow0 = fuid0 = fdense0 = 0
     for c in manifest.chunks:
         cols = ["scene", "agent", "frame", "x", "y"] + ([] if derived else ["available", "observed"])
@@ -116,33 +149,30 @@ def _build(out_dir: Path, manifest: Manifest, folder: Path) -> None:
             i = nb["i"].to_numpy()
             slot = nb.with_columns(k=pl.int_range(pl.len()).over("i"))["k"].to_numpy()
             s_nb[i, slot] = nb["uid"].to_numpy()
-        if not derived:  # a derived window's rows are all available at its t and never scored
-            parts["frame"].append(tr["frame"].to_numpy().astype(np.int64))
-            parts["available"].append(tr["available"].to_numpy().astype(np.int64))
-            parts["observed"].append(tr["observed"].to_numpy())
-        parts["xy"].append(tr.select("x", "y").to_numpy().astype(np.float64))
-        parts["feat"].append(fe.to_numpy().astype(np.float32))
-        parts["t_base"].append(base)
-        parts["t_f0"].append(f0)
-        parts["t_span"].append(span)
-        parts["t_dense"].append(dense_base)
-        parts["dense"].append(dense)
-        if derived:
+        part = {"xy": tr.select("x", "y").to_numpy().astype(np.float64), "feat": fe.to_numpy().astype(np.float32),
+                "t_base": base, "t_f0": f0, "t_span": span, "t_dense": dense_base, "dense": dense,
+                "s_uid": s["uid"].to_numpy().astype(np.int64), "s_t": sa["frame"].to_numpy().astype(np.int64),
+                "s_split": sa["split"].replace_strict(SPLIT_CODES, return_dtype=pl.Int8).to_numpy()}
+        if not derived:
+            part |= {"frame": tr["frame"].to_numpy().astype(np.int64),
+                     "available": tr["available"].to_numpy().astype(np.int64), "observed": tr["observed"].to_numpy()}
+        else:
             n_rows, fut = _futures(out_dir / manifest.base["folder"], c, sa, frow0, fuid0, fdense0)
-            for k, v in fut.items():
-                parts[k].append(v)
+            part |= fut
             frow0, fuid0, fdense0 = frow0 + n_rows, fuid0 + len(fut["f_f0"]), fdense0 + fut["f_dense"].size
-        parts["s_uid"].append(s["uid"].to_numpy().astype(np.int64))
-        parts["s_t"].append(sa["frame"].to_numpy().astype(np.int64))
-        parts["s_split"].append(sa["split"].replace_strict(SPLIT_CODES, return_dtype=pl.Int8).to_numpy())
-        parts["s_nb"].append(s_nb)
+        for k, v in part.items():
+            out[k].append(v)
+        s_nb_parts.append(s_nb)
         row0 += tr.height
         uid0 += tracks.height
         dense0 += dense.size
-    width = max((p.shape[1] for p in parts["s_nb"]), default=1)
-    parts["s_nb"] = [np.pad(p, ((0, 0), (0, width - p.shape[1])), constant_values=-1) for p in parts["s_nb"]]
-    for k, v in parts.items():
-        np.save(tmp / f"{k}.npy", np.concatenate(v) if v else np.zeros(0))
+    for w in out.values():
+        w.close()
+    for k in skip:
+        np.save(tmp / f"{k}.npy", np.zeros(0))
+    width = max((p.shape[1] for p in s_nb_parts), default=1)
+    s_nb_parts = [np.pad(p, ((0, 0), (0, width - p.shape[1])), constant_values=-1) for p in s_nb_parts]
+    np.save(tmp / "s_nb.npy", np.concatenate(s_nb_parts) if s_nb_parts else np.zeros(0))
     try:
         tmp.rename(folder)  # atomic; fails if another process has put its (identical) build there
     except OSError:

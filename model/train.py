@@ -145,7 +145,7 @@ def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide
             a = max(1, int(width[part].max()))
             sub = {k: (v[part, :a] if v.ndim >= 2 and k in AGENT_AXIS else v[part]) for k, v in arrays.items()}
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                out = model(to_torch(sub, device))
+                out = model(to_torch(sub, device), losses=False)
             preds.append(out["pred"].float().cpu().numpy())
             probs.append(out["prob"].float().cpu().numpy())
         back = np.argsort(order, kind="stable")

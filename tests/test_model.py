@@ -93,6 +93,20 @@ def test_future_never_read(models):
             torch.testing.assert_close(model(no_fut)["pred"], model(batch)["pred"], rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("k", [1, 6])
+def test_inference_without_losses_gives_the_same_predictions(models, k):
+    """``losses=False`` skips the VRNN's prior and decoder: bit for bit the same outputs in eval mode."""
+    batch = make_batch(b=4, a=5)
+    for model in [*models.values(), build(n_modes=k).eval()]:
+        with torch.no_grad():
+            full, lean = model(batch), model(batch, losses=False)
+        for key in ("pred", "prob"):
+            torch.testing.assert_close(lean[key], full[key], rtol=0, atol=0)
+        assert float(lean["kl"]) == float(lean["recon"]) == 0.0
+    with pytest.raises(ValueError, match="inference"):
+        build().train()(batch, losses=False)
+
+
 @pytest.mark.parametrize("ab", ABLATIONS)
 def test_absent_agents_change_nothing(models, ab):
     model, batch = models[ab], make_batch(b=3, a=3)

@@ -146,6 +146,24 @@ def test_reader_builds_at_the_same_moment_do_not_collide(data, tmp_path):
     assert len(list((copy / "reader").iterdir())) == 1  # one build, no temporaries left
 
 
+@pytest.mark.parametrize("shape", [(0,), (7,), (5, 2), (3, 18)])
+def test_chunked_npy_writer_equals_np_save(tmp_path, shape):
+    """The reader writes its arrays chunk by chunk; the file must load as np.save's does."""
+    from mftraj.model.reader import _NpyWriter
+
+    rng = np.random.default_rng(0)
+    for dtype in (np.float64, np.float32, np.int64, np.int8, np.bool_):
+        a = (rng.normal(size=shape) * 100).astype(dtype)
+        w = _NpyWriter(tmp_path / "a.npy")
+        for part in np.array_split(a, 3) if len(a) else [a]:
+            w.append(part)
+        w.close()
+        got = np.load(tmp_path / "a.npy", mmap_mode="r")
+        assert got.dtype == a.dtype and got.shape == a.shape and np.array_equal(got, a)
+    np.save(tmp_path / "ref.npy", a)
+    assert (tmp_path / "a.npy").stat().st_size == (tmp_path / "ref.npy").stat().st_size
+
+
 def test_mirror_reflects_only_the_flipped_samples(data):
     from mftraj.model.reader import ShardReader
     from mftraj.model.train import MIRRORED, mirror_batch, to_torch
