@@ -100,7 +100,8 @@ class _NpyWriter:
     HEADER = 128
 
     def __init__(self, path: Path):
-        self.path, self.f, self.dtype, self.tail, self.rows = path, open(path, "wb"), None, (), 0
+        self.f = open(path, "wb")  # noqa: SIM115 (a file written across calls; close() closes it)
+        self.dtype, self.tail, self.rows = None, (), 0
         self.f.write(b"\0" * self.HEADER)
 
     def append(self, a: np.ndarray) -> None:
