@@ -174,12 +174,12 @@ def validate_tracks(df: pl.DataFrame, source: str = "tracks") -> pl.DataFrame:
     Checks the exact columns (optional ones in their place) and dtypes, the sort order, uniqueness of (scene, agent, frame),
     finite coordinates and times, and the enumerated values. Returns ``df`` unchanged.
     """
-    want = schema_of(df)
-    if list(df.schema) != list(want):
-        raise InputError(f"{source}: columns {list(df.schema)} are not the canonical {list(want)}")
+    want, have = schema_of(df), df.schema  # df.schema builds a new object on every call: read once
+    if list(have) != list(want):
+        raise InputError(f"{source}: columns {list(have)} are not the canonical {list(want)}")
     for col, dt in want.items():
-        if df.schema[col] != dt:
-            raise InputError(f"{source}: column {col} has dtype {df.schema[col]}, expected {dt}")
+        if have[col] != dt:
+            raise InputError(f"{source}: column {col} has dtype {have[col]}, expected {dt}")
     if df.height == 0:
         return df
     if any(df[c].null_count() for c in _NOT_NULL):

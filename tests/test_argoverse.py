@@ -302,3 +302,31 @@ def test_synth_output_parses(tmp_path: Path) -> None:
     for ref in refs:
         df, stats = av.read_scene(tmp_path, ref, CFG)
         assert stats["steps"] in (20, 50) and df.filter(pl.col("role") == "agent")["agent"].n_unique() == 1
+
+
+def test_read_scenes_equals_read_scene_one_by_one(tmp_path: Path) -> None:
+    """The preprocess reads a chunk as one table (read_scenes): the same rows and stats as one file at a
+    time, for clean files and for the ones it hands to read_argoverse (out of order, duplicated rows),
+    and the same one-line error for a bad file among good ones."""
+    real = sorted(REAL.glob("*.csv"))[:40]
+    for src in real:
+        write(tmp_path / src.name, src.read_text().splitlines())
+    lines = real[3].read_text().splitlines()
+    rows = lines[1:]
+    order = np.random.default_rng(1).permutation(len(rows))
+    write(tmp_path / real[3].name, [lines[0]] + [rows[i] for i in order])  # rows out of time order
+    lines = real[9].read_text().splitlines()
+    write(tmp_path / real[9].name, lines + [lines[5]])  # one duplicated row
+    refs = av.list_scenes(tmp_path, CFG)
+    one = [av.read_scene(tmp_path, ref, CFG) for ref in refs]
+    many, stats = av.read_scenes(tmp_path, refs, CFG)
+    assert many.equals(pl.concat([df for df, _ in one]))
+    assert stats == {ref.name: s for ref, (_, s) in zip(refs, one)}
+    assert stats[real[9].stem]["duplicates_dropped"] == 1
+    bad = scenario()
+    f = bad[6].split(",")
+    f[3] = "nan"
+    bad[6] = ",".join(f)
+    write(tmp_path / "zz-bad.csv", bad)
+    with pytest.raises(InputError, match=r"zz-bad\.csv: line 7, column X: nan is not a finite coordinate"):
+        av.read_scenes(tmp_path, av.list_scenes(tmp_path, CFG), CFG)

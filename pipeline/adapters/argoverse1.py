@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path, PurePosixPath
 
+import numpy as np
 import polars as pl
 
 from ...config import ParseConfig
@@ -33,6 +34,16 @@ STEPS = (50, 20)  # distinct timestamps of a train/val file and of a test file
 
 _TS = pl.col("TIMESTAMP")
 _FIRST_DISTINCT = pl.struct("TRACK_ID", "TIMESTAMP").is_first_distinct()
+# summary flag -> (column, mask of the bad rows, message): built once, as is_in turns its list
+# into a Series on every call (half a millisecond a file over 200k+ files)
+_BAD_ROWS = {
+    "bad_x": ("X", ~pl.col("X").is_finite(), "{value} is not a finite coordinate"),
+    "bad_y": ("Y", ~pl.col("Y").is_finite(), "{value} is not a finite coordinate"),
+    "bad_type": ("OBJECT_TYPE", ~pl.col("OBJECT_TYPE").is_in(list(ROLE)),
+                 "unknown OBJECT_TYPE {value!r} (expected AV, AGENT or OTHERS)"),
+    "bad_city": ("CITY_NAME", ~pl.col("CITY_NAME").is_in(list(CITIES)),
+                 "unknown CITY_NAME {value!r} (expected PIT or MIA)"),
+}  # fmt: skip
 # One pass over a file answers every check; built once because building expressions per file
 # costs as much as running them on a 1,000-row scenario.
 _SUMMARY = [
@@ -50,29 +61,36 @@ _SUMMARY = [
     _TS.min().alias("t0"),
     pl.col("CITY_NAME").first().alias("city"),
 ]
-_FRAME = (_TS.rank("dense") - 1).cast(pl.Int64)  # step = rank of TIMESTAMP among the distinct ones
-# Every canonical column but dataset/scene, already in the schema's dtypes, so that
-# schema.conform has nothing to fill in and only casts (no-ops) and sorts.
-_CANONICAL = [
-    (pl.col("TRACK_ID").rank("dense") - 1).cast(pl.Int64).alias("agent"),
-    pl.col("TRACK_ID").alias("source_id"),
-    _FRAME.alias("frame"),
-    frame_time(_FRAME, RATE_HZ).alias("t"),
-    pl.col("X").alias("x"),
-    pl.col("Y").alias("y"),
-    pl.lit(True).alias("observed"),
-    _FRAME.alias("available"),
-    pl.lit(0, pl.Int32).alias("segment"),
-    pl.lit("vehicle").alias("agent_type"),
-    # AGENT -> agent, AV -> av, OTHERS -> other (values checked before); cheaper than replace_strict.
-    pl.when(pl.col("OBJECT_TYPE") == "OTHERS")
-    .then(pl.lit("other"))
-    .otherwise(pl.col("OBJECT_TYPE").str.to_lowercase())
-    .alias("role"),
-    pl.lit(None, pl.Int16).alias("lane"),
-    pl.lit(None, pl.Float32).alias("length"),
-    pl.lit(None, pl.Float32).alias("width"),
-]
+def _canonical(by: str | None = None) -> list[pl.Expr]:
+    """Every canonical column but dataset/scene, already in the schema's dtypes (so that
+    schema.conform has nothing to fill in); ``by``: the column naming each row's file, when many
+    files are read as one table (the ranks are then taken within each file)."""
+    within = (lambda e: e.over(by)) if by else (lambda e: e)
+    frame = within((_TS.rank("dense") - 1).cast(pl.Int64))  # step = rank of TIMESTAMP among the distinct ones
+    return [
+        within((pl.col("TRACK_ID").rank("dense") - 1).cast(pl.Int64)).alias("agent"),
+        pl.col("TRACK_ID").alias("source_id"),
+        frame.alias("frame"),
+        frame_time(frame, RATE_HZ).alias("t"),
+        pl.col("X").alias("x"),
+        pl.col("Y").alias("y"),
+        pl.lit(True).alias("observed"),
+        frame.alias("available"),
+        pl.lit(0, pl.Int32).alias("segment"),
+        pl.lit("vehicle").alias("agent_type"),
+        # AGENT -> agent, AV -> av, OTHERS -> other (values checked before); cheaper than replace_strict.
+        pl.when(pl.col("OBJECT_TYPE") == "OTHERS")
+        .then(pl.lit("other"))
+        .otherwise(pl.col("OBJECT_TYPE").str.to_lowercase())
+        .alias("role"),
+        pl.lit(None, pl.Int16).alias("lane"),
+        pl.lit(None, pl.Float32).alias("length"),
+        pl.lit(None, pl.Float32).alias("width"),
+    ]
+
+
+# built once: building the expressions per file costs as much as running them
+_CANONICAL, _CANONICAL_BY_FILE = _canonical(), _canonical("_i")
 
 
 def _check_rate(cfg: ParseConfig) -> None:
@@ -119,6 +137,46 @@ def read_scene(raw_dir: Path, ref: SceneRef, cfg: ParseConfig) -> tuple[pl.DataF
     return read_argoverse(Path(raw_dir) / ref.files[0], ref.name)
 
 
+def read_scenes(raw_dir: Path, refs: list[SceneRef], cfg: ParseConfig) -> tuple[pl.DataFrame, dict[str, dict]]:
+    """Many scenes at once: :func:`read_scene` of each, concatenated in order, and their stats by name.
+
+    Each file is still read and checked on its own (:func:`~mftraj.pipeline.rawio.read_csv_checked`);
+    the summary, the canonical columns and the schema checks then run once over all of them,
+    grouped by file, because on a 2,000-row scenario each polars query costs about a
+    millisecond whatever its size. A file the summary flags (a bad value, rows out of time order,
+    duplicates, a wrong count) goes through :func:`read_argoverse`, which raises its one-line error
+    or handles it exactly as one file at a time would, so the table is the same either way.
+    """
+    _check_rate(cfg)
+    if not refs:
+        return pl.DataFrame(), {}
+    paths = [Path(raw_dir) / ref.files[0] for ref in refs]
+    dfs = [read_csv_checked(p, SCHEMA, LABEL, final_newline=True) for p in paths]
+    heights = np.array([d.height for d in dfs])
+    df = pl.concat(dfs).with_columns(_i=pl.Series(np.repeat(np.arange(len(dfs), dtype=np.int32), heights)))
+    q = df.group_by("_i", maintain_order=True).agg(_SUMMARY)
+    odd = q.filter(pl.any_horizontal("bad_x", "bad_y", "bad_type", "bad_city", "back")
+                   | (pl.col("cities") != 1) | ~pl.col("steps").is_in(list(STEPS)) | (pl.col("agents") != 1)
+                   | (pl.col("track_types") != pl.col("tracks")) | (pl.col("dups") > 0))["_i"].to_list()
+    stats = {refs[r["_i"]].name: {"city": r["city"], "steps": r["steps"], "timestamp0_s": r["t0"], "duplicates_dropped": 0}
+             for r in q.iter_rows(named=True)}
+    names = np.array([ref.name for ref in refs], dtype=object)
+    scene = pl.Series("scene", names[df["_i"].to_numpy()], dtype=pl.String)
+    out = df.select("_i", pl.lit(DATASET).alias("dataset"), scene, *_CANONICAL_BY_FILE)
+    if odd:
+        out = out.filter(~pl.col("_i").is_in(odd))
+    parts = [out]
+    for i in odd:  # the files the summary flagged, one at a time (raises on the first bad one)
+        one, stats[refs[i].name] = read_argoverse(paths[i], refs[i].name)
+        parts.append(one.with_columns(_i=pl.lit(i, pl.Int32)).select(out.columns))
+    out = validate_tracks(conform(pl.concat(parts).sort("_i", "agent", "frame").drop("_i")),
+                          f"{raw_dir} ({len(refs)} scenarios from {refs[0].name})")
+    # one memory chunk per scene, as a concatenation of read_scene's tables has: the Parquet writer
+    # cuts its pages at chunk bounds, so the parsed files keep the same bytes (slices copy nothing)
+    ends = np.cumsum(out.group_by("scene", maintain_order=True).len()["len"].to_numpy())
+    return pl.concat([out.slice(a, b - a) for a, b in zip([0, *ends[:-1]], ends)], rechunk=False), stats
+
+
 def read_argoverse(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
     """Read one Argoverse 1 scenario CSV into the canonical track table.
 
@@ -150,15 +208,7 @@ def read_argoverse(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
     df = read_csv_checked(path, SCHEMA, LABEL, final_newline=True)
     q = df.select(_SUMMARY).row(0, named=True)
     # The cheap summary above decides; the row lookups run only for a file that fails.
-    bad_rows = {
-        "bad_x": ("X", ~pl.col("X").is_finite(), "{value} is not a finite coordinate"),
-        "bad_y": ("Y", ~pl.col("Y").is_finite(), "{value} is not a finite coordinate"),
-        "bad_type": ("OBJECT_TYPE", ~pl.col("OBJECT_TYPE").is_in(list(ROLE)),
-                     "unknown OBJECT_TYPE {value!r} (expected AV, AGENT or OTHERS)"),
-        "bad_city": ("CITY_NAME", ~pl.col("CITY_NAME").is_in(list(CITIES)),
-                     "unknown CITY_NAME {value!r} (expected PIT or MIA)"),
-    }  # fmt: skip
-    for flag, (col, mask, what) in bad_rows.items():
+    for flag, (col, mask, what) in _BAD_ROWS.items():
         if q[flag]:
             raise_at_row(path, df, mask, col, what)
     if q["cities"] > 1:

@@ -145,14 +145,18 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
     computed: list[str] = []
 
     def parse() -> tuple[pl.DataFrame, dict]:
-        parts, scene_stats = [], {}
-        for ref in chunk.scenes:
-            df, stats = adapter.read_scene(raw_dir, ref, cfg.parse)
+        if hasattr(adapter, "read_scenes"):  # many small scenes: read as one table (see the adapter)
+            df, scene_stats = adapter.read_scenes(raw_dir, list(chunk.scenes), cfg.parse)
+        else:
+            parts, scene_stats = [], {}
+            for ref in chunk.scenes:
+                part, scene_stats[ref.name] = adapter.read_scene(raw_dir, ref, cfg.parse)
+                parts.append(part)
+            df = pl.concat(parts)
+        for name, stats in scene_stats.items():
             if stats.get("duplicates_dropped"):
-                log.warning("%s: dropped %d duplicated rows", ref.name, stats["duplicates_dropped"])
-            parts.append(df)
-            scene_stats[ref.name] = stats
-        return pl.concat(parts), {"scenes": scene_stats}
+                log.warning("%s: dropped %d duplicated rows", name, stats["duplicates_dropped"])
+        return df, {"scenes": scene_stats}
 
     def tracks() -> tuple[pl.DataFrame, dict]:
         parsed = get("parse")
