@@ -49,12 +49,13 @@ def test_linear_init_starts_every_mode_at_the_linear_fit(out, modes):
 
 @pytest.mark.slow
 def test_cosine_schedule_runs_from_lr_to_lr_final_over_the_run(out):
-    cfg = TrainConfig(epochs=2, batch_size=16, lr=1e-3, lr_final=1e-5, schedule="cosine", linear_init=True)
+    cfg = TrainConfig(epochs=2, batch_size=32, lr=1e-3, lr_final=1e-5, schedule="cosine", linear_init=True)
     assert lr_at(cfg, 0, 0.0) == pytest.approx(1e-3) and lr_at(cfg, 1, 1.0) == pytest.approx(1e-5)
     assert lr_at(cfg, 0, 2.0) == pytest.approx(1e-5)  # past the budget: stays at lr_final
     res = run_train(out, SMALL, cfg, run="cosine", progress=False)
     lrs = [h["lr"] for h in res["epochs"]]  # each epoch logs the rate of its last step
-    assert 1e-3 > lrs[0] > lrs[1] and lrs[1] < 2e-5
+    # the last step sits one step short of the run's end: near lr_final, not on it (a dozen steps here)
+    assert 1e-3 > lrs[0] > lrs[1] and lrs[1] < 5e-5
 
 
 @pytest.mark.slow

@@ -118,16 +118,17 @@ def test_ddp_two_cpu_processes_agree_and_only_rank0_writes(data, tmp_path):
 
 @pytest.mark.slow
 def test_print_model_lists_modules_and_total(data):
-    out = subprocess.run([sys.executable, "-m", "mftraj.cli", "train", str(data), "--print-model"],
-                         capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    last = out.stdout.strip().splitlines()[-1]
+    from mftraj.cli import app
+    from typer.testing import CliRunner
+
+    out = CliRunner().invoke(app, ["train", str(data), "--print-model"])
+    assert out.exit_code == 0, out.output
+    last = out.output.strip().splitlines()[-1]
     assert last.startswith("total parameters: ") and abs(int(last.split()[-1]) - 1_961_000) < 0.05 * 1_961_000
     for name in ("behavior", "position", "interaction", "linformer", "decoder"):
-        assert name in out.stdout
-    out_c = subprocess.run([sys.executable, "-m", "mftraj.cli", "train", str(data), "--print-model", "--ablation", "C"],
-                           capture_output=True, text=True)
-    assert int(out_c.stdout.strip().splitlines()[-1].split()[-1]) < int(last.split()[-1])
+        assert name in out.output
+    out_c = CliRunner().invoke(app, ["train", str(data), "--print-model", "--ablation", "C"])
+    assert int(out_c.output.strip().splitlines()[-1].split()[-1]) < int(last.split()[-1])
 
 
 @pytest.mark.slow

@@ -59,7 +59,8 @@ def test_run_command_line(chain, tmp_path):
     record = tmp_path / "small.json"
     record.write_text(json.dumps({"model_config": to_dict(SMALL)}))
     r = CliRunner().invoke(app, ["run", "ngsim", str(raw), str(out), "--config", str(record), "--epochs", "1",
-                                 "--max-neighbours", "4", "--run", "cli", "--no-progress"])
+                                 "--max-neighbours", "4", "--stride", "15", "--max-minutes", "0.01", "--run", "cli",
+                                 "--no-progress"])
     assert r.exit_code == 0, r.output
     assert json.loads((out / "runs" / "cli" / "config.json").read_text())["model_config"]["d_behavior"] == 16
     assert "MFTraj" in r.output and "constant velocity" in r.output
