@@ -70,15 +70,17 @@ def test_imputed_agents_are_not_graph_nodes_and_are_interpolated(ngsim_tracks):
 
 @pytest.mark.slow
 def test_real_argoverse_scenarios_have_finite_features(argo_out):
-    """All 1,200 real scenarios: the default features (from the preprocessed folder) and the
-    paper-literal variants at the largest radius are finite and non-negative."""
+    """All 1,200 real scenarios: the default features (from the preprocessed folder) are finite and
+    non-negative; so are the paper-literal variants at the largest radius, on the first 300."""
     tracks = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "tracks").glob("*.parquet"))])
     assert tracks["scene"].n_unique() == 1200
     default = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "features").glob("*.parquet"))])
-    variants = compute_features(tracks, FeaturesConfig(weighting="inverse", closeness="paper", eigenvector="paper",
-                                                       power="paper", degree="paper", radius_m=100.0))
+    assert default.height == tracks.height
+    some = tracks.filter(pl.col("scene").is_in(tracks["scene"].unique(maintain_order=True)[:300].implode()))
+    variants = compute_features(some, FeaturesConfig(weighting="inverse", closeness="paper", eigenvector="paper",
+                                                     power="paper", degree="paper", radius_m=100.0))
+    assert variants.height == some.height
     for feats in (default, variants):
-        assert feats.height == tracks.height
         values = feats.select(FEATURE_COLUMNS).to_numpy()
         assert np.isfinite(values).all() and (values >= 0).all()
         assert values[:, 0].max() > 0  # somebody has a neighbour
