@@ -34,6 +34,11 @@ STEPS = (50, 20)  # distinct timestamps of a train/val file and of a test file
 
 _TS = pl.col("TIMESTAMP")
 _FIRST_DISTINCT = pl.struct("TRACK_ID", "TIMESTAMP").is_first_distinct()
+# on the summary's columns: a file that read_argoverse refuses or mends (sorts, drops duplicates),
+# which read_scenes therefore leaves to it
+_ODD = (pl.any_horizontal("bad_x", "bad_y", "bad_type", "bad_city", "back") | (pl.col("cities") != 1)
+        | ~pl.col("steps").is_in(list(STEPS)) | (pl.col("agents") != 1)
+        | (pl.col("track_types") != pl.col("tracks")) | (pl.col("dups") > 0))
 # summary flag -> (column, mask of the bad rows, message): built once, as is_in turns its list
 # into a Series on every call (half a millisecond a file over 200k+ files)
 _BAD_ROWS = {
@@ -155,9 +160,7 @@ def read_scenes(raw_dir: Path, refs: list[SceneRef], cfg: ParseConfig) -> tuple[
     heights = np.array([d.height for d in dfs])
     df = pl.concat(dfs).with_columns(_i=pl.Series(np.repeat(np.arange(len(dfs), dtype=np.int32), heights)))
     q = df.group_by("_i", maintain_order=True).agg(_SUMMARY)
-    odd = q.filter(pl.any_horizontal("bad_x", "bad_y", "bad_type", "bad_city", "back")
-                   | (pl.col("cities") != 1) | ~pl.col("steps").is_in(list(STEPS)) | (pl.col("agents") != 1)
-                   | (pl.col("track_types") != pl.col("tracks")) | (pl.col("dups") > 0))["_i"].to_list()
+    odd = q.filter(_ODD)["_i"].to_list()
     stats = {refs[r["_i"]].name: {"city": r["city"], "steps": r["steps"], "timestamp0_s": r["t0"], "duplicates_dropped": 0}
              for r in q.iter_rows(named=True)}
     names = np.array([ref.name for ref in refs], dtype=object)
