@@ -1,11 +1,13 @@
-"""Size and speed of ``mftraj make-missing``: the version-1 layout (main before issue 13) against ours.
+"""Size and speed of ``mftraj make-missing``: an older layout (``--old``) against this checkout's.
 
-Version 1 stored every window's future rows again and its reader arrays held all of them; ours
-stores only what the drop changes (each window's refilled history and its features) and reads the
-futures from the base set. Both derive the same ``--drop 5`` set from the same preprocessed folder,
-each in its own process, alternating old and new ``--repeat`` times (the machine is shared). The
-old code is imported from ``--old`` (default ``/work/base-pp``, a folder whose ``mftraj`` is that
-checkout).
+Version 1 stored every window's future rows again and its reader arrays held all of them;
+version 2 stores only what the drop changes (each window's refilled history and its features) and
+reads the futures from the base set, but keeps the features twice (compressed in the set, and
+uncompressed in the reader's arrays); version 3 (this checkout) stores them once, as the set's
+own memory-mapped arrays, and its reader arrays hold no cell for a track without holes. Both
+derive the same ``--drop 5`` set from the same preprocessed folder, each in its own process,
+alternating old and new ``--repeat`` times (the machine is shared). The old code is imported
+from ``--old`` (a folder whose ``mftraj`` is that checkout, e.g. a link to a worktree of it).
 
     python bench/missing.py --quick            # the real Argoverse folder only (< 2 min)
     python bench/missing.py                    # + one generated full-scale NGSIM recording
@@ -34,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ARGO = ROOT.parent / "shared" / "data" / "argoverse1"
 TMP = Path(tempfile.gettempdir())
 FOLDER = "missing-drop5-random-seed0"
+OLD_LABEL = "older checkout"
 
 # run in a child process with either checkout on PYTHONPATH: derive, then build the reader arrays
 CHILD = r"""
@@ -55,7 +58,8 @@ r = ShardReader(f)
 t2 = time.perf_counter()
 size = lambda ps: sum(p.stat().st_size for p in ps)
 print(json.dumps({"derive": t1 - t0, "reader": t2 - t1, "samples": int(r.n_samples),
-                  "set": size(p for st in ("tracks", "features", "samples") for p in (f / st).glob("*.parquet")),
+                  "set": size(p for st in ("tracks", "features", "samples") for p in (f / st).glob("*.*")
+                              if p.suffix in (".parquet", ".npy")),
                   "arrays": size((f / "reader").rglob("*.npy"))}))
 """
 
@@ -86,7 +90,7 @@ def compare(name: str, out: Path, old_pp: str, repeat: int) -> dict:
         runs["new"].append(derive(out, ours))
     print(f"\n{name} ({runs['new'][0]['samples']:,} samples), make-missing --drop 5:")
     print(f"  {'layout':<22} {'derive s':>16} {'reader s':>9} {'set MB':>9} {'arrays MB':>10} {'total MB':>9}")
-    for k, label in (("old", "v1 (futures inline)"), ("new", "v2 (history only)")):
+    for k, label in (("old", f"old ({OLD_LABEL})"), ("new", "new (this checkout)")):
         r = runs[k]
         times = " / ".join(f"{x['derive']:.1f}" for x in r)
         print(f"  {label:<22} {times:>16} {min(x['reader'] for x in r):>9.1f} "
@@ -128,9 +132,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="the Argoverse folder only")
     ap.add_argument("--recording-s", type=float, default=900.0, help="length of the generated NGSIM recording")
     ap.add_argument("--repeat", type=int, default=2, help="alternating old/new derivations per set")
-    ap.add_argument("--old", default="/work/base-pp", help="PYTHONPATH of the version-1 checkout")
+    ap.add_argument("--old", required=True, help="PYTHONPATH of the older checkout (its mftraj package)")
+    ap.add_argument("--old-label", default="older checkout", help="what to call it in the table")
     ap.add_argument("--naive", action="store_true", help="also time the per-sample derivation")
     args = ap.parse_args()
+    global OLD_LABEL
+    OLD_LABEL = args.old_label
     from mftraj.config import PreprocessConfig, SamplesConfig
     from mftraj.pipeline.stages.preprocess import run_preprocess
     from mftraj.pipeline.synth import PRESETS, run_synth
@@ -154,13 +161,14 @@ def main() -> None:
     if args.naive:
         naive(out, 5)
     # the derived set grows with the windows (one per frame) and the drop level barely changes it
-    scale = 6 * 900.0 / args.recording_s
-    for k, label in (("old", "v1"), ("new", "v2")):
+    per_recording = 900.0 / args.recording_s
+    for k, label in (("old", "old"), ("new", "new")):
         r = runs[k][-1]
-        per = (r["set"] + r["arrays"]) * scale
-        print(f"projected full NGSIM (6 recordings), {label}: {per / 1e9:.1f} GB per drop level, "
-              f"{4 * per / 1e9:.1f} GB for drops 3, 5, 8, 10; derivation ~{min(x['derive'] for x in runs[k]) * scale / 60:.0f} min per level")
-
+        rec = (r["set"] + r["arrays"]) * per_recording
+        print(f"projected one full-scale recording (900 s), {label}: {rec / 1e9:.2f} GB (derived set + reader arrays; "
+              f"target < 1.5); full NGSIM (6 recordings): {6 * rec / 1e9:.1f} GB per drop level, "
+              f"{24 * rec / 1e9:.1f} GB for drops 3, 5, 8, 10; derivation "
+              f"~{min(x['derive'] for x in runs[k]) * 6 * per_recording / 60:.0f} min per level")
 
 if __name__ == "__main__":
     main()

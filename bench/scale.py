@@ -161,7 +161,7 @@ t0 = time.perf_counter(); c0 = time.process_time()
 reader = ShardReader(out)
 build = time.perf_counter() - t0; build_cpu = time.process_time() - c0
 idx = reader.indices("train")
-n_agents = 1 + (np.asarray(reader.a["s_nb"]) >= 0).sum(1)
+n_agents = reader.n_agents()
 torch.manual_seed(0)
 model = MFTraj(ModelConfig(future_steps=reader.protocol.future))
 opt = torch.optim.Adam(model.parameters(), lr=1e-3)

@@ -18,7 +18,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,7 +45,7 @@ def main() -> None:
     amp = dev.type == "cuda"
     reader = ShardReader(out)
     idx = reader.indices("train")
-    n_agents = 1 + (np.asarray(reader.a["s_nb"]) >= 0).sum(1)
+    n_agents = reader.n_agents()
     print(f"{out}: {reader.dataset}, {len(idx)} training samples; device {dev}"
           f"{' (bf16 autocast)' if amp else ''}; torch threads {torch.get_num_threads()}")
     shares = []

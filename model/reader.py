@@ -3,14 +3,17 @@
 On first use the reader flattens a preprocessed folder's ``tracks``, ``features`` and ``samples``
 shards, chunk by chunk, into a few ``.npy`` arrays under ``OUT_DIR/reader/<key>/`` (written
 atomically, keyed on the manifest's cache keys, so a changed feature option builds a new one).
-It then memory-maps them: a batch is gathered with vectorised lookups through a dense
-(track, frame) -> row table, never with graph code or a Python loop over samples or agents.
+It then memory-maps them: a batch is gathered with vectorised lookups through a (track, frame)
+-> row table (arithmetic for a track with one row per frame of its span, a dense table only for
+tracks with holes), never with graph code or a Python loop over samples or agents.
 
 A sample sees a row only if ``available <= t`` (the causality rule of the pipeline), and its
 future only where the target was really observed. A derived missing-frame set (manifest
 ``missing.layout == "history"``) holds only its windows' history rows, all available at the
 window's t; its targets' futures are indexed from the base set's tracks (``Manifest.base``,
 observed rows of the targets only), so the batches equal those of a set that stored them inline.
+Its features (version 3) are the set's own per-chunk ``.npy`` arrays, read in place rather than
+copied (they are most of its bytes).
 
 Batch (numpy; ``B`` samples, ``A`` agent slots, slot 0 the target; ``H`` history, ``F`` future):
 ``hist [B, A, H, 2]`` positions relative to the target at t (Argoverse: rotated so the target's
@@ -24,6 +27,7 @@ displacements, ``rel [B, A, H, 2]`` position relative to the target at the same 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import shutil
@@ -39,12 +43,15 @@ from ..pipeline.samples import resolve
 from ..pipeline.stages import store
 from ..pipeline.stages.manifest import ChunkRecord, Manifest, read_manifest
 
-READER_VERSION = 3  # the arrays' layout; bump when it changes (not when only the way they are written does)
+# the arrays' layout; bump when it changes (not when only the way they are written does).
+# 4: a track whose rows are contiguous (one per frame of its span) has no cells in ``dense``;
+#    neighbour lists in CSR form (``s_nb_ptr``, ``s_nb``); rows, uids and frames as int32 where they fit
+READER_VERSION = 4
 ARRAYS = ("frame", "xy", "available", "observed", "feat", "t_base", "t_f0", "t_span", "t_dense", "dense",
-          "s_uid", "s_t", "s_split", "s_nb")
+          "s_uid", "s_t", "s_split", "s_nb_ptr", "s_nb")
 # a derived missing-frame set (layout "history") stores only its windows' history rows; the
 # targets' futures come from the base set's tracks, indexed the same way under these names
-FUTURE_ARRAYS = ("f_xy", "f_observed", "f_f0", "f_span", "f_dense_base", "f_dense", "s_fuid")
+FUTURE_ARRAYS = ("f_xy", "f_observed", "f_base", "f_f0", "f_span", "f_dense_base", "f_dense", "s_fuid")
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 
 
@@ -53,8 +60,18 @@ def history_only(manifest: Manifest) -> bool:
     return (manifest.missing or {}).get("layout") == "history"
 
 
+def features_in_set(manifest: Manifest) -> bool:
+    """True for a derived set that stores its features as memory-mappable arrays (version 3), read in place."""
+    return history_only(manifest) and all(c.outputs["features"].endswith(".npy") for c in manifest.chunks)
+
+
 def _index(tr: pl.DataFrame, row0: int, uid0: int, dense0: int):
-    """Tracks (scene, agent; rows sorted by frame) of ``tr`` with their uid, and the dense (track, frame) -> row table."""
+    """Tracks (scene, agent; rows sorted by frame) of ``tr`` with their uid, and the (track, frame) -> row table.
+
+    A track's row at ``frame`` is ``base + frame - f0`` when its rows are contiguous (one per frame
+    of its span: most tracks, and ``dense_base`` is -1), else ``dense[dense_base + frame - f0]``
+    (-1 where it has no row): the table holds cells only for tracks with holes.
+    """
     tracks = tr.group_by("scene", "agent", maintain_order=True).agg(
         f0=pl.col("frame").min(), f1=pl.col("frame").max(), n=pl.len()
     ).with_row_index("uid", offset=uid0)
@@ -63,61 +80,34 @@ def _index(tr: pl.DataFrame, row0: int, uid0: int, dense0: int):
     base = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
     f0 = tracks["f0"].to_numpy()
     span = tracks["f1"].to_numpy() - f0 + 1
-    dense_base = np.concatenate([[0], np.cumsum(span)[:-1]]).astype(np.int64)
-    dense = np.full(int(span.sum()), -1, dtype=np.int64)
+    holes = n != span
+    cells = np.where(holes, span, 0)
+    dense_base = np.concatenate([[0], np.cumsum(cells)[:-1]]).astype(np.int64)
+    dense = np.full(int(cells.sum()), -1, dtype=np.int64)
     owner = np.repeat(np.arange(len(n)), n)
-    dense[dense_base[owner] + frame - f0[owner]] = np.arange(tr.height) + row0
-    return tracks, base + row0, f0.astype(np.int64), span.astype(np.int64), dense_base + dense0, dense
+    r = np.flatnonzero(holes[owner])
+    dense[dense_base[owner[r]] + frame[r] - f0[owner[r]]] = r + row0
+    dense_base = np.where(holes, dense_base + dense0, -1)
+    return tracks, base + row0, f0.astype(np.int32), span.astype(np.int32), dense_base, dense
 
 
 def _futures(base_dir: Path, c: ChunkRecord, sa: pl.DataFrame, row0: int, uid0: int, dense0: int):
     """The observed base rows of the targets of derived samples ``sa``: index arrays and each sample's track uid."""
     path = base_dir / c.base["tracks"]
-    if store.parquet_key(path) != c.base["key"]:
+    if store.output_key(path) != c.base["key"]:
         raise ValueError(f"{path}: missing or not the base tracks this missing-frame set was derived from; "
                          "rerun mftraj make-missing")
     base_scene = pl.col("scene").str.replace(r"@\d+$", "")
     targets = sa.select(base_scene, "agent").unique()
     tr = (pl.read_parquet(path, columns=["scene", "agent", "frame", "x", "y", "observed"])
           .filter(pl.col("observed")).join(targets, on=["scene", "agent"], how="semi", maintain_order="left"))
-    tracks, _, f0, span, dense_base, dense = _index(tr, row0, uid0, dense0)
+    tracks, base, f0, span, dense_base, dense = _index(tr, row0, uid0, dense0)
     fuid = sa.select(base_scene, "agent").join(tracks.select("scene", "agent", "uid"), on=["scene", "agent"],
                                                how="left", maintain_order="left")
     return tr.height, {"f_xy": tr.select("x", "y").to_numpy().astype(np.float64),
-                       "f_observed": np.ones(tr.height, np.bool_), "f_f0": f0, "f_span": span,
+                       "f_observed": np.ones(tr.height, np.bool_), "f_base": base, "f_f0": f0, "f_span": span,
                        "f_dense_base": dense_base, "f_dense": dense,
                        "s_fuid": fuid["uid"].fill_null(-1).to_numpy().astype(np.int64)}
-
-
-class _NpyWriter:
-    """One ``.npy`` file written chunk by chunk: rows appended, the header's shape filled in at the end.
-
-    The header is given a fixed 128 bytes (the format pads it with spaces to a multiple of 64), so
-    the final shape is written over the placeholder without moving the data: the build never holds
-    more than one chunk of a folder whose arrays may be several GB.
-    """
-
-    HEADER = 128
-
-    def __init__(self, path: Path):
-        self.f = open(path, "wb")  # noqa: SIM115 (a file written across calls; close() closes it)
-        self.dtype, self.tail, self.rows = None, (), 0
-        self.f.write(b"\0" * self.HEADER)
-
-    def append(self, a: np.ndarray) -> None:
-        if self.dtype is None:
-            self.dtype, self.tail = a.dtype, a.shape[1:]
-        self.f.write(np.ascontiguousarray(a, dtype=self.dtype).tobytes())
-        self.rows += len(a)
-
-    def close(self) -> None:
-        dtype = self.dtype if self.dtype is not None else np.dtype(np.float64)
-        d = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": (self.rows, *self.tail)}
-        header = repr(d).encode("latin1")
-        self.f.seek(0)
-        self.f.write(b"\x93NUMPY\x01\x00" + (self.HEADER - 10).to_bytes(2, "little")
-                     + header.ljust(self.HEADER - 11) + b"\n")
-        self.f.close()
 
 
 def _build(out_dir: Path, manifest: Manifest, folder: Path) -> None:
@@ -126,54 +116,19 @@ def _build(out_dir: Path, manifest: Manifest, folder: Path) -> None:
     tmp = folder.with_name(f"{folder.name}{store.TMP_MARK}{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    derived = history_only(manifest)
+    derived, in_set = history_only(manifest), features_in_set(manifest)
     names = ARRAYS + (FUTURE_ARRAYS if derived else ())
     skip = {"frame", "available", "observed"} if derived else set()  # a derived window's rows are all available at its t
-    out = {k: _NpyWriter(tmp / f"{k}.npy") for k in names if k != "s_nb" and k not in skip}
-    s_nb_parts = []  # padded to the widest chunk's neighbour count at the end (samples are few)
-    row0 = uid0 = dense0 = frow0 = fuid0 = fdense0 = 0
-    for c in manifest.chunks:
-        cols = ["scene", "agent", "frame", "x", "y"] + ([] if derived else ["available", "observed"])
-        tr = pl.read_parquet(c.path(out_dir, "tracks"), columns=cols)
-        fe = pl.read_parquet(c.path(out_dir, "features"), columns=FEATURE_COLUMNS)
-        sa = pl.read_parquet(c.path(out_dir, "samples"))
-        tracks, base, f0, span, dense_base, dense = _index(tr, row0, uid0, dense0)
-        uid_of = tracks.select("scene", "agent", "uid")
-        s = sa.join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
-        nb = (sa.select("scene", pl.col("neighbours").alias("agent")).with_row_index("i").explode("agent")
-              .drop_nulls("agent").join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
-              # a neighbour may have no rows (every step of a missing-frame window dropped): no slot
-              .drop_nulls("uid"))
-        width = max(int(sa["neighbours"].list.len().max() or 0), 1)
-        s_nb = np.full((sa.height, width), -1, dtype=np.int64)
-        if nb.height:
-            i = nb["i"].to_numpy()
-            slot = nb.with_columns(k=pl.int_range(pl.len()).over("i"))["k"].to_numpy()
-            s_nb[i, slot] = nb["uid"].to_numpy()
-        part = {"xy": tr.select("x", "y").to_numpy().astype(np.float64), "feat": fe.to_numpy().astype(np.float32),
-                "t_base": base, "t_f0": f0, "t_span": span, "t_dense": dense_base, "dense": dense,
-                "s_uid": s["uid"].to_numpy().astype(np.int64), "s_t": sa["frame"].to_numpy().astype(np.int64),
-                "s_split": sa["split"].replace_strict(SPLIT_CODES, return_dtype=pl.Int8).to_numpy()}
-        if not derived:
-            part |= {"frame": tr["frame"].to_numpy().astype(np.int64),
-                     "available": tr["available"].to_numpy().astype(np.int64), "observed": tr["observed"].to_numpy()}
-        else:
-            n_rows, fut = _futures(out_dir / manifest.base["folder"], c, sa, frow0, fuid0, fdense0)
-            part |= fut
-            frow0, fuid0, fdense0 = frow0 + n_rows, fuid0 + len(fut["f_f0"]), fdense0 + fut["f_dense"].size
-        for k, v in part.items():
-            out[k].append(v)
-        s_nb_parts.append(s_nb)
-        row0 += tr.height
-        uid0 += tracks.height
-        dense0 += dense.size
-    for w in out.values():
-        w.close()
+    if in_set:
+        skip.add("feat")  # the set's own feature arrays are read in place
+    # rows and track uids (< rows) as int32 unless the folder holds 2^31 rows or more
+    index = np.int32 if sum(c.rows for c in manifest.chunks) < 2**31 else np.int64
+    with contextlib.ExitStack() as files:
+        out = {k: files.enter_context(store.NpyStream(tmp / f"{k}.npy")) for k in names if k not in skip}
+        out["s_nb_ptr"].write(np.zeros(1, np.int64))
+        _fill(out_dir, manifest, out, derived, in_set, index)
     for k in skip:
         np.save(tmp / f"{k}.npy", np.zeros(0))
-    width = max((p.shape[1] for p in s_nb_parts), default=1)
-    s_nb_parts = [np.pad(p, ((0, 0), (0, width - p.shape[1])), constant_values=-1) for p in s_nb_parts]
-    np.save(tmp / "s_nb.npy", np.concatenate(s_nb_parts) if s_nb_parts else np.zeros(0))
     try:
         tmp.rename(folder)  # atomic; fails if another process has put its (identical) build there
     except OSError:
@@ -182,38 +137,83 @@ def _build(out_dir: Path, manifest: Manifest, folder: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _fill(out_dir: Path, manifest: Manifest, out: dict, derived: bool, in_set: bool, index: type) -> None:
+    """Append every chunk's arrays to the writers ``out`` (``index``: the dtype of rows and uids)."""
+    row0 = uid0 = dense0 = frow0 = fuid0 = fdense0 = nb0 = 0
+    for c in manifest.chunks:
+        cols = ["scene", "agent", "frame", "x", "y"] + ([] if derived else ["available", "observed"])
+        tr = pl.read_parquet(c.path(out_dir, "tracks"), columns=cols)
+        sa = pl.read_parquet(c.path(out_dir, "samples"))
+        tracks, base, f0, span, dense_base, dense = _index(tr, row0, uid0, dense0)
+        uid_of = tracks.select("scene", "agent", "uid")
+        s = sa.join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
+        nb = (sa.select("scene", pl.col("neighbours").alias("agent")).with_row_index("i").explode("agent")
+              .drop_nulls("agent").join(uid_of, on=["scene", "agent"], how="left", maintain_order="left")
+              # a neighbour may have no rows (every step of a missing-frame window dropped): no slot
+              .drop_nulls("uid"))
+        # each sample's neighbours with rows, in slot order (CSR: s_nb[s_nb_ptr[i] : s_nb_ptr[i + 1]])
+        counts = np.bincount(nb["i"].to_numpy(), minlength=sa.height) if nb.height else np.zeros(sa.height, np.int64)
+        part = {"xy": tr.select("x", "y").to_numpy().astype(np.float64), "t_base": base.astype(index), "t_f0": f0,
+                "t_span": span, "t_dense": dense_base, "dense": dense.astype(index),
+                "s_uid": s["uid"].to_numpy().astype(index), "s_t": sa["frame"].to_numpy().astype(np.int32),
+                "s_split": sa["split"].replace_strict(SPLIT_CODES, return_dtype=pl.Int8).to_numpy(),
+                "s_nb_ptr": nb0 + np.cumsum(counts), "s_nb": nb["uid"].to_numpy().astype(index)}
+        if in_set:
+            rows = np.load(c.path(out_dir, "features"), mmap_mode="r").shape[0]
+            if rows != tr.height:
+                raise ValueError(f"{c.path(out_dir, 'features')}: {rows} rows for the {tr.height} of its tracks; "
+                                 "rerun mftraj make-missing")
+        else:
+            part["feat"] = pl.read_parquet(c.path(out_dir, "features"), columns=FEATURE_COLUMNS).to_numpy().astype(np.float32)
+        if not derived:
+            part |= {"frame": tr["frame"].to_numpy().astype(np.int64),
+                     "available": tr["available"].to_numpy().astype(np.int64), "observed": tr["observed"].to_numpy()}
+        else:
+            n_rows, fut = _futures(out_dir / manifest.base["folder"], c, sa, frow0, fuid0, fdense0)
+            part |= fut
+            frow0, fuid0, fdense0 = frow0 + n_rows, fuid0 + len(fut["f_f0"]), fdense0 + fut["f_dense"].size
+        for k, v in part.items():
+            out[k].write(v)
+        row0 += tr.height
+        uid0 += tracks.height
+        dense0 += dense.size
+        nb0 += nb.height
+
+
 @njit(cache=True)
-def _row(uid, frame, t_f0, t_span, t_dense, dense):
+def _row(uid, frame, t_base, t_f0, t_span, t_dense, dense):
     if uid < 0:
         return -1
     off = frame - t_f0[uid]
     if off < 0 or off >= t_span[uid]:
         return -1
-    return dense[t_dense[uid] + off]
+    d = t_dense[uid]
+    return t_base[uid] + off if d < 0 else dense[d + off]
 
 
 @njit(cache=True, parallel=True)
-def _gather(agents, fuid, t, arrays, future, causal, mean, std, rotate, heading, H, F, hist, disp, rel, feat, mask,
+def _gather(agents, fuid, t, arrays, future, causal, rotate, heading, H, F, hist, disp, rel, rows, mask,
             fut, fut_mask, origin, rotation):
-    """Fill one batch in place; each sample b writes only its own slices (any thread count).
+    """Fill one batch's positions in place, and ``rows`` with the row each history step reads its
+    features from (-1: none); each sample b writes only its own slices (any thread count).
 
     ``future`` indexes the rows the targets' futures are read from (track ``fuid[b]``): the same
     arrays as the history for a preprocessed folder, the base set's for a derived one, where
     ``causal`` is False because every window row is available at the window's t.
     """
-    xy, available, feats, t_f0, t_span, t_dense, dense = arrays
-    f_xy, f_observed, f_f0, f_span, f_dense_base, f_dense = future
+    xy, available, t_base, t_f0, t_span, t_dense, dense = arrays
+    f_xy, f_observed, f_base, f_f0, f_span, f_dense_base, f_dense = future
     B, A = agents.shape
     for b in prange(B):
         tb = t[b]
-        r0 = _row(agents[b, 0], tb, t_f0, t_span, t_dense, dense)  # the target at t: always a row
+        r0 = _row(agents[b, 0], tb, t_base, t_f0, t_span, t_dense, dense)  # the target at t: always a row
         ox, oy = xy[r0, 0], xy[r0, 1]
         c, s = 1.0, 0.0
         if rotate:
             # heading from `heading` steps back (the nearest visible step when that one is not)
             r1 = -1
             for k in range(heading, 0, -1):
-                r1 = _row(agents[b, 0], tb - k, t_f0, t_span, t_dense, dense)
+                r1 = _row(agents[b, 0], tb - k, t_base, t_f0, t_span, t_dense, dense)
                 if r1 >= 0 and (not causal or available[r1] <= tb):
                     break
             if r1 >= 0 and (not causal or available[r1] <= tb):
@@ -225,15 +225,14 @@ def _gather(agents, fuid, t, arrays, future, causal, mean, std, rotate, heading,
         rotation[b, 0, 0], rotation[b, 0, 1], rotation[b, 1, 0], rotation[b, 1, 1] = c, -s, s, c
         for ai in range(A):
             for h in range(H):
-                r = _row(agents[b, ai], tb - H + 1 + h, t_f0, t_span, t_dense, dense)
+                r = _row(agents[b, ai], tb - H + 1 + h, t_base, t_f0, t_span, t_dense, dense)
                 if r < 0 or (causal and available[r] > tb):
                     continue
                 mask[b, ai, h] = True
                 px, py = xy[r, 0] - ox, xy[r, 1] - oy
                 hist[b, ai, h, 0] = px * c + py * s  # (p - o) @ [[c, -s], [s, c]]
                 hist[b, ai, h, 1] = -px * s + py * c
-                for k in range(feats.shape[1]):
-                    feat[b, ai, h, k] = (feats[r, k] - mean[k]) / std[k]
+                rows[b, ai, h] = r
                 if h > 0 and mask[b, ai, h - 1]:
                     disp[b, ai, h, 0] = hist[b, ai, h, 0] - hist[b, ai, h - 1, 0]
                     disp[b, ai, h, 1] = hist[b, ai, h, 1] - hist[b, ai, h - 1, 1]
@@ -243,12 +242,20 @@ def _gather(agents, fuid, t, arrays, future, causal, mean, std, rotate, heading,
                     rel[b, ai, h, 0] = hist[b, ai, h, 0] - hist[b, 0, h, 0]
                     rel[b, ai, h, 1] = hist[b, ai, h, 1] - hist[b, 0, h, 1]
         for f in range(F):
-            r = _row(fuid[b], tb + 1 + f, f_f0, f_span, f_dense_base, f_dense)
+            r = _row(fuid[b], tb + 1 + f, f_base, f_f0, f_span, f_dense_base, f_dense)
             if r >= 0 and f_observed[r]:
                 fut_mask[b, f] = True
                 px, py = f_xy[r, 0] - ox, f_xy[r, 1] - oy
                 fut[b, f, 0] = px * c + py * s
                 fut[b, f, 1] = -px * s + py * c
+
+
+@njit(cache=True, parallel=True)
+def _standardise(pos, rows, feats, mean, std, out):
+    """``out[pos[i]] = (feats[rows[i]] - mean) / std``: the standardised features of a batch's steps."""
+    for i in prange(len(pos)):
+        for k in range(feats.shape[1]):
+            out[pos[i], k] = (feats[rows[i], k] - mean[k]) / std[k]
 
 
 class ShardReader:
@@ -278,7 +285,7 @@ class ShardReader:
         self.rotate = self.protocol.per_scenario  # Argoverse is rotated into the target's heading
         for c in m.chunks:
             for st in ("tracks", "features", "samples"):
-                if store.parquet_key(c.path(self.out_dir, st)) != c.keys[st]:
+                if store.output_key(c.path(self.out_dir, st)) != c.keys[st]:
                     raise ValueError(f"{c.path(self.out_dir, st)}: missing or not the one the manifest "
                                      f"lists; rerun mftraj preprocess (mftraj verify {self.out_dir} tells more)")
         key = config_hash("reader", READER_VERSION, [[c.keys[s] for s in ("tracks", "features", "samples")] for c in m.chunks])
@@ -288,14 +295,27 @@ class ShardReader:
         self.derived = history_only(m)
         a = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in ARRAYS + (FUTURE_ARRAYS if self.derived else ())}
         self.a = a
-        self._arrays = tuple(np.asarray(a[k]) for k in ("xy", "available", "feat", "t_f0", "t_span", "t_dense", "dense"))
-        fut = FUTURE_ARRAYS[:-1] if self.derived else ("xy", "observed", "t_f0", "t_span", "t_dense", "dense")
+        self._arrays = tuple(np.asarray(a[k]) for k in ("xy", "available", "t_base", "t_f0", "t_span", "t_dense", "dense"))
+        # the features: one array in the reader's folder, or (a version-3 derived set) the set's own
+        # per-chunk arrays, chunk i holding the rows from row0[i] on
+        if features_in_set(m):
+            self._feats = [np.asarray(np.load(c.path(self.out_dir, "features"), mmap_mode="r")) for c in m.chunks]
+        else:
+            self._feats = [np.asarray(a["feat"])]
+        self._row0 = np.cumsum([0] + [len(f) for f in self._feats[:-1]])
+        if sum(len(f) for f in self._feats) != len(a["xy"]):
+            raise ValueError(f"{self.out_dir}: the feature arrays do not match the tracks; rerun mftraj make-missing")
+        fut = FUTURE_ARRAYS[:-1] if self.derived else ("xy", "observed", "t_base", "t_f0", "t_span", "t_dense", "dense")
         self._future = tuple(np.asarray(a[k]) for k in fut)
         self._fuid = a["s_fuid"] if self.derived else a["s_uid"]
         stats = feature_stats or m.feature_stats
         self.mean = np.asarray(stats["mean"], dtype=np.float32)
         self.std = np.asarray(stats["std"], dtype=np.float32)
         self.n_samples = len(a["s_uid"])
+
+    def n_agents(self) -> np.ndarray:
+        """Agents per sample (the target and its neighbours with rows): the width of its batch row."""
+        return 1 + np.diff(np.asarray(self.a["s_nb_ptr"]))
 
     def indices(self, split: str) -> np.ndarray:
         """Sample indices of a split, in the index's deterministic order (scene, target, t)."""
@@ -307,9 +327,13 @@ class ShardReader:
         """The padded arrays of samples ``idx`` (see the module docstring for the layout)."""
         a, H, F = self.a, self.protocol.history, self.protocol.future
         idx = np.asarray(idx, dtype=np.int64)
-        agents = np.concatenate([a["s_uid"][idx][:, None], a["s_nb"][idx]], axis=1)
-        width = max(1, int((agents >= 0).sum(1).max()))
-        agents = np.ascontiguousarray(agents[:, :width])  # [B, A]
+        lo, hi = a["s_nb_ptr"][idx], a["s_nb_ptr"][idx + 1]
+        n = hi - lo
+        agents = np.full((len(idx), 1 + int(n.max(initial=0))), -1, np.int64)  # [B, A]: the target, then its neighbours
+        agents[:, 0] = a["s_uid"][idx]
+        b = np.repeat(np.arange(len(idx)), n)
+        k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+        agents[b, 1 + k] = a["s_nb"][np.repeat(lo, n) + k]
         B, A = agents.shape
         out = {
             "hist": np.zeros((B, A, H, 2), np.float32), "disp": np.zeros((B, A, H, 2), np.float32),
@@ -317,13 +341,30 @@ class ShardReader:
             "mask": np.zeros((B, A, H), np.bool_), "fut": np.zeros((B, F, 2), np.float32),
             "fut_mask": np.zeros((B, F), np.bool_), "origin": np.zeros((B, 2)), "rotation": np.zeros((B, 2, 2)),
         }
+        rows = np.full((B, A, H), -1, np.int64)
         _gather(agents, np.ascontiguousarray(self._fuid[idx]), a["s_t"][idx], self._arrays, self._future, not self.derived,
-                self.mean, self.std, self.rotate, self.protocol.heading_steps, H, F,
-                out["hist"], out["disp"], out["rel"], out["feat"], out["mask"], out["fut"], out["fut_mask"],
+                self.rotate, self.protocol.heading_steps, H, F,
+                out["hist"], out["disp"], out["rel"], rows, out["mask"], out["fut"], out["fut_mask"],
                 out["origin"], out["rotation"])
+        self._features(rows.reshape(-1), out["feat"].reshape(-1, len(self.mean)))
         out["agent_mask"] = agents >= 0
         out["index"] = idx
         return out
+
+    def _features(self, rows: np.ndarray, out: np.ndarray) -> None:
+        """Standardised features of the steps whose rows are ``rows`` (-1: none) into ``out``, source by source."""
+        pos = np.flatnonzero(rows >= 0)
+        rows = rows[pos]
+        if len(self._feats) == 1:
+            _standardise(pos, rows, self._feats[0], self.mean, self.std, out)
+            return
+        src = np.searchsorted(self._row0, rows, side="right") - 1
+        order = np.argsort(src, kind="stable")
+        pos, rows, src = pos[order], rows[order], src[order]
+        cuts = [0, *(np.flatnonzero(np.diff(src)) + 1), len(src)]
+        for lo, hi in zip(cuts[:-1], cuts[1:]):
+            i = src[lo]
+            _standardise(pos[lo:hi], rows[lo:hi] - self._row0[i], self._feats[i], self.mean, self.std, out)
 
     def batches(self, idx: np.ndarray, batch_size: int, shuffle: bool = False, seed: int = 0):
         """Yield batches over ``idx``; in order unless ``shuffle`` (seeded); the last batch is kept."""

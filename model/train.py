@@ -249,7 +249,7 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
 
         ddp = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    n_agents = 1 + (np.asarray(reader.a["s_nb"]) >= 0).sum(1)
+    n_agents = reader.n_agents()
     t_begin = time.time()
 
     def out_of_time() -> bool:

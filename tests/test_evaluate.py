@@ -186,7 +186,13 @@ def ngsim_out(tmp_path_factory):
     f = next(raw.iterdir())
     lines = f.read_text().split("\n")
     rng = np.random.default_rng(0)
-    f.write_text("\n".join(l for l in lines if rng.random() > 0.05))
+    lines = [l for l in lines if rng.random() > 0.05]
+    # and one vehicle unseen for 3 s mid-track (longer than the imputation bridges): a track with a hole
+    ids = [l.split()[0] for l in lines if l.strip()]
+    vid = max(set(ids), key=ids.count)
+    frames = sorted(int(l.split()[1]) for l in lines if l.strip() and l.split()[0] == vid)
+    mid = frames[len(frames) // 2]
+    f.write_text("\n".join(l for l in lines if not (l.strip() and l.split()[0] == vid and mid <= int(l.split()[1]) < mid + 30)))
     out = tmp_path_factory.mktemp("ngsim-out")
     run_preprocess("ngsim", raw, out, workers=1, progress=False)
     return raw, out
@@ -202,7 +208,15 @@ def test_reader_matches_the_obvious_gather(ngsim_out):
     samples = pl.read_parquet(c.path(out, "samples"))
     assert (~tracks["observed"]).sum() > 0
     stats = m.feature_stats
-    pick = np.random.default_rng(1).choice(samples.height, 12, replace=False)
+    # most tracks have one row per frame of their span (row found by arithmetic); some have holes
+    # (row found in the dense table): samples of both kinds
+    holed = np.flatnonzero(np.asarray(r.a["t_dense"]) >= 0)
+    assert len(holed) and (np.asarray(r.a["t_dense"]) < 0).any()
+    owner = np.repeat(np.arange(r.n_samples), np.diff(np.asarray(r.a["s_nb_ptr"])))  # the sample of each neighbour entry
+    near_hole = np.union1d(np.flatnonzero(np.isin(np.asarray(r.a["s_uid"]), holed)),
+                           owner[np.isin(np.asarray(r.a["s_nb"]), holed)])
+    pick = np.concatenate([np.random.default_rng(1).choice(samples.height, 12, replace=False),
+                           np.random.default_rng(2).choice(near_hole, 6, replace=False)])
     b = r.batch(pick)
     for j, i in enumerate(pick):
         hist, mask, feat, fut, fmask = reference_batch(tracks, feats, samples.row(int(i), named=True),

@@ -3,6 +3,7 @@ nothing after t, determinism, caching, and derived sets that train and evaluate 
 
 import dataclasses
 import shutil
+from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -170,12 +171,13 @@ def test_derived_argoverse_set(argo_out_copy):
     agent_hist = tracks.join(samples.select("scene", "agent"), on=["scene", "agent"]).filter(pl.col("frame") <= 19)
     per = agent_hist.group_by("scene").agg(n=pl.col("observed").sum(), last=pl.col("observed").last(), rows=pl.len())
     assert (per["n"] == 12).all() and per["last"].all() and (per["rows"] == 20).all()
-    blobs = {p.name: p.read_bytes() for p in folder.rglob("*.parquet")}
+    blobs = {p.name: p.read_bytes() for p in folder.rglob("*.*") if p.suffix in (".parquet", ".npy")}
+    assert any(n.endswith(".npy") for n in blobs)
     again = run_make_missing(argo_out, cfg, progress=False)
     assert again.computed == 0  # cached
     shutil.rmtree(folder)
     run_make_missing(argo_out, cfg, progress=False)
-    assert {p.name: p.read_bytes() for p in folder.rglob("*.parquet")} == blobs  # same seed, same bytes
+    assert {p.name: p.read_bytes() for p in folder.rglob("*.*") if p.suffix in (".parquet", ".npy")} == blobs  # same seed, same bytes
     from mftraj.model.evaluate import run_evaluate
 
     r = run_evaluate(folder, baselines=("cv",), split="val", progress=False)
@@ -247,7 +249,7 @@ def test_robustness_table_and_plot(highway):
     assert per.table["rows"][0]["model_minFDE"] == rows[0]["model_minFDE"]  # level 0 reuses the base run
 
 
-# ---- the history-only layout (version 2) feeds the model exactly what version 1 did --------------
+# ---- the history-only layout (versions 2 and 3) feeds the model exactly what version 1 did -------
 
 
 def _v1_window_block(tracks, samples, cfg, pcfg, history, future, rate_hz):
@@ -300,6 +302,7 @@ def _v1_set(base_out, derived, dst, cfg):
         rows = _v1_window_block(tracks, samples.with_columns(pl.col("scene").str.replace(r"@\d+$", "")), cfg, pcfg,
                                 proto.history, proto.future, base.rate_hz)
         keys = {st: f"v1-{k}" for st, k in c.keys.items()}
+        c = dataclasses.replace(c, outputs={st: str(Path(o).with_suffix(".parquet")) for st, o in c.outputs.items()})
         store.write_parquet(rows.select([pl.col(k).cast(v) for k, v in TRACK_SCHEMA.items()]), c.path(dst, "tracks"), keys["tracks"])
         store.write_parquet(rows.select("scene", "agent", "frame", "available", *[pl.col(f).cast(pl.Float32) for f in FEATURE_COLUMNS]),
                             c.path(dst, "features"), keys["features"])
@@ -324,6 +327,9 @@ def test_history_only_layout_gives_the_same_batches(which, request, highway, tmp
     # the new layout stores no future rows: the windows' rows are their history only
     n_new = sum(pl.scan_parquet(c.path(folder, "tracks")).select(pl.len()).collect().item() for c in new.manifest.chunks)
     assert n_new == len(new.a["xy"]) < len(old.a["xy"])
+    # version 3: the features are stored once, as the set's own arrays, and read in place (no copy)
+    assert all(c.outputs["features"].endswith(".npy") for c in new.manifest.chunks)
+    assert new.a["feat"].size == 0 and len(new._feats) == len(new.manifest.chunks) and old.a["feat"].shape == (len(old.a["xy"]), 18)
     idx = np.arange(new.n_samples)
     for lo in range(0, len(idx), 97):
         a, b = new.batch(idx[lo : lo + 97]), old.batch(idx[lo : lo + 97])

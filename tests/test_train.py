@@ -148,21 +148,31 @@ def test_reader_builds_at_the_same_moment_do_not_collide(data, tmp_path):
 
 
 @pytest.mark.parametrize("shape", [(0,), (7,), (5, 2), (3, 18)])
-def test_chunked_npy_writer_equals_np_save(tmp_path, shape):
-    """The reader writes its arrays chunk by chunk; the file must load as np.save's does."""
-    from mftraj.model.reader import _NpyWriter
+def test_streamed_npy_equals_np_save(tmp_path, shape):
+    """The reader and make-missing write arrays block by block; the file must load as np.save's does,
+    appear only when complete, and carry its key in its name."""
+    from mftraj.pipeline.stages import store
 
     rng = np.random.default_rng(0)
+    path = store.npy_path(tmp_path, "part-00001", "0123456789abcdef")
     for dtype in (np.float64, np.float32, np.int64, np.int8, np.bool_):
         a = (rng.normal(size=shape) * 100).astype(dtype)
-        w = _NpyWriter(tmp_path / "a.npy")
-        for part in np.array_split(a, 3) if len(a) else [a]:
-            w.append(part)
-        w.close()
-        got = np.load(tmp_path / "a.npy", mmap_mode="r")
+        path.unlink(missing_ok=True)
+        with store.NpyStream(path) as w:
+            for part in np.array_split(a, 3) if len(a) else [a]:
+                w.write(part)
+                assert not path.exists()  # only the finished file appears
+        got = np.load(path, mmap_mode="r")
         assert got.dtype == a.dtype and got.shape == a.shape and np.array_equal(got, a)
+        assert store.output_key(path) == "0123456789abcdef"
     np.save(tmp_path / "ref.npy", a)
-    assert (tmp_path / "a.npy").stat().st_size == (tmp_path / "ref.npy").stat().st_size
+    assert path.stat().st_size == (tmp_path / "ref.npy").stat().st_size
+    with pytest.raises(RuntimeError), store.NpyStream(tmp_path / "killed-0123456789abcdef.npy") as w:
+        w.write(a)
+        raise RuntimeError("killed midway")
+    assert not (tmp_path / "killed-0123456789abcdef.npy").exists()  # a killed writer leaves only a temporary
+    (tmp_path / "bad-0123456789abcdef.npy").write_bytes(b"not an array")
+    assert store.output_key(tmp_path / "bad-0123456789abcdef.npy") is None
 
 
 def test_mirror_reflects_only_the_flipped_samples(data):

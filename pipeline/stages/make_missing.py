@@ -8,7 +8,10 @@ agent seen in that window and their recomputed features. That is all the drop ch
 all that is stored: the targets' observed futures (scored, never fed) and the agents' attributes
 are the base set's, and the batch reader reads the futures from ``..`` (``manifest["base"]``).
 The derived ``tracks`` files hold only ``WINDOW_COLUMNS``; the ``features`` files only the
-criteria, row for row in the order of ``tracks``.
+criteria, row for row in the order of ``tracks``, as one ``float32`` array per chunk
+(``features/<chunk>-<key>.npy``): the batch reader memory-maps it as it is, so the features,
+most of the set's bytes, are stored once (a compressed copy beside the reader's arrays would
+double them for a ~1.2x compression of float noise).
 
 Storage stays bounded because windows, not samples, are stored: all targets at one (scene, t)
 share one window, so a highway recording costs about H times its own rows (16 history steps)
@@ -38,7 +41,8 @@ from . import store
 from .manifest import MANIFEST, ChunkRecord, Manifest, read_manifest, write_manifest
 
 # 2: windows hold only their history rows; futures and attributes are read from the base set
-MISSING_VERSION = 2
+# 3: their features are one memory-mappable .npy per chunk, the reader's own input (stored once)
+MISSING_VERSION = 3
 STAGES = ("tracks", "features", "samples")
 WINDOW_COLUMNS = {"scene": pl.String(), "agent": pl.Int64(), "frame": pl.Int64(), "x": pl.Float64(),
                   "y": pl.Float64(), "observed": pl.Boolean(), "available": pl.Int64(), "segment": pl.Int32()}
@@ -93,6 +97,7 @@ def _chunk(out_dir: Path, dst: Path, c: ChunkRecord, cfg: MissingConfig, pcfg: P
     gives the same manifest.
     """
     paths = {st: dst / st / f"{c.name}-{keys[st][:12]}.parquet" for st in STAGES}
+    paths["features"] = store.npy_path(dst / "features", c.name, keys["features"])
     if all(store.is_current(paths[st], keys[st]) for st in STAGES):
         return ChunkRecord.from_dict(store.parquet_meta(paths["samples"])), False
     samples = pl.read_parquet(c.path(out_dir, "samples")).filter(pl.col("split").is_in(list(cfg.splits)))
@@ -103,7 +108,7 @@ def _chunk(out_dir: Path, dst: Path, c: ChunkRecord, cfg: MissingConfig, pcfg: P
     names = samples["_w"].unique(maintain_order=True)
     totals = {"windows": 0, "agent_windows": 0, "dropped_rows": 0, "short_agent_windows": 0, "rows": 0}
     with store.ParquetStream(paths["tracks"], keys["tracks"]) as tw, \
-            store.ParquetStream(paths["features"], keys["features"]) as fw:
+            store.NpyStream(paths["features"]) as fw:
         for b in range(0, len(names), block_windows):
             block = samples.filter(pl.col("_w").is_in(names[b : b + block_windows].implode()))
             lo, hi = int(block["frame"].min()) - history + 1, int(block["frame"].max())
@@ -111,7 +116,7 @@ def _chunk(out_dir: Path, dst: Path, c: ChunkRecord, cfg: MissingConfig, pcfg: P
                                  & pl.col("frame").is_between(lo, hi))
             rows, stats = _window_block(part, block.drop("_w"), cfg, pcfg, history, rate_hz)
             tw.write(rows.select([pl.col(k).cast(v) for k, v in WINDOW_COLUMNS.items()]))
-            fw.write(rows.select([pl.col(f).cast(pl.Float32) for f in FEATURE_COLUMNS]))
+            fw.write(rows.select([pl.col(f).cast(pl.Float32) for f in FEATURE_COLUMNS]).to_numpy())
             for k, v in stats.items():
                 totals[k] += v
             totals["rows"] += rows.height

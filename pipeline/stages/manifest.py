@@ -235,6 +235,6 @@ def verify(out_dir: Path) -> list[str]:
             p = c.path(out_dir, stage)
             if not p.exists():
                 problems.append(f"{p}: missing ({stage} of {c.name})")
-            elif store.parquet_key(p) != c.keys[stage]:
+            elif store.output_key(p) != c.keys[stage]:
                 problems.append(f"{p}: cache key does not match the manifest ({stage} of {c.name})")
     return problems

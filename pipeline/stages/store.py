@@ -5,7 +5,10 @@ then ``os.replace``d), so a killed job never leaves a file that a later run woul
 outputs are content-addressed: their name carries the cache key of everything they depend on
 (``tracks/part-00003-<key>.parquet``), and the key is repeated in the file's metadata. A run
 reuses a file only when its key matches; files that no manifest references any more are removed
-once a complete run has written its manifest.
+once a complete run has written its manifest. Arrays read by memory-mapping (the features of a
+derived missing-frame set) are ``.npy`` files whose name ends with their whole key
+(``part-00003-<key>.npy``): the format has no room for metadata, and the atomic rename makes the
+name as trustworthy as a key inside the file.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
 KEY_FIELD = "mftraj.key"
@@ -90,6 +94,54 @@ class ParquetStream:
             os.replace(self.tmp, self.path)
 
 
+class NpyStream:
+    """One ``.npy`` file written block by block (rows appended), which appears under its name only when closed.
+
+    The header is given a fixed 128 bytes (the format pads it with spaces to a multiple of 64), so
+    the final shape is written over the placeholder without moving the data: the writer never holds
+    more than one block of an array that may be several GB. Use as a context manager, as
+    :class:`ParquetStream`; an empty stream writes an empty ``float64`` array.
+    """
+
+    HEADER = 128
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.path.with_name(f"{self.path.name}{TMP_MARK}{os.getpid()}")
+        self.f = open(self.tmp, "wb")  # noqa: SIM115 (a file written across calls; __exit__ closes it)
+        self.dtype, self.tail, self.rows = None, (), 0
+        self.f.write(b"\0" * self.HEADER)
+
+    def write(self, a: np.ndarray) -> None:
+        if self.dtype is None:
+            self.dtype, self.tail = a.dtype, a.shape[1:]
+        self.f.write(np.ascontiguousarray(a, dtype=self.dtype).tobytes())
+        self.rows += len(a)
+
+    def __enter__(self) -> NpyStream:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            dtype = self.dtype if self.dtype is not None else np.dtype(np.float64)
+            d = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": (self.rows, *self.tail)}
+            header = repr(d).encode("latin1")
+            self.f.seek(0)
+            self.f.write(b"\x93NUMPY\x01\x00" + (self.HEADER - 10).to_bytes(2, "little")
+                         + header.ljust(self.HEADER - 11) + b"\n")
+            self.f.flush()
+            os.fsync(self.f.fileno())
+        self.f.close()
+        if exc_type is None:
+            os.replace(self.tmp, self.path)
+
+
+def npy_path(folder: Path, name: str, key: str) -> Path:
+    """Where a memory-mappable stage output of chunk ``name`` with cache ``key`` lives."""
+    return Path(folder) / f"{name}-{key}.npy"
+
+
 def atomic_savefig(fig, path: Path) -> Path:
     """Save a matplotlib figure to ``path`` (PNG) atomically."""
     path = Path(path)
@@ -108,8 +160,21 @@ def parquet_metadata(path: Path) -> dict[str, str]:
         return {}
 
 
-def parquet_key(path: Path) -> str | None:
-    """The cache key stored in a Parquet file's metadata, or None if absent or unreadable."""
+def output_key(path: Path) -> str | None:
+    """The cache key of a stage output, or None if absent or unreadable.
+
+    Parquet: the key stored in its metadata. ``.npy``: the key its name ends with (see
+    :func:`npy_path`), if the file holds a readable array header.
+    """
+    path = Path(path)
+    if path.suffix == ".npy":
+        try:
+            with open(path, "rb") as f:
+                np.lib.format.read_magic(f)
+                np.lib.format.read_array_header_1_0(f)
+        except (OSError, ValueError):
+            return None
+        return path.stem.rsplit("-", 1)[-1]
     return parquet_metadata(path).get(KEY_FIELD)
 
 
@@ -120,7 +185,7 @@ def parquet_meta(path: Path) -> dict:
 
 def is_current(path: Path, key: str) -> bool:
     """True if ``path`` exists and was written with ``key`` (a file a run may reuse)."""
-    return path.exists() and parquet_key(path) == key
+    return path.exists() and output_key(path) == key
 
 
 def remove_temporaries(folder: Path) -> None:
