@@ -43,15 +43,14 @@ def pytest_collection_modifyitems(config, items):
         uses_real = {"argo_out", "argo_out_copy"} & set(getattr(it, "fixturenames", ()))
         group[it.nodeid] = "argo_real" if uses_real else it.path.stem
         it.add_marker(pytest.mark.xdist_group(group[it.nodeid]))
-    # The groups go to the workers in this order (addopts: --no-loadscope-reorder). Every process
-    # compiles a numba kernel it calls before the kernel's on-disk cache exists: the real folder's
-    # preprocessing (first, on one worker) compiles the feature kernels (~100 s of CPU), and while
-    # it does the other worker takes the groups that call none of them (torch, the simulators,
-    # the parsers, the import rule), one after the other (a worker is given the next group when
-    # two of its tests are left), so that it finds them cached when it reaches a group that does,
-    # instead of compiling them a second time at the same moment. The rest follow, largest first.
-    first = ["argo_real", "test_model", "test_synth", "test_ngsim", "test_check", "test_highd", "test_impute",
-             "test_device", "test_layers"]
+    # The groups go to the workers in this order (addopts: --no-loadscope-reorder); each worker
+    # holds two. Every process compiles a numba kernel it calls before the kernel's on-disk cache
+    # exists: the first worker compiles the feature kernels (~70 s of CPU) in the real folder's
+    # preprocessing, so the second starts with groups that need none of them (torch, the
+    # simulators, the parsers) and finds them cached when it gets there, instead of compiling
+    # them a second time at the same moment. The rest follow, the largest first.
+    first = ["argo_real", "test_model", "test_kernels", "test_synth", "test_ngsim", "test_check", "test_highd",
+             "test_impute", "test_device"]
     size = {}
     for g in group.values():
         size[g] = size.get(g, 0) + 1
