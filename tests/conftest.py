@@ -38,24 +38,9 @@ def pytest_collection_modifyitems(config, items):
     # pytest-xdist (--dist loadgroup) sends each group to one worker, so that a module- or
     # session-scoped fixture is built once, not once per worker: the real folder's preprocessing
     # alone is ~45 s of CPU, a module's training set or Ray cluster 10-20 s.
-    group = {}
     for it in items:
         uses_real = {"argo_out", "argo_out_copy"} & set(getattr(it, "fixturenames", ()))
-        group[it.nodeid] = "argo_real" if uses_real else it.path.stem
-        it.add_marker(pytest.mark.xdist_group(group[it.nodeid]))
-    # The groups go to the workers in this order (addopts: --no-loadscope-reorder); each worker
-    # holds two. Every process compiles a numba kernel it calls before the kernel's on-disk cache
-    # exists: the first worker compiles the feature kernels (~70 s of CPU) in the real folder's
-    # preprocessing, so the second starts with groups that need none of them (torch, the
-    # simulators, the parsers) and finds them cached when it gets there, instead of compiling
-    # them a second time at the same moment. The rest follow, the largest first.
-    first = ["argo_real", "test_model", "test_kernels", "test_synth", "test_ngsim", "test_check", "test_highd",
-             "test_impute", "test_device"]
-    size = {}
-    for g in group.values():
-        size[g] = size.get(g, 0) + 1
-    rank = {g: (first.index(g) if g in first else len(first), -size[g], g) for g in size}
-    items.sort(key=lambda it: rank[group[it.nodeid]])
+        it.add_marker(pytest.mark.xdist_group("argo_real" if uses_real else it.path.stem))
 
 
 def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
