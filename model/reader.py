@@ -192,10 +192,13 @@ def _row(uid, frame, t_base, t_f0, t_span, t_dense, dense):
 
 
 @njit(cache=True, parallel=True)
-def _gather(agents, fuid, t, arrays, future, causal, rotate, heading, H, F, hist, disp, rel, rows, mask,
-            fut, fut_mask, origin, rotation):
-    """Fill one batch's positions in place, and ``rows`` with the row each history step reads its
-    features from (-1: none); each sample b writes only its own slices (any thread count).
+def _gather(agents, fuid, t, arrays, future, causal, rotate, heading, H, F, feats, lo, hi, mean, std,
+            hist, disp, rel, feat, rows, mask, fut, fut_mask, origin, rotation):
+    """Fill one batch in place; each sample b writes only its own slices (any thread count).
+
+    ``rows`` gets the row each history step reads (-1: none); its standardised features are
+    filled here where the row lies in ``feats`` (the rows ``lo .. hi - 1``: all of them, unless a
+    derived set keeps its features in per-chunk arrays, see :func:`_standardise`).
 
     ``future`` indexes the rows the targets' futures are read from (track ``fuid[b]``): the same
     arrays as the history for a preprocessed folder, the base set's for a derived one, where
@@ -233,6 +236,9 @@ def _gather(agents, fuid, t, arrays, future, causal, rotate, heading, H, F, hist
                 hist[b, ai, h, 0] = px * c + py * s  # (p - o) @ [[c, -s], [s, c]]
                 hist[b, ai, h, 1] = -px * s + py * c
                 rows[b, ai, h] = r
+                if r >= lo and r < hi:
+                    for k in range(feats.shape[1]):
+                        feat[b, ai, h, k] = (feats[r - lo, k] - mean[k]) / std[k]
                 if h > 0 and mask[b, ai, h - 1]:
                     disp[b, ai, h, 0] = hist[b, ai, h, 0] - hist[b, ai, h - 1, 0]
                     disp[b, ai, h, 1] = hist[b, ai, h, 1] - hist[b, ai, h - 1, 1]
@@ -250,12 +256,30 @@ def _gather(agents, fuid, t, arrays, future, causal, rotate, heading, H, F, hist
                 fut[b, f, 1] = -px * s + py * c
 
 
+@njit(cache=True)
+def _agents(idx, s_uid, nb_ptr, nb):
+    """[B, A] track uids of samples ``idx``: the target, then its neighbours in slot order (-1: empty slot)."""
+    width = 1
+    for b in range(len(idx)):
+        width = max(width, 1 + nb_ptr[idx[b] + 1] - nb_ptr[idx[b]])
+    agents = np.full((len(idx), width), -1, np.int64)
+    for b in range(len(idx)):
+        i = idx[b]
+        agents[b, 0] = s_uid[i]
+        for k in range(nb_ptr[i + 1] - nb_ptr[i]):
+            agents[b, 1 + k] = nb[nb_ptr[i] + k]
+    return agents
+
+
 @njit(cache=True, parallel=True)
-def _standardise(pos, rows, feats, mean, std, out):
-    """``out[pos[i]] = (feats[rows[i]] - mean) / std``: the standardised features of a batch's steps."""
-    for i in prange(len(pos)):
-        for k in range(feats.shape[1]):
-            out[pos[i], k] = (feats[rows[i], k] - mean[k]) / std[k]
+def _standardise(rows, lo, hi, feats, mean, std, out):
+    """``out[i] = (feats[rows[i] - lo] - mean) / std`` where ``lo <= rows[i] < hi``: a batch's standardised features
+    from one array of them (holding the rows from ``lo`` on)."""
+    for i in prange(len(rows)):
+        r = rows[i]
+        if r >= lo and r < hi:
+            for k in range(feats.shape[1]):
+                out[i, k] = (feats[r - lo, k] - mean[k]) / std[k]
 
 
 class ShardReader:
@@ -293,7 +317,8 @@ class ShardReader:
         if not (folder / "s_nb.npy").exists():
             _build(self.out_dir, m, folder)
         self.derived = history_only(m)
-        a = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in ARRAYS + (FUTURE_ARRAYS if self.derived else ())}
+        # plain views of the mapped files (indexing a np.memmap costs ~8 us a call, most of a small batch)
+        a = {k: np.asarray(np.load(folder / f"{k}.npy", mmap_mode="r")) for k in ARRAYS + (FUTURE_ARRAYS if self.derived else ())}
         self.a = a
         self._arrays = tuple(np.asarray(a[k]) for k in ("xy", "available", "t_base", "t_f0", "t_span", "t_dense", "dense"))
         # the features: one array in the reader's folder, or (a version-3 derived set) the set's own
@@ -327,13 +352,7 @@ class ShardReader:
         """The padded arrays of samples ``idx`` (see the module docstring for the layout)."""
         a, H, F = self.a, self.protocol.history, self.protocol.future
         idx = np.asarray(idx, dtype=np.int64)
-        lo, hi = a["s_nb_ptr"][idx], a["s_nb_ptr"][idx + 1]
-        n = hi - lo
-        agents = np.full((len(idx), 1 + int(n.max(initial=0))), -1, np.int64)  # [B, A]: the target, then its neighbours
-        agents[:, 0] = a["s_uid"][idx]
-        b = np.repeat(np.arange(len(idx)), n)
-        k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        agents[b, 1 + k] = a["s_nb"][np.repeat(lo, n) + k]
+        agents = _agents(idx, a["s_uid"], a["s_nb_ptr"], a["s_nb"])  # [B, A]
         B, A = agents.shape
         out = {
             "hist": np.zeros((B, A, H, 2), np.float32), "disp": np.zeros((B, A, H, 2), np.float32),
@@ -342,29 +361,23 @@ class ShardReader:
             "fut_mask": np.zeros((B, F), np.bool_), "origin": np.zeros((B, 2)), "rotation": np.zeros((B, 2, 2)),
         }
         rows = np.full((B, A, H), -1, np.int64)
+        f0 = self._feats[0]
         _gather(agents, np.ascontiguousarray(self._fuid[idx]), a["s_t"][idx], self._arrays, self._future, not self.derived,
-                self.rotate, self.protocol.heading_steps, H, F,
-                out["hist"], out["disp"], out["rel"], rows, out["mask"], out["fut"], out["fut_mask"],
+                self.rotate, self.protocol.heading_steps, H, F, f0, 0, len(f0), self.mean, self.std,
+                out["hist"], out["disp"], out["rel"], out["feat"], rows, out["mask"], out["fut"], out["fut_mask"],
                 out["origin"], out["rotation"])
-        self._features(rows.reshape(-1), out["feat"].reshape(-1, len(self.mean)))
+        if len(self._feats) > 1:  # a derived set's other chunks
+            self._features(rows.reshape(-1), out["feat"].reshape(-1, len(self.mean)))
         out["agent_mask"] = agents >= 0
         out["index"] = idx
         return out
 
     def _features(self, rows: np.ndarray, out: np.ndarray) -> None:
-        """Standardised features of the steps whose rows are ``rows`` (-1: none) into ``out``, source by source."""
-        pos = np.flatnonzero(rows >= 0)
-        rows = rows[pos]
-        if len(self._feats) == 1:
-            _standardise(pos, rows, self._feats[0], self.mean, self.std, out)
-            return
-        src = np.searchsorted(self._row0, rows, side="right") - 1
-        order = np.argsort(src, kind="stable")
-        pos, rows, src = pos[order], rows[order], src[order]
-        cuts = [0, *(np.flatnonzero(np.diff(src)) + 1), len(src)]
-        for lo, hi in zip(cuts[:-1], cuts[1:]):
-            i = src[lo]
-            _standardise(pos[lo:hi], rows[lo:hi] - self._row0[i], self._feats[i], self.mean, self.std, out)
+        """Standardised features of the steps whose rows (``rows``, -1: none) lie in chunks 1.. of a derived set."""
+        touched = np.unique(np.searchsorted(self._row0, rows[rows >= 0], side="right") - 1)
+        for i in touched[touched > 0]:  # chunk 0's were filled by _gather
+            lo = int(self._row0[i])
+            _standardise(rows, lo, lo + len(self._feats[i]), self._feats[i], self.mean, self.std, out)
 
     def batches(self, idx: np.ndarray, batch_size: int, shuffle: bool = False, seed: int = 0):
         """Yield batches over ``idx``; in order unless ``shuffle`` (seeded); the last batch is kept."""
