@@ -320,18 +320,18 @@ class ShardReader:
         # plain views of the mapped files (indexing a np.memmap costs ~8 us a call, most of a small batch)
         a = {k: np.asarray(np.load(folder / f"{k}.npy", mmap_mode="r")) for k in ARRAYS + (FUTURE_ARRAYS if self.derived else ())}
         self.a = a
-        self._arrays = tuple(np.asarray(a[k]) for k in ("xy", "available", "t_base", "t_f0", "t_span", "t_dense", "dense"))
+        self._arrays = tuple(a[k] for k in ("xy", "available", "t_base", "t_f0", "t_span", "t_dense", "dense"))
         # the features: one array in the reader's folder, or (a version-3 derived set) the set's own
         # per-chunk arrays, chunk i holding the rows from row0[i] on
         if features_in_set(m):
             self._feats = [np.asarray(np.load(c.path(self.out_dir, "features"), mmap_mode="r")) for c in m.chunks]
         else:
-            self._feats = [np.asarray(a["feat"])]
+            self._feats = [a["feat"]]
         self._row0 = np.cumsum([0] + [len(f) for f in self._feats[:-1]])
         if sum(len(f) for f in self._feats) != len(a["xy"]):
             raise ValueError(f"{self.out_dir}: the feature arrays do not match the tracks; rerun mftraj make-missing")
         fut = FUTURE_ARRAYS[:-1] if self.derived else ("xy", "observed", "t_base", "t_f0", "t_span", "t_dense", "dense")
-        self._future = tuple(np.asarray(a[k]) for k in fut)
+        self._future = tuple(a[k] for k in fut)
         self._fuid = a["s_fuid"] if self.derived else a["s_uid"]
         stats = feature_stats or m.feature_stats
         self.mean = np.asarray(stats["mean"], dtype=np.float32)
