@@ -151,12 +151,13 @@ def ablation_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def uncompiled_kernels() -> list[str]:
-    """The numba kernels of the loaded pipeline modules that have no on-disk cache yet (compiled on first use).
+def uncompiled_kernels(prefixes: tuple[str, ...] = ("mftraj.pipeline",)) -> list[str]:
+    """The numba kernels of the loaded modules under ``prefixes`` that have no valid on-disk cache (compiled on first use).
 
-    A kernel counts as compiled when numba's cache index for it exists (``*.nbi`` in the
-    ``__pycache__`` next to its module, or under ``NUMBA_CACHE_DIR``); a kernel whose cache is
-    disabled or unknown to this numba is not counted.
+    A kernel counts as compiled when numba's cache index for it (``*.nbi`` in the ``__pycache__``
+    next to its module, or under ``NUMBA_CACHE_DIR``) exists and matches its source file as it is
+    now (numba ignores an index written for an earlier version of the file); a kernel whose cache
+    is disabled or unknown to this numba is not counted.
     """
     import sys
 
@@ -164,11 +165,12 @@ def uncompiled_kernels() -> list[str]:
 
     missing = []
     for name, module in list(sys.modules.items()):
-        if not name.startswith(__package__.rsplit(".", 1)[0] + ".pipeline") or module is None:
+        if not name.startswith(prefixes) or module is None:
             continue
         for fn in vars(module).values():
-            index = getattr(getattr(getattr(fn, "_cache", None), "_cache_file", None), "_index_path", None)
-            if isinstance(fn, CPUDispatcher) and index and fn.__module__ == name and not Path(index).exists():
+            cache_file = getattr(getattr(fn, "_cache", None), "_cache_file", None)
+            if isinstance(fn, CPUDispatcher) and hasattr(cache_file, "_load_index") and fn.__module__ == name \
+                    and not cache_file._load_index():
                 missing.append(f"{name}.{fn.__name__}")
     return missing
 

@@ -28,6 +28,21 @@ NGSIM_REAL = SHARED_DATA / "ngsim"
 ARGO_SPLIT = SamplesConfig(split="ordered", split_counts=(1000, 200))
 
 
+def pytest_sessionstart(session):
+    """From a cold numba cache, compile the kernels once, in two processes side by side, before the
+    workers start (``warm_kernels.py``): otherwise every xdist worker compiles them itself."""
+    if hasattr(session.config, "workerinput"):  # an xdist worker: the controller has done it
+        return
+    from warm_kernels import cold_kernels, warm
+
+    cold = cold_kernels()
+    if cold:
+        term = session.config.pluginmanager.get_plugin("terminalreporter")
+        echo = term.write_line if term else print
+        echo(f"{len(cold)} numba kernels have no valid cache (e.g. {cold[0]}): compiling them first, two processes at once")
+        warm(echo)
+
+
 def pytest_collection_modifyitems(config, items):
     """Preprocessing the full real folder takes minutes on 2 cores: whatever reads it is ``slow``,
     so that ``-m "not slow"`` never builds it."""

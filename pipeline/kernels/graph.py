@@ -1,19 +1,20 @@
 """The graph of each frame, its connected components, and the batch driver of the six centralities.
 
 Pure numba over CSR-batched arrays (no I/O, no logging, no global state): frame ``k`` is rows
-``frame_offsets[k]:frame_offsets[k+1]``. ``_frames`` runs ``prange`` over frames and each iteration
-writes only its own rows, so the output is bit-identical for any thread count. Every definition,
+``frame_offsets[k]:frame_offsets[k+1]``. ``_run_frames`` hands blocks of frames to threads and each
+frame writes only its own rows, so the output is bit-identical for any thread count. Every definition,
 option and deviation from the paper is specified once, in ``docs/features.md``; the shortest-path
 measures are in ``paths.py``, the spectral ones in ``spectral.py``. Set
-``OPENBLAS_NUM_THREADS=1`` before numpy/scipy load: LAPACK threads inside the prange threads
+``OPENBLAS_NUM_THREADS=1`` before numpy/scipy load: LAPACK threads inside the kernel threads
 oversubscribe the cores.
 """
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from ...config import WEIGHTINGS
 from .paths import _paths
@@ -221,15 +222,39 @@ def _frame(pos, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness, p
         out[r, 5] = katz[i]
 
 
-@njit(cache=True, parallel=True)
-def _frames(positions, frame_offsets, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness,
+@njit(cache=True, nogil=True)
+def _frames(positions, frame_offsets, k0, k1, radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness,
             paper_eigenvector, paper_power, power_terms, out):
-    """Batch driver: one prange iteration per frame, each writing only its own rows of ``out``."""
-    for k in prange(frame_offsets.shape[0] - 1):
+    """Frames ``k0:k1``, each writing only its own rows of ``out``; releases the GIL for the thread pool."""
+    for k in range(k0, k1):
         a = frame_offsets[k]
         b = frame_offsets[k + 1]
         _frame(positions[a:b], radius_m, weighting, d_min_m, katz_alpha_rel, paper_closeness,
                paper_eigenvector, paper_power, power_terms, out[a:b])
+
+
+# Blocks of frames per thread: several, taken in turn, so that a block of large frames does not leave
+# the other threads idle at the end.
+BLOCKS_PER_THREAD = 4
+
+
+def _run_frames(pos, offsets, args, out):
+    """``_frames`` over all frames on ``get_threads()`` threads: blocks of about equal rows from a pool.
+
+    Python threads rather than a numba ``prange``: the same speed (``bench/features.py``), but the
+    ``parallel=True`` driver took ~20 s to compile on every cold start (a fresh install, each CI
+    process) against ~7 s for this sequential one; the kernels below it are compiled either way.
+    """
+    n_frames = offsets.shape[0] - 1
+    threads = min(get_threads(), n_frames)
+    if threads <= 1:
+        _frames(pos, offsets, 0, n_frames, *args, out)
+        return
+    bounds = np.unique(np.searchsorted(offsets, np.linspace(0, offsets[-1], BLOCKS_PER_THREAD * threads + 1)))
+    bounds[0], bounds[-1] = 0, n_frames
+    with ThreadPoolExecutor(threads) as pool:
+        for f in [pool.submit(_frames, pos, offsets, a, b, *args, out) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]:
+            f.result()
 
 
 def _offsets(offsets, n_rows, name):
@@ -312,8 +337,8 @@ def compute_frame_centralities(
     if int(power_terms) != power_terms or power_terms < 0:
         raise ValueError(f"power_terms must be an integer >= 0, got {power_terms}")
     out = np.zeros((pos.shape[0], len(CENTRALITY_COLUMNS)), np.float64)
-    _frames(pos, offsets, float(radius_m), int(weighting), float(d_min_m), float(katz_alpha_rel),
-            bool(paper_closeness), bool(paper_eigenvector), bool(paper_power), int(power_terms), out)
+    _run_frames(pos, offsets, (float(radius_m), int(weighting), float(d_min_m), float(katz_alpha_rel),
+                               bool(paper_closeness), bool(paper_eigenvector), bool(paper_power), int(power_terms)), out)
     return out
 
 
