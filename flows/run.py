@@ -18,6 +18,7 @@ from ..config import ABLATIONS, ModelConfig, PreprocessConfig, TrainConfig
 from ..model.device import resolve_device
 from ..model.evaluate import run_evaluate
 from ..model.train import HIDEABLE, load_run, model_predictor, run_train
+from ..pipeline.jit import uncompiled_kernels
 from ..pipeline.stages import store
 from ..pipeline.stages.preprocess import PreprocessResult, run_preprocess
 
@@ -149,30 +150,6 @@ def ablation_markdown(result: dict) -> str:
     r0 = result["rows"][0]
     lines += ["", f"Same samples: constant velocity minFDE {r0['cv_minFDE']:.2f} m, linear {r0['linear_minFDE']:.2f} m."]
     return "\n".join(lines) + "\n"
-
-
-def uncompiled_kernels(prefixes: tuple[str, ...] = ("mftraj.pipeline",)) -> list[str]:
-    """The numba kernels of the loaded modules under ``prefixes`` that have no valid on-disk cache (compiled on first use).
-
-    A kernel counts as compiled when numba's cache index for it (``*.nbi`` in the ``__pycache__``
-    next to its module, or under ``NUMBA_CACHE_DIR``) exists and matches its source file as it is
-    now (numba ignores an index written for an earlier version of the file); a kernel whose cache
-    is disabled or unknown to this numba is not counted.
-    """
-    import sys
-
-    from numba.core.registry import CPUDispatcher
-
-    missing = []
-    for name, module in list(sys.modules.items()):
-        if not name.startswith(prefixes) or module is None:
-            continue
-        for fn in vars(module).values():
-            cache_file = getattr(getattr(fn, "_cache", None), "_cache_file", None)
-            if isinstance(fn, CPUDispatcher) and hasattr(cache_file, "_load_index") and fn.__module__ == name \
-                    and not cache_file._load_index():
-                missing.append(f"{name}.{fn.__name__}")
-    return missing
 
 
 # The demo's traffic: the small preset made dense, with a strong speed-limited zone inside the

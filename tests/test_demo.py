@@ -60,7 +60,7 @@ def test_cosine_schedule_runs_from_lr_to_lr_final_over_the_run(out):
 
 @pytest.mark.slow
 def test_uncompiled_kernels_lists_kernels_without_a_cache(tmp_path):
-    code = ("import mftraj.flows.run as w, mftraj.pipeline.synth.highway; "
+    code = ("import mftraj.pipeline.jit as w, mftraj.pipeline.synth.highway; "
             "print(sorted(k for k in w.uncompiled_kernels() if '.synth.' in k))")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty")}
     fresh = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)

@@ -68,7 +68,7 @@ def cold_kernels() -> list[str]:
     import mftraj.pipeline.missing  # noqa: F401
     import mftraj.pipeline.samples  # noqa: F401
     import mftraj.pipeline.synth  # noqa: F401
-    from mftraj.flows.run import uncompiled_kernels
+    from mftraj.pipeline.jit import uncompiled_kernels
 
     return uncompiled_kernels(prefixes=("mftraj.pipeline", "mftraj.model"))
 
