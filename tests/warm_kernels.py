@@ -45,7 +45,8 @@ def part_features(tmp: Path) -> None:
 
 
 def part_synth(tmp: Path) -> None:
-    """The traffic simulation of ``synth`` (every dataset's layout) and the NGSIM txt parser."""
+    """The traffic simulation of ``synth`` (the NGSIM, highD and Argoverse 1 layouts; the Argoverse 2 writer has
+    no kernel) and the NGSIM txt parser."""
     from mftraj.config import ParseConfig
     from mftraj.pipeline.adapters import get_adapter
     from mftraj.pipeline.synth import PRESETS, run_synth
