@@ -40,7 +40,10 @@ def pytest_sessionstart(session):
         term = session.config.pluginmanager.get_plugin("terminalreporter")
         echo = term.write_line if term else print
         echo(f"{len(cold)} numba kernels have no valid cache (e.g. {cold[0]}): compiling them first, two processes at once")
-        warm(echo)
+        try:
+            warm(echo)
+        except RuntimeError as e:  # only a head start: the workers then compile what they use themselves
+            echo(f"{str(e).splitlines()[0]} (last line: {str(e).strip().splitlines()[-1]}); the workers compile the kernels themselves")
 
 
 def pytest_collection_modifyitems(config, items):
