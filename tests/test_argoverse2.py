@@ -228,6 +228,59 @@ def test_duplicated_rows_keep_the_first(tmp_path, real_table) -> None:
     assert kept["x"].to_list() == [row["position_x"]]
 
 
+def _generated(root: Path, n: int) -> list[av2.SceneRef]:
+    write_argoverse2(root, n, seed=11, split_shares=(1.0, 0.0, 0.0))
+    return av2.list_scenes(root, CFG)
+
+
+def test_read_scenes_equals_read_scene_one_by_one(tmp_path, real_table) -> None:
+    """The preprocess reads a chunk as one table (read_scenes): the same rows, memory chunks and stats
+    as one file at a time, for clean files, for the ones it hands to read_argoverse2 (duplicated
+    rows), for a chunk whose files differ in dtypes (the one scan fails and every file is read on
+    its own) and for the real file without its map."""
+    lay_out(tmp_path, split="train", map_file=False)
+    refs = _generated(tmp_path, 12)
+    folder = tmp_path / Path(refs[4].files[0]).parent
+    t = pq.read_table(tmp_path / refs[4].files[0])
+    pq.write_table(pa.concat_tables([t, t.slice(9, 2)]), tmp_path / refs[4].files[0])  # two duplicated rows
+    assert folder.is_dir() and len(refs) == 13
+    one = [av2.read_scene(tmp_path, ref, CFG) for ref in refs]
+    many, stats = av2.read_scenes(tmp_path, refs, CFG)
+    concat = pl.concat([df for df, _ in one], rechunk=False)
+    assert many.equals(concat) and many.n_chunks("all") == concat.n_chunks("all")
+    assert stats == {ref.name: st for ref, (_, st) in zip(refs, one)}
+    assert stats[refs[4].name]["duplicates_dropped"] == 2 and stats[SID]["map"] is False
+    t = pq.read_table(tmp_path / refs[7].files[0])
+    pq.write_table(_set(t, "timestep", t.column("timestep").cast(pa.int32())), tmp_path / refs[7].files[0])
+    again, stats2 = av2.read_scenes(tmp_path, refs, CFG)
+    assert again.equals(concat) and stats2 == stats
+
+
+@pytest.mark.parametrize("case", ["renamed column", "wrong type", "non-finite", "timestep", "no focal",
+                                  "short focal", "empty value", "scenario id", "truncated"])
+def test_read_scenes_raises_the_one_file_error(tmp_path, real_table, case) -> None:
+    """A bad file among good ones: read_scenes raises read_scene's one-line error for it."""
+    _generated(tmp_path, 6)
+    if case == "scenario id":
+        table = _set(real_table, "scenario_id", pa.array(["0" * 8 + SID[8:]] * real_table.num_rows))
+    elif case != "truncated":
+        table = _bad_tables(real_table)[case][0]
+    if case == "truncated":
+        lay_out(tmp_path, split="train", map_file=False)
+        path = tmp_path / "train" / SID / f"scenario_{SID}.parquet"
+        path.unlink()
+        path.write_bytes(REAL_PARQUET.read_bytes()[:-100])
+    else:
+        lay_out(tmp_path, split="train", table=table)
+    refs = av2.list_scenes(tmp_path, CFG)
+    bad = next(r for r in refs if r.name == SID)
+    with pytest.raises(InputError) as single:
+        av2.read_scene(tmp_path, bad, CFG)
+    with pytest.raises(InputError) as chunk:
+        av2.read_scenes(tmp_path, refs, CFG)
+    assert str(chunk.value) == str(single.value) and "\n" not in str(chunk.value)
+
+
 def _hashes(folder: Path) -> dict[str, str]:
     """Every file under ``folder`` (its cache included), by relative path, as its sha256."""
     return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()

@@ -24,6 +24,7 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path, PurePosixPath
 
+import numpy as np
 import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -51,49 +52,71 @@ READ = ["track_id", "object_type", "object_category", "timestep", "position_x", 
         "velocity_x", "velocity_y", "scenario_id", "start_timestamp", "num_timestamps", "focal_track_id", "city"]
 
 _FIRST_DISTINCT = pl.struct("track_id", "timestep").is_first_distinct()
-_SUMMARY = [
-    (~pl.col("position_x").is_finite()).any().alias("bad_x"),
-    (~pl.col("position_y").is_finite()).any().alias("bad_y"),
-    (~pl.col("object_type").is_in(list(OBJECT_TYPES))).any().alias("bad_type"),
-    (~pl.col("object_category").is_in(list(ROLE))).any().alias("bad_category"),
-    (~pl.col("timestep").is_between(0, TOTAL_STEPS - 1)).any().alias("bad_step"),
-    pl.col("scenario_id").n_unique().alias("scenario_ids"),
-    pl.col("focal_track_id").n_unique().alias("focal_ids"),
-    pl.col("city").n_unique().alias("cities"),
-    pl.col("track_id").n_unique().alias("tracks"),
-    pl.struct("track_id", "object_type", "object_category").n_unique().alias("track_kinds"),
-    pl.col("track_id").filter(pl.col("object_category") == 3).unique().sort().implode().alias("focal_tracks"),
-    (~_FIRST_DISTINCT).sum().alias("dups"),
-    pl.col("timestep").max().alias("last_step"),
-    pl.col("scenario_id").first(),
-    pl.col("focal_track_id").first(),
-    pl.col("city").first(),
-    pl.col("start_timestamp").first(),
-    pl.col("num_timestamps").first(),
-]
+
+
+def _summary(by_file: bool) -> list[pl.Expr]:
+    """One pass over a file (``by_file``: over each file of a group_by) answers every check."""
+    focal = pl.col("track_id").filter(pl.col("object_category") == 3).unique().sort()
+    return [
+        (~pl.col("position_x").is_finite()).any().alias("bad_x"),
+        (~pl.col("position_y").is_finite()).any().alias("bad_y"),
+        (~pl.col("object_type").is_in(list(OBJECT_TYPES))).any().alias("bad_type"),
+        (~pl.col("object_category").is_in(list(ROLE))).any().alias("bad_category"),
+        (~pl.col("timestep").is_between(0, TOTAL_STEPS - 1)).any().alias("bad_step"),
+        pl.col("scenario_id").n_unique().alias("scenario_ids"),
+        pl.col("focal_track_id").n_unique().alias("focal_ids"),
+        pl.col("city").n_unique().alias("cities"),
+        pl.col("track_id").n_unique().alias("tracks"),
+        pl.struct("track_id", "object_type", "object_category").n_unique().alias("track_kinds"),
+        (focal if by_file else focal.implode()).alias("focal_tracks"),
+        # observed steps of the focal track, if there is exactly one (else the file fails anyway)
+        pl.col("timestep").filter((pl.col("object_category") == 3) & (pl.col("timestep") < OBSERVED_STEPS))
+        .n_unique().alias("focal_seen"),
+        (~_FIRST_DISTINCT).sum().alias("dups"),
+        pl.col("timestep").max().alias("last_step"),
+        pl.col("scenario_id").first(),
+        pl.col("focal_track_id").first(),
+        pl.col("city").first(),
+        pl.col("start_timestamp").first(),
+        pl.col("num_timestamps").first(),
+    ]
+
+
+_BAD_FLAGS = ("bad_x", "bad_y", "bad_type", "bad_category", "bad_step")
 _FRAME = pl.col("timestep")
-_CANONICAL = [
-    (pl.col("track_id").rank("dense") - 1).cast(pl.Int64).alias("agent"),
-    pl.col("track_id").alias("source_id"),
-    _FRAME.alias("frame"),
-    frame_time(_FRAME, RATE_HZ).alias("t"),
-    pl.col("position_x").alias("x"),
-    pl.col("position_y").alias("y"),
-    pl.lit(True).alias("observed"),
-    _FRAME.alias("available"),
-    pl.lit(0, pl.Int32).alias("segment"),
-    pl.col("object_type").alias("agent_type"),
-    pl.when(pl.col("track_id") == AV_ID)
-    .then(pl.lit("av"))
-    .otherwise(pl.col("object_category").replace_strict(ROLE, return_dtype=pl.String))
-    .alias("role"),
-    pl.lit(None, pl.Int16).alias("lane"),
-    pl.lit(None, pl.Float32).alias("length"),
-    pl.lit(None, pl.Float32).alias("width"),
-    pl.col("heading").alias("heading"),
-    pl.col("velocity_x").alias("vx"),
-    pl.col("velocity_y").alias("vy"),
-]
+
+
+def _canonical(by: str | None = None) -> list[pl.Expr]:
+    """Every canonical column but dataset/scene; ``by``: the column naming each row's file, when many
+    files are read as one table (the agent ranks are then taken within each file)."""
+    agent = (pl.col("track_id").rank("dense") - 1).cast(pl.Int64)
+    return [
+        (agent.over(by) if by else agent).alias("agent"),
+        pl.col("track_id").alias("source_id"),
+        _FRAME.alias("frame"),
+        frame_time(_FRAME, RATE_HZ).alias("t"),
+        pl.col("position_x").alias("x"),
+        pl.col("position_y").alias("y"),
+        pl.lit(True).alias("observed"),
+        _FRAME.alias("available"),
+        pl.lit(0, pl.Int32).alias("segment"),
+        pl.col("object_type").alias("agent_type"),
+        pl.when(pl.col("track_id") == AV_ID)
+        .then(pl.lit("av"))
+        .otherwise(pl.col("object_category").replace_strict(ROLE, return_dtype=pl.String))
+        .alias("role"),
+        pl.lit(None, pl.Int16).alias("lane"),
+        pl.lit(None, pl.Float32).alias("length"),
+        pl.lit(None, pl.Float32).alias("width"),
+        pl.col("heading").alias("heading"),
+        pl.col("velocity_x").alias("vx"),
+        pl.col("velocity_y").alias("vy"),
+    ]
+
+
+# built once: building the expressions per file costs as much as running them on a scenario
+_SUMMARY, _SUMMARY_BY_FILE = _summary(False), _summary(True)
+_CANONICAL, _CANONICAL_BY_FILE = _canonical(), _canonical("_i")
 
 
 def _check_rate(cfg: ParseConfig) -> None:
@@ -159,10 +182,11 @@ def _not_parquet(path: Path, head: bytes) -> str:
     return f"{path}: not a Parquet file (an {LABEL} is scenario_<id>.parquet)"
 
 
-def _read_table(path: Path) -> pl.DataFrame:
-    """The columns of ``READ`` of one scenario file, after checking its schema; one-line errors."""
+def _open(path: Path) -> tuple[pa.Schema, int]:
+    """The checked Arrow schema of one scenario file and its row count (its footer only); one-line errors."""
     try:
-        schema = pq.read_schema(path)
+        meta = pq.ParquetFile(path)
+        schema, rows = meta.schema_arrow, meta.metadata.num_rows
     except FileNotFoundError:
         raise InputError(f"{path}: file not found") from None
     except pa.ArrowException:  # not Parquet, or no valid footer: say which
@@ -186,6 +210,19 @@ def _read_table(path: Path) -> pl.DataFrame:
         if not ok:
             want = {"bool": "a boolean", "str": "a string", "int": "an integer", "float": "a number"}[kind]
             raise InputError(f"{path}: column {name} has type {t}, expected {want}")
+    return schema, rows
+
+
+def _cast(df: pl.DataFrame) -> pl.DataFrame:
+    return df.with_columns(
+        pl.col("object_category", "timestep", "num_timestamps").cast(pl.Int64),
+        pl.col("position_x", "position_y", "heading", "velocity_x", "velocity_y", "start_timestamp").cast(pl.Float64),
+    )
+
+
+def _read_table(path: Path) -> pl.DataFrame:
+    """The columns of ``READ`` of one scenario file, after checking its schema; one-line errors."""
+    _open(path)
     try:
         table = pq.read_table(path, columns=READ)
     except (OSError, pa.ArrowException) as e:
@@ -195,10 +232,69 @@ def _read_table(path: Path) -> pl.DataFrame:
     if nulls:
         row = df.with_row_index("row").filter(pl.col(nulls[0]).is_null())["row"][0]
         raise InputError(f"{path}: row {row}, column {nulls[0]}: empty value")
-    return df.with_columns(
-        pl.col("object_category", "timestep", "num_timestamps").cast(pl.Int64),
-        pl.col("position_x", "position_y", "heading", "velocity_x", "velocity_y", "start_timestamp").cast(pl.Float64),
-    )
+    return _cast(df)
+
+
+def read_scenes(raw_dir: Path, refs: list[SceneRef], cfg: ParseConfig) -> tuple[pl.DataFrame, dict[str, dict]]:
+    """Many scenes at once: :func:`read_scene` of each, concatenated in order, and their stats by name.
+
+    Each file's footer is still opened and checked on its own, but the files are read by one
+    polars scan and the summary, the canonical columns and the schema checks run once over all of
+    them, grouped by file: on a 1,000-row scenario each polars query costs about a millisecond
+    whatever its size, and one file at a time took seven. A file the summary flags (any failed
+    check, duplicated rows) goes through :func:`read_argoverse2`, which raises its one-line error
+    or handles it exactly as one file at a time would, and so does the whole chunk if the scan
+    fails (a corrupt page, files whose dtypes differ): the table is the same either way.
+    """
+    _check_rate(cfg)
+    if not refs:
+        return pl.DataFrame(), {}
+    paths = [Path(raw_dir) / ref.files[0] for ref in refs]
+    heights = np.array([_open(p)[1] for p in paths])
+    try:
+        df = pl.scan_parquet([str(p) for p in paths], glob=False, hive_partitioning=False).select(READ).collect()
+    except pl.exceptions.PolarsError:
+        df = None
+    if df is None or df.height != heights.sum() or any(df[c].null_count() for c in READ):
+        parts = [read_argoverse2(p, ref.name) for p, ref in zip(paths, refs)]  # raises on the first bad file
+        return pl.concat([t for t, _ in parts], rechunk=False), {ref.name: s for ref, (_, s) in zip(refs, parts)}
+    df = _cast(df).with_columns(_i=pl.Series(np.repeat(np.arange(len(paths), dtype=np.int32), heights)))
+    q = df.group_by("_i", maintain_order=True).agg(_SUMMARY_BY_FILE)
+    file_ids = [_scenario_id(p.name, "scenario_", ".parquet") for p in paths]
+    stats, odd = {}, []
+    for r in q.iter_rows(named=True):
+        i = r["_i"]
+        if (any(r[f] for f in _BAD_FLAGS) or r["scenario_ids"] > 1 or r["focal_ids"] > 1 or r["cities"] > 1
+                or r["track_kinds"] != r["tracks"] or r["focal_tracks"] != [r["focal_track_id"]]
+                or r["focal_seen"] < OBSERVED_STEPS or r["dups"]
+                or (file_ids[i] is not None and r["scenario_id"] != file_ids[i])):
+            odd.append(i)
+        else:
+            stats[refs[i].name] = _stats(r, paths[i], file_ids[i] or refs[i].name)
+    names = np.array([ref.name for ref in refs], dtype=object)
+    scene = pl.Series("scene", names[df["_i"].to_numpy()], dtype=pl.String)
+    out = df.select("_i", pl.lit(DATASET).alias("dataset"), scene, *_CANONICAL_BY_FILE)
+    parts = [out.filter(~pl.col("_i").is_in(odd)) if odd else out]
+    for i in odd:  # the files the summary flagged, one at a time (raises on the first bad one)
+        one, stats[refs[i].name] = read_argoverse2(paths[i], refs[i].name)
+        parts.append(one.with_columns(_i=pl.lit(i, pl.Int32)).select(out.columns))
+    out = validate_tracks(conform(pl.concat(parts).sort("_i", "agent", "frame").drop("_i")),
+                          f"{raw_dir} ({len(refs)} scenarios from {refs[0].name})")
+    # one memory chunk per scene, as a concatenation of read_scene's tables has: the Parquet writer
+    # cuts its pages at chunk bounds, so the parsed files keep the same bytes (slices copy nothing)
+    ends = np.cumsum(out.group_by("scene", maintain_order=True).len()["len"].to_numpy())
+    return pl.concat([out.slice(a, b - a) for a, b in zip([0, *ends[:-1]], ends)], rechunk=False), \
+        {ref.name: stats[ref.name] for ref in refs}
+
+
+def _stats(q: dict, path: Path, file_id: str) -> dict:
+    return {
+        "city": q["city"], "scenario_id": q["scenario_id"], "focal_track_id": q["focal_track_id"],
+        "steps": q["last_step"] + 1, "num_timestamps": q["num_timestamps"],
+        "start_timestamp_ns": q["start_timestamp"],
+        "map": (path.parent / f"log_map_archive_{file_id}.json").is_file(),
+        "duplicates_dropped": q["dups"],
+    }  # fmt: skip
 
 
 def _raise_at_row(path: Path, df: pl.DataFrame, mask: pl.Expr, column: str, what: str) -> None:
@@ -268,7 +364,7 @@ def read_argoverse2(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
                          "an Argoverse 2 scenario has exactly one")
     if focal[0] != q["focal_track_id"]:
         raise InputError(f"{path}: column focal_track_id: {q['focal_track_id']!r}, but the focal track is {focal[0]!r}")
-    seen = df.filter((pl.col("track_id") == focal[0]) & (pl.col("timestep") < OBSERVED_STEPS))["timestep"].n_unique()
+    seen = q["focal_seen"]
     if seen < OBSERVED_STEPS:
         raise InputError(f"{path}: focal track {focal[0]!r} has {seen} of the {OBSERVED_STEPS} observed steps "
                          f"(timesteps 0..{OBSERVED_STEPS - 1})")
@@ -277,11 +373,5 @@ def read_argoverse2(path: Path, scene: str) -> tuple[pl.DataFrame, dict]:
         df = df.filter(_FIRST_DISTINCT)  # keep the first of each duplicated (track_id, timestep)
     out = df.select(pl.lit(DATASET).alias("dataset"), pl.lit(scene).alias("scene"), *_CANONICAL)
     tracks = validate_tracks(conform(out), str(path))
-    stats = {
-        "city": q["city"], "scenario_id": q["scenario_id"], "focal_track_id": q["focal_track_id"],
-        "steps": q["last_step"] + 1, "num_timestamps": q["num_timestamps"],
-        "start_timestamp_ns": q["start_timestamp"],
-        "map": (path.parent / f"log_map_archive_{file_id or scene}.json").is_file(),
-        "duplicates_dropped": q["dups"],
-    }  # fmt: skip
+    stats = _stats(q, path, file_id or scene)
     return tracks, stats
