@@ -5,12 +5,13 @@ each worker of a default two-worker run gets (one polars thread, one numba threa
 the stage functions with timers. CPU time is ``getrusage`` (user + system, every thread of the
 process), so on a machine shared with other jobs the CPU split stays meaningful while wall time
 includes waiting for a core. ``parse`` is split into the CSV read + checks of the adapter and
-the canonical table's ``conform`` / ``validate_tracks``; ``write`` is the Parquet writes of all
+the canonical table's ``conform`` / ``validate_tracks``, ``features`` into the centrality kernels
+(with their array preparation) and the rest; ``write`` is the Parquet writes of all
 stages and ``record`` the chunk's manifest record (counts read back from the files).
 
 Usage::
 
-    python bench/stages.py RAW_DIR [--out DIR] [--chunk-scenes 256] [--profile FILE]
+    python bench/stages.py RAW_DIR [--dataset argoverse1|argoverse2] [--out DIR] [--chunk-scenes 256] [--profile FILE]
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from collections import defaultdict  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from mftraj.config import PreprocessConfig  # noqa: E402
-from mftraj.pipeline import kernels  # noqa: E402
-from mftraj.pipeline.adapters import argoverse1  # noqa: E402
+from mftraj.pipeline import features, kernels  # noqa: E402
+from mftraj.pipeline.adapters import get_adapter  # noqa: E402
 from mftraj.pipeline.stages import preprocess, store  # noqa: E402
 
 TOTALS: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])  # stage -> [wall, cpu]
@@ -63,11 +64,18 @@ def timed(name: str, fn):
     return wrapper
 
 
-def instrument() -> None:
-    argoverse1.validate_tracks = timed("parse: validate", argoverse1.validate_tracks)
-    argoverse1.conform = timed("parse: conform", argoverse1.conform)
-    argoverse1.read_scene = timed("parse: read+check", argoverse1.read_scene)
-    argoverse1.read_scenes = timed("parse: read+check", argoverse1.read_scenes)  # a chunk as one table
+# per dataset: the raw files' suffix and the scenario count the projection uses
+DATASETS = {"argoverse1": ("*.csv", 324_557), "argoverse2": ("*.parquet", 249_876)}
+
+
+def instrument(dataset: str) -> None:
+    adapter = get_adapter(dataset)
+    adapter.validate_tracks = timed("parse: validate", adapter.validate_tracks)
+    adapter.conform = timed("parse: conform", adapter.conform)
+    adapter.read_scene = timed("parse: read+check", adapter.read_scene)
+    if hasattr(adapter, "read_scenes"):
+        adapter.read_scenes = timed("parse: read+check", adapter.read_scenes)  # a chunk as one table
+    features._centralities = timed("features: centralities", features._centralities)
     preprocess.compute_imputed = timed("tracks", preprocess.compute_imputed)
     preprocess.validate_tracks = timed("tracks: validate", preprocess.validate_tracks)
     preprocess.compute_features = timed("features", preprocess.compute_features)
@@ -80,6 +88,7 @@ def instrument() -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("raw_dir", type=Path)
+    ap.add_argument("--dataset", choices=sorted(DATASETS), default="argoverse1")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: a temporary one)")
     ap.add_argument("--chunk-scenes", type=int, default=256)
     ap.add_argument("--profile", type=Path, default=None, help="also write a cProfile dump here")
@@ -87,25 +96,32 @@ def main() -> None:
     kernels.set_threads(1)
     out = args.out or Path(tempfile.mkdtemp(prefix="mftraj-stages-"))
     shutil.rmtree(out, ignore_errors=True)
-    n = sum(1 for p in args.raw_dir.rglob("*.csv"))
+    pattern, full = DATASETS[args.dataset]
+    files = sorted(args.raw_dir.rglob(pattern))
+    n = len(files)
     cfg = PreprocessConfig()
-    cfg = dataclasses.replace(cfg, samples=dataclasses.replace(cfg.samples, split="ordered",
-                                                               split_counts=(n - n // 6, n // 12)))
+    if args.dataset == "argoverse1":  # Argoverse 2's split is its folder
+        cfg = dataclasses.replace(cfg, samples=dataclasses.replace(cfg.samples, split="ordered",
+                                                                   split_counts=(n - n // 6, n // 12)))
     # numba compiles (or loads its cache) on the first call: warm up on a copy of a few files
     warm = Path(tempfile.mkdtemp(prefix="mftraj-stages-warm-"))
-    for p in sorted(args.raw_dir.rglob("*.csv"))[:4]:
-        shutil.copy(p, warm / p.name)
-    preprocess.run_preprocess("argoverse1", warm, warm / "out", cfg, workers=1, progress=False)
+    for p in files[:4]:
+        dst = warm / p.relative_to(args.raw_dir)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(p, dst)
+    warm_out = Path(tempfile.mkdtemp(prefix="mftraj-stages-warm-out-"))  # not inside: a folder there is a scenario
+    preprocess.run_preprocess(args.dataset, warm, warm_out, cfg, workers=1, progress=False)
     shutil.rmtree(warm)
-    instrument()
+    shutil.rmtree(warm_out)
+    instrument(args.dataset)
     w0, c0 = time.perf_counter(), _cpu()
     if args.profile:
         import cProfile
 
-        cProfile.runctx("preprocess.run_preprocess('argoverse1', args.raw_dir, out, cfg, workers=1, progress=False, "
+        cProfile.runctx("preprocess.run_preprocess(args.dataset, args.raw_dir, out, cfg, workers=1, progress=False, "
                         "chunk_scenes=args.chunk_scenes)", globals(), locals(), str(args.profile))
     else:
-        preprocess.run_preprocess("argoverse1", args.raw_dir, out, cfg, workers=1, progress=False,
+        preprocess.run_preprocess(args.dataset, args.raw_dir, out, cfg, workers=1, progress=False,
                                   chunk_scenes=args.chunk_scenes)
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
     inside = sum(v[1] for v in TOTALS.values())
@@ -115,7 +131,7 @@ def main() -> None:
     for name, (w, c) in sorted(TOTALS.items(), key=lambda kv: -kv[1][1]):
         print(f"{name:<28}{w:9.2f}{c:9.2f}{1000 * c / n:13.2f}{100 * c / cpu:7.1f}")
     print(f"{'total':<28}{wall:9.2f}{cpu:9.2f}{1000 * cpu / n:13.2f}")
-    print(f"projected 324,557 scenarios on 2 such workers: {cpu / n * 324_557 / 2 / 3600:.2f} h (cpu-bound)")
+    print(f"projected {full:,} scenarios on 2 such workers: {cpu / n * full / 2 / 3600:.2f} h (cpu-bound)")
     if not args.out:
         shutil.rmtree(out, ignore_errors=True)
 

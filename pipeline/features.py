@@ -50,10 +50,13 @@ def _codes(s: pl.Series) -> np.ndarray:
 
 def compute_centralities(obs: pl.DataFrame, cfg: FeaturesConfig) -> np.ndarray:
     """The six centralities of every row of ``obs`` (observed rows sorted by scene, frame, agent)."""
-    positions = np.ascontiguousarray(obs.select("x", "y").to_numpy(), dtype=np.float64)
-    offsets = _run_starts(_codes(obs["scene"]), obs["frame"].to_numpy())
+    positions = obs.select("x", "y").to_numpy()
+    return _centralities(positions, _run_starts(_codes(obs["scene"]), obs["frame"].to_numpy()), cfg)
+
+
+def _centralities(positions: np.ndarray, offsets: np.ndarray, cfg: FeaturesConfig) -> np.ndarray:
     return kernels.compute_frame_centralities(
-        positions,
+        np.ascontiguousarray(positions, dtype=np.float64),
         offsets,
         radius_m=cfg.radius_m,
         weighting=WEIGHTINGS[cfg.weighting],
@@ -80,18 +83,24 @@ def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig) -> pl.DataFrame:
     (``bmi_degree`` ... ``bci_katz``), one row per row of ``tracks``, in the same order.
     """
     n = tracks.height
-    rows = tracks.with_row_index("_row")
     cent = np.zeros((n, 6), dtype=np.float64)
     have = np.zeros(n, dtype=bool)
-    node = pl.col("observed")
+    node = tracks["observed"].to_numpy().copy()
     if cfg.node_types == "dynamic":
         static = tracks["agent_type"].is_in(list(STATIC_TYPES)).to_numpy()
         have[static] = True  # not nodes: centralities stay 0 and are not interpolated
-        node = node & ~pl.col("agent_type").is_in(list(STATIC_TYPES))
-    obs = rows.filter(node).sort(["scene", "frame", "agent"])
-    if obs.height:
-        obs_rows = obs["_row"].to_numpy()
-        cent[obs_rows] = compute_centralities(obs, cfg)
+        node &= ~static
+    # The nodes ordered by (scene, frame, agent), by numpy on integer keys: the rows are sorted by
+    # scene, so a scene's run number orders scenes as their names do (a polars sort on the string
+    # column cost a fifth of this function on Argoverse 2 chunks).
+    scene = _codes(tracks["scene"])
+    scene_run = np.cumsum(np.r_[0, scene[1:] != scene[:-1]]) if n else scene
+    agent, frame = tracks["agent"].to_numpy(), tracks["frame"].to_numpy()
+    obs_rows = np.flatnonzero(node)
+    obs_rows = obs_rows[np.lexsort((agent[obs_rows], frame[obs_rows], scene_run[obs_rows]))]
+    if obs_rows.size:
+        positions = tracks.select("x", "y").to_numpy()[obs_rows]
+        cent[obs_rows] = _centralities(positions, _run_starts(scene_run[obs_rows], frame[obs_rows]), cfg)
         have[obs_rows] = True
 
     # Imputed rows lie strictly inside a segment, between two observed rows of the same agent:
@@ -102,11 +111,10 @@ def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig) -> pl.DataFrame:
         prev_obs = np.maximum.accumulate(np.where(have, idx, -1))
         next_obs = np.minimum.accumulate(np.where(have, idx, n)[::-1])[::-1]
         a, b = prev_obs[imp], next_obs[imp]
-        frame = tracks["frame"].to_numpy()
         w = ((frame[imp] - frame[a]) / (frame[b] - frame[a]))[:, None]
         cent[imp] = cent[a] + (cent[b] - cent[a]) * w
 
-    track_offsets = _run_starts(_codes(tracks["scene"]), tracks["agent"].to_numpy(), tracks["segment"].to_numpy())
+    track_offsets = _run_starts(scene, agent, tracks["segment"].to_numpy())
     criteria = kernels.compute_behavior_criteria(
         cent, tracks["t"].to_numpy().astype(np.float64), track_offsets, cumulative_degree=cfg.degree == "paper"
     )

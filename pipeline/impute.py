@@ -20,10 +20,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import polars as pl
 
 from ..config import ImputeConfig
-from .schema import OPTIONAL_SCHEMA, frame_time, schema_of
+from .schema import OPTIONAL_SCHEMA, SORT_KEY, frame_time, is_strictly_sorted, schema_of
 
 
 def max_gap_frames(cfg: ImputeConfig, rate_hz: float) -> int:
@@ -48,41 +49,54 @@ def compute_imputed(tracks: pl.DataFrame, cfg: ImputeConfig, rate_hz: float) -> 
     causal) and ``segment`` numbering the continuous pieces of each agent, sorted by the key.
     """
     limit = max_gap_frames(cfg, rate_hz)
-    by = ["scene", "agent"]
-    obs = tracks.with_columns(
-        gap=(pl.col("frame").shift(-1).over(by) - pl.col("frame") - 1),
-        x_next=pl.col("x").shift(-1).over(by),
-        y_next=pl.col("y").shift(-1).over(by),
-    )
-    # A new segment starts after every gap that is too long to bridge.
-    obs = obs.with_columns(
-        segment=(pl.col("gap").shift(1).over(by).fill_null(0) > limit).cum_sum().over(by).cast(pl.Int32)
-    )
-    fill = obs.filter((pl.col("gap") > 0) & (pl.col("gap") <= limit))
-    if fill.height:
-        fill = (
-            fill.with_columns(k=pl.int_ranges(1, pl.col("gap") + 1))
-            .explode("k")
-            .with_columns(
-                available=pl.col("frame") + pl.col("gap") + 1,
-                frame=pl.col("frame") + pl.col("k"),
-                observed=pl.lit(False),
-            )
-        )
-        # The arithmetic is done in numpy, one operation at a time: polars may fuse a*b+c into an
-        # FMA in some code paths and not others, and the same gap must give the same bits
-        # whether or not later rows are in the table.
-        w = fill["k"].to_numpy() / (fill["gap"].to_numpy() + 1)
-        x0, y0 = fill["x"].to_numpy(), fill["y"].to_numpy()
-        fill = fill.with_columns(
-            x=pl.Series(x0 + (fill["x_next"].to_numpy() - x0) * w),
-            y=pl.Series(y0 + (fill["y_next"].to_numpy() - y0) * w),
-            t=frame_time(pl.col("frame"), rate_hz),
-        )
     cols = list(schema_of(tracks))
-    if fill.height:
-        # heading/velocity are the source's measurements: an imputed row has none (schema.py)
-        opt = [c for c in OPTIONAL_SCHEMA if c in cols]
-        fill = fill.with_columns(pl.lit(None, OPTIONAL_SCHEMA[c]).alias(c) for c in opt) if opt else fill
-    out = pl.concat([obs.select(cols), fill.select(cols)]) if fill.height else obs
-    return out.select(cols).sort(["scene", "agent", "frame"])
+    if not is_strictly_sorted(tracks):
+        tracks = tracks.sort(SORT_KEY)  # (duplicated keys stay, for validate_tracks to name)
+    n = tracks.height
+    if n == 0:
+        return tracks.with_columns(segment=pl.lit(0, pl.Int32)).select(cols)
+    # Per row, in numpy on the sorted keys (polars' windowed shifts over (scene, agent) cost most of
+    # this function on Argoverse 2 chunks): does the next row continue this track, and the gap to it.
+    run = tracks["scene"].rle_id().to_numpy()
+    agent, frame = tracks["agent"].to_numpy(), tracks["frame"].to_numpy()
+    same = (run[1:] == run[:-1]) & (agent[1:] == agent[:-1])  # rows i and i + 1: one track
+    gap = np.zeros(n, np.int64)  # missing frames after row i, 0 at a track's last row
+    gap[:-1] = np.where(same, frame[1:] - frame[:-1] - 1, 0)
+    # A new segment starts after every gap that is too long to bridge.
+    brk = np.zeros(n, np.int64)
+    brk[1:] = same & (gap[:-1] > limit)
+    total = np.cumsum(brk)
+    first = np.flatnonzero(np.r_[True, ~same])  # each track's first row
+    segment = total - np.repeat(total[first], np.diff(np.r_[first, n]))
+    obs = tracks.with_columns(segment=pl.Series(segment, dtype=pl.Int32))
+    src = np.flatnonzero((gap > 0) & (gap <= limit))
+    if not src.size:
+        return obs.select(cols)
+    count = gap[src]
+    rows = np.repeat(src, count)  # the previous observation of each filled frame
+    k = np.arange(rows.size) - np.repeat(np.cumsum(count) - count, count) + 1  # 1..gap
+    # The arithmetic is done in numpy, one operation at a time: polars may fuse a*b+c into an FMA
+    # in some code paths and not others, and the same gap must give the same bits whether or not
+    # later rows are in the table.
+    w = k / (gap[rows] + 1)
+    x, y = tracks["x"].to_numpy(), tracks["y"].to_numpy()
+    x0, y0 = x[rows], y[rows]
+    fill = obs[rows].with_columns(
+        available=pl.Series(frame[rows] + gap[rows] + 1),
+        frame=pl.Series(frame[rows] + k),
+        observed=pl.lit(False),
+        x=pl.Series(x0 + (x[rows + 1] - x0) * w),
+        y=pl.Series(y0 + (y[rows + 1] - y0) * w),
+    ).with_columns(t=frame_time(pl.col("frame"), rate_hz))
+    # heading/velocity are the source's measurements: an imputed row has none (schema.py)
+    opt = [c for c in OPTIONAL_SCHEMA if c in cols]
+    fill = fill.with_columns(pl.lit(None, OPTIONAL_SCHEMA[c]).alias(c) for c in opt) if opt else fill
+    # Each filled frame goes right after its previous observation, in frame order: a permutation
+    # of the concatenation instead of a sort.
+    shift = np.zeros(n, np.int64)
+    np.add.at(shift, src, count)
+    at_obs = np.arange(n) + np.r_[0, np.cumsum(shift)[:-1]]
+    order = np.empty(n + rows.size, np.int64)
+    order[at_obs] = np.arange(n)
+    order[at_obs[rows] + k] = n + np.arange(rows.size)
+    return pl.concat([obs.select(cols), fill.select(cols)])[order]

@@ -278,8 +278,13 @@ def read_scenes(raw_dir: Path, refs: list[SceneRef], cfg: ParseConfig) -> tuple[
     for i in odd:  # the files the summary flagged, one at a time (raises on the first bad one)
         one, stats[refs[i].name] = read_argoverse2(paths[i], refs[i].name)
         parts.append(one.with_columns(_i=pl.lit(i, pl.Int32)).select(out.columns))
-    out = validate_tracks(conform(pl.concat(parts).sort("_i", "agent", "frame").drop("_i")),
-                          f"{raw_dir} ({len(refs)} scenarios from {refs[0].name})")
+    out = pl.concat(parts)
+    # sorted by (file, agent, frame) as conform sorts one file; by numpy, several times faster than
+    # polars' three-key sort here, and skipped where a file's rows already are in that order
+    order = np.lexsort((out["frame"].to_numpy(), out["agent"].to_numpy(), out["_i"].to_numpy()))
+    if np.any(order[1:] < order[:-1]):
+        out = out[order]
+    out = validate_tracks(conform(out.drop("_i")), f"{raw_dir} ({len(refs)} scenarios from {refs[0].name})")
     # one memory chunk per scene, as a concatenation of read_scene's tables has: the Parquet writer
     # cuts its pages at chunk bounds, so the parsed files keep the same bytes (slices copy nothing)
     ends = np.cumsum(out.group_by("scene", maintain_order=True).len()["len"].to_numpy())

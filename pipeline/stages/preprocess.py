@@ -21,7 +21,9 @@ import json
 import logging
 import os
 from collections import Counter
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -208,11 +210,41 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
 
 
 def _worker_init(threads: int) -> None:
-    # Workers share the cores: each gets its slice of threads for polars and the numba kernels.
-    os.environ.setdefault("POLARS_MAX_THREADS", str(threads))
+    # Workers share the cores: each gets its slice of threads for the numba kernels (polars: _pool).
     from .. import kernels
 
     kernels.set_threads(threads)
+
+
+def worker_threads() -> tuple[int, int]:
+    """(polars threads, kernel threads) of this process: what a worker runs with."""
+    from .. import kernels
+
+    return pl.thread_pool_size(), kernels.get_threads()
+
+
+@contextmanager
+def _pool(workers: int, threads: int) -> Iterator[ProcessPoolExecutor]:
+    """``workers`` spawned processes with ``threads`` threads each for polars and the kernels.
+
+    polars sizes its thread pool once, when it is imported, and a spawned worker imports it while
+    unpickling its initializer (this module imports polars), before the initializer could set
+    ``POLARS_MAX_THREADS``: so the variable is set here, in the environment the workers inherit,
+    unless the user set it. (Set in the initializer it had no effect: every worker ran as many
+    polars threads as the machine has cores, and two workers on two cores spent 40 % more CPU
+    per Argoverse 2 scenario than one.)
+    """
+    import multiprocessing as mp
+
+    before = os.environ.get("POLARS_MAX_THREADS")
+    os.environ.setdefault("POLARS_MAX_THREADS", str(threads))
+    try:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init, initargs=(threads,)) as pool:
+            yield pool
+    finally:
+        if before is None:
+            os.environ.pop("POLARS_MAX_THREADS", None)
 
 
 def run_preprocess(
@@ -293,11 +325,7 @@ def run_preprocess(
             records.append(process_chunk(dataset, raw_dir, out_dir, c, keys, cfg, c_splits))
             bar.update()
     else:
-        import multiprocessing as mp
-
-        threads = max(1, (os.cpu_count() or 1) // workers)
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init, initargs=(threads,)) as pool:
+        with _pool(workers, max(1, (os.cpu_count() or 1) // workers)) as pool:
             futures = [pool.submit(process_chunk, dataset, raw_dir, out_dir, c, keys, cfg, c_splits)
                        for c, keys, c_splits in jobs]
             for fut in as_completed(futures):
