@@ -126,6 +126,21 @@ def test_output_is_byte_identical_whatever_the_workers(argo_raw, tmp_path):
     assert len([k for k in a if k.endswith(".parquet")]) == 20 and a == b
 
 
+def test_workers_run_their_share_of_threads(monkeypatch):
+    """Each of W local workers runs cores / W threads for polars and for the kernels. polars reads
+    POLARS_MAX_THREADS once, at import, so the workers must be spawned with it (a user's value is kept)."""
+    from mftraj.pipeline.stages.preprocess import _pool, worker_threads
+
+    monkeypatch.delenv("POLARS_MAX_THREADS", raising=False)
+    with _pool(2, 1) as pool:
+        assert [f.result() for f in [pool.submit(worker_threads) for _ in range(4)]] == [(1, 1)] * 4
+    assert "POLARS_MAX_THREADS" not in os.environ
+    monkeypatch.setenv("POLARS_MAX_THREADS", "2")
+    with _pool(1, 1) as pool:
+        assert pool.submit(worker_threads).result() == (2, 1)
+    assert os.environ["POLARS_MAX_THREADS"] == "2"
+
+
 def test_shards_union_equals_one_machine(argo_raw, tmp_path):
     one, many = tmp_path / "one", tmp_path / "many"
     run_preprocess("argoverse1", argo_raw, one, ARGO, workers=1, chunk_scenes=4, progress=False)

@@ -129,6 +129,8 @@ def test_task_killed_midway_is_retried_and_output_identical(cluster, raw, one_ma
     killed = cluster["marker"].read_text()  # the hook ran in one worker and killed it
     assert killed in {f"part-{i:05d}" for i in range(4)}
     assert sorted(res.placement) == [f"part-{i:05d}" for i in range(4)]
+    # each one-CPU task ran one polars thread and one kernel thread, as a worker of a full machine
+    assert all(where["threads"] == {"polars": 1, "kernels": 1} for where in res.placement.values())
     # the killed attempt had written its chunk's parsed file; the retry reused it and did the rest
     assert res.computed == {"parse": 3, "tracks": 4, "features": 4, "samples": 4}
     assert digests(out) == one_machine  # the half-written temporary is gone too

@@ -52,11 +52,11 @@ def _remove_chunk_temporaries(out_dir: Path, folders: Iterable[str], chunk_name:
 def _chunk_task(args: tuple) -> tuple[dict, dict]:
     """One chunk on a Ray worker: its record, and where it ran."""
     # Like a local worker of a full machine: one thread for polars and the kernels per one-CPU task.
-    # Set before this worker first imports polars (the import below), kept if the worker is reused.
-    os.environ.setdefault("POLARS_MAX_THREADS", "1")
+    # polars' count comes from the worker's environment (run_on_ray's runtime_env): it is fixed when
+    # polars is imported, which unpickling this task's arguments already does.
     import ray
 
-    from .preprocess import STAGES, _worker_init, process_chunk
+    from .preprocess import STAGES, _worker_init, process_chunk, worker_threads
 
     _worker_init(1)
     dataset, raw_dir, out_dir, chunk, keys, cfg, splits = args
@@ -64,7 +64,7 @@ def _chunk_task(args: tuple) -> tuple[dict, dict]:
     record = process_chunk(dataset, raw_dir, out_dir, chunk, keys, cfg, splits)
     ctx = ray.get_runtime_context()
     where = {"host": socket.gethostname(), "ip": ray.util.get_node_ip_address(), "node": ctx.get_node_id(),
-             "pid": os.getpid()}
+             "pid": os.getpid(), "threads": dict(zip(("polars", "kernels"), worker_threads()))}
     return record, where
 
 
@@ -83,7 +83,8 @@ def run_on_ray(jobs: list[tuple], address: str | None, echo: Callable[[str], Non
     if started:
         ray.init(address=address, include_dashboard=False, configure_logging=False)
     try:
-        task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_chunk_task)
+        env = {"env_vars": {"POLARS_MAX_THREADS": os.environ.get("POLARS_MAX_THREADS", "1")}}
+        task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, runtime_env=env)(_chunk_task)
         pending = {task.remote((dataset, Path(raw_dir).resolve(), Path(out_dir).resolve(), c, keys, cfg, splits)): c.name
                    for dataset, raw_dir, out_dir, c, keys, cfg, splits in jobs}
         records, placement = [], {}
