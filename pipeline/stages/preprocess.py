@@ -191,11 +191,7 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
 
     meta = store.parquet_meta(paths["tracks"])
     sample_counts = pl.scan_parquet(paths["samples"]).group_by("split").len().collect()
-    counts = pl.scan_parquet(paths["tracks"]).select(
-        rows=pl.len(),
-        agents=pl.struct("scene", "agent").n_unique(),
-        segments=pl.struct("scene", "agent", "segment").n_unique(),
-    ).collect().row(0, named=True)
+    counts = _track_counts(pl.read_parquet(paths["tracks"], columns=["scene", "agent", "segment"]))
     record = ChunkRecord(
         name=chunk.name,
         scenes={s.name: {"files": list(s.files), **meta["scenes"].get(s.name, {})} for s in chunk.scenes},
@@ -207,6 +203,17 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
         train_feature_stats=store.parquet_meta(paths["samples"])["train_feature_stats"],
     )
     return record, computed
+
+
+def _track_counts(tracks: pl.DataFrame) -> dict[str, int]:
+    """Rows, agents and segments of a track table sorted by (scene, agent, frame): as runs of equal
+    keys, where counting distinct (scene, agent) pairs hashed strings (a chunk's slowest query)."""
+    n = tracks.height
+    if n == 0:
+        return {"rows": 0, "agents": 0, "segments": 0}
+    scene, agent, seg = tracks["scene"].rle_id().to_numpy(), tracks["agent"].to_numpy(), tracks["segment"].to_numpy()
+    new_agent = (scene[1:] != scene[:-1]) | (agent[1:] != agent[:-1])
+    return {"rows": n, "agents": 1 + int(new_agent.sum()), "segments": 1 + int((new_agent | (seg[1:] != seg[:-1])).sum())}
 
 
 def _worker_init(threads: int) -> None:

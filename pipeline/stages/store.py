@@ -49,7 +49,10 @@ def write_parquet(df: pl.DataFrame, path: Path, key: str, meta: dict | None = No
         kv[META_FIELD] = json.dumps(meta, sort_keys=True)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
-    df.write_parquet(tmp, compression="zstd", metadata=kv)
+    # zstd level 1 (Arrow's default, as ParquetStream writes): polars' default level 3 took a third
+    # more CPU for files 0.4-0.9 % smaller (features) and 1-3 % smaller (tracks), measured on
+    # Argoverse 1 and 2 chunks; writing was an eighth of an Argoverse 2 preprocess.
+    df.write_parquet(tmp, compression="zstd", compression_level=1, metadata=kv)
     with open(tmp, "rb") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
