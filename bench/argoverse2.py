@@ -4,7 +4,10 @@ Generates scenarios at the real density (about 58 tracks, 22 present per step), 
 ``run_preprocess`` (parse, impute, features, samples, all workers) on two sizes in a fresh process
 each, and prints scenarios per second (wall time of the whole preprocess, numba's kernel cache
 warmed first) and the peak RSS summed over the process and its workers, sampled every 50 ms.
-The last line projects the full release (249,876 scenarios, the issue's count) from the larger size's rate.
+The last line projects the full release (249,876 scenarios, the issue's count) from the larger
+size's rate over its whole run, start-up included (so it errs high); the line before it gives the
+marginal rate between the two sizes, start-up excluded, which a slow or fast moment during either
+run moves more.
 
     python bench/argoverse2.py [--quick] [--workers N] [--sizes 1024,2048]
 """
@@ -101,6 +104,9 @@ def main() -> None:
         run_once(raw / "warm", work / "warm-out", 1, 0)  # compiles / loads numba's cache once
         for n in sizes:  # scenario i is the same in both folders: the smaller is a prefix
             write_argoverse2(raw / f"n{n}", n, seed=0)
+        # the generated files to disk before any timing: else the first run's fsyncs wrote them back
+        # (seen as a first run 1.3-1.5x slower than the second, in CPU time too)
+        os.sync()
         print(f"generated {sum(sizes)} scenarios in {time.perf_counter() - t:.1f} s (incl. warm-up); "
               f"{args.workers} workers, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
         runs = []
@@ -113,8 +119,9 @@ def main() -> None:
         # marginal cost between the two sizes: the fixed start (spawning workers, numba's cache) drops out
         wall, cpu = (s2 - s1) / (n2 - n1), (c2 - c1) / (n2 - n1)
         print(f"marginal: {1 / wall:.1f} scenarios/s wall, {1000 * cpu:.1f} CPU ms/scenario "
-              f"(= {FULL_SCENARIOS * cpu / 2 / 3600:.2f} h on 2 uncontended cores)")
-        print(f"projected full Argoverse 2 ({FULL_SCENARIOS:,} scenarios): {FULL_SCENARIOS * wall / 3600:.2f} h")
+              f"(= {FULL_SCENARIOS * cpu / 2 / 3600:.2f} h on 2 uncontended cores) "
+              f"-> {FULL_SCENARIOS * wall / 3600:.2f} h for the full release")
+        print(f"projected full Argoverse 2 ({FULL_SCENARIOS:,} scenarios): {FULL_SCENARIOS * s2 / n2 / 3600:.2f} h")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -75,7 +75,8 @@ def instrument(dataset: str) -> None:
     adapter.read_scene = timed("parse: read+check", adapter.read_scene)
     if hasattr(adapter, "read_scenes"):
         adapter.read_scenes = timed("parse: read+check", adapter.read_scenes)  # a chunk as one table
-    features._centralities = timed("features: centralities", features._centralities)
+    name = "_centralities" if hasattr(features, "_centralities") else "compute_centralities"  # older checkouts
+    setattr(features, name, timed("features: centralities", getattr(features, name)))
     preprocess.compute_imputed = timed("tracks", preprocess.compute_imputed)
     preprocess.validate_tracks = timed("tracks: validate", preprocess.validate_tracks)
     preprocess.compute_features = timed("features", preprocess.compute_features)

@@ -13,7 +13,7 @@ The contract (every adapter module defines these three names):
 
 Optional: ``read_scenes(raw_dir, refs, cfg) -> (table, {scene name: stats})``, the same as
 ``read_scene`` on each ref concatenated in order, for a format of many small scenes where
-per-scene queries dominate (Argoverse 1); the preprocess uses it where an adapter has it.
+per-scene queries dominate (Argoverse 1 and 2); the preprocess uses it where an adapter has it.
 
 Adapters are imported lazily by name so that one format's quirks never load for another.
 """

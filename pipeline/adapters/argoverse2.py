@@ -6,8 +6,9 @@ read, and a scenario without it is fine), 10 Hz, ``timestep`` 0..109 in train/va
 60 to predict), 0..49 in test. Timesteps already are a regular step grid, so ``frame`` is the
 timestep itself; track ids (numeric strings and ``"AV"``) become integer agents by rank, as for
 Argoverse 1. ``object_type`` is kept as ``agent_type``, ``object_category`` becomes the ``role``,
-and heading and velocity go into the schema's optional columns. Each file is one pyarrow read of
-the columns used plus one polars pass of checks; no Python runs per row. No ``av2`` package.
+and heading and velocity go into the schema's optional columns. One file is one pyarrow read of
+the columns used plus one polars pass of checks; the preprocess reads a chunk of files as one
+table (:func:`read_scenes`, the same result); no Python runs per row. No ``av2`` package.
 
 Checked against one real file, ``scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151.parquet`` from the
 official API's tests (github.com/argoverse/av2-api at commit b7321d1f, under
