@@ -245,7 +245,9 @@ def read_scenes(raw_dir: Path, refs: list[SceneRef], cfg: ParseConfig) -> tuple[
     whatever its size, and one file at a time took seven. A file the summary flags (any failed
     check, duplicated rows) goes through :func:`read_argoverse2`, which raises its one-line error
     or handles it exactly as one file at a time would, and so does the whole chunk if the scan
-    fails (a corrupt page, files whose dtypes differ): the table is the same either way.
+    fails (a corrupt page, files whose dtypes differ): the table is the same either way. With
+    several bad files in one chunk, a bad footer (columns, dtypes, not Parquet) is named before a
+    bad value in an earlier file, since all footers are checked first.
     """
     _check_rate(cfg)
     if not refs:
