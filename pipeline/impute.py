@@ -94,7 +94,7 @@ def compute_imputed(tracks: pl.DataFrame, cfg: ImputeConfig, rate_hz: float) -> 
     # Each filled frame goes right after its previous observation, in frame order: a permutation
     # of the concatenation instead of a sort.
     shift = np.zeros(n, np.int64)
-    np.add.at(shift, src, count)
+    shift[src] = count  # filled frames after each row
     at_obs = np.arange(n) + np.r_[0, np.cumsum(shift)[:-1]]
     order = np.empty(n + rows.size, np.int64)
     order[at_obs] = np.arange(n)
