@@ -121,6 +121,8 @@ def main() -> None:
         print(f"marginal: {1 / wall:.1f} scenarios/s wall, {1000 * cpu:.1f} CPU ms/scenario "
               f"(= {FULL_SCENARIOS * cpu / 2 / 3600:.2f} h on 2 uncontended cores) "
               f"-> {FULL_SCENARIOS * wall / 3600:.2f} h for the full release")
+        if args.quick:
+            print("(--quick: at these sizes the start-up of a preprocess dominates; the projection below says little)")
         print(f"projected full Argoverse 2 ({FULL_SCENARIOS:,} scenarios): {FULL_SCENARIOS * s2 / n2 / 3600:.2f} h")
     finally:
         shutil.rmtree(work, ignore_errors=True)
