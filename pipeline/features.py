@@ -93,8 +93,7 @@ def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig) -> pl.DataFrame:
     # The nodes ordered by (scene, frame, agent), by numpy on integer keys: the rows are sorted by
     # scene, so a scene's run number orders scenes as their names do (a polars sort on the string
     # column cost a fifth of this function on Argoverse 2 chunks).
-    scene = _codes(tracks["scene"])
-    scene_run = np.cumsum(np.r_[0, scene[1:] != scene[:-1]]) if n else scene
+    scene_run = tracks["scene"].rle_id().to_numpy()
     agent, frame = tracks["agent"].to_numpy(), tracks["frame"].to_numpy()
     obs_rows = np.flatnonzero(node)
     obs_rows = obs_rows[np.lexsort((agent[obs_rows], frame[obs_rows], scene_run[obs_rows]))]
@@ -114,7 +113,7 @@ def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig) -> pl.DataFrame:
         w = ((frame[imp] - frame[a]) / (frame[b] - frame[a]))[:, None]
         cent[imp] = cent[a] + (cent[b] - cent[a]) * w
 
-    track_offsets = _run_starts(scene, agent, tracks["segment"].to_numpy())
+    track_offsets = _run_starts(scene_run, agent, tracks["segment"].to_numpy())
     criteria = kernels.compute_behavior_criteria(
         cent, tracks["t"].to_numpy().astype(np.float64), track_offsets, cumulative_degree=cfg.degree == "paper"
     )

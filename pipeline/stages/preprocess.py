@@ -33,7 +33,7 @@ from tqdm import tqdm
 from ... import __version__
 from ...config import PreprocessConfig, config_hash, key_form
 from ..adapters import SceneRef, canonical_name, get_adapter
-from ..features import FEATURE_COLUMNS, KERNEL_VERSION, compute_features
+from ..features import FEATURE_COLUMNS, KERNEL_VERSION, _run_starts, compute_features
 from ..impute import compute_imputed
 from ..rawio import walk_raw, walk_tree
 from ..samples import compute_samples, scene_splits, train_feature_stats
@@ -208,12 +208,9 @@ def process_chunk(dataset: str, raw_dir: Path, out_dir: Path, chunk: Chunk, keys
 def _track_counts(tracks: pl.DataFrame) -> dict[str, int]:
     """Rows, agents and segments of a track table sorted by (scene, agent, frame): as runs of equal
     keys, where counting distinct (scene, agent) pairs hashed strings (a chunk's slowest query)."""
-    n = tracks.height
-    if n == 0:
-        return {"rows": 0, "agents": 0, "segments": 0}
-    scene, agent, seg = tracks["scene"].rle_id().to_numpy(), tracks["agent"].to_numpy(), tracks["segment"].to_numpy()
-    new_agent = (scene[1:] != scene[:-1]) | (agent[1:] != agent[:-1])
-    return {"rows": n, "agents": 1 + int(new_agent.sum()), "segments": 1 + int((new_agent | (seg[1:] != seg[:-1])).sum())}
+    scene, agent = tracks["scene"].rle_id().to_numpy(), tracks["agent"].to_numpy()
+    return {"rows": tracks.height, "agents": len(_run_starts(scene, agent)) - 1,
+            "segments": len(_run_starts(scene, agent, tracks["segment"].to_numpy())) - 1}
 
 
 def _worker_init(threads: int) -> None:
@@ -238,8 +235,7 @@ def _pool(workers: int, threads: int) -> Iterator[ProcessPoolExecutor]:
     unpickling its initializer (this module imports polars), before the initializer could set
     ``POLARS_MAX_THREADS``: so the variable is set here, in the environment the workers inherit,
     unless the user set it. (Set in the initializer it had no effect: every worker ran as many
-    polars threads as the machine has cores, and two workers on two cores spent 40 % more CPU
-    per Argoverse 2 scenario than one.)
+    polars threads as the machine has cores.)
     """
     import multiprocessing as mp
 
