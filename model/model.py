@@ -129,6 +129,82 @@ class PositionEncoder(nn.Module):
         return h[-1]
 
 
+EDGE_CHUNK = 1024  # edges per block of the gated messages: [1024, 2D] temporaries stay in cache
+
+
+class _GatedMessages(torch.autograd.Function):
+    """sum_j sigmoid(g_ij) * softplus(h_ij) per receiving node, [g_ij | h_ij] = a_i + b_j + p_ij W_p^T.
+
+    Runs over the real edges in blocks of ``EDGE_CHUNK`` and recomputes them in the backward, so
+    memory and time follow the number of edges: no [E, 2D] (let alone padded [B, A, A, 2D])
+    tensor is kept, which at batch 128 was hundreds of MB mapped and unmapped on every step.
+    """
+
+    @staticmethod
+    def forward(ctx, a, b, p, wp, src, dst):  # a, b [N, 2D], p [E, 2], wp [2D, 2], src/dst [E]
+        with torch.autocast(a.device.type, enabled=False):
+            dt = torch.promote_types(a.dtype, torch.float32)  # bf16/fp16 in, float32 sums
+            a32, b32, p32, w32 = a.to(dt), b.to(dt), p.to(dt), wp.to(dt)
+            d = a.shape[1] // 2
+            out = a32.new_zeros(a.shape[0], d)
+            for s in range(0, src.shape[0], EDGE_CHUNK):
+                i, j = src[s : s + EDGE_CHUNK], dst[s : s + EDGE_CHUNK]
+                g, h = torch.addmm(a32[i] + b32[j], p32[s : s + EDGE_CHUNK], w32.t()).split(d, -1)
+                out.index_add_(0, i, torch.sigmoid(g) * F.softplus(h))
+        ctx.save_for_backward(a, b, p, wp, src, dst)
+        return out.to(a.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        a, b, p, wp, src, dst = ctx.saved_tensors
+        with torch.autocast(a.device.type, enabled=False):
+            dt = torch.promote_types(a.dtype, torch.float32)
+            a32, b32, p32, w32, g32 = a.to(dt), b.to(dt), p.to(dt), wp.to(dt), grad.to(dt)
+            d = a.shape[1] // 2
+            da, db, dw = torch.zeros_like(a32), torch.zeros_like(b32), torch.zeros_like(w32)
+            for s in range(0, src.shape[0], EDGE_CHUNK):
+                i, j, pc = src[s : s + EDGE_CHUNK], dst[s : s + EDGE_CHUNK], p32[s : s + EDGE_CHUNK]
+                g, h = torch.addmm(a32[i] + b32[j], pc, w32.t()).split(d, -1)
+                sg, go = torch.sigmoid(g), g32[i]
+                # d/dg sigmoid(g) softplus(h) = sg (1 - sg) softplus(h); d/dh = sg sigmoid(h)
+                de = torch.cat([go * sg * (1 - sg) * F.softplus(h), go * sg * torch.sigmoid(h)], -1)
+                da.index_add_(0, i, de)
+                db.index_add_(0, j, de)
+                dw.addmm_(de.t(), pc)
+        return da.to(a.dtype), db.to(b.dtype), None, dw.to(wp.dtype), None, None
+
+
+class Graph:
+    """The interaction graph of a batch: its present agents as nodes, every ordered pair of them in a scene as an edge.
+
+    ``node`` [N] indexes the flattened [B * A] agent slots (present ones, in slot order), ``scene``
+    [N] the sample of each node, ``src`` / ``dst`` [E] the receiving node i and the sending node j
+    of each edge (i != j, same sample), sorted by i. The modules compute on the N present agents
+    only, so absent slots (the padding of a batch) cost nothing.
+    """
+
+    def __init__(self, agent_mask: torch.Tensor):
+        b, a = agent_mask.shape
+        self.shape = (b, a)
+        self.node = agent_mask.reshape(-1).nonzero()[:, 0]  # [N]
+        self.scene = torch.div(self.node, a, rounding_mode="floor")
+        slot = torch.full((b * a,), -1, dtype=torch.long, device=agent_mask.device)
+        slot[self.node] = torch.arange(len(self.node), device=agent_mask.device)
+        pair = agent_mask[:, :, None] & agent_mask[:, None] & ~torch.eye(a, dtype=torch.bool, device=agent_mask.device)
+        bb, ii, jj = pair.nonzero().unbind(1)  # row-major: sorted by (sample, i, j)
+        self.src, self.dst = slot[bb * a + ii], slot[bb * a + jj]
+
+    def nodes(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, A, ...] -> [N, ...], the present agents."""
+        return x.reshape(-1, *x.shape[2:])[self.node]
+
+    def padded(self, x: torch.Tensor) -> torch.Tensor:
+        """[N, ...] -> [B, A, ...], zeros in the absent slots."""
+        b, a = self.shape
+        out = x.new_zeros(b * a, *x.shape[1:]).index_copy(0, self.node, x)
+        return out.view(b, a, *x.shape[1:])
+
+
 class AdaptiveGCNLayer(nn.Module):
     """z_i += sum_{j != i present} sigmoid(r_ij W_g + b_g) * softplus(r_ij W_h + b_h), r_ij = z_i||z_j||p_ij."""
 
@@ -138,16 +214,13 @@ class AdaptiveGCNLayer(nn.Module):
         self.norm = nn.LayerNorm(d) if norm else nn.Identity()
         self.d = d
 
-    def forward(self, z: torch.Tensor, p: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
-        """z [B, A, D], p [B, A, A, 2] (p_ij), adj [B, A, A] (1 where j != i, both present) -> [B, A, D]."""
-        # r_ij W = z_i W_i + z_j W_j + p_ij W_p: no [B, A, A, 2D+2] concatenation is built
+    def forward(self, z: torch.Tensor, p: torch.Tensor, graph: Graph) -> torch.Tensor:
+        """z [N, D] (the present agents), p [E, 2] (p_ij of each edge of ``graph``) -> [N, D]."""
+        # r_ij W = z_i W_i + z_j W_j + p_ij W_p: per node, then per edge only a sum and the gate
         w, d = self.lin.weight, self.d
-        zi = F.linear(z, w[:, :d], self.lin.bias)  # [B, A, 2D]
-        zj = F.linear(z, w[:, d : 2 * d])  # [B, A, 2D]
-        e = zi[:, :, None] + zj[:, None] + F.linear(p.to(z.dtype), w[:, 2 * d :])  # [B, A, A, 2D]
-        g, h = e.split(d, -1)
-        msg = torch.sigmoid(g) * F.softplus(h) * adj[..., None].to(z.dtype)  # [B, A, A, D]
-        return self.norm(z + msg.sum(2))
+        zi = F.linear(z, w[:, :d], self.lin.bias)  # [N, 2D]
+        zj = F.linear(z, w[:, d : 2 * d])  # [N, 2D]
+        return self.norm(z + _GatedMessages.apply(zi, zj, p, w[:, 2 * d :], graph.src, graph.dst))
 
 
 class MeanGCNLayer(nn.Module):
@@ -158,11 +231,13 @@ class MeanGCNLayer(nn.Module):
         self.lin = nn.Linear(d, d)
         self.norm = nn.LayerNorm(d) if norm else nn.Identity()
 
-    def forward(self, z: torch.Tensor, p: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, p: torch.Tensor, graph: Graph) -> torch.Tensor:
         """As :class:`AdaptiveGCNLayer`; the mean runs over the present agents, i itself included (A + I)."""
-        a = adj + torch.eye(adj.shape[-1], device=adj.device, dtype=adj.dtype)  # A + I over present agents
-        a = a / a.sum(-1, keepdim=True)  # row mean, fixed weights (no gate, no p_ij)
-        return self.norm(z + F.relu(self.lin(torch.einsum("bij,bjd->bid", a.to(z.dtype), z))))
+        b = graph.shape[0]
+        total = z.new_zeros(b, z.shape[1]).index_add(0, graph.scene, z)  # per sample, i itself included
+        count = torch.bincount(graph.scene, minlength=b).clamp(min=1).to(z.dtype)
+        mean = (total / count[:, None])[graph.scene]  # [N, D], fixed weights (no gate, no p_ij)
+        return self.norm(z + F.relu(self.lin(mean)))
 
 
 class LinformerLayer(nn.Module):
@@ -276,27 +351,28 @@ class MFTraj(nn.Module):
         b, a, steps = m.shape
         clean = lambda x: torch.where(m[..., None], x, 0.0)  # garbage (even NaN) -> 0
         hist = clean(get("hist"))  # [B, A, H, 2]
-        mf = m.reshape(b * a, steps)
+        graph = Graph(am)  # the encoders and the GCN run on the present agents only
+        mn = graph.nodes(m)  # [N, H]
 
         # position encoder: disp || rel (relative), or hist (ablation B, absolute)
         x = hist if self.cfg.ablation == "B" else torch.cat([clean(get("disp")), clean(get("rel"))], -1)
-        nodes = [self.position(x.reshape(b * a, steps, -1), mf).view(b, a, -1)]  # [B, A, Dp]
+        nodes = [self.position(graph.nodes(x), mn)]  # [N, Dp]
         kl = recon = hist.new_zeros(())
         if self.behavior is not None:
-            ob, kl_a, nll_a = self.behavior(clean(get("feat")).reshape(b * a, steps, -1), mf, losses)
-            nodes.insert(0, ob.view(b, a, -1))  # [B, A, Db]
-            w = am.reshape(-1).float()
-            kl, recon = (kl_a * w).sum() / w.sum(), (nll_a * w).sum() / w.sum()
-        z = torch.cat(nodes, -1)  # z^(0) [B, A, D]
+            ob, kl_n, nll_n = self.behavior(graph.nodes(clean(get("feat"))), mn, losses)
+            nodes.insert(0, ob)  # [N, Db]
+            kl, recon = kl_n.mean(), nll_n.mean()  # averaged over present agents
+        z = torch.cat(nodes, -1)  # z^(0) [N, D]
 
         if self.interaction is not None:
             # p_ij from each agent's last visible position in the target frame (= rel_i - rel_j at t)
-            last = torch.where(m, torch.arange(steps, device=dev), -1).amax(-1)  # [B, A], -1 if never seen
-            pos = hist.gather(2, last.clamp(min=0)[..., None, None].expand(b, a, 1, 2))[:, :, 0]  # [B, A, 2]
-            p = pos[:, :, None] - pos[:, None]  # [B, A, A, 2], p_ij = p_i - p_j
-            adj = (am[:, :, None] & am[:, None] & ~torch.eye(a, dtype=torch.bool, device=dev)).float()
+            hn = graph.nodes(hist)  # [N, H, 2]
+            last = torch.where(mn, torch.arange(steps, device=dev), -1).amax(-1)  # [N], -1 if never seen
+            pos = hn.gather(1, last.clamp(min=0)[:, None, None].expand(-1, 1, 2))[:, 0]  # [N, 2]
+            p = pos[graph.src] - pos[graph.dst]  # [E, 2], p_ij = p_i - p_j
             for layer in self.interaction:
-                z = layer(z, p, adj)
+                z = layer(z, p, graph)
+        z = graph.padded(z)  # [B, A, D], zeros in the absent slots (the Linformer masks them)
         ctx = z[:, 0] if self.linformer is None else self.linformer(z, am)  # [B, D]
         pred = self.decoder(ctx)  # [B, K, F, 2]
         if self.residual is not None:

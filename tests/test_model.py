@@ -11,6 +11,8 @@ from mftraj.model.model import (
     ABLATIONS,
     AdaptiveGCNLayer,
     BehaviorEncoder,
+    Graph,
+    MeanGCNLayer,
     LinformerLayer,
     MFTraj,
     ModelConfig,
@@ -495,3 +497,86 @@ def test_linear_residual_is_a_linear_map_of_the_target_history():
         torch.testing.assert_close(model(batch)["pred"], want, rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="history steps"):
         model({k: v[:, :, 1:] if k in ("hist", "disp", "rel", "feat", "mask") else v for k, v in batch.items()})
+
+
+def _dense_gcn(layer: AdaptiveGCNLayer, z: torch.Tensor, pos: torch.Tensor, am: torch.Tensor) -> torch.Tensor:
+    """The adaptive GCN layer as the paper writes it, over padded [B, A, A, 2D + 2] pairs r_ij = z_i || z_j || p_ij."""
+    b, a, d = z.shape
+    p = pos[:, :, None] - pos[:, None]  # [B, A, A, 2]
+    r = torch.cat([z[:, :, None].expand(b, a, a, d), z[:, None].expand(b, a, a, d), p], -1)
+    g, h = layer.lin(r).split(d, -1)
+    adj = am[:, :, None] & am[:, None] & ~torch.eye(a, dtype=torch.bool)
+    return layer.norm(z + (torch.sigmoid(g) * F.softplus(h) * adj[..., None]).sum(2))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_edge_gcn_equals_the_dense_pair_formula_with_its_gradients(seed, monkeypatch):
+    """Over the real edges in blocks (smaller than a batch's edges here) = the padded pair tensor, values and gradients."""
+    import mftraj.model.model as mm
+
+    monkeypatch.setattr(mm, "EDGE_CHUNK", 7)
+    g = torch.Generator().manual_seed(seed)
+    b, a, d = 3, 1 + seed, 8
+    am = torch.rand(b, a, generator=g) > 0.3
+    am[:, 0] = True
+    torch.manual_seed(seed)
+    layer = AdaptiveGCNLayer(d, norm=bool(seed % 2)).double()
+    z = torch.randn(b, a, d, generator=g, dtype=torch.float64, requires_grad=True)
+    pos = torch.randn(b, a, 2, generator=g, dtype=torch.float64) * 10
+    graph = Graph(am)
+    assert len(graph.src) == sum(int(n) * (int(n) - 1) for n in am.sum(1))
+    zn = graph.nodes(z)
+    pn = graph.nodes(pos)
+    got = layer(zn, pn[graph.src] - pn[graph.dst], graph)
+    want = graph.nodes(_dense_gcn(layer, z, pos, am))
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    w = torch.randn(want.shape, generator=g, dtype=torch.float64)
+    grads = torch.autograd.grad((got * w).sum(), [z, *layer.parameters()])
+    grads_ref = torch.autograd.grad((want * w).sum(), [z, *layer.parameters()])
+    for x, y in zip(grads, grads_ref):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
+
+
+def test_gated_messages_gradcheck(monkeypatch):
+    import mftraj.model.model as mm
+
+    monkeypatch.setattr(mm, "EDGE_CHUNK", 3)
+    torch.manual_seed(0)
+    n, d, e = 5, 3, 11
+    args = [torch.randn(n, 2 * d, dtype=torch.float64, requires_grad=True),
+            torch.randn(n, 2 * d, dtype=torch.float64, requires_grad=True),
+            torch.randn(e, 2, dtype=torch.float64),
+            torch.randn(2 * d, 2, dtype=torch.float64, requires_grad=True),
+            torch.randint(0, n, (e,)).sort().values, torch.randint(0, n, (e,))]
+    assert torch.autograd.gradcheck(mm._GatedMessages.apply, args)
+
+
+def test_mean_gcn_layer_is_the_row_mean_over_present_agents_and_itself():
+    torch.manual_seed(0)
+    b, a, d = 3, 5, 4
+    am = torch.tensor([[1, 1, 0, 1, 0], [1, 0, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
+    layer = MeanGCNLayer(d, norm=False)
+    z = torch.randn(b, a, d)
+    graph = Graph(am)
+    got = graph.padded(layer(graph.nodes(z), None, graph))
+    for s in range(b):
+        present = am[s].nonzero()[:, 0]
+        mean = z[s, present].mean(0)
+        for i in present:
+            torch.testing.assert_close(got[s, i], z[s, i] + F.relu(layer.lin(mean)))
+    assert (got[~am] == 0).all()
+
+
+def test_batch_padding_changes_no_prediction(models):
+    """A sample scored alone or padded in a batch with more agents and samples: the same prediction."""
+    model = models["F"]
+    small, big = make_batch(b=1, a=3, seed=5, drop=0.0), make_batch(b=4, a=9, seed=6)
+    big = {k: v.clone() for k, v in big.items()}
+    for k in ("hist", "disp", "rel", "feat", "mask", "agent_mask"):  # sample 0 = the small one + 6 absent slots
+        big[k][0] = torch.zeros_like(big[k][0])
+        big[k][0, :3] = small[k][0]
+    for k in ("fut", "fut_mask"):
+        big[k][0] = small[k][0]
+    with torch.no_grad():
+        a, b = model(small, losses=False)["pred"][0], model(big, losses=False)["pred"][0]
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
