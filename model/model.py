@@ -26,6 +26,11 @@ positions in the target frame (``hist``) at each one's last visible step, which 
 convolution by a BatchNorm; ``gcn_norm``); the Linformer layer is a standard post-norm block
 (attention from the target, then a feed-forward), with its agent-axis projections sized by
 ``max_agents``; the decoder adds its input back, ``O + F(F(O))``.
+
+Cost follows the work, not the padding (``bench/breakdown.py``): the encoders and the GCN run on
+the present agents of a batch only (:class:`Graph`), and the GCN's gated messages run over the real
+edges (every ordered pair of present agents in a sample) in blocks, recomputed in the backward,
+instead of a padded [B, A, A, 2D] pair tensor whose size grew with the largest scene of the batch.
 """
 
 from __future__ import annotations
