@@ -224,7 +224,7 @@ def build_config(ctx: typer.Context, opts: dict, options: list[_Option], cls: ty
             for key in o.path[:-1]:
                 inner = inner.setdefault(key, {})
             inner[o.path[-1]] = o.value(opts[o.param.name])
-    return from_dict(cls, values)
+    return from_dict(cls, values, strict=True)  # what is not given is the default, never a record's ``absent``
 
 
 PREPROCESS_OPTIONS = config_options(PreprocessConfig)

@@ -85,7 +85,7 @@ class ConfigError(UserError):
 def option(default: Any = dataclasses.MISSING, help: str = "", *, unit: str | None = None, flag: str | None = None,
            aliases: tuple[str, ...] = (), repeat: bool = False, cli: bool = True, ge: float | None = None,
            gt: float | None = None, lt: float | None = None, le: float | None = None, key_name: str | None = None,
-           key_if_set: bool = False) -> Any:
+           key_if_set: bool = False, absent: Any = dataclasses.MISSING) -> Any:
     """A config field with everything the CLI and the checks need, declared in one place.
 
     ``help`` and ``unit`` become the option's help; ``flag`` its name when the field's is not what
@@ -95,10 +95,13 @@ def option(default: Any = dataclasses.MISSING, help: str = "", *, unit: str | No
     once per value (``--location us-101 --location i-80``). ``ge``/``gt``/``lt``/``le`` are bounds
     (of each value, for a tuple) that ``__post_init__`` checks, as it checks a ``Literal`` field's
     choices and a tuple's length. ``key_name`` and ``key_if_set`` keep the cache keys of folders
-    written before a field was renamed or added (see :func:`key_form`).
+    written before a field was renamed or added (see :func:`key_form`). ``absent`` is the value a
+    record written before the field existed meant, where a later default differs from it (a run
+    recorded before ``--winner`` trained with ``ade``): :func:`from_dict` reads a record without the
+    field as that value, a user's file as the default.
     """
     meta = {"help": help, "unit": unit, "flag": flag, "aliases": aliases, "repeat": repeat, "cli": cli, "ge": ge,
-            "gt": gt, "lt": lt, "le": le, "key_name": key_name, "key_if_set": key_if_set}
+            "gt": gt, "lt": lt, "le": le, "key_name": key_name, "key_if_set": key_if_set, "absent": absent}
     return field(default=default, metadata=meta)
 
 
@@ -358,15 +361,17 @@ class ModelConfig:
     n_modes: int = option(1, "K, predicted trajectories (the paper reports K = 1); K > 1 adds a score head "
                              "(softmax over the K), trained winner-takes-all; K = 1 builds none", flag="modes", ge=1)
     score_weight: float = option(1.0, "K > 1: weight of the cross-entropy on which mode is closest", cli=False, ge=0)
+    # absent=: what a run recorded before the option existed trained with (config.option)
     winner: Literal["ade", "fde"] = option("ade", "K > 1: the mode the regression trains, the closest by ade (mean "
-                                                  "L2 error over the future) or fde (L2 error at its last step)")
+                                                  "L2 error over the future) or fde (L2 error at its last step)",
+                                           absent="ade")
     score_target: Literal["winner", "soft"] = option(
         "winner", "K > 1: the score head's target, the winner's index or soft: softmax(-distance / "
-                  "score-temperature) over the modes, the distance by --winner")
-    score_temperature: float = option(1.0, "K > 1: temperature of the soft score target", unit="m", gt=0)
+                  "score-temperature) over the modes, the distance by --winner", absent="winner")
+    score_temperature: float = option(1.0, "K > 1: temperature of the soft score target", unit="m", gt=0, absent=1.0)
     score_input: Literal["context", "modes"] = option(
         "context", "K > 1: what the score head reads, the target's context or, per mode, the context and the "
-                   "mode's trajectory (without gradient)")
+                   "mode's trajectory (without gradient)", absent="context")
     d_behavior: int = option(128, "width of O_behavior (the GRU after the VRNN)", cli=False)
     d_position: int = option(128, "width of O_position (the two-layer LSTM)", cli=False)
     vrnn_hidden: int = option(96, "VRNN recurrent state h_t and feature/latent embeddings", cli=False)
@@ -590,7 +595,8 @@ def from_dict(cls: type, d: dict, strict: bool = False) -> Any:
 
     A field recorded under its former name (``key_name``: ``radius_m`` of the samples in
     manifests written before the rename) is read as the field. ``strict``: an unknown key is an
-    error (files a user gives), not ignored (records of older versions).
+    error (files a user gives), not ignored (records of older versions); a record (not ``strict``)
+    without a field that declares ``absent`` gets that value, the one it was written under.
     """
     hints = typing.get_type_hints(cls)
     fields = dataclasses.fields(cls)
@@ -608,6 +614,8 @@ def from_dict(cls: type, d: dict, strict: bool = False) -> Any:
             elif isinstance(v, list):
                 v = tuple(v)
             kwargs[f.name] = v
+        elif not strict and f.metadata.get("absent", dataclasses.MISSING) is not dataclasses.MISSING:
+            kwargs[f.name] = f.metadata["absent"]
     return cls(**kwargs)
 
 

@@ -580,3 +580,17 @@ def test_batch_padding_changes_no_prediction(models):
     with torch.no_grad():
         a, b = model(small, losses=False)["pred"][0], model(big, losses=False)["pred"][0]
     torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_a_run_recorded_before_the_loss_options_rebuilds_the_loss_it_trained():
+    """A record without --winner/--score-* fields reads as the loss of its time; a user's file and the CLI get the defaults."""
+    from mftraj.config import from_dict, to_dict
+
+    record = {k: v for k, v in to_dict(ModelConfig(n_modes=6)).items()
+              if k not in ("winner", "score_target", "score_temperature", "score_input")}
+    old = from_dict(ModelConfig, record)
+    assert (old.winner, old.score_target, old.score_temperature, old.score_input) == ("ade", "winner", 1.0, "context")
+    fresh = from_dict(ModelConfig, {"n_modes": 6}, strict=True)
+    default = ModelConfig(n_modes=6)
+    assert (fresh.winner, fresh.score_target, fresh.score_temperature, fresh.score_input) == (
+        default.winner, default.score_target, default.score_temperature, default.score_input)
