@@ -69,7 +69,8 @@ def epoch_order(idx: np.ndarray, n_agents: np.ndarray, batch_size: int, seed: in
     Shuffled with a generator seeded by (seed, epoch). With ``bucket``, each run of 32 steps
     (``batch_size * world`` samples each) is sorted by agent count (``n_agents``, aligned with
     ``idx``) before the steps are shuffled again, so a batch pads to similar agent counts (the
-    cost of the interaction module grows with the square of the padded count). Repeats samples
+    model computes on the present agents and their edges only, but the batch's arrays, the
+    reader's gather and the Linformer's input are padded to its widest sample). Repeats samples
     at the end so that every rank gets the same whole number of batches.
     """
     rng = np.random.default_rng([seed, epoch])

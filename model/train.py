@@ -107,10 +107,10 @@ def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide
 
     The batch is run in forwards of ``chunk`` samples of similar agent counts, each cut to its own
     widest sample, and put back in the batch's order. A batch in index order pads every sample to
-    its widest one; the interaction's [B, A, A, 2D] tensors then hold 4-5x the real pairs on
-    Argoverse and, at evaluate's 256 samples, run to hundreds of MB per layer, freshly
-    page-faulted on every call (the system time). Absent slots change no sum (the model masks
-    them and the Linformer pads to max_agents), so the trimming changes no prediction.
+    its widest one; the model computes on present agents and real edges only, but the padded
+    inputs and the Linformer's [B, A, D] still grow with the widest sample. Absent slots change no
+    sum (the model leaves them out and the Linformer pads to max_agents), so the trimming changes
+    no prediction.
     """
 
     @torch.inference_mode()
