@@ -19,14 +19,12 @@ from __future__ import annotations
 
 import argparse
 import resource
-import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
 MODULES = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "score")
 
 
@@ -208,19 +206,13 @@ def main() -> None:
     ap.add_argument("--train-batches", default="32,128")
     ap.add_argument("--infer-batches", default="8,32,128,256")
     args = ap.parse_args()
-    from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig
+    from mftraj.config import ModelConfig
     from mftraj.model.data import epoch_order
     from mftraj.model.model import MFTraj
     from mftraj.model.reader import ShardReader
-    from mftraj.pipeline.stages.preprocess import run_preprocess
+    from train import bench_device, bench_folder  # bench/train.py: the same folder and device choice
 
-    out = args.out
-    if out is None:
-        out = Path(tempfile.gettempdir()) / "mftraj-bench-loader"
-        cfg = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(1000, 200)))
-        run_preprocess("argoverse1", ROOT.parent / "shared" / "data" / "argoverse1", out, cfg, progress=False)
-    dev = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if args.device == "auto" else args.device))
+    out, dev = bench_folder(args.out), bench_device(args.device)
     reader = ShardReader(out)
     idx = reader.indices("train")
     peak = matmul_flops(dev)

@@ -23,26 +23,38 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def bench_folder(out: Path | None) -> Path:
+    """``out``, or the real Argoverse 1 scenarios preprocessed once into a temporary folder (1,000 train, 200 val)."""
+    from mftraj.config import PreprocessConfig, SamplesConfig
+    from mftraj.pipeline.stages.preprocess import run_preprocess
+
+    if out is None:
+        out = Path(tempfile.gettempdir()) / "mftraj-bench-loader"
+        cfg = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(1000, 200)))
+        run_preprocess("argoverse1", ROOT.parent / "shared" / "data" / "argoverse1", out, cfg, progress=False)
+    return out
+
+
+def bench_device(name: str) -> torch.device:
+    """``auto``: CUDA where there is one, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--device", default="auto")
     args = ap.parse_args()
-    from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig
+    from mftraj.config import ModelConfig
     from mftraj.model.model import MFTraj
     from mftraj.model.reader import ShardReader
     from mftraj.model.data import epoch_order
     from mftraj.model.train import to_torch
-    from mftraj.pipeline.stages.preprocess import run_preprocess
 
-    out = args.out
-    if out is None:
-        out = Path(tempfile.gettempdir()) / "mftraj-bench-loader"
-        cfg = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(1000, 200)))
-        run_preprocess("argoverse1", ROOT.parent / "shared" / "data" / "argoverse1", out, cfg, progress=False)
-    dev = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if args.device == "auto" else args.device))
+    out, dev = bench_folder(args.out), bench_device(args.device)
     amp = dev.type == "cuda"
     reader = ShardReader(out)
     idx = reader.indices("train")
