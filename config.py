@@ -372,6 +372,9 @@ class ModelConfig:
     score_input: Literal["context", "modes"] = option(
         "context", "K > 1: what the score head reads, the target's context or, per mode, the context and the "
                    "mode's trajectory (without gradient)", absent="context")
+    top_weight: float = option(
+        0.0, "K > 1: weight of a second regression term on the most probable mode (the argmax of the "
+             "scores, chosen without gradient): the trajectory the single-guess metrics score", ge=0, absent=0.0)
     d_behavior: int = option(128, "width of O_behavior (the GRU after the VRNN)", cli=False)
     d_position: int = option(128, "width of O_position (the two-layer LSTM)", cli=False)
     vrnn_hidden: int = option(96, "VRNN recurrent state h_t and feature/latent embeddings", cli=False)

@@ -400,33 +400,47 @@ class MFTraj(nn.Module):
         observed one), and ``score_weight`` times the cross-entropy of the score head is added (over
         the samples with at least one observed future step), toward the winner's index
         (``score_target`` ``winner``) or toward softmax(-distance / ``score_temperature``) over the
-        modes (``soft``, HiVT's target), the distance being the winner's criterion.
+        modes (``soft``, HiVT's target), the distance being the winner's criterion; with ``top_weight``
+        > 0, that weight times the same smooth-L1 on the most probable mode (argmax of the logits).
         """
         pred = out["pred"].float()  # [B, K, F, 2]
         fm = torch.as_tensor(batch["fut_mask"], device=pred.device).bool()  # [B, F]
         fut = torch.where(fm[..., None], torch.as_tensor(batch["fut"], device=pred.device).float(), 0.0)
         b, k, steps, _ = pred.shape
+        rows = torch.arange(b, device=pred.device)
         parts = {}
+        if k > 1 and self.cfg.top_weight > 0:
+            # the winner alone trains the mode most often closest; the single-guess metrics score the most
+            # probable one, so that mode is also regressed on every sample where it is chosen
+            top = out["logits"].detach().argmax(-1)  # [B]
+            parts["top"] = _masked_smooth_l1(pred[rows, top], fut, fm)
         if k > 1:
             with torch.no_grad():  # the choice of the winner and the soft target are not differentiated
                 dist = mode_distance(pred, fut, fm, self.cfg.winner)  # [B, K]
                 best = dist.argmin(-1)  # [B]
                 target = best if self.cfg.score_target == "winner" else torch.softmax(
                     -dist / self.cfg.score_temperature, -1)
-            pred = pred[torch.arange(b, device=pred.device), best]  # [B, F, 2]
+            pred = pred[rows, best]  # [B, F, 2]
             seen = fm.any(-1).float()  # samples without an observed future teach no mode
             ce = F.cross_entropy(out["logits"].float(), target, reduction="none")
             parts["score"] = (ce * seen).sum() / seen.sum().clamp(min=1)
         else:
             pred = pred[:, 0]
-        err = F.smooth_l1_loss(pred, fut, reduction="none").sum(-1)  # [B, F]
-        traj = (err * fm).sum() / fm.sum().clamp(min=1)
+        traj = _masked_smooth_l1(pred, fut, fm)
         loss = traj + self.cfg.kl_weight * out["kl"] + self.cfg.recon_weight * out["recon"]
         if "score" in parts:
             loss = loss + self.cfg.score_weight * parts["score"]
+        if "top" in parts:
+            loss = loss + self.cfg.top_weight * parts["top"]
         parts = {"traj": traj.detach(), "kl": out["kl"].detach(), "recon": out["recon"].detach(),
                  **{n: v.detach() for n, v in parts.items()}}
         return loss, parts
+
+
+def _masked_smooth_l1(pred: torch.Tensor, fut: torch.Tensor, fm: torch.Tensor) -> torch.Tensor:
+    """pred, fut [B, F, 2], fm bool [B, F] -> smooth-L1 summed over x and y, averaged over the observed steps."""
+    err = F.smooth_l1_loss(pred, fut, reduction="none").sum(-1)  # [B, F]
+    return (err * fm).sum() / fm.sum().clamp(min=1)
 
 
 def mode_distance(pred: torch.Tensor, fut: torch.Tensor, fm: torch.Tensor, criterion: str) -> torch.Tensor:

@@ -336,6 +336,29 @@ def test_soft_score_target_is_softmax_of_minus_the_distance():
     torch.testing.assert_close(loss, 30 * 0.5 * 0.5**2 / 50 + ce)
 
 
+def test_top_weight_regresses_the_most_probable_mode():
+    """top_weight w: w times the smooth-L1 of the argmax-logit mode is added. Logits pick mode 0 in
+    sample 0 (3 m off at its last observed step: 2.5) and mode 1 in sample 1 (0.5 m off at 30 steps:
+    30 * 0.125); the ade winners are modes 2 and 0 as before. The choice is not differentiated: the
+    logits get the same gradient with and without the term."""
+    batch = make_batch(b=2, a=2)
+    pred, zero = _final_step_off_modes(batch), torch.zeros(())
+    logits = torch.tensor([[2.0, 1.0, 0.0], [0.0, 1.0, -1.0]])
+    grads = []
+    for w in (0.0, 0.5):
+        model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, winner="ade", score_target="winner", top_weight=w)
+        lg = logits.clone().requires_grad_()
+        loss, parts = model.loss(batch, {"pred": pred, "logits": lg, "kl": zero, "recon": zero})
+        loss.backward()
+        grads.append(lg.grad)
+        ce = (-torch.log_softmax(logits[0], 0)[2] - torch.log_softmax(logits[1], 0)[0]) / 2
+        top = (2.5 + 30 * 0.5 * 0.5**2) / 50
+        torch.testing.assert_close(loss.detach(), torch.tensor(2.5 / 50) + ce + w * top)
+        assert ("top" in parts) == (w > 0)
+    torch.testing.assert_close(parts["top"], torch.tensor(top))
+    torch.testing.assert_close(grads[0], grads[1])
+
+
 def test_mode_score_head_reads_detached_trajectories():
     """score_input modes: the score loss moves the head and the encoder, never the trajectories (the
     decoder and the linear residual get no gradient from it); the head is one MLP per mode, so
@@ -587,9 +610,10 @@ def test_a_run_recorded_before_the_loss_options_rebuilds_the_loss_it_trained():
     from mftraj.config import from_dict, to_dict
 
     record = {k: v for k, v in to_dict(ModelConfig(n_modes=6)).items()
-              if k not in ("winner", "score_target", "score_temperature", "score_input")}
+              if k not in ("winner", "score_target", "score_temperature", "score_input", "top_weight")}
     old = from_dict(ModelConfig, record)
-    assert (old.winner, old.score_target, old.score_temperature, old.score_input) == ("ade", "winner", 1.0, "context")
+    assert (old.winner, old.score_target, old.score_temperature, old.score_input, old.top_weight) == (
+        "ade", "winner", 1.0, "context", 0.0)
     fresh = from_dict(ModelConfig, {"n_modes": 6}, strict=True)
     default = ModelConfig(n_modes=6)
     assert (fresh.winner, fresh.score_target, fresh.score_temperature, fresh.score_input) == (
