@@ -407,14 +407,13 @@ class MFTraj(nn.Module):
         fm = torch.as_tensor(batch["fut_mask"], device=pred.device).bool()  # [B, F]
         fut = torch.where(fm[..., None], torch.as_tensor(batch["fut"], device=pred.device).float(), 0.0)
         b, k, steps, _ = pred.shape
-        rows = torch.arange(b, device=pred.device)
         parts = {}
-        if k > 1 and self.cfg.top_weight > 0:
-            # the winner alone trains the mode most often closest; the single-guess metrics score the most
-            # probable one, so that mode is also regressed on every sample where it is chosen
-            top = out["logits"].detach().argmax(-1)  # [B]
-            parts["top"] = _masked_smooth_l1(pred[rows, top], fut, fm)
         if k > 1:
+            rows = torch.arange(b, device=pred.device)
+            if self.cfg.top_weight > 0:
+                # the winner alone trains the mode most often closest; the single-guess metrics score the
+                # most probable one, so that mode is also regressed on every sample where it is chosen
+                parts["top"] = _masked_smooth_l1(pred[rows, out["logits"].detach().argmax(-1)], fut, fm)
             with torch.no_grad():  # the choice of the winner and the soft target are not differentiated
                 dist = mode_distance(pred, fut, fm, self.cfg.winner)  # [B, K]
                 best = dist.argmin(-1)  # [B]
