@@ -11,7 +11,8 @@ position LSTM, the GCN layers, Linformer, decoder, the linear residual, the scor
 of the forward, the loss, the backward and the optimizer; the process's user and system CPU time
 over the measured steps and its peak RSS; the FLOPs per sample (``torch.utils.flop_counter``)
 and the achieved FLOP/s against this machine's dense float32 matmul FLOP/s, measured here, so the
-gap to the machine's limit is a printed number. Inference is the eval-mode forward without the
+gap to the machine's limit is a printed number. Every batch size, training and inference, runs over
+the same training samples (``bench/train.py``'s ``measurement_set``). Inference is the eval-mode forward without the
 training terms (``losses=False``), as ``mftraj evaluate`` and ``predict`` run it.
 """
 
@@ -126,7 +127,9 @@ def flops_per_sample(model, batch, train: bool) -> tuple[float, dict[str, float]
     return total / n, {m: module(m) for m in MODULES}
 
 
-def profile(model, reader, order, bs: int, steps: int, dev, train: bool) -> dict:
+def profile(model, reader, order, bs: int, dev, train: bool, flop_batch) -> dict:
+    """Time ``order``'s batches of ``bs`` (the first one warms up and is not counted); FLOPs per
+    sample counted on ``flop_batch`` (the same samples for every batch size)."""
     from mftraj.model.train import to_torch
 
     opt = torch.optim.Adam(model.parameters(), lr=1e-3) if train else None
@@ -134,7 +137,7 @@ def profile(model, reader, order, bs: int, steps: int, dev, train: bool) -> dict
     timer = ModuleTimer(model, dev)
     phases: dict[str, float] = defaultdict(float)
     n = 0
-    for s in range(steps + 1):  # step 0 warms up and is not counted
+    for s in range(len(order) // bs):  # step 0 warms up and is not counted
         batch = to_torch(reader.batch(order[s * bs:(s + 1) * bs]), dev)
         if s == 1:
             timer.times.clear()
@@ -168,7 +171,7 @@ def profile(model, reader, order, bs: int, steps: int, dev, train: bool) -> dict
     for h in timer.handles:
         h.remove()
     total = sum(phases.values())
-    flops, by_module = flops_per_sample(model, to_torch(reader.batch(order[:bs]), dev), train)
+    flops, by_module = flops_per_sample(model, to_torch(flop_batch, dev), train)
     if train:
         model.zero_grad(set_to_none=True)
     return {"n": n, "total": total, "phases": dict(phases), "modules": dict(timer.times),
@@ -210,24 +213,28 @@ def main() -> None:
     from mftraj.model.data import epoch_order
     from mftraj.model.model import MFTraj
     from mftraj.model.reader import ShardReader
-    from train import bench_device, bench_folder  # bench/train.py: the same folder and device choice
+    import numpy as np
+    from train import bench_device, bench_folder, describe, measurement_set  # bench/train.py's choices
 
     out, dev = bench_folder(args.out), bench_device(args.device)
     reader = ShardReader(out)
-    idx = reader.indices("train")
     peak = matmul_flops(dev)
-    print(f"{out}: {reader.dataset}, {len(idx)} training samples; device {dev}; torch threads "
+    print(f"{out}: {reader.dataset}, {len(reader.indices('train'))} training samples; device {dev}; torch threads "
           f"{torch.get_num_threads()}; dense float32 matmul {peak / 1e9:.1f} GFLOP/s")
-    n_agents = reader.n_agents()[idx]
+    sizes = {kind: [int(b) for b in v.split(",")] for kind, v in (("train", args.train_batches),
+                                                                  ("inference", args.infer_batches))}
+    sample, warm = measurement_set(reader, 512 if args.quick else 1536, max(max(v) for v in sizes.values()))
+    print(f"every batch size timed on the same {describe(reader, sample)}")
+    n_agents = reader.n_agents()
+    flop_batch = reader.batch(sample[:128])  # in sample-index order, not bucketed: a typical mix of sizes
     rates = {}
-    for kind, sizes in (("train", args.train_batches), ("inference", args.infer_batches)):
-        for bs in map(int, sizes.split(",")):
+    for kind in sizes:
+        for bs in sizes[kind]:
             torch.manual_seed(0)
             model = MFTraj(ModelConfig(future_steps=reader.protocol.future)).to(dev)
-            order = epoch_order(idx, n_agents, bs, seed=0, epoch=0)
-            budget = (4 if args.quick else 12) * (32 if kind == "train" else 128)  # samples
-            steps = max(2, min(len(order) // bs - 1, budget // bs))
-            r = profile(model, reader, order, bs, steps, dev, train=kind == "train")
+            # bucketed as in training, within the set (a multiple of every batch size: no repeats)
+            order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
+            r = profile(model, reader, order, bs, dev, train=kind == "train", flop_batch=flop_batch)
             report(kind, bs, r, peak)
             rates[kind, bs] = r["n"] / r["total"]
     tr = {b: v for (k, b), v in rates.items() if k == "train"}

@@ -5,6 +5,9 @@
 #
 # The older checkout runs through PYTHONPATH (a folder whose `mftraj` links to it), this one as
 # installed. Alternating old / new per bench, so both see the same load on a shared machine.
+# Each side runs its own tree's bench script; SCRIPTS=new runs this tree's scripts on both sides
+# (the same measurement for both, where an older script measured differently: bench/train.py
+# before measurement_set timed each batch size on other samples).
 set -euo pipefail
 old="$(realpath "$1")"; shift
 benches=("${@:-features loader parse train}")
@@ -14,7 +17,8 @@ export OPENBLAS_NUM_THREADS=1
 for b in ${benches[@]}; do
     for side in old new; do
         echo "=== $b $side"
-        if [ $side = old ]; then (cd "$old" && PYTHONPATH="$pp" python bench/$b.py --quick 2>&1 | tail -8)
+        script="$old/bench/$b.py"; [ "${SCRIPTS:-own}" = new ] && script="$here/bench/$b.py"
+        if [ $side = old ]; then (cd "$old" && PYTHONPATH="$pp" python "$script" --quick 2>&1 | tail -8)
         else (cd "$here" && python bench/$b.py --quick 2>&1 | tail -8); fi
     done
 done

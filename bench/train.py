@@ -5,7 +5,8 @@
     python bench/train.py --quick        # fewer steps
 
 For batch 32 and 128: samples/s of full training steps (reader + forward + backward + Adam) and
-the share of each step spent in the batch reader. On a GPU the forward runs under bfloat16
+the share of each step spent in the batch reader, both batch sizes over the same training samples
+(:func:`measurement_set`), so their per-sample costs compare like with like. On a GPU the forward runs under bfloat16
 autocast, as in ``mftraj train``. The naive alternative for the data side is a per-sample gather
 with table filters (bench/loader.py); here the comparison is the model's step time against the
 reader's, the last line ``data wait share: N`` (target under 0.05).
@@ -18,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,6 +35,28 @@ def bench_folder(out: Path | None) -> Path:
         cfg = PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(1000, 200)))
         run_preprocess("argoverse1", ROOT.parent / "shared" / "data" / "argoverse1", out, cfg, progress=False)
     return out
+
+
+def measurement_set(reader, n: int, largest: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The training samples every batch size is timed on: ``n`` of them (a seeded draw, cut to a
+    multiple of ``largest``, the largest batch), and ``largest`` others for the warm-up step.
+
+    A sample costs what its agents and edges cost, and the first steps of an epoch's bucketed
+    order hold samples of similar size, different for each batch size: timed that way, batch 32
+    once read 7.1 agents per sample against 15.5 at batch 128, and so looked 2-3x cheaper per
+    sample, where on the same samples the two cost the same.
+    """
+    idx = np.random.default_rng(seed).permutation(reader.indices("train"))
+    n = min(n, (len(idx) - largest) // largest * largest)
+    if n < largest:
+        raise SystemExit(f"{reader.out_dir}: {len(idx)} training samples, too few for batch {largest}")
+    return np.sort(idx[:n]), idx[n:n + largest]
+
+
+def describe(reader, sample: np.ndarray) -> str:
+    """Agents and edges (ordered pairs of agents) per sample of a measurement set."""
+    a = reader.n_agents()[sample].astype(np.int64)
+    return f"{len(sample)} samples, {a.mean():.1f} agents and {(a * (a - 1)).mean():.0f} edges per sample"
 
 
 def bench_device(name: str) -> torch.device:
@@ -57,17 +81,20 @@ def main() -> None:
     out, dev = bench_folder(args.out), bench_device(args.device)
     amp = dev.type == "cuda"
     reader = ShardReader(out)
-    idx = reader.indices("train")
+    sizes = (32, 128)
+    sample, warm = measurement_set(reader, 512 if args.quick else 1536, max(sizes))
     n_agents = reader.n_agents()
-    print(f"{out}: {reader.dataset}, {len(idx)} training samples; device {dev}"
+    print(f"{out}: {reader.dataset}, {len(reader.indices('train'))} training samples; device {dev}"
           f"{' (bf16 autocast)' if amp else ''}; torch threads {torch.get_num_threads()}")
-    shares = []
-    for bs in (32, 128):
+    print(f"every batch size timed on the same {describe(reader, sample)}")
+    shares, rates = [], {}
+    for bs in sizes:
         torch.manual_seed(0)
         model = MFTraj(ModelConfig(future_steps=reader.protocol.future)).to(dev)
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-        order = epoch_order(idx, n_agents[idx], bs, seed=0, epoch=0)
-        steps = min(len(order) // bs - 1, 4 if args.quick else 12)  # + 1 warm-up step
+        # bucketed as in training, within the measurement set (a multiple of bs: no repeats)
+        order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
+        steps = len(sample) // bs
         wait = total = 0.0
         n = 0
         for s in range(steps + 1):  # step 0 warms up and is not counted
@@ -88,8 +115,10 @@ def main() -> None:
                 total += t2 - t0
                 n += len(batch["index"])
         shares.append(wait / total)
+        rates[bs] = n / total
         print(f"batch {bs:>3}: {n / total:8.1f} samples/s, {1e3 * total / steps:7.1f} ms/step, "
-              f"data wait {100 * wait / total:.2f}% of step time")
+              f"{1e3 * total / n:6.2f} ms/sample, data wait {100 * wait / total:.2f}% of step time")
+    print(f"per-sample cost, batch {sizes[-1]} / batch {sizes[0]}: {rates[sizes[0]] / rates[sizes[-1]]:.2f}")
     print(f"data wait share: {max(shares):.4f}")
 
 
