@@ -31,6 +31,8 @@ Cost follows the work, not the padding (``bench/breakdown.py``): the encoders an
 the present agents of a batch only (:class:`Graph`), and the GCN's gated messages run over the real
 edges (every ordered pair of present agents in a sample) in blocks, recomputed in the backward,
 instead of a padded [B, A, A, 2D] pair tensor whose size grew with the largest scene of the batch.
+The recurrent encoders run over each agent's visible steps only (:class:`Visible`): the LSTM and the
+behavior GRU in one call over the whole sequence, the VRNN dropping an agent after its last step.
 """
 
 from __future__ import annotations
@@ -44,9 +46,34 @@ from torch import nn
 from ..config import ABLATIONS, ModelConfig  # noqa: F401  (re-exported: the network and its config)
 
 
-def _masked_step(new: torch.Tensor, old: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-    """Take ``new`` where the step is visible (m [N, 1]), else keep ``old``."""
-    return torch.where(m, new, old.to(new.dtype))
+class Visible:
+    """Each agent's visible steps moved to the front, in time order (m [N, H], the agents' step masks).
+
+    A recurrent encoder that skips an agent's hidden steps (its state unchanged there) is the same
+    encoder run over that agent's visible steps alone. In that form the LSTM and the GRUs run over
+    whole sequences in one call each, and the VRNN's loop drops an agent after its last visible
+    step, instead of masking a state update of every agent at every step (a quarter of the
+    (agent, step) slots of Argoverse are hidden).
+    """
+
+    def __init__(self, m: torch.Tensor):
+        n, steps = m.shape
+        self.length = m.sum(1)  # [N] visible steps per agent
+        self.order = torch.argsort((~m).to(torch.uint8), dim=1, stable=True)  # [N, H] visible steps first
+        self.rank = torch.argsort(self.length, descending=True, stable=True)  # agents, longest first
+        self.unrank = torch.empty_like(self.rank)
+        self.unrank[self.rank] = torch.arange(n, device=m.device)
+        at = self.length[self.rank][None] > torch.arange(steps, device=m.device)[:, None]  # [H, N]
+        self.active = [int(c) for c in at.sum(1).tolist() if c]  # agents still running at each step
+
+    def left(self, x: torch.Tensor) -> torch.Tensor:
+        """[N, H, C] -> [N, H, C], the visible steps first (the hidden ones after, as they were: zeros)."""
+        return x.gather(1, self.order[..., None].expand_as(x))
+
+    def last(self, seq: torch.Tensor) -> torch.Tensor:
+        """[S, N, D] time-major outputs over :meth:`left`'s steps -> each agent's at its last visible step, zeros if none."""
+        at = (self.length - 1).clamp(min=0)[None, :, None].expand(1, -1, seq.shape[-1])
+        return torch.where((self.length > 0)[:, None], seq.gather(0, at)[0], 0.0)
 
 
 class VRNN(nn.Module):
@@ -64,18 +91,20 @@ class VRNN(nn.Module):
         self.dec = nn.Sequential(nn.Linear(2 * h_dim, h_dim), nn.ReLU(), nn.Linear(h_dim, x_dim))
         self.rnn = nn.GRUCell(2 * h_dim, h_dim)
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor, losses: bool = True):
-        """x [N, H, X], m bool [N, H] -> outputs [N, H, 2h], KL [N], reconstruction NLL [N].
+    def forward(self, x: torch.Tensor, vis: Visible, losses: bool = True):
+        """x [N, H, X] (``vis.left`` of the features) -> outputs [S, N, 2h] (time-major over the visible
+        steps, S the longest, zeros past each agent's), KL [N], reconstruction NLL [N]; sums over visible steps.
 
         ``losses=False`` (inference) skips the prior and the decoder, which only the KL and the
         reconstruction read: the outputs are the same, KL and NLL are zeros.
         """
-        n, steps, _ = x.shape
+        n = x.shape[0]
+        x = x[vis.rank]  # longest first: the agents still running at step t are the first active[t]
+        px_all = self.phi_x(x)  # [N, H, h], every step at once (phi_x does not read the state)
         h = x.new_zeros(n, self.h_dim)
-        kl, nll, outs = x.new_zeros(n), x.new_zeros(n), []
-        for t in range(steps):
-            mt = m[:, t, None]  # [N, 1]
-            px = self.phi_x(x[:, t])
+        kl, nll, outs = [], [], []
+        for t, a in enumerate(vis.active):
+            h, px = h[:a], px_all[:a, t]
             en = self.enc(torch.cat([px, h], -1))
             q_mu = z = self.enc_mean(en)  # the posterior mean in eval (x_t is an input there too)
             if losses:
@@ -89,12 +118,15 @@ class VRNN(nn.Module):
                 x_hat = self.dec(torch.cat([pz, h], -1))
                 q_mu, q_sd, p_mu, p_sd = q_mu.float(), q_sd.float(), p_mu.float(), p_sd.float()
                 kl_t = (torch.log(p_sd / q_sd) + (q_sd**2 + (q_mu - p_mu) ** 2) / (2 * p_sd**2) - 0.5).sum(-1)
-                nll_t = 0.5 * ((x_hat.float() - x[:, t].float()) ** 2).sum(-1)
-                kl = kl + torch.where(mt[:, 0], kl_t, 0.0)
-                nll = nll + torch.where(mt[:, 0], nll_t, 0.0)
-            h = _masked_step(self.rnn(torch.cat([px, pz], -1), h), h, mt)
-            outs.append(torch.cat([pz, h.to(pz.dtype)], -1))
-        return torch.stack(outs, 1), kl, nll
+                kl.append(F.pad(kl_t, (0, n - a)))
+                nll.append(F.pad(0.5 * ((x_hat.float() - x[:a, t].float()) ** 2).sum(-1), (0, n - a)))
+            h = self.rnn(torch.cat([px, pz], -1), h)
+            outs.append(F.pad(torch.cat([pz, h.to(pz.dtype)], -1), (0, 0, 0, n - a)))
+        zero = x.new_zeros(n, dtype=torch.float32)
+        kl = torch.stack(kl).sum(0)[vis.unrank] if kl else zero
+        nll = torch.stack(nll).sum(0)[vis.unrank] if nll else zero
+        out = torch.stack(outs)[:, vis.unrank] if outs else x.new_zeros(1, n, 2 * self.h_dim)
+        return out, kl, nll
 
 
 class BehaviorEncoder(nn.Module):
@@ -106,13 +138,13 @@ class BehaviorEncoder(nn.Module):
         self.gru = nn.GRUCell(2 * cfg.vrnn_hidden, cfg.d_behavior)
         self.d = cfg.d_behavior
 
-    def forward(self, feat: torch.Tensor, m: torch.Tensor, losses: bool = True):
-        """feat [N, H, X], m bool [N, H] -> O_behavior [N, D], KL [N], reconstruction NLL [N]."""
-        o, kl, nll = self.vrnn(feat, m, losses)  # [N, H, 2h]
-        h = feat.new_zeros(feat.shape[0], self.d)
-        for t in range(feat.shape[1]):
-            h = _masked_step(self.gru(o[:, t], h), h, m[:, t, None])
-        return h, kl, nll
+    def forward(self, feat: torch.Tensor, vis: Visible, losses: bool = True):
+        """feat [N, H, X] (hidden steps zero), vis: the agents' :class:`Visible` -> O_behavior [N, D], KL [N], NLL [N]."""
+        o, kl, nll = self.vrnn(vis.left(feat), vis, losses)  # [S, N, 2h]
+        g = self.gru  # the cell's weights, run over the whole sequence in one call
+        seq, _ = torch.gru(o, o.new_zeros(1, o.shape[1], self.d), (g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh),
+                           True, 1, 0.0, self.training, False, False)
+        return vis.last(seq), kl, nll
 
 
 class PositionEncoder(nn.Module):
@@ -123,15 +155,11 @@ class PositionEncoder(nn.Module):
         self.lstm = nn.LSTM(in_dim, d, num_layers=2)
         self.d = d
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-        """x [N, H, C], m bool [N, H] -> last top-layer state [N, D]; hidden steps leave it unchanged."""
-        n = x.shape[0]
-        h = c = x.new_zeros(2, n, self.d)
-        for t in range(x.shape[1]):
-            _, (h1, c1) = self.lstm(x[None, :, t], (h, c))  # one step; padding never updates
-            mt = m[None, :, t, None]  # [1, N, 1]
-            h, c = _masked_step(h1, h, mt), _masked_step(c1, c, mt)
-        return h[-1]
+    def forward(self, x: torch.Tensor, vis: Visible) -> torch.Tensor:
+        """x [N, H, C] (hidden steps zero), vis: the agents' :class:`Visible` -> the top layer's state
+        after each agent's last visible step [N, D] (hidden steps never update it)."""
+        seq, _ = self.lstm(vis.left(x).transpose(0, 1))  # [H, N, D]; steps past an agent's length unread
+        return vis.last(seq)
 
 
 EDGE_CHUNK = 1024  # edges per block of the gated messages: [1024, 2D] temporaries stay in cache
@@ -358,13 +386,14 @@ class MFTraj(nn.Module):
         hist = clean(get("hist"))  # [B, A, H, 2]
         graph = Graph(am)  # the encoders and the GCN run on the present agents only
         mn = graph.nodes(m)  # [N, H]
+        vis = Visible(mn)  # the recurrent encoders run over each agent's visible steps only
 
         # position encoder: disp || rel (relative), or hist (ablation B, absolute)
         x = hist if self.cfg.ablation == "B" else torch.cat([clean(get("disp")), clean(get("rel"))], -1)
-        nodes = [self.position(graph.nodes(x), mn)]  # [N, Dp]
+        nodes = [self.position(graph.nodes(x), vis)]  # [N, Dp]
         kl = recon = hist.new_zeros(())
         if self.behavior is not None:
-            ob, kl_n, nll_n = self.behavior(graph.nodes(clean(get("feat"))), mn, losses)
+            ob, kl_n, nll_n = self.behavior(graph.nodes(clean(get("feat"))), vis, losses)
             nodes.insert(0, ob)  # [N, Db]
             kl, recon = kl_n.mean(), nll_n.mean()  # averaged over present agents
         z = torch.cat(nodes, -1)  # z^(0) [N, D]

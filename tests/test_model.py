@@ -18,6 +18,7 @@ from mftraj.model.model import (
     ModelConfig,
     PositionEncoder,
     ResidualDecoder,
+    Visible,
     param_counts,
 )
 
@@ -166,7 +167,8 @@ def test_vrnn_kl_is_gaussian_kl_over_visible_steps(models):
     m = torch.zeros(3, 6, dtype=torch.bool)
     m[1, 0] = True
     with torch.no_grad():
-        _, kl, nll = vrnn(x, m)
+        vis = Visible(m)
+        _, kl, nll = vrnn(vis.left(x), vis)
         h = torch.zeros(3, vrnn.h_dim)  # the state before step 0
         pr, en = vrnn.prior(h), vrnn.enc(torch.cat([vrnn.phi_x(x[:, 0]), h], -1))
         p = torch.distributions.Normal(
@@ -178,6 +180,71 @@ def test_vrnn_kl_is_gaussian_kl_over_visible_steps(models):
         ref = torch.distributions.kl_divergence(q, p).sum(-1)
     torch.testing.assert_close(kl, torch.stack([kl.new_zeros(()), ref[1], kl.new_zeros(())]))
     assert nll[0] == 0 and nll[2] == 0 and nll[1] > 0
+
+
+def _stepwise_behavior(enc: BehaviorEncoder, x: torch.Tensor, m: torch.Tensor):
+    """The behavior encoder as a loop over every step, each state update masked (the code before Visible)."""
+    v = enc.vrnn
+    h, kl, nll, outs = x.new_zeros(len(x), v.h_dim), x.new_zeros(len(x)), x.new_zeros(len(x)), []
+    for t in range(x.shape[1]):
+        mt = m[:, t]
+        px = v.phi_x(x[:, t])
+        en = v.enc(torch.cat([px, h], -1))
+        q_mu, q_sd = v.enc_mean(en), F.softplus(v.enc_std(en)) + 1e-4
+        z = q_mu + q_sd * torch.randn_like(q_sd) if v.training else q_mu
+        pz, pr = v.phi_z(z), v.prior(h)
+        p_mu, p_sd = v.prior_mean(pr), F.softplus(v.prior_std(pr)) + 1e-4
+        x_hat = v.dec(torch.cat([pz, h], -1))
+        kl = kl + torch.where(mt, (torch.log(p_sd / q_sd) + (q_sd**2 + (q_mu - p_mu) ** 2) / (2 * p_sd**2) - 0.5).sum(-1), 0.0)
+        nll = nll + torch.where(mt, 0.5 * ((x_hat - x[:, t]) ** 2).sum(-1), 0.0)
+        h = torch.where(mt[:, None], v.rnn(torch.cat([px, pz], -1), h), h)
+        outs.append(torch.cat([pz, h], -1))
+    g = x.new_zeros(len(x), enc.d)
+    for t in range(x.shape[1]):
+        g = torch.where(m[:, t, None], enc.gru(outs[t], g), g)
+    return g, kl, nll
+
+
+def _stepwise_position(enc: PositionEncoder, x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    h = c = x.new_zeros(2, len(x), enc.d)
+    for t in range(x.shape[1]):
+        _, (h1, c1) = enc.lstm(x[None, :, t], (h, c))
+        mt = m[None, :, t, None]
+        h, c = torch.where(mt, h1, h), torch.where(mt, c1, c)
+    return h[-1]
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_encoders_over_visible_steps_equal_the_masked_stepwise_loops(train, monkeypatch):
+    """Visible: the encoders run over each agent's visible steps (whole-sequence GRU and LSTM calls,
+    the VRNN dropping an agent after its last one) and give the outputs, KL, NLL and gradients of
+    the loops that mask every agent's update at every step; masks with gaps, leading and trailing
+    hidden steps, agents never visible. In training the VRNN's noise is set to 0 on both sides, as
+    its draws are laid out differently."""
+    monkeypatch.setattr(torch, "randn_like", torch.zeros_like)
+    cfg = ModelConfig()
+    torch.manual_seed(3)
+    beh, pos = BehaviorEncoder(cfg).train(train), PositionEncoder(4, cfg.d_position).train(train)
+    g = torch.Generator().manual_seed(4)
+    m = torch.rand(40, H, generator=g) > 0.4
+    m[:5] = False  # never visible
+    m[5:10] = True  # always
+    m[10:15, :12] = False  # appear late, stay
+    m[15:20, 8:] = False  # leave early
+    feat = torch.randn(40, H, X, generator=g) * m[..., None]
+    xpos = torch.randn(40, H, 4, generator=g) * m[..., None]
+    vis = Visible(m)
+    got = (*beh(feat, vis), pos(xpos, vis))
+    ref = (*_stepwise_behavior(beh, feat, m), _stepwise_position(pos, xpos, m))
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    assert got[0][:5].abs().max() == 0 and got[3][:5].abs().max() == 0 and got[1][:5].abs().max() == 0
+    params = [*beh.parameters(), *pos.parameters()]
+    w = torch.randn(got[0].shape, generator=g), torch.randn(got[3].shape, generator=g)
+    grads = [torch.autograd.grad((o[0] * w[0]).sum() + o[1].sum() + o[2].sum() + (o[3] * w[1]).sum(), params)
+             for o in (got, ref)]
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_default_param_count():
