@@ -1,15 +1,22 @@
-"""Training throughput of MFTraj and the share of step time spent waiting for data.
+"""Training and inference throughput of MFTraj, and the share of step time spent waiting for data.
 
     python bench/train.py                # the real Argoverse scenarios in ../shared/data
     python bench/train.py --out OUT_DIR  # any preprocessed folder
-    python bench/train.py --quick        # fewer steps
+    python bench/train.py --quick        # fewer samples
+    python bench/train.py --old TREE     # and an older checkout's model, step by step in turn
 
-For batch 32 and 128: samples/s of full training steps (reader + forward + backward + Adam) and
-the share of each step spent in the batch reader, both batch sizes over the same training samples
-(:func:`measurement_set`), so their per-sample costs compare like with like. On a GPU the forward runs under bfloat16
-autocast, as in ``mftraj train``. The naive alternative for the data side is a per-sample gather
-with table filters (bench/loader.py); here the comparison is the model's step time against the
-reader's, the last line ``data wait share: N`` (target under 0.05).
+Training steps (reader + forward + backward + Adam) at batch 32 and 128 and inference forwards
+(eval mode, no training terms, as ``mftraj evaluate`` runs them) at batch 8 to 256, every batch
+size over the same training samples (:func:`measurement_set`), so per-sample costs compare like
+with like. On a GPU the forward runs under bfloat16 autocast, as in ``mftraj train``.
+
+``--old TREE``: the model of another checkout (a ``git worktree``; its package imported under
+another name) runs the same batches from the same initial weights, the two sides taking turns at
+every step, so a machine whose speed drifts (this project's VMs vary by 30 % from one minute to
+the next) slows both alike; each line then prints both and the ratio. The naive alternative for
+the data side is a per-sample gather with table filters (bench/loader.py); here the comparison
+is the model's step time against the reader's, the last line ``data wait share: N`` (target
+under 0.05).
 """
 
 from __future__ import annotations
@@ -66,14 +73,28 @@ def bench_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def import_old(tree: Path):
+    """The ``mftraj`` package of checkout ``tree``, imported as ``mftraj_old`` (its imports are relative)."""
+    import importlib
+    import sys
+
+    link = Path(tempfile.mkdtemp()) / "mftraj_old"
+    link.symlink_to(Path(tree).resolve())
+    sys.path.insert(0, str(link.parent))
+    return importlib.import_module("mftraj_old.model.model"), importlib.import_module("mftraj_old.config").ModelConfig
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--old", type=Path, help="an older checkout whose model runs beside this one")
+    ap.add_argument("--train-batches", default="32,128")
+    ap.add_argument("--infer-batches", default="8,32,128,256")
     args = ap.parse_args()
     from mftraj.config import ModelConfig
-    from mftraj.model.model import MFTraj
+    from mftraj.model import model as model_mod
     from mftraj.model.reader import ShardReader
     from mftraj.model.data import epoch_order
     from mftraj.model.train import to_torch
@@ -81,44 +102,72 @@ def main() -> None:
     out, dev = bench_folder(args.out), bench_device(args.device)
     amp = dev.type == "cuda"
     reader = ShardReader(out)
-    sizes = (32, 128)
-    sample, warm = measurement_set(reader, 512 if args.quick else 1536, max(sizes))
+    sides = {"this": (model_mod, ModelConfig)}
+    if args.old:
+        sides["old"] = import_old(args.old)
+    train_sizes = [int(b) for b in args.train_batches.split(",")]
+    infer_sizes = [int(b) for b in args.infer_batches.split(",")]
+    sample, warm = measurement_set(reader, 512 if args.quick else 1536, max(train_sizes + infer_sizes))
     n_agents = reader.n_agents()
     print(f"{out}: {reader.dataset}, {len(reader.indices('train'))} training samples; device {dev}"
-          f"{' (bf16 autocast)' if amp else ''}; torch threads {torch.get_num_threads()}")
+          f"{' (bf16 autocast)' if amp else ''}; torch threads {torch.get_num_threads()}"
+          + (f"; old: {args.old}" if args.old else ""))
     print(f"every batch size timed on the same {describe(reader, sample)}")
-    shares, rates = [], {}
-    for bs in sizes:
-        torch.manual_seed(0)
-        model = MFTraj(ModelConfig(future_steps=reader.protocol.future)).to(dev)
-        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-        # bucketed as in training, within the measurement set (a multiple of bs: no repeats)
-        order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
-        steps = len(sample) // bs
-        wait = total = 0.0
-        n = 0
-        for s in range(steps + 1):  # step 0 warms up and is not counted
-            t0 = time.perf_counter()
-            batch = to_torch(reader.batch(order[s * bs:(s + 1) * bs]), dev)
-            t1 = time.perf_counter()
-            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
-                out_ = model(batch)
-            loss, _ = model.loss(batch, out_)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-            t2 = time.perf_counter()
-            if s:
-                wait += t1 - t0
-                total += t2 - t0
-                n += len(batch["index"])
-        shares.append(wait / total)
-        rates[bs] = n / total
-        print(f"batch {bs:>3}: {n / total:8.1f} samples/s, {1e3 * total / steps:7.1f} ms/step, "
-              f"{1e3 * total / n:6.2f} ms/sample, data wait {100 * wait / total:.2f}% of step time")
-    print(f"per-sample cost, batch {sizes[-1]} / batch {sizes[0]}: {rates[sizes[0]] / rates[sizes[-1]]:.2f}")
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+
+    rates, shares = {}, []
+    for kind, sizes in (("train", train_sizes), ("inference", infer_sizes)):
+        for bs in sizes:
+            models, opts = {}, {}
+            for name, (mod, cfg_cls) in sides.items():
+                torch.manual_seed(0)  # the same initial weights on both sides
+                models[name] = mod.MFTraj(cfg_cls(future_steps=reader.protocol.future)).to(dev).train(kind == "train")
+                opts[name] = torch.optim.Adam(models[name].parameters(), lr=1e-3)
+            # bucketed as in training, within the measurement set (a multiple of bs: no repeats)
+            order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
+            total = dict.fromkeys(sides, 0.0)
+            wait = 0.0
+            for s in range(len(order) // bs):  # step 0 warms up and is not counted
+                t0 = time.perf_counter()
+                batch = to_torch(reader.batch(order[s * bs:(s + 1) * bs]), dev)
+                if s:
+                    wait += time.perf_counter() - t0
+                for name in (list(sides) if s % 2 else list(sides)[::-1]):  # who goes first alternates
+                    model = models[name]
+                    sync()
+                    t1 = time.perf_counter()
+                    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
+                        if kind == "train":
+                            out_ = model(batch)
+                        else:
+                            with torch.inference_mode():
+                                model(batch, losses=False)
+                    if kind == "train":
+                        loss, _ = model.loss(batch, out_)
+                        opts[name].zero_grad(set_to_none=True)
+                        loss.backward()
+                        opts[name].step()
+                    sync()
+                    if s:
+                        total[name] += time.perf_counter() - t1
+            n = len(sample)
+            rates[kind, bs] = {name: n / t for name, t in total.items()}
+            line = f"{kind:>9} batch {bs:>3}: {n / total['this']:8.1f} samples/s, {1e3 * total['this'] / n:6.2f} ms/sample"
+            if kind == "train":
+                shares.append(wait / (wait + total["this"]))
+                line += f", data wait {100 * shares[-1]:.2f}% of step time"
+            if args.old:
+                line += f"; old {n / total['old']:8.1f} samples/s: this / old {total['old'] / total['this']:.2f}"
+            print(line, flush=True)
+    for name in sides:
+        tr = {b: rates["train", b][name] for b in train_sizes}
+        inf = {b: rates["inference", b][name] for b in infer_sizes}
+        print(f"{name}: per-sample cost, training batch {max(tr)} / {min(tr)}: {tr[min(tr)] / tr[max(tr)]:.2f}; "
+              f"inference batch {max(inf)} / {min(inf)}: {inf[min(inf)] / inf[max(inf)]:.2f}; "
+              f"best inference / best training: {max(inf.values()) / max(tr.values()):.2f}")
     print(f"data wait share: {max(shares):.4f}")
 
 
