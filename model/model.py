@@ -46,6 +46,9 @@ from torch import nn
 from ..config import ABLATIONS, ModelConfig  # noqa: F401  (re-exported: the network and its config)
 
 
+ENCODER_CHUNK = 512  # agents per block of the recurrent encoders: their temporaries stay a few MB
+
+
 class Visible:
     """Each agent's visible steps moved to the front, in time order (m [N, H], the agents' step masks).
 
@@ -386,17 +389,11 @@ class MFTraj(nn.Module):
         hist = clean(get("hist"))  # [B, A, H, 2]
         graph = Graph(am)  # the encoders and the GCN run on the present agents only
         mn = graph.nodes(m)  # [N, H]
-        vis = Visible(mn)  # the recurrent encoders run over each agent's visible steps only
 
         # position encoder: disp || rel (relative), or hist (ablation B, absolute)
         x = hist if self.cfg.ablation == "B" else torch.cat([clean(get("disp")), clean(get("rel"))], -1)
-        nodes = [self.position(graph.nodes(x), vis)]  # [N, Dp]
-        kl = recon = hist.new_zeros(())
-        if self.behavior is not None:
-            ob, kl_n, nll_n = self.behavior(graph.nodes(clean(get("feat"))), vis, losses)
-            nodes.insert(0, ob)  # [N, Db]
-            kl, recon = kl_n.mean(), nll_n.mean()  # averaged over present agents
-        z = torch.cat(nodes, -1)  # z^(0) [N, D]
+        feat = None if self.behavior is None else graph.nodes(clean(get("feat")))
+        z, kl, recon = self._encode(graph.nodes(x), feat, mn, losses)  # z^(0) [N, D]
 
         if self.interaction is not None:
             # p_ij from each agent's last visible position in the target frame (= rel_i - rel_j at t)
@@ -420,6 +417,29 @@ class MFTraj(nn.Module):
         # and never moves them towards what is easy to rank
         logits = (self.score(ctx) if self.cfg.score_input == "context" else self.score(ctx, pred.detach())).float()
         return {"pred": pred, "logits": logits, "prob": torch.softmax(logits, -1), "kl": kl, "recon": recon}
+
+    def _encode(self, x: torch.Tensor, feat: torch.Tensor | None, m: torch.Tensor, losses: bool):
+        """Per agent (x [N, H, C], feat [N, H, X] or None, m [N, H]): z^(0) = O_behavior || O_position [N, D],
+        and the VRNN's KL and reconstruction averaged over the agents.
+
+        In blocks of ``ENCODER_CHUNK`` agents (the encoders read each agent alone): a batch of 128
+        Argoverse samples has ~2,000 agents, whose whole-sequence temporaries (tens of MB each) the
+        allocator would map and unmap at every step, the system time of large batches.
+        """
+        zs, kls, nlls = [], [], []
+        for s in range(0, x.shape[0], ENCODER_CHUNK):
+            vis = Visible(m[s:s + ENCODER_CHUNK])  # the recurrent encoders run over the visible steps only
+            parts = [self.position(x[s:s + ENCODER_CHUNK], vis)]  # [n, Dp]
+            if feat is not None:
+                ob, kl_n, nll_n = self.behavior(feat[s:s + ENCODER_CHUNK], vis, losses)
+                parts.insert(0, ob)  # [n, Db]
+                kls.append(kl_n)
+                nlls.append(nll_n)
+            zs.append(torch.cat(parts, -1))
+        z = torch.cat(zs) if zs else x.new_zeros(0, self.cfg.node_dim)
+        if not kls:
+            return z, x.new_zeros(()), x.new_zeros(())
+        return z, torch.cat(kls).mean(), torch.cat(nlls).mean()  # averaged over present agents
 
     def loss(self, batch: dict, out: dict) -> tuple[torch.Tensor, dict]:
         """Masked smooth-L1 on the future + kl_weight * kl + recon_weight * recon; K > 1: winner takes all.

@@ -247,6 +247,20 @@ def test_encoders_over_visible_steps_equal_the_masked_stepwise_loops(train, monk
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("ab", ["F", "A"])
+def test_encoders_in_blocks_of_agents_change_nothing(models, ab, monkeypatch):
+    """ENCODER_CHUNK: the encoders in blocks of 3 agents give the predictions, KL and reconstruction of one block."""
+    import mftraj.model.model as mm
+
+    model, batch = models[ab], make_batch(b=4, a=5, drop=0.3)
+    with torch.no_grad():
+        whole = model(batch)
+        monkeypatch.setattr(mm, "ENCODER_CHUNK", 3)
+        blocks = model(batch)
+    for key in ("pred", "kl", "recon"):
+        torch.testing.assert_close(blocks[key], whole[key], rtol=0, atol=1e-6)
+
+
 def test_default_param_count():
     counts = param_counts(build())
     assert abs(counts["total"] - 1_961_000) <= 0.05 * 1_961_000, counts
