@@ -10,7 +10,8 @@ Each size is one ``full``-preset recording (``mftraj synth ngsim RAW --preset fu
 with the defaults, with a short training run of a narrow model (``--width``; inference is most of
 evaluate's time and grows with the width) so that evaluate has a checkpoint to score. Then
 ``python -m mftraj.cli evaluate OUT --run bench --split test`` runs as a child process: its wall
-time, its peak RSS (``ru_maxrss`` of the child from ``wait4``, which is exact, not sampled), and
+time, its CPU time and the system share of it (page faults of the allocator show there), its peak
+RSS (``ru_maxrss`` of the child from ``wait4``, which is exact, not sampled), and
 the test samples it scored per second (every predictor: the model and the three baselines; the
 wall time includes start-up, the linear fits over the training split and the bootstraps).
 Peak RSS should not grow with the recording: compare the sizes. With ``--old``, the older
@@ -75,7 +76,7 @@ def evaluate(out: Path, pythonpath: str | None, name: str) -> dict:
     if os.waitstatus_to_exitcode(status):
         sys.exit(f"{' '.join(cmd)} failed; see {out / f'{name}.log'}")
     m = json.loads((out / "eval" / name / "metrics.json").read_text())
-    return {"wall_s": wall, "peak_rss": ru.ru_maxrss * 1024, "cpu_s": ru.ru_utime + ru.ru_stime,
+    return {"wall_s": wall, "peak_rss": ru.ru_maxrss * 1024, "cpu_s": ru.ru_utime + ru.ru_stime, "sys_s": ru.ru_stime,
             "n": m["n_samples"], "minFDE": m["minFDE"], "vs_linear": m["vs_linear_minFDE"]["ci95"]}
 
 
@@ -99,10 +100,11 @@ def main() -> None:
             rows.append((f"{d:g} s, older checkout", evaluate(out, args.old, "bench-old")))
             print(rows[-1], flush=True)
     print(f"\nmftraj evaluate --run (width {args.width}) on one generated full-scale NGSIM recording, test split:")
-    print(f"  {'recording':<26} {'test samples':>12} {'wall s':>8} {'CPU s':>8} {'samples/s':>10} {'peak RSS':>10}  "
+    print(f"  {'recording':<26} {'test samples':>12} {'wall s':>8} {'CPU s':>8} {'system':>7} {'samples/s':>10} {'peak RSS':>10}  "
           "minFDE, linear edge 95 % interval")
     for label, r in rows:
-        print(f"  {label:<26} {r['n']:>12,} {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} {r['n'] / r['wall_s']:>10.1f} "
+        print(f"  {label:<26} {r['n']:>12,} {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} {100 * r['sys_s'] / r['cpu_s']:>6.1f}% "
+              f"{r['n'] / r['wall_s']:>10.1f} "
               f"{r['peak_rss'] / 2**30:>8.2f} GB  {r['minFDE']:.3f} m, [{r['vs_linear'][0]:+.3f}, {r['vs_linear'][1]:+.3f}]")
 
 
