@@ -231,7 +231,7 @@ def main() -> None:
     for kind in sizes:
         for bs in sizes[kind]:
             torch.manual_seed(0)
-            model = MFTraj(ModelConfig(future_steps=reader.protocol.future)).to(dev)
+            model = MFTraj(ModelConfig(future_steps=reader.protocol.future, history_steps=reader.protocol.history)).to(dev)
             # bucketed as in training, within the set (a multiple of every batch size: no repeats)
             order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
             r = profile(model, reader, order, bs, dev, train=kind == "train", flop_batch=flop_batch)

@@ -124,7 +124,8 @@ def main() -> None:
             models, opts = {}, {}
             for name, (mod, cfg_cls) in sides.items():
                 torch.manual_seed(0)  # the same initial weights on both sides
-                models[name] = mod.MFTraj(cfg_cls(future_steps=reader.protocol.future)).to(dev).train(kind == "train")
+                cfg = cfg_cls(future_steps=reader.protocol.future, history_steps=reader.protocol.history)
+                models[name] = mod.MFTraj(cfg).to(dev).train(kind == "train")
                 opts[name] = torch.optim.Adam(models[name].parameters(), lr=1e-3)
             # bucketed as in training, within the measurement set (a multiple of bs: no repeats)
             order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
