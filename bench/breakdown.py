@@ -12,8 +12,8 @@ of the forward, the loss, the backward and the optimizer; the process's user and
 over the measured steps and its peak RSS; the FLOPs per sample (``torch.utils.flop_counter``)
 and the achieved FLOP/s against this machine's dense float32 matmul FLOP/s, measured here, so the
 gap to the machine's limit is a printed number. Every batch size, training and inference, runs over
-the same training samples (``bench/train.py``'s ``measurement_set``). Inference is the eval-mode forward without the
-training terms (``losses=False``), as ``mftraj evaluate`` and ``predict`` run it.
+the same training samples (``bench/train.py``'s ``measurement_set``). Inference is the eval-mode
+forward without the training terms (``losses=False``), as ``mftraj evaluate`` and ``predict`` run it.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 import torch
 
 MODULES = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "score")
@@ -209,11 +210,10 @@ def main() -> None:
     ap.add_argument("--train-batches", default="32,128")
     ap.add_argument("--infer-batches", default="8,32,128,256")
     args = ap.parse_args()
-    from mftraj.config import ModelConfig
     from mftraj.model.data import epoch_order
     from mftraj.model.model import MFTraj
     from mftraj.model.reader import ShardReader
-    import numpy as np
+    from mftraj.model.train import fitted_model_config
     from train import bench_device, bench_folder, describe, measurement_set  # bench/train.py's choices
 
     out, dev = bench_folder(args.out), bench_device(args.device)
@@ -231,7 +231,7 @@ def main() -> None:
     for kind in sizes:
         for bs in sizes[kind]:
             torch.manual_seed(0)
-            model = MFTraj(ModelConfig(future_steps=reader.protocol.future, history_steps=reader.protocol.history)).to(dev)
+            model = MFTraj(fitted_model_config(None, reader)).to(dev)
             # bucketed as in training, within the set (a multiple of every batch size: no repeats)
             order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
             r = profile(model, reader, order, bs, dev, train=kind == "train", flop_batch=flop_batch)

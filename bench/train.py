@@ -81,7 +81,7 @@ def import_old(tree: Path):
     link = Path(tempfile.mkdtemp()) / "mftraj_old"
     link.symlink_to(Path(tree).resolve())
     sys.path.insert(0, str(link.parent))
-    return importlib.import_module("mftraj_old.model.model"), importlib.import_module("mftraj_old.config").ModelConfig
+    return importlib.import_module("mftraj_old.model.model"), importlib.import_module("mftraj_old.model.train")
 
 
 def main() -> None:
@@ -93,8 +93,8 @@ def main() -> None:
     ap.add_argument("--train-batches", default="32,128")
     ap.add_argument("--infer-batches", default="8,32,128,256")
     args = ap.parse_args()
-    from mftraj.config import ModelConfig
     from mftraj.model import model as model_mod
+    from mftraj.model import train as train_mod
     from mftraj.model.reader import ShardReader
     from mftraj.model.data import epoch_order
     from mftraj.model.train import to_torch
@@ -102,7 +102,7 @@ def main() -> None:
     out, dev = bench_folder(args.out), bench_device(args.device)
     amp = dev.type == "cuda"
     reader = ShardReader(out)
-    sides = {"this": (model_mod, ModelConfig)}
+    sides = {"this": (model_mod, train_mod)}
     if args.old:
         sides["old"] = import_old(args.old)
     train_sizes = [int(b) for b in args.train_batches.split(",")]
@@ -122,11 +122,11 @@ def main() -> None:
     for kind, sizes in (("train", train_sizes), ("inference", infer_sizes)):
         for bs in sizes:
             models, opts = {}, {}
-            for name, (mod, cfg_cls) in sides.items():
+            for name, (mod, train) in sides.items():
                 torch.manual_seed(0)  # the same initial weights on both sides
-                cfg = cfg_cls(future_steps=reader.protocol.future, history_steps=reader.protocol.history)
-                models[name] = mod.MFTraj(cfg).to(dev).train(kind == "train")
-                opts[name] = torch.optim.Adam(models[name].parameters(), lr=1e-3)
+                models[name] = mod.MFTraj(train.fitted_model_config(None, reader)).to(dev).train(kind == "train")
+                if kind == "train":
+                    opts[name] = torch.optim.Adam(models[name].parameters(), lr=1e-3)
             # bucketed as in training, within the measurement set (a multiple of bs: no repeats)
             order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
             total = dict.fromkeys(sides, 0.0)
