@@ -21,7 +21,9 @@ wall time, the CPU seconds of its process tree (user + system, from psutil) and 
 the tree's summed RSS (sampled every 0.1 s) are printed with the bytes on disk per stage.
 Then, on the largest Argoverse folder: the first build of the reader arrays, training steps at
 batch 32 (reader + forward + backward + Adam, the trainer's step) with the RSS before and after,
-and inference (``model_predictor`` at ``evaluate``'s batch of 256) on the validation samples.
+and inference (``model_predictor`` at ``evaluate``'s batch of 256) on the samples those timed
+steps trained on, so the inference / training ratio compares like with like (a sample costs what
+its agents cost, and the bucketed steps hold samples of one size).
 The machine may be shared: CPU seconds beside wall seconds tell waiting from working.
 The last two lines project the full datasets from the largest size's time per unit.
 """
@@ -154,11 +156,10 @@ TRAIN_SCRIPT = r"""
 import json, sys, time, resource
 import numpy as np, psutil, torch
 from pathlib import Path
-from mftraj.config import ModelConfig
 from mftraj.model.model import MFTraj
 from mftraj.model.reader import ShardReader
 from mftraj.model.data import epoch_order
-from mftraj.model.train import model_predictor, to_torch
+from mftraj.model.train import fitted_model_config, model_predictor, to_torch
 
 out, steps, n_inf = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 me = psutil.Process()
@@ -168,7 +169,7 @@ build = time.perf_counter() - t0; build_cpu = time.process_time() - c0
 idx = reader.indices("train")
 n_agents = reader.n_agents()
 torch.manual_seed(0)
-model = MFTraj(ModelConfig(future_steps=reader.protocol.future))
+model = MFTraj(fitted_model_config(None, reader))
 opt = torch.optim.Adam(model.parameters(), lr=1e-3)
 bs = 32
 order = epoch_order(idx, n_agents[idx], bs, seed=0, epoch=0)
@@ -185,17 +186,18 @@ for s in range(steps + 1):  # step 0 warms up
     rss.append((mi.rss, mi.rss - mi.shared))  # all resident pages; those not backed by a file (heap)
 marks = sorted({1, len(rss) // 4, len(rss) // 2, 3 * len(rss) // 4, len(rss)} - {0})
 pred = model_predictor(model, torch.device("cpu"))
-val = reader.indices("val")[:n_inf]
-pred({k: v for k, v in reader.batch(val[:32]).items() if k not in ("fut", "fut_mask")})  # warm-up
+seen = order[bs:(steps + 1) * bs][:n_inf]  # the samples of the timed training steps
+pred({k: v for k, v in reader.batch(order[:32]).items() if k not in ("fut", "fut_mask")})  # warm-up
 t = time.perf_counter(); c = time.process_time(); m = 0
-for b in reader.batches(val, 256):
+for b in reader.batches(seen, 256):
     pred({k: v for k, v in b.items() if k not in ("fut", "fut_mask")}); m += len(b["index"])
 inf = time.perf_counter() - t; inf_cpu = time.process_time() - c
 print(json.dumps({"samples": reader.n_samples, "train_samples": len(idx), "build_s": build, "build_cpu_s": build_cpu,
                   "train_sps": n / total, "steps": steps, "rss_first_mb": rss[0][0] / 2**20, "rss_last_mb": rss[-1][0] / 2**20,
                   "rss_max_mb": max(r for r, _ in rss) / 2**20, "anon_first_mb": rss[0][1] / 2**20,
                   "anon_last_mb": rss[-1][1] / 2**20,
-                  "anon_at_mb": {m - 1: rss[m - 1][1] / 2**20 for m in marks}, "infer_sps": m / inf, "infer_n": m, "infer_cpu_per_wall": inf_cpu / inf,
+                  "anon_at_mb": {m - 1: rss[m - 1][1] / 2**20 for m in marks}, "infer_sps": m / inf, "infer_n": m,
+                  "agents_per_sample": float(n_agents[seen].mean()), "infer_cpu_per_wall": inf_cpu / inf,
                   "torch_threads": torch.get_num_threads(),
                   "reader_bytes": sum(p.stat().st_size for p in (out / "reader").rglob("*") if p.is_file())}))
 """
@@ -288,7 +290,8 @@ def main() -> None:
     print(f"the same on {sizes[0]} scenarios: RSS {tr0['rss_first_mb']:.0f} -> {tr0['rss_last_mb']:.0f} MB, "
           f"not file-backed {tr0['anon_first_mb']:.0f} -> {tr0['anon_last_mb']:.0f} MB; heap after the last step, "
           f"largest vs smallest folder: {100 * (tr['anon_last_mb'] / tr0['anon_last_mb'] - 1):+.1f} %")
-    print(f"inference (batch 256, {tr['infer_n']} samples): {tr['infer_sps']:.1f} samples/s = "
+    print(f"inference (batch 256, the {tr['infer_n']} samples of the timed training steps, "
+          f"{tr['agents_per_sample']:.1f} agents each): {tr['infer_sps']:.1f} samples/s = "
           f"{tr['infer_sps'] / tr['train_sps']:.1f}x training (target >= 3x)")
     # Projection from the largest size: wall time per scenario on this machine as it was loaded,
     # and the CPU-bound bound (CPU seconds spread over every core) for an idle machine.
