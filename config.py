@@ -365,13 +365,18 @@ class ModelConfig:
     winner: Literal["ade", "fde"] = option("ade", "K > 1: the mode the regression trains, the closest by ade (mean "
                                                   "L2 error over the future) or fde (L2 error at its last step)",
                                            absent="ade")
-    score_target: Literal["winner", "soft"] = option(
-        "winner", "K > 1: the score head's target, the winner's index or soft: softmax(-distance / "
-                  "score-temperature) over the modes, the distance by --winner", absent="winner")
+    score_target: Literal["winner", "soft", "mixture"] = option(
+        "winner", "K > 1: the score head's target, the winner's index, soft: softmax(-distance / "
+                  "score-temperature) over the modes, the distance by --winner, or mixture: the likelihood "
+                  "of the true final point under the modes as a Laplace mixture with learned scales "
+                  "(the trajectories detached)", absent="winner")
     score_temperature: float = option(1.0, "K > 1: temperature of the soft score target", unit="m", gt=0, absent=1.0)
     score_input: Literal["context", "modes"] = option(
         "context", "K > 1: what the score head reads, the target's context or, per mode, the context and the "
                    "mode's trajectory (without gradient)", absent="context")
+    scale_grad: bool = option(
+        False, "K > 1, score-target mixture: let the likelihood's pull on the Laplace scales reach the "
+               "context the decoder reads (off: the scale head reads it without gradient)", absent=False)
     top_weight: float = option(
         0.0, "K > 1: weight of a second regression term on the most probable mode (the argmax of the "
              "scores, chosen without gradient): the trajectory the single-guess metrics score", ge=0, absent=0.0)
@@ -393,6 +398,8 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.scale_grad and self.score_target != "mixture":
+            raise ConfigError("model: --scale-grad is a switch of --score-target mixture (the only target with scales)")
         if self.node_dim % self.n_heads or self.node_dim % self.gn_groups:
             raise ConfigError(f"model: node width {self.node_dim} must divide by n_heads and gn_groups")
 

@@ -13,7 +13,9 @@ Usage::
 
 With ``n_modes`` K > 1 the decoder gives K trajectories and a score head (an MLP on the target's
 context, or with ``score_input="modes"`` on the context and each mode's trajectory without gradient;
-softmax over K) their probabilities; the loss is winner-takes-all (``docs/samples.md``).
+softmax over K) their probabilities; the loss is winner-takes-all (``docs/samples.md``). With
+``score_target="mixture"`` a third head gives each mode's final point a Laplace scale (``scale``), and
+the scores are trained by that mixture's likelihood of the true final point instead of a cross-entropy.
 K = 1 builds no score head, so its parameters, their creation order (the RNG draws) and its loss
 are those of the single-trajectory network; its ``prob`` is a constant 1.
 
@@ -47,6 +49,7 @@ from ..config import ABLATIONS, ModelConfig  # noqa: F401  (re-exported: the net
 
 
 ENCODER_CHUNK = 512  # agents per block of the recurrent encoders: their temporaries stay a few MB
+MIN_SCALE = 0.01  # m, the floor of a mode's Laplace scale (score_target "mixture"): a finite likelihood
 
 
 class Visible:
@@ -372,6 +375,9 @@ class MFTraj(nn.Module):
         if cfg.n_modes > 1:
             self.score = (nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.n_modes))
                           if cfg.score_input == "context" else ModeScorer(d, cfg.future_steps))
+        # score_target "mixture": each mode's final point is a Laplace distribution whose scale this
+        # head gives (x and y); created after the score head, so no other module's initial weights move
+        self.scale = nn.Linear(d, cfg.n_modes * 2) if cfg.n_modes > 1 and cfg.score_target == "mixture" else None
 
     def forward(self, batch: dict, losses: bool = True) -> dict:
         """batch of tensors (``fut`` never read) -> {"pred" [B, K, F, 2], "kl" [], "recon" []}.
@@ -416,7 +422,14 @@ class MFTraj(nn.Module):
         # "modes": the head reads the trajectories without gradient, so the score loss ranks the modes
         # and never moves them towards what is easy to rank
         logits = (self.score(ctx) if self.cfg.score_input == "context" else self.score(ctx, pred.detach())).float()
-        return {"pred": pred, "logits": logits, "prob": torch.softmax(logits, -1), "kl": kl, "recon": recon}
+        out = {"pred": pred, "logits": logits, "prob": torch.softmax(logits, -1), "kl": kl, "recon": recon}
+        if self.scale is not None:  # [B, K, 2] in metres, at least 1 cm
+            # by default from the context without gradient: the likelihood's pull on the scales
+            # (1/b - |y - mu|/b^2, in metres) reshapes the context the decoder reads; measured on
+            # Argoverse 1 it then ranks the modes better and spreads them worse (docs/samples.md)
+            src = ctx if self.cfg.scale_grad else ctx.detach()
+            out["scale"] = F.softplus(self.scale(src).float()).view(b, -1, 2) + MIN_SCALE
+        return out
 
     def _encode(self, x: torch.Tensor, feat: torch.Tensor | None, m: torch.Tensor, losses: bool):
         """Per agent (x [N, H, C], feat [N, H, X] or None, m [N, H]): z^(0) = O_behavior || O_position [N, D],
@@ -449,8 +462,12 @@ class MFTraj(nn.Module):
         observed one), and ``score_weight`` times the cross-entropy of the score head is added (over
         the samples with at least one observed future step), toward the winner's index
         (``score_target`` ``winner``) or toward softmax(-distance / ``score_temperature``) over the
-        modes (``soft``, HiVT's target), the distance being the winner's criterion; with ``top_weight``
-        > 0, that weight times the same smooth-L1 on the most probable mode (argmax of the logits).
+        modes (``soft``, HiVT's target), the distance being the winner's criterion; or (``mixture``)
+        the score term is instead the negative log-likelihood of the true final observed point under
+        the K modes as a mixture of Laplace distributions, weights softmax(logits), centres the modes'
+        points there without gradient, scales ``out["scale"]`` (:func:`mixture_nll`; QCNet's score
+        loss); with ``top_weight`` > 0, that weight times the same smooth-L1 on the most probable mode
+        (argmax of the logits).
         """
         pred = out["pred"].float()  # [B, K, F, 2]
         fm = torch.as_tensor(batch["fut_mask"], device=pred.device).bool()  # [B, F]
@@ -468,10 +485,13 @@ class MFTraj(nn.Module):
                 best = dist.argmin(-1)  # [B]
                 target = best if self.cfg.score_target == "winner" else torch.softmax(
                     -dist / self.cfg.score_temperature, -1)
-            pred = pred[rows, best]  # [B, F, 2]
             seen = fm.any(-1).float()  # samples without an observed future teach no mode
-            ce = F.cross_entropy(out["logits"].float(), target, reduction="none")
-            parts["score"] = (ce * seen).sum() / seen.sum().clamp(min=1)
+            if self.cfg.score_target == "mixture":
+                per = mixture_nll(pred.detach(), out["scale"], out["logits"].float(), fut, fm)
+            else:
+                per = F.cross_entropy(out["logits"].float(), target, reduction="none")
+            parts["score"] = (per * seen).sum() / seen.sum().clamp(min=1)
+            pred = pred[rows, best]  # [B, F, 2]
         else:
             pred = pred[:, 0]
         traj = _masked_smooth_l1(pred, fut, fm)
@@ -491,6 +511,27 @@ def _masked_smooth_l1(pred: torch.Tensor, fut: torch.Tensor, fm: torch.Tensor) -
     return (err * fm).sum() / fm.sum().clamp(min=1)
 
 
+def _last_observed(fm: torch.Tensor) -> torch.Tensor:
+    """fm bool [B, F] -> the index of each sample's last observed future step [B] (0 where none is)."""
+    return torch.where(fm, torch.arange(fm.shape[1], device=fm.device), 0).amax(-1)
+
+
+def mixture_nll(pred: torch.Tensor, scale: torch.Tensor, logits: torch.Tensor, fut: torch.Tensor,
+                fm: torch.Tensor) -> torch.Tensor:
+    """-log sum_k p_k prod_c Laplace(y_c; mu_kc, b_kc) per sample [B], at the last observed future step.
+
+    pred [B, K, F, 2] (mu: each mode's point at that step), scale [B, K, 2] (b), logits [B, K]
+    (p = softmax), fut [B, F, 2] (y), fm bool [B, F]. The final point is what minFDE and
+    brier-minFDE score; a sample with no observed step gets a value that the caller masks out.
+    """
+    b, k = logits.shape
+    last = _last_observed(fm)
+    mu = pred.gather(2, last[:, None, None, None].expand(b, k, 1, 2))[:, :, 0]  # [B, K, 2]
+    y = fut.gather(1, last[:, None, None].expand(b, 1, 2))  # [B, 1, 2]
+    log_lap = (-torch.log(2 * scale) - (y - mu).abs() / scale).sum(-1)  # [B, K]
+    return -torch.logsumexp(torch.log_softmax(logits, -1) + log_lap, -1)
+
+
 def mode_distance(pred: torch.Tensor, fut: torch.Tensor, fm: torch.Tensor, criterion: str) -> torch.Tensor:
     """pred [B, K, F, 2], fut [B, F, 2], fm bool [B, F] -> each mode's distance to the truth [B, K].
 
@@ -501,13 +542,13 @@ def mode_distance(pred: torch.Tensor, fut: torch.Tensor, fm: torch.Tensor, crite
     l2 = (pred - fut[:, None]).norm(dim=-1) * fm[:, None]  # [B, K, F]
     if criterion == "ade":
         return l2.sum(-1) / fm.sum(-1, keepdim=True).clamp(min=1)
-    last = torch.where(fm, torch.arange(fm.shape[1], device=fm.device), 0).amax(-1)  # [B]
+    last = _last_observed(fm)  # [B]
     return l2.gather(2, last[:, None, None].expand(-1, l2.shape[1], 1))[..., 0]
 
 
 def param_counts(model: MFTraj) -> dict[str, int]:
     """Trainable parameters per top-level module (0 where ablated) and ``"total"``."""
-    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "score")
+    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "score", "scale")
     counts = {
         n: sum(p.numel() for p in getattr(model, n).parameters()) if getattr(model, n) is not None else 0
         for n in names

@@ -19,6 +19,7 @@ from mftraj.model.model import (
     PositionEncoder,
     ResidualDecoder,
     Visible,
+    MIN_SCALE,
     param_counts,
 )
 
@@ -417,6 +418,78 @@ def test_soft_score_target_is_softmax_of_minus_the_distance():
     torch.testing.assert_close(loss, 30 * 0.5 * 0.5**2 / 50 + ce)
 
 
+def test_mixture_score_target_is_the_laplace_mixture_likelihood_of_the_final_point():
+    """score_target mixture: the score term is -log sum_k p_k Lap(y; mu_k, b_k) at each sample's last
+    observed step, written out by hand here (sample 0's step 19: modes 3, 0.5 and 0 m off in x and
+    0 in y; sample 1's step 29: 3 and 0.5 m off in x, 10 m in x and y), p = softmax(logits)."""
+    model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, score_target="mixture")
+    batch = make_batch(b=2, a=2)
+    pred, zero = _final_step_off_modes(batch), torch.zeros(())
+    logits = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, -1.0]])
+    scale = torch.tensor([[[1.0, 2.0], [0.5, 0.5], [4.0, 1.0]], [[1.0, 1.0], [2.0, 3.0], [0.5, 8.0]]])
+    off = torch.tensor([[[3.0, 0.0], [0.5, 0.0], [0.0, 0.0]], [[3.0, 0.0], [0.5, 0.0], [10.0, 10.0]]])
+    lik = (torch.exp(-off / scale) / (2 * scale)).prod(-1)  # [B, K]
+    nll = -torch.log((torch.softmax(logits, -1) * lik).sum(-1))
+    loss, parts = model.loss(batch, {"pred": pred, "logits": logits, "scale": scale, "kl": zero, "recon": zero})
+    torch.testing.assert_close(parts["score"], nll.mean())
+    torch.testing.assert_close(loss, 2.5 / 50 + nll.mean())  # the ade winner's smooth-L1, as for the other targets
+    none = dict(batch, fut_mask=batch["fut_mask"].clone())  # no observed step: the sample teaches no score
+    none["fut_mask"][0] = False
+    _, p2 = model.loss(none, {"pred": pred, "logits": logits, "scale": scale, "kl": zero, "recon": zero})
+    torch.testing.assert_close(p2["score"], nll[1])
+
+
+def test_mixture_score_loss_ranks_the_modes_and_never_moves_them():
+    """The mixture term raises the logit of the mode nearest the truth and lowers the far one's, and
+    leaves the trajectories' gradient as it is without it (their centres are detached); its scales
+    shrink toward the error of a near mode."""
+    batch = make_batch(b=2, a=2)
+    fut, zero = batch["fut"], torch.zeros(())
+    grads = []
+    for w in (0.0, 1.0):
+        model = build(n_modes=2, kl_weight=0.0, recon_weight=0.0, score_target="mixture", score_weight=w)
+        pred = torch.stack([fut + 0.1, fut + 5.0], 1).requires_grad_()
+        logits = torch.zeros(2, 2, requires_grad=True)
+        scale = torch.full((2, 2, 2), 2.0, requires_grad=True)
+        loss, _ = model.loss(batch, {"pred": pred, "logits": logits, "scale": scale, "kl": zero, "recon": zero})
+        loss.backward()
+        grads.append(pred.grad)
+    assert (logits.grad[:, 0] < 0).all() and (logits.grad[:, 1] > 0).all()  # descent raises mode 0
+    assert (scale.grad[:, 0] > 0).all()  # the near mode's 2 m scale is too wide for a 0.1 m error
+    torch.testing.assert_close(grads[0], grads[1])
+
+
+def test_mixture_score_target_builds_a_scale_head_and_round_trips():
+    """Only score_target mixture (K > 1) builds the scale head, created last: a default K = 6 model
+    draws the same weights as before it existed. Its scales are at least MIN_SCALE, its gradient
+    reaches no other module unless scale_grad, and a checkpoint rebuilds the same outputs."""
+    assert build(n_modes=6).scale is None and build().scale is None
+    with pytest.raises(ValueError, match="scale-grad"):
+        ModelConfig(n_modes=6, scale_grad=True)  # a switch of the mixture target only, never silently ignored
+    plain, mixed = build(n_modes=6), build(n_modes=6, score_target="mixture")
+    for (n, p), (n2, p2) in zip(plain.named_parameters(), mixed.named_parameters()):
+        assert n == n2 and torch.equal(p, p2)
+    assert param_counts(mixed)["scale"] == (mixed.cfg.node_dim + 1) * 12 and param_counts(plain)["scale"] == 0
+    batch = make_batch(b=3, a=4)
+    mixed.eval()
+    with torch.no_grad():
+        out = mixed(batch, losses=False)
+    assert out["scale"].shape == (3, 6, 2) and (out["scale"] >= MIN_SCALE).all()
+    mixed.train()
+    mixed(batch)["scale"].sum().backward()  # the scale head reads the context without gradient
+    assert all((p.grad is None) != n.startswith("scale.") for n, p in mixed.named_parameters())
+    mixed.zero_grad(set_to_none=True)
+    mixed.eval()
+    through = build(n_modes=6, score_target="mixture", scale_grad=True).train()
+    through(batch)["scale"].sum().backward()  # scale_grad: it reaches the encoder, never the decoder
+    grads = {n: p.grad for n, p in through.named_parameters()}
+    assert grads["linformer.q.weight"].abs().sum() > 0 and grads["decoder.proj.weight"] is None
+    back = build(seed=5, **dataclasses.asdict(mixed.cfg)).eval()
+    back.load_state_dict(mixed.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(back(batch, losses=False)["scale"], out["scale"], rtol=0, atol=0)
+
+
 def test_top_weight_regresses_the_most_probable_mode():
     """top_weight w: w times the smooth-L1 of the argmax-logit mode is added. Logits pick mode 0 in
     sample 0 (3 m off at its last observed step: 2.5) and mode 1 in sample 1 (0.5 m off at 30 steps:
@@ -691,10 +764,10 @@ def test_a_run_recorded_before_the_loss_options_rebuilds_the_loss_it_trained():
     from mftraj.config import from_dict, to_dict
 
     record = {k: v for k, v in to_dict(ModelConfig(n_modes=6)).items()
-              if k not in ("winner", "score_target", "score_temperature", "score_input", "top_weight")}
+              if k not in ("winner", "score_target", "score_temperature", "score_input", "top_weight", "scale_grad")}
     old = from_dict(ModelConfig, record)
-    assert (old.winner, old.score_target, old.score_temperature, old.score_input, old.top_weight) == (
-        "ade", "winner", 1.0, "context", 0.0)
+    assert (old.winner, old.score_target, old.score_temperature, old.score_input, old.top_weight,
+            old.scale_grad) == ("ade", "winner", 1.0, "context", 0.0, False)
     fresh = from_dict(ModelConfig, {"n_modes": 6}, strict=True)
     default = ModelConfig(n_modes=6)
     assert (fresh.winner, fresh.score_target, fresh.score_temperature, fresh.score_input) == (
