@@ -425,8 +425,8 @@ class MFTraj(nn.Module):
         out = {"pred": pred, "logits": logits, "prob": torch.softmax(logits, -1), "kl": kl, "recon": recon}
         if self.scale is not None:  # [B, K, 2] in metres, at least 1 cm
             # by default from the context without gradient: the likelihood's pull on the scales
-            # (1/b - |y - mu|/b^2, in metres) reshapes the context the decoder reads; measured on
-            # Argoverse 1 it then ranks the modes better and spreads them worse (docs/samples.md)
+            # (1/b - |y - mu|/b^2, in metres) would also reshape the context the decoder reads; on
+            # Argoverse 1 either form measured within the seeds' spread (docs/samples.md)
             src = ctx if self.cfg.scale_grad else ctx.detach()
             out["scale"] = F.softplus(self.scale(src).float()).view(b, -1, 2) + MIN_SCALE
         return out
