@@ -380,6 +380,9 @@ class ModelConfig:
     top_weight: float = option(
         0.0, "K > 1: weight of a second regression term on the most probable mode (the argmax of the "
              "scores, chosen without gradient): the trajectory the single-guess metrics score", ge=0, absent=0.0)
+    anchor_weight: float = option(
+        0.0, "K > 1: weight of a regression of mode 0 on every sample, besides the winner's: an anchor mode "
+             "trained as the K = 1 model is, toward the central future", ge=0, absent=0.0)
     d_behavior: int = option(128, "width of O_behavior (the GRU after the VRNN)", cli=False)
     d_position: int = option(128, "width of O_position (the two-layer LSTM)", cli=False)
     vrnn_hidden: int = option(96, "VRNN recurrent state h_t and feature/latent embeddings", cli=False)
@@ -400,6 +403,10 @@ class ModelConfig:
         check_fields(self)
         if self.scale_grad and self.score_target != "mixture":
             raise ConfigError("model: --scale-grad is a switch of --score-target mixture (the only target with scales)")
+        if self.n_modes == 1 and self.anchor_weight:
+            # K = 1's one mode is the anchor already: recorded as 0, so a K = 1 run's record (what
+            # `mftraj run` and --resume compare) does not depend on an option it never reads
+            object.__setattr__(self, "anchor_weight", 0.0)
         if self.node_dim % self.n_heads or self.node_dim % self.gn_groups:
             raise ConfigError(f"model: node width {self.node_dim} must divide by n_heads and gn_groups")
 

@@ -467,7 +467,8 @@ class MFTraj(nn.Module):
         the K modes as a mixture of Laplace distributions, weights softmax(logits), centres the modes'
         points there without gradient, scales ``out["scale"]`` (:func:`mixture_nll`; QCNet's score
         loss); with ``top_weight`` > 0, that weight times the same smooth-L1 on the most probable mode
-        (argmax of the logits).
+        (argmax of the logits); with ``anchor_weight`` > 0, that weight times it on mode 0 of every
+        sample (the anchor, trained as K = 1's one mode is).
         """
         pred = out["pred"].float()  # [B, K, F, 2]
         fm = torch.as_tensor(batch["fut_mask"], device=pred.device).bool()  # [B, F]
@@ -480,6 +481,10 @@ class MFTraj(nn.Module):
                 # the winner alone trains the mode most often closest; the single-guess metrics score the
                 # most probable one, so that mode is also regressed on every sample where it is chosen
                 parts["top"] = _masked_smooth_l1(pred[rows, out["logits"].detach().argmax(-1)], fut, fm)
+            if self.cfg.anchor_weight > 0:
+                # every sample regresses mode 0, as K = 1 regresses its one mode: a central future
+                # among the specialised winners, for the score head to pick where it cannot tell them apart
+                parts["anchor"] = _masked_smooth_l1(pred[:, 0], fut, fm)
             with torch.no_grad():  # the choice of the winner and the soft target are not differentiated
                 dist = mode_distance(pred, fut, fm, self.cfg.winner)  # [B, K]
                 best = dist.argmin(-1)  # [B]
@@ -500,6 +505,8 @@ class MFTraj(nn.Module):
             loss = loss + self.cfg.score_weight * parts["score"]
         if "top" in parts:
             loss = loss + self.cfg.top_weight * parts["top"]
+        if "anchor" in parts:
+            loss = loss + self.cfg.anchor_weight * parts["anchor"]
         parts = {"traj": traj.detach(), "kl": out["kl"].detach(), "recon": out["recon"].detach(),
                  **{n: v.detach() for n, v in parts.items()}}
         return loss, parts

@@ -513,6 +513,31 @@ def test_top_weight_regresses_the_most_probable_mode():
     torch.testing.assert_close(grads[0], grads[1])
 
 
+def test_anchor_weight_regresses_mode_0_on_every_sample():
+    """anchor_weight w: w times the smooth-L1 of mode 0 on every sample is added, winner or not. Mode 0
+    is 3 m off at one observed step of each sample (2.5 each, over 20 + 30 observed steps); the ade
+    winners stay modes 2 and 0. So mode 0 of sample 0, no winner there, is trained only by the anchor.
+    At K = 1, whose one mode is the anchor already, the weight is recorded as 0 (a K = 1 record never
+    depends on it)."""
+    batch = make_batch(b=2, a=2)
+    base, zero = _final_step_off_modes(batch), torch.zeros(())
+    logits = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, -1.0]])
+    ce = (-torch.log_softmax(logits[0], 0)[2] - torch.log_softmax(logits[1], 0)[0]) / 2
+    for w in (0.0, 2.0):
+        model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, winner="ade", score_target="winner",
+                      anchor_weight=w)
+        pred = base.clone().requires_grad_()
+        loss, parts = model.loss(batch, {"pred": pred, "logits": logits, "kl": zero, "recon": zero})
+        torch.testing.assert_close(loss.detach(), torch.tensor(2.5 / 50) + ce + w * 0.1)
+        assert ("anchor" in parts) == (w > 0)
+        loss.backward()
+        assert (pred.grad[0, 0].abs().sum() > 0) == (w > 0)
+        assert pred.grad[0, 1].abs().sum() == 0  # never a winner, never the anchor
+    torch.testing.assert_close(parts["anchor"], torch.tensor(0.1))
+    assert ModelConfig(anchor_weight=2.0).anchor_weight == 0.0
+    assert ModelConfig(n_modes=6, anchor_weight=2.0).anchor_weight == 2.0
+
+
 def test_mode_score_head_reads_detached_trajectories():
     """score_input modes: the score loss moves the head and the encoder, never the trajectories (the
     decoder and the linear residual get no gradient from it); the head is one MLP per mode, so
@@ -764,10 +789,11 @@ def test_a_run_recorded_before_the_loss_options_rebuilds_the_loss_it_trained():
     from mftraj.config import from_dict, to_dict
 
     record = {k: v for k, v in to_dict(ModelConfig(n_modes=6)).items()
-              if k not in ("winner", "score_target", "score_temperature", "score_input", "top_weight", "scale_grad")}
+              if k not in ("winner", "score_target", "score_temperature", "score_input", "top_weight", "scale_grad",
+                           "anchor_weight")}
     old = from_dict(ModelConfig, record)
     assert (old.winner, old.score_target, old.score_temperature, old.score_input, old.top_weight,
-            old.scale_grad) == ("ade", "winner", 1.0, "context", 0.0, False)
+            old.scale_grad, old.anchor_weight) == ("ade", "winner", 1.0, "context", 0.0, False, 0.0)
     fresh = from_dict(ModelConfig, {"n_modes": 6}, strict=True)
     default = ModelConfig(n_modes=6)
     assert (fresh.winner, fresh.score_target, fresh.score_temperature, fresh.score_input) == (
