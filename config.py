@@ -381,8 +381,9 @@ class ModelConfig:
         0.0, "K > 1: weight of a second regression term on the most probable mode (the argmax of the "
              "scores, chosen without gradient): the trajectory the single-guess metrics score", ge=0, absent=0.0)
     anchor_weight: float = option(
-        0.0, "K > 1: weight of a regression of mode 0 on every sample, besides the winner's: an anchor mode "
-             "trained as the K = 1 model is, toward the central future", ge=0, absent=0.0)
+        1.0, "K > 1: weight of a regression of mode 0 on every sample, besides the winner's: an anchor mode "
+             "trained as the K = 1 model is, toward the central future (0: winner-takes-all alone)",
+        ge=0, absent=0.0)
     d_behavior: int = option(128, "width of O_behavior (the GRU after the VRNN)", cli=False)
     d_position: int = option(128, "width of O_position (the two-layer LSTM)", cli=False)
     vrnn_hidden: int = option(96, "VRNN recurrent state h_t and feature/latent embeddings", cli=False)

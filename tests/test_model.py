@@ -87,7 +87,7 @@ def test_shapes(a, k):
     torch.testing.assert_close(out["prob"].sum(-1), torch.ones(2))
     loss, parts = model.loss(batch, out)
     assert loss.shape == () and torch.isfinite(loss)
-    assert set(parts) == ({"traj", "kl", "recon"} | ({"score"} if k > 1 else set()))
+    assert set(parts) == ({"traj", "kl", "recon"} | ({"score", "anchor"} if k > 1 else set()))
 
 
 def test_future_never_read(models):
@@ -328,7 +328,7 @@ def test_state_dict_round_trip(models):
 
 
 def test_best_of_k_loss():
-    model, batch = build(n_modes=3, score_target="winner"), make_batch(b=2, a=2)
+    model, batch = build(n_modes=3, score_target="winner", anchor_weight=0.0), make_batch(b=2, a=2)
     fut = batch["fut"]
     pred = torch.stack([fut + 5, fut, fut - 5], 1)  # mode 1 is exact
     zero = torch.zeros(())
@@ -346,7 +346,7 @@ def test_winner_is_the_mode_with_the_lowest_mean_error_over_observed_steps():
     (lower final error): mode 0 wins. In sample 0 the steps after 20 are unobserved, and mode 2 is
     exact on the observed ones only; it wins there. By hand: smooth-L1 of the winner over the observed
     steps, plus the cross-entropy of the given logits on the winner's index."""
-    model, batch = build(n_modes=3, score_weight=0.5, kl_weight=0.0, recon_weight=0.0, winner="ade",
+    model, batch = build(n_modes=3, score_weight=0.5, kl_weight=0.0, recon_weight=0.0, anchor_weight=0.0, winner="ade",
                          score_target="winner"), make_batch(b=2, a=2)
     fut, fm = batch["fut"], batch["fut_mask"]  # fm[0, 20:] is False
     m0 = fut.clone()
@@ -390,7 +390,8 @@ def test_winner_criterion(winner):
     """Sample 1: by mean error mode 0 wins (3 m at one step of 30: 0.1 m, against 0.5 m), by the final
     error mode 1 (0.5 m against 3 m). Sample 0: mode 2 is exact on every observed step, it wins by
     both. By hand: smooth-L1 of the winner over the 50 observed steps; the winner's cross-entropy."""
-    model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, winner=winner, score_target="winner")
+    model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, anchor_weight=0.0, winner=winner,
+                  score_target="winner")
     batch = make_batch(b=2, a=2)
     pred, zero = _final_step_off_modes(batch), torch.zeros(())
     logits = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, -1.0]])
@@ -405,7 +406,7 @@ def test_winner_criterion(winner):
 def test_soft_score_target_is_softmax_of_minus_the_distance():
     """score_target soft: cross-entropy toward softmax(-FDE / T), the FDEs written out by hand
     (sample 0's at its last observed step, 19)."""
-    model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, winner="fde", score_target="soft",
+    model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, anchor_weight=0.0, winner="fde", score_target="soft",
                   score_temperature=2.0)
     batch = make_batch(b=2, a=2)
     pred, zero = _final_step_off_modes(batch), torch.zeros(())
@@ -422,7 +423,7 @@ def test_mixture_score_target_is_the_laplace_mixture_likelihood_of_the_final_poi
     """score_target mixture: the score term is -log sum_k p_k Lap(y; mu_k, b_k) at each sample's last
     observed step, written out by hand here (sample 0's step 19: modes 3, 0.5 and 0 m off in x and
     0 in y; sample 1's step 29: 3 and 0.5 m off in x, 10 m in x and y), p = softmax(logits)."""
-    model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, score_target="mixture")
+    model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, anchor_weight=0.0, score_target="mixture")
     batch = make_batch(b=2, a=2)
     pred, zero = _final_step_off_modes(batch), torch.zeros(())
     logits = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, -1.0]])
@@ -447,7 +448,8 @@ def test_mixture_score_loss_ranks_the_modes_and_never_moves_them():
     fut, zero = batch["fut"], torch.zeros(())
     grads = []
     for w in (0.0, 1.0):
-        model = build(n_modes=2, kl_weight=0.0, recon_weight=0.0, score_target="mixture", score_weight=w)
+        model = build(n_modes=2, kl_weight=0.0, recon_weight=0.0, anchor_weight=0.0, score_target="mixture",
+                      score_weight=w)
         pred = torch.stack([fut + 0.1, fut + 5.0], 1).requires_grad_()
         logits = torch.zeros(2, 2, requires_grad=True)
         scale = torch.full((2, 2, 2), 2.0, requires_grad=True)
@@ -500,7 +502,8 @@ def test_top_weight_regresses_the_most_probable_mode():
     logits = torch.tensor([[2.0, 1.0, 0.0], [0.0, 1.0, -1.0]])
     grads = []
     for w in (0.0, 0.5):
-        model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, winner="ade", score_target="winner", top_weight=w)
+        model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, anchor_weight=0.0, winner="ade",
+                      score_target="winner", top_weight=w)
         lg = logits.clone().requires_grad_()
         loss, parts = model.loss(batch, {"pred": pred, "logits": lg, "kl": zero, "recon": zero})
         loss.backward()
@@ -534,8 +537,8 @@ def test_anchor_weight_regresses_mode_0_on_every_sample():
         assert (pred.grad[0, 0].abs().sum() > 0) == (w > 0)
         assert pred.grad[0, 1].abs().sum() == 0  # never a winner, never the anchor
     torch.testing.assert_close(parts["anchor"], torch.tensor(0.1))
-    assert ModelConfig(anchor_weight=2.0).anchor_weight == 0.0
-    assert ModelConfig(n_modes=6, anchor_weight=2.0).anchor_weight == 2.0
+    assert ModelConfig(anchor_weight=2.0).anchor_weight == ModelConfig().anchor_weight == 0.0
+    assert (ModelConfig(n_modes=6).anchor_weight, ModelConfig(n_modes=6, anchor_weight=2.0).anchor_weight) == (1.0, 2.0)
 
 
 def test_mode_score_head_reads_detached_trajectories():
@@ -796,5 +799,5 @@ def test_a_run_recorded_before_the_loss_options_rebuilds_the_loss_it_trained():
             old.scale_grad, old.anchor_weight) == ("ade", "winner", 1.0, "context", 0.0, False, 0.0)
     fresh = from_dict(ModelConfig, {"n_modes": 6}, strict=True)
     default = ModelConfig(n_modes=6)
-    assert (fresh.winner, fresh.score_target, fresh.score_temperature, fresh.score_input) == (
-        default.winner, default.score_target, default.score_temperature, default.score_input)
+    assert (fresh.winner, fresh.score_target, fresh.score_temperature, fresh.score_input, fresh.anchor_weight) == (
+        default.winner, default.score_target, default.score_temperature, default.score_input, 1.0)
