@@ -13,7 +13,8 @@ Usage::
 
 With ``n_modes`` K > 1 the decoder gives K trajectories and a score head (an MLP on the target's
 context, or with ``score_input="modes"`` on the context and each mode's trajectory without gradient;
-softmax over K) their probabilities; the loss is winner-takes-all (``docs/samples.md``). With
+softmax over K) their probabilities; the loss is winner-takes-all, plus (``anchor_weight``, default 1)
+mode 0 regressed on every sample as K = 1's one mode is (``docs/samples.md``). With
 ``score_target="mixture"`` a third head gives each mode's final point a Laplace scale (``scale``), and
 the scores are trained by that mixture's likelihood of the true final point instead of a cross-entropy.
 K = 1 builds no score head, so its parameters, their creation order (the RNG draws) and its loss
