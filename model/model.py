@@ -33,9 +33,12 @@ convolution by a BatchNorm; ``gcn_norm``); the Linformer layer is a standard pos
 Cost follows the work, not the padding (``bench/breakdown.py``): the encoders and the GCN run on
 the present agents of a batch only (:class:`Graph`), and the GCN's gated messages run over the real
 edges (every ordered pair of present agents in a sample) in blocks, recomputed in the backward,
-instead of a padded [B, A, A, 2D] pair tensor whose size grew with the largest scene of the batch.
-The recurrent encoders run over each agent's visible steps only (:class:`Visible`): the LSTM and the
-behavior GRU in one call over the whole sequence, the VRNN dropping an agent after its last step.
+instead of a padded [B, A, A, 2D] pair tensor whose size grew with the largest scene of the batch;
+as p_ij = pos_i - pos_j, its share of r_ij W is a per-node product too, so an edge costs a sum and
+the gate. The recurrent encoders run over each agent's visible steps only (:class:`Visible`): the
+LSTM and the behavior GRU in one call over the whole sequence, the VRNN dropping an agent after its
+last step and computing its prior and decoder (which never feed its state) after the loop, over
+all steps at once.
 """
 
 from __future__ import annotations
@@ -68,10 +71,10 @@ class Visible:
         self.length = m.sum(1)  # [N] visible steps per agent
         self.order = torch.argsort((~m).to(torch.uint8), dim=1, stable=True)  # [N, H] visible steps first
         self.rank = torch.argsort(self.length, descending=True, stable=True)  # agents, longest first
-        self.unrank = torch.empty_like(self.rank)
-        self.unrank[self.rank] = torch.arange(n, device=m.device)
         at = self.length[self.rank][None] > torch.arange(steps, device=m.device)[:, None]  # [H, N]
         self.active = [int(c) for c in at.sum(1).tolist() if c]  # agents still running at each step
+        step, r = at.nonzero().unbind(1)  # (t, agent) of every t-th visible step: t-major, longest agents first
+        self.step, self.slot = step, self.rank[r]  # slot: the agent's row in m
 
     def left(self, x: torch.Tensor) -> torch.Tensor:
         """[N, H, C] -> [N, H, C], the visible steps first (the hidden ones after, as they were: zeros)."""
@@ -84,7 +87,12 @@ class Visible:
 
 
 class VRNN(nn.Module):
-    """Variational RNN (Chung et al. 2015) over one agent's behavior features."""
+    """Variational RNN (Chung et al. 2015) over one agent's behavior features.
+
+    Only the posterior, phi_z and the GRU cell carry the state from step to step; phi_x, the prior,
+    the decoder and the ELBO terms run once over every visible step of every agent (step-major rows,
+    ``Visible.step`` / ``Visible.slot``), outside the loop: fewer, larger products, the same values.
+    """
 
     def __init__(self, x_dim: int, h_dim: int, z_dim: int):
         super().__init__()
@@ -105,35 +113,47 @@ class VRNN(nn.Module):
         ``losses=False`` (inference) skips the prior and the decoder, which only the KL and the
         reconstruction read: the outputs are the same, KL and NLL are zeros.
         """
-        n = x.shape[0]
-        x = x[vis.rank]  # longest first: the agents still running at step t are the first active[t]
-        px_all = self.phi_x(x)  # [N, H, h], every step at once (phi_x does not read the state)
-        h = x.new_zeros(n, self.h_dim)
-        kl, nll, outs = [], [], []
-        for t, a in enumerate(vis.active):
-            h, px = h[:a], px_all[:a, t]
-            en = self.enc(torch.cat([px, h], -1))
-            q_mu = z = self.enc_mean(en)  # the posterior mean in eval (x_t is an input there too)
-            if losses:
-                q_sd = F.softplus(self.enc_std(en)) + 1e-4
-                if self.training:  # reparameterised sample
-                    z = q_mu + q_sd * torch.randn_like(q_sd)
+        n, hd = x.shape[0], self.h_dim
+        zero = x.new_zeros(n, dtype=torch.float32)
+        if not vis.active:
+            return x.new_zeros(1, n, 2 * hd), zero, zero
+        xs = x[vis.slot, vis.step]  # [P, X] every visible step, step-major (step t: rows of the first active[t] agents)
+        px_all = self.phi_x(xs)  # phi_x does not read the state: every step at once
+        zd = self.enc_mean.out_features
+        w_q = torch.cat([self.enc_mean.weight, self.enc_std.weight])  # the posterior's mean and scale in one product
+        b_q = torch.cat([self.enc_mean.bias, self.enc_std.bias])
+        h = x.new_zeros(n, hd)
+        hs, qs, pzs, hns = [], [], [], []
+        row = 0
+        for a in vis.active:  # the agents still running are the first a (longest first)
+            h, px = h[:a], px_all[row : row + a]
+            row += a
+            q = F.linear(self.enc(torch.cat([px, h], -1)), w_q, b_q)
+            z = q[:, :zd]  # the posterior mean in eval (x_t is an input there too)
+            if losses and self.training:  # reparameterised sample
+                q_sd = F.softplus(q[:, zd:]) + 1e-4
+                z = z + q_sd * torch.randn_like(q_sd)
             pz = self.phi_z(z)
             if losses:
-                pr = self.prior(h)
-                p_mu, p_sd = self.prior_mean(pr), F.softplus(self.prior_std(pr)) + 1e-4
-                x_hat = self.dec(torch.cat([pz, h], -1))
-                q_mu, q_sd, p_mu, p_sd = q_mu.float(), q_sd.float(), p_mu.float(), p_sd.float()
-                kl_t = (torch.log(p_sd / q_sd) + (q_sd**2 + (q_mu - p_mu) ** 2) / (2 * p_sd**2) - 0.5).sum(-1)
-                kl.append(F.pad(kl_t, (0, n - a)))
-                nll.append(F.pad(0.5 * ((x_hat.float() - x[:a, t].float()) ** 2).sum(-1), (0, n - a)))
+                hs.append(h)
+                qs.append(q)
             h = self.rnn(torch.cat([px, pz], -1), h)
-            outs.append(F.pad(torch.cat([pz, h.to(pz.dtype)], -1), (0, 0, 0, n - a)))
-        zero = x.new_zeros(n, dtype=torch.float32)
-        kl = torch.stack(kl).sum(0)[vis.unrank] if kl else zero
-        nll = torch.stack(nll).sum(0)[vis.unrank] if nll else zero
-        out = torch.stack(outs)[:, vis.unrank] if outs else x.new_zeros(1, n, 2 * self.h_dim)
-        return out, kl, nll
+            pzs.append(pz)
+            hns.append(h)
+        pz = torch.cat(pzs)  # [P, h]
+        rows = torch.cat([pz, torch.cat(hns).to(pz.dtype)], -1)  # [P, 2h]
+        out = rows.new_zeros(len(vis.active), n, 2 * hd).index_put_((vis.step, vis.slot), rows)
+        if not losses:
+            return out, zero, zero
+        # the prior and the decoder read the state but never feed it: all steps in one product each, after the loop
+        h, q = torch.cat(hs), torch.cat(qs)  # [P, h] the state before each step, [P, 2z]
+        q_mu, q_sd = q[:, :zd].float(), (F.softplus(q[:, zd:]) + 1e-4).float()
+        pr = self.prior(h)
+        p_mu, p_sd = self.prior_mean(pr).float(), (F.softplus(self.prior_std(pr)) + 1e-4).float()
+        x_hat = self.dec(torch.cat([pz, h], -1))
+        kl = (torch.log(p_sd / q_sd) + (q_sd**2 + (q_mu - p_mu) ** 2) / (2 * p_sd**2) - 0.5).sum(-1)  # [P]
+        nll = 0.5 * ((x_hat.float() - xs.float()) ** 2).sum(-1)
+        return out, zero.index_add(0, vis.slot, kl), zero.index_add(0, vis.slot, nll)
 
 
 class BehaviorEncoder(nn.Module):
@@ -173,7 +193,7 @@ EDGE_CHUNK = 1024  # edges per block of the gated messages: [1024, 2D] temporari
 
 
 class _GatedMessages(torch.autograd.Function):
-    """sum_j sigmoid(g_ij) * softplus(h_ij) per receiving node, [g_ij | h_ij] = a_i + b_j + p_ij W_p^T.
+    """sum_j sigmoid(g_ij) * softplus(h_ij) per receiving node, [g_ij | h_ij] = a_i + b_j.
 
     Runs over the real edges in blocks of ``EDGE_CHUNK`` and recomputes them in the backward, so
     memory and time follow the number of edges: no [E, 2D] (let alone padded [B, A, A, 2D])
@@ -181,37 +201,36 @@ class _GatedMessages(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, a, b, p, wp, src, dst):  # a, b [N, 2D], p [E, 2], wp [2D, 2], src/dst [E]
+    def forward(ctx, a, b, src, dst):  # a, b [N, 2D], src/dst [E]
         with torch.autocast(a.device.type, enabled=False):
             dt = torch.promote_types(a.dtype, torch.float32)  # bf16/fp16 in, float32 sums
-            a32, b32, p32, w32 = a.to(dt), b.to(dt), p.to(dt), wp.to(dt)
+            a32, b32 = a.to(dt), b.to(dt)
             d = a.shape[1] // 2
             out = a32.new_zeros(a.shape[0], d)
             for s in range(0, src.shape[0], EDGE_CHUNK):
                 i, j = src[s : s + EDGE_CHUNK], dst[s : s + EDGE_CHUNK]
-                g, h = torch.addmm(a32[i] + b32[j], p32[s : s + EDGE_CHUNK], w32.t()).split(d, -1)
+                g, h = (a32[i] + b32[j]).split(d, -1)
                 out.index_add_(0, i, torch.sigmoid(g) * F.softplus(h))
-        ctx.save_for_backward(a, b, p, wp, src, dst)
+        ctx.save_for_backward(a, b, src, dst)
         return out.to(a.dtype)
 
     @staticmethod
     def backward(ctx, grad):
-        a, b, p, wp, src, dst = ctx.saved_tensors
+        a, b, src, dst = ctx.saved_tensors
         with torch.autocast(a.device.type, enabled=False):
             dt = torch.promote_types(a.dtype, torch.float32)
-            a32, b32, p32, w32, g32 = a.to(dt), b.to(dt), p.to(dt), wp.to(dt), grad.to(dt)
+            a32, b32, g32 = a.to(dt), b.to(dt), grad.to(dt)
             d = a.shape[1] // 2
-            da, db, dw = torch.zeros_like(a32), torch.zeros_like(b32), torch.zeros_like(w32)
+            da, db = torch.zeros_like(a32), torch.zeros_like(b32)
             for s in range(0, src.shape[0], EDGE_CHUNK):
-                i, j, pc = src[s : s + EDGE_CHUNK], dst[s : s + EDGE_CHUNK], p32[s : s + EDGE_CHUNK]
-                g, h = torch.addmm(a32[i] + b32[j], pc, w32.t()).split(d, -1)
+                i, j = src[s : s + EDGE_CHUNK], dst[s : s + EDGE_CHUNK]
+                g, h = (a32[i] + b32[j]).split(d, -1)
                 sg, go = torch.sigmoid(g), g32[i]
                 # d/dg sigmoid(g) softplus(h) = sg (1 - sg) softplus(h); d/dh = sg sigmoid(h)
                 de = torch.cat([go * sg * (1 - sg) * F.softplus(h), go * sg * torch.sigmoid(h)], -1)
                 da.index_add_(0, i, de)
                 db.index_add_(0, j, de)
-                dw.addmm_(de.t(), pc)
-        return da.to(a.dtype), db.to(b.dtype), None, dw.to(wp.dtype), None, None
+        return da.to(a.dtype), db.to(b.dtype), None, None
 
 
 class Graph:
@@ -254,13 +273,15 @@ class AdaptiveGCNLayer(nn.Module):
         self.norm = nn.LayerNorm(d) if norm else nn.Identity()
         self.d = d
 
-    def forward(self, z: torch.Tensor, p: torch.Tensor, graph: Graph) -> torch.Tensor:
-        """z [N, D] (the present agents), p [E, 2] (p_ij of each edge of ``graph``) -> [N, D]."""
-        # r_ij W = z_i W_i + z_j W_j + p_ij W_p: per node, then per edge only a sum and the gate
+    def forward(self, z: torch.Tensor, pos: torch.Tensor, graph: Graph) -> torch.Tensor:
+        """z [N, D] (the present agents), pos [N, 2] (each one's position; p_ij = pos_i - pos_j) -> [N, D]."""
+        # r_ij W = z_i W_i + z_j W_j + (pos_i - pos_j) W_p: all per node, so per edge only a sum and
+        # the gate (no [E, 2] x [2, 2D] product per edge, forward or backward)
         w, d = self.lin.weight, self.d
-        zi = F.linear(z, w[:, :d], self.lin.bias)  # [N, 2D]
-        zj = F.linear(z, w[:, d : 2 * d])  # [N, 2D]
-        return self.norm(z + _GatedMessages.apply(zi, zj, p, w[:, 2 * d :], graph.src, graph.dst))
+        q = F.linear(pos.to(z.dtype), w[:, 2 * d :])  # [N, 2D]
+        zi = F.linear(z, w[:, :d], self.lin.bias) + q  # [N, 2D]
+        zj = F.linear(z, w[:, d : 2 * d]) - q  # [N, 2D]
+        return self.norm(z + _GatedMessages.apply(zi, zj, graph.src, graph.dst))
 
 
 class MeanGCNLayer(nn.Module):
@@ -271,8 +292,8 @@ class MeanGCNLayer(nn.Module):
         self.lin = nn.Linear(d, d)
         self.norm = nn.LayerNorm(d) if norm else nn.Identity()
 
-    def forward(self, z: torch.Tensor, p: torch.Tensor, graph: Graph) -> torch.Tensor:
-        """As :class:`AdaptiveGCNLayer`; the mean runs over the present agents, i itself included (A + I)."""
+    def forward(self, z: torch.Tensor, pos: torch.Tensor, graph: Graph) -> torch.Tensor:
+        """As :class:`AdaptiveGCNLayer` (``pos`` unread); the mean runs over the present agents, i itself included (A + I)."""
         b = graph.shape[0]
         total = z.new_zeros(b, z.shape[1]).index_add(0, graph.scene, z)  # per sample, i itself included
         count = torch.bincount(graph.scene, minlength=b).clamp(min=1).to(z.dtype)
@@ -406,10 +427,9 @@ class MFTraj(nn.Module):
             # p_ij from each agent's last visible position in the target frame (= rel_i - rel_j at t)
             hn = graph.nodes(hist)  # [N, H, 2]
             last = torch.where(mn, torch.arange(steps, device=dev), -1).amax(-1)  # [N], -1 if never seen
-            pos = hn.gather(1, last.clamp(min=0)[:, None, None].expand(-1, 1, 2))[:, 0]  # [N, 2]
-            p = pos[graph.src] - pos[graph.dst]  # [E, 2], p_ij = p_i - p_j
+            pos = hn.gather(1, last.clamp(min=0)[:, None, None].expand(-1, 1, 2))[:, 0]  # [N, 2], p_ij = pos_i - pos_j
             for layer in self.interaction:
-                z = layer(z, p, graph)
+                z = layer(z, pos, graph)
         z = graph.padded(z)  # [B, A, D], zeros in the absent slots (the Linformer masks them)
         ctx = z[:, 0] if self.linformer is None else self.linformer(z, am)  # [B, D]
         pred = self.decoder(ctx)  # [B, K, F, 2]

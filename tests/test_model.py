@@ -732,7 +732,7 @@ def test_edge_gcn_equals_the_dense_pair_formula_with_its_gradients(seed, monkeyp
     assert len(graph.src) == sum(int(n) * (int(n) - 1) for n in am.sum(1))
     zn = graph.nodes(z)
     pn = graph.nodes(pos)
-    got = layer(zn, pn[graph.src] - pn[graph.dst], graph)
+    got = layer(zn, pn, graph)
     want = graph.nodes(_dense_gcn(layer, z, pos, am))
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
     w = torch.randn(want.shape, generator=g, dtype=torch.float64)
@@ -750,8 +750,6 @@ def test_gated_messages_gradcheck(monkeypatch):
     n, d, e = 5, 3, 11
     args = [torch.randn(n, 2 * d, dtype=torch.float64, requires_grad=True),
             torch.randn(n, 2 * d, dtype=torch.float64, requires_grad=True),
-            torch.randn(e, 2, dtype=torch.float64),
-            torch.randn(2 * d, 2, dtype=torch.float64, requires_grad=True),
             torch.randint(0, n, (e,)).sort().values, torch.randint(0, n, (e,))]
     assert torch.autograd.gradcheck(mm._GatedMessages.apply, args)
 
