@@ -1,0 +1,175 @@
+"""Where the centrality kernels spend their time on Argoverse 2 frames: microseconds per frame by measure.
+
+Preprocesses generated Argoverse 2 scenarios (``synth argoverse2``) in this process, keeps the
+arrays the kernels were given (the dynamic agents observed at each frame, grouped by frame), then
+times on one thread, CPU seconds (``time.process_time``), best of three:
+
+- the whole kernel, ``compute_frame_centralities``;
+- one numba driver per part, each building every frame's graph and components and then running
+  only that part on every component: graph and components alone, the Perron pair (Lanczos and
+  inverse iteration), power (the Chebyshev series), Katz (the envelope Cholesky), closeness and
+  betweenness (Brandes, bucket queue). A part's own cost is its line minus the graph line;
+- the exact dense alternative for the Perron pair, LAPACK ``eigh`` of each component's dense A
+  (``eigvalsh`` beside it, the eigenvalues alone), printed as a ratio against the Lanczos part.
+
+It also prints how many components of each size the frames hold: the kernels' cost sits in the
+components of 10-40 agents, where it is arithmetic, not per-call overhead.
+
+Usage::
+
+    python bench/kernels.py [--scenarios 200]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from numba import njit  # noqa: E402
+
+from mftraj.config import WEIGHTINGS, FeaturesConfig  # noqa: E402
+from mftraj.pipeline import features, kernels  # noqa: E402
+from mftraj.pipeline.kernels.graph import _build_graph, _components, _local_graph  # noqa: E402
+from mftraj.pipeline.kernels.paths import _paths  # noqa: E402
+from mftraj.pipeline.kernels.spectral import _dense, _katz, _perron_sparse, _power_cheb  # noqa: E402
+from mftraj.pipeline.stages.preprocess import run_preprocess  # noqa: E402
+from mftraj.pipeline.synth.argoverse2 import write_argoverse2  # noqa: E402
+
+PARTS = ["graph and components", "Perron pair (Lanczos)", "power (Chebyshev)", "Katz (Cholesky)",
+         "closeness + betweenness", "Perron pair, dense eigh", "eigenvalues, dense eigvalsh"]
+
+
+def kernel_inputs(n_scenarios: int) -> tuple[np.ndarray, np.ndarray]:
+    """(positions, frame offsets) the kernels get in a preprocess of ``n_scenarios`` generated scenarios."""
+    seen = []
+    real = features._centralities
+
+    def keep(positions, offsets, cfg):
+        seen.append((positions.copy(), offsets.copy()))
+        return real(positions, offsets, cfg)
+
+    features._centralities = keep
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            write_argoverse2(Path(tmp) / "raw", n_scenarios, seed=0)
+            run_preprocess("argoverse2", Path(tmp) / "raw", Path(tmp) / "out", workers=1, progress=False)
+    finally:
+        features._centralities = real
+    pos = np.concatenate([p for p, _ in seen])
+    starts, base = [], 0
+    for p, o in seen:
+        starts.append(o[:-1] + base)
+        base += len(p)
+    return pos, np.append(np.concatenate(starts), base).astype(np.int64)
+
+
+@njit(cache=True)
+def _drive(pos, off, radius_m, weighting, d_min_m, part):
+    """Every frame's graph (agents sorted by x, as ``_frame`` does), then ``part`` on each component."""
+    acc = 0.0
+    for k in range(off.shape[0] - 1):
+        p = pos[off[k]:off[k + 1]]
+        n = p.shape[0]
+        if n == 0:
+            continue
+        sp = p[np.argsort(p[:, 0], kind="mergesort")].copy()
+        indptr, nbr, weight, length = _build_graph(sp, radius_m, weighting, d_min_m)
+        members, comp_ptr = _components(indptr, nbr)
+        local = np.empty(n, np.int64)
+        for c in range(comp_ptr.shape[0] - 1):
+            for a in range(comp_ptr[c + 1] - comp_ptr[c]):
+                local[members[comp_ptr[c] + a]] = a
+        clo = np.zeros(n)
+        bet = np.zeros(n)
+        for c in range(comp_ptr.shape[0] - 1):
+            mem = members[comp_ptr[c]:comp_ptr[c + 1]]
+            nc = mem.shape[0]
+            if nc == 1 or part == 0:
+                continue
+            lptr, lnbr, lw, first = _local_graph(mem, local, indptr, nbr, weight)
+            if part == 1:
+                acc += _perron_sparse(lptr, lnbr, lw, first, np.empty((nc, nc)))[1]
+            elif part == 2:
+                out = np.empty(nc)
+                _power_cheb(lptr, lnbr, lw, out)
+                acc += out[0]
+            elif part == 3:
+                out = np.empty(nc)
+                _katz(lptr, lnbr, lw, first, 0.01, np.empty((nc, nc)), out)
+                acc += out[0]
+            elif part == 4:
+                _paths(mem, indptr, nbr, length, clo, bet)
+                acc += clo[0]
+            elif part == 5:
+                acc += np.linalg.eigh(_dense(lptr, lnbr, lw))[0][nc - 1]
+            else:
+                acc += np.linalg.eigvalsh(_dense(lptr, lnbr, lw))[nc - 1]
+    return acc
+
+
+@njit(cache=True)
+def _sizes(pos, off, radius_m):
+    count = np.zeros(pos.shape[0] + 1, np.int64)
+    for k in range(off.shape[0] - 1):
+        indptr, nbr, _, _ = _build_graph(pos[off[k]:off[k + 1]], radius_m, 0, 1.0)
+        _, comp_ptr = _components(indptr, nbr)
+        for c in range(comp_ptr.shape[0] - 1):
+            count[comp_ptr[c + 1] - comp_ptr[c]] += 1
+    return count
+
+
+def best_cpu(fn, repeats: int = 3) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t)
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", type=int, default=200)
+    args = ap.parse_args()
+    cfg = FeaturesConfig()
+    pos, off = kernel_inputs(args.scenarios)
+    frames = len(off) - 1
+    kernels.set_threads(1)
+    graph_args = (cfg.radius_m, WEIGHTINGS[cfg.weighting], cfg.d_min_m)
+    sizes = _sizes(pos, off, cfg.radius_m)
+    multi = sizes[2:].sum()
+    print(f"{args.scenarios} generated Argoverse 2 scenarios: {frames} frames, {len(pos) / frames:.1f} agents "
+          f"and {sizes.sum() / frames:.2f} components per frame ({multi / frames:.2f} of 2 or more agents; "
+          f"those hold {np.dot(np.arange(len(sizes))[2:], sizes[2:]) / multi:.1f} agents on average)")
+    edges = [2, 3, 5, 10, 20, 30, 40]
+    bins = [(f"{a}-{b - 1}" if b - 1 > a else f"{a}", sizes[a:b].sum()) for a, b in zip(edges[:-1], edges[1:])]
+    bins.append((f"{edges[-1]}+", sizes[edges[-1]:].sum()))
+    print("components by size: " + ", ".join(f"{label}: {count}" for label, count in bins if count))
+
+    whole = best_cpu(lambda: features._centralities(pos, off, cfg))
+    print(f"{'whole kernel (compute_frame_centralities)':42s} {whole / frames * 1e6:7.1f} us/frame, "
+          f"{whole / args.scenarios * 1e3:.2f} ms per scenario")
+    for part, name in enumerate(PARTS):
+        _drive(pos[:off[20]], off[:21], *graph_args, part)  # compile outside the timing
+        t = best_cpu(lambda: _drive(pos, off, *graph_args, part)) / frames * 1e6
+        if part == 0:
+            base = t
+            print(f"  {name:40s} {t:7.1f} us/frame")
+            continue
+        line = f"  {name:40s} {t - base:7.1f} us/frame (+ graph {base:.1f})"
+        if part == 1:
+            lanczos = t - base
+        if part >= 5:
+            line += f"; / Lanczos {(t - base) / lanczos:.2f}"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
