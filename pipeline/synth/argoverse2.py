@@ -48,7 +48,10 @@ def _kinematics(rng: np.random.Generator, n: int, speed: np.ndarray, heading0: n
     vx, vy = v * np.cos(h), v * np.sin(h)
     x = start[:, :1] + np.cumsum(vx * DT_S, 1) + rng.normal(0.0, 0.02, (n, STEPS))  # sensor jitter
     y = start[:, 1:] + np.cumsum(vy * DT_S, 1) + rng.normal(0.0, 0.02, (n, STEPS))
-    return x, y, np.arctan2(np.sin(h), np.cos(h)), vx, vy
+    # the heading wrapped to [-pi, pi) by exact arithmetic: numpy's arctan2 takes a SIMD path that
+    # differs from libm in the last bit on some CPUs, and the same seed must give the same files on any
+    wrapped = np.remainder(h + np.pi, 2.0 * np.pi) - np.pi
+    return x, y, wrapped, vx, vy
 
 
 def scenario_table(seed: int, index: int, test: bool = False) -> tuple[str, pa.Table]:
