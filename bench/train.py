@@ -13,7 +13,10 @@ with like. On a GPU the forward runs under bfloat16 autocast, as in ``mftraj tra
 ``--old TREE``: the model of another checkout (a ``git worktree``; its package imported under
 another name) runs the same batches from the same initial weights, the two sides taking turns at
 every step, so a machine whose speed drifts (this project's VMs vary by 30 % from one minute to
-the next) slows both alike; each line then prints both and the ratio. The naive alternative for
+the next) slows both alike; each line then prints both and the ratio. Before timing, it checks that
+the two compute the same function where their parameters are the same (:func:`same_model`: eval
+mode, so no sampling; the same weights and batches) and prints the largest differences of loss,
+gradients and predictions: a speed-up may reorder arithmetic, never change the model. The naive alternative for
 the data side is a per-sample gather with table filters (bench/loader.py); here the comparison
 is the model's step time against the reader's, the last line ``data wait share: N`` (target
 under 0.05).
@@ -84,6 +87,37 @@ def import_old(tree: Path):
     return importlib.import_module("mftraj_old.model.model"), importlib.import_module("mftraj_old.model.train")
 
 
+def same_model(sides: dict, reader, idx: np.ndarray, batch_size: int = 64, batches: int = 4) -> str:
+    """Largest relative difference of loss and gradient norm, and largest absolute difference of the
+    predictions (m), between the two sides' models on the same batches, in eval mode (the VRNN's
+    posterior mean: no sampling), from the same initial weights; or why they cannot be compared."""
+    from mftraj.model.train import to_torch
+
+    models = {}
+    for name, (mod, train) in sides.items():
+        torch.manual_seed(0)
+        models[name] = mod.MFTraj(train.fitted_model_config(None, reader)).eval()
+    a, b = (models[k] for k in sides)
+    if [k for k, _ in a.named_parameters()] != [k for k, _ in b.named_parameters()]:
+        return "the two models have other parameters: not compared"
+    worst = [0.0, 0.0, 0.0]
+    for s in range(batches):
+        batch = to_torch(reader.batch(np.sort(idx[s * batch_size:(s + 1) * batch_size])), torch.device("cpu"))
+        res = []
+        for m in (a, b):
+            m.zero_grad()
+            loss, _ = m.loss(batch, m(batch))
+            loss.backward()
+            with torch.inference_mode():
+                pred = m(batch, losses=False)["pred"]
+            res.append((loss.item(), torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]), pred))
+        (la, ga, pa), (lb, gb, pb) = res
+        worst = [max(worst[0], abs(la - lb) / abs(lb)), max(worst[1], ((ga - gb).norm() / gb.norm()).item()),
+                 max(worst[2], (pa - pb).abs().max().item())]
+    return (f"same model: eval-mode loss within {worst[0]:.1e} (relative), gradients {worst[1]:.1e} (relative norm), "
+            f"predictions {worst[2]:.1e} m ({batches} batches of {batch_size})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path)
@@ -113,6 +147,8 @@ def main() -> None:
           f"{' (bf16 autocast)' if amp else ''}; torch threads {torch.get_num_threads()}"
           + (f"; old: {args.old}" if args.old else ""))
     print(f"every batch size timed on the same {describe(reader, sample)}")
+    if args.old:
+        print(same_model(sides, reader, sample), flush=True)
 
     def sync():
         if dev.type == "cuda":
