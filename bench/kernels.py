@@ -115,10 +115,11 @@ def _drive(pos, off, radius_m, weighting, d_min_m, part):
 
 
 @njit(cache=True)
-def _sizes(pos, off, radius_m):
+def _sizes(pos, off, radius_m, weighting, d_min_m):
+    """How many components of each size (index) the frames' graphs hold."""
     count = np.zeros(pos.shape[0] + 1, np.int64)
     for k in range(off.shape[0] - 1):
-        indptr, nbr, _, _ = _build_graph(pos[off[k]:off[k + 1]], radius_m, 0, 1.0)
+        indptr, nbr, _, _ = _build_graph(pos[off[k]:off[k + 1]], radius_m, weighting, d_min_m)
         _, comp_ptr = _components(indptr, nbr)
         for c in range(comp_ptr.shape[0] - 1):
             count[comp_ptr[c + 1] - comp_ptr[c]] += 1
@@ -143,7 +144,7 @@ def main() -> None:
     frames = len(off) - 1
     kernels.set_threads(1)
     graph_args = (cfg.radius_m, WEIGHTINGS[cfg.weighting], cfg.d_min_m)
-    sizes = _sizes(pos, off, cfg.radius_m)
+    sizes = _sizes(pos, off, *graph_args)
     multi = sizes[2:].sum()
     print(f"{args.scenarios} generated Argoverse 2 scenarios: {frames} frames, {len(pos) / frames:.1f} agents "
           f"and {sizes.sum() / frames:.2f} components per frame ({multi / frames:.2f} of 2 or more agents; "

@@ -16,10 +16,10 @@ every step, so a machine whose speed drifts (this project's VMs vary by 30 % fro
 the next) slows both alike; each line then prints both and the ratio. Before timing, it checks that
 the two compute the same function where their parameters are the same (:func:`same_model`: eval
 mode, so no sampling; the same weights and batches) and prints the largest differences of loss,
-gradients and predictions: a speed-up may reorder arithmetic, never change the model. The naive alternative for
-the data side is a per-sample gather with table filters (bench/loader.py); here the comparison
-is the model's step time against the reader's, the last line ``data wait share: N`` (target
-under 0.05).
+gradients and predictions: a speed-up may reorder arithmetic, never change the model. The naive
+alternative for the data side is a per-sample gather with table filters (bench/loader.py); here
+the comparison is the model's step time against the reader's, the last line ``data wait share:
+N`` (target under 0.05).
 """
 
 from __future__ import annotations
