@@ -208,6 +208,10 @@ class FeaturesConfig:
     power_terms: int = option(20, "K, terms of the paper's truncated power series", ge=1)
     node_types: Literal[NODE_TYPES] = option("dynamic", "graph nodes: dynamic (every agent but Argoverse 2's static, "
                                                          "background and construction objects) or all", key_if_set=True)
+    frames: Literal["history", "all"] = option("history", "Argoverse: rows computed: history (those a sample at the "
+                                               "prediction time can read, available <= t; the others are null) or all "
+                                               "(the future frames too, read by no sample); highway: every row",
+                                               key_if_set=True)
 
     def __post_init__(self) -> None:
         check_fields(self)

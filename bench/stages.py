@@ -12,6 +12,10 @@ stages and ``record`` the chunk's manifest record (counts read back from the fil
 Usage::
 
     python bench/stages.py RAW_DIR [--dataset argoverse1|argoverse2] [--out DIR] [--chunk-scenes 256] [--profile FILE]
+                           [--frames history|all]
+
+``--frames all`` computes the features of every frame, the future ones too, as before features
+version 3 (the naive alternative: rows no sample reads).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import time  # noqa: E402
 from collections import defaultdict  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from mftraj.config import PreprocessConfig  # noqa: E402
+from mftraj.config import FeaturesConfig, PreprocessConfig  # noqa: E402
 from mftraj.pipeline import features, kernels  # noqa: E402
 from mftraj.pipeline.adapters import get_adapter  # noqa: E402
 from mftraj.pipeline.stages import preprocess, store  # noqa: E402
@@ -94,6 +98,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: a temporary one)")
     ap.add_argument("--chunk-scenes", type=int, default=256)
     ap.add_argument("--profile", type=Path, default=None, help="also write a cProfile dump here")
+    ap.add_argument("--frames", choices=("history", "all"), default="history", help="the features' rows (see above)")
     args = ap.parse_args()
     kernels.set_threads(1)
     out = args.out or Path(tempfile.mkdtemp(prefix="mftraj-stages-"))
@@ -101,7 +106,7 @@ def main() -> None:
     pattern, full = DATASETS[args.dataset]
     files = sorted(args.raw_dir.rglob(pattern))
     n = len(files)
-    cfg = PreprocessConfig()
+    cfg = PreprocessConfig(features=FeaturesConfig(frames=args.frames))
     if args.dataset == "argoverse1":  # Argoverse 2's split is its folder
         cfg = dataclasses.replace(cfg, samples=dataclasses.replace(cfg.samples, split="ordered",
                                                                    split_counts=(n - n // 6, n // 12)))
@@ -128,7 +133,8 @@ def main() -> None:
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
     inside = sum(v[1] for v in TOTALS.values())
     TOTALS["listing, hashing, manifest"] = [wall - sum(v[0] for v in TOTALS.values()), cpu - inside]
-    print(f"{n} scenarios, one worker, POLARS_MAX_THREADS={os.environ['POLARS_MAX_THREADS']}, numba threads 1")
+    print(f"{n} scenarios, one worker, POLARS_MAX_THREADS={os.environ['POLARS_MAX_THREADS']}, numba threads 1, "
+          f"--frames {args.frames}")
     print(f"{'stage':<28}{'wall s':>9}{'cpu s':>9}{'cpu ms/scen':>13}{'cpu %':>7}")
     for name, (w, c) in sorted(TOTALS.items(), key=lambda kv: -kv[1][1]):
         print(f"{name:<28}{w:9.2f}{c:9.2f}{1000 * c / n:13.2f}{100 * c / cpu:7.1f}")

@@ -28,6 +28,9 @@ from . import kernels
 from .schema import STATIC_TYPES
 
 KERNEL_VERSION = 2  # bump when a kernel's output changes (2: sparse Lanczos/Chebyshev spectral paths)
+# bump when the stage's output changes, a kernel's included (2: KERNEL_VERSION 2; 3: Argoverse rows that no
+# sample can read are null, frames="history")
+FEATURES_VERSION = 3
 FEATURE_COLUMNS: list[str] = list(kernels.CRITERIA_COLUMNS)
 KEY_COLUMNS = ["scene", "agent", "frame", "available"]
 
@@ -69,19 +72,38 @@ def _centralities(positions: np.ndarray, offsets: np.ndarray, cfg: FeaturesConfi
     )
 
 
-def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig) -> pl.DataFrame:
+def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig, until: int | None = None) -> pl.DataFrame:
     """The 18 behavior criteria (BMI, BTI, BCI of six centralities) of every row of ``tracks``.
 
     Parameters
     ----------
     tracks : canonical track table (imputed rows included), sorted by (scene, agent, frame).
     cfg : graph and centrality options.
+    until : compute only the rows with ``available <= until`` (Argoverse: the prediction time, the
+        one frame every sample predicts from); the others are null. ``None``: every row.
 
     Returns
     -------
     ``scene, agent, frame, available`` and the float64 columns ``FEATURE_COLUMNS``
     (``bmi_degree`` ... ``bci_katz``), one row per row of ``tracks``, in the same order.
+
+    Why ``until`` changes no computed value: the rows with ``available <= until`` are every node
+    of each frame up to ``until`` (an observed row's ``available`` is its frame) and, per track
+    segment, a prefix of its rows (``available`` does not decrease along a segment), so each
+    frame's graph and each backward difference is the one the whole table gives.
     """
+    if until is None:
+        criteria = _criteria(tracks, cfg)
+    else:
+        keep = tracks["available"].to_numpy() <= until
+        criteria = np.full((tracks.height, len(FEATURE_COLUMNS)), np.nan)
+        criteria[keep] = _criteria(tracks.filter(pl.Series(keep)), cfg)
+    feats = pl.DataFrame([pl.Series(name, criteria[:, i], nan_to_null=True) for i, name in enumerate(FEATURE_COLUMNS)])
+    return pl.concat([tracks.select(KEY_COLUMNS), feats], how="horizontal")
+
+
+def _criteria(tracks: pl.DataFrame, cfg: FeaturesConfig) -> np.ndarray:
+    """[n, 18] criteria of every row of ``tracks`` (see :func:`compute_features`)."""
     n = tracks.height
     cent = np.zeros((n, 6), dtype=np.float64)
     have = np.zeros(n, dtype=bool)
@@ -114,8 +136,6 @@ def compute_features(tracks: pl.DataFrame, cfg: FeaturesConfig) -> pl.DataFrame:
         cent[imp] = cent[a] + (cent[b] - cent[a]) * w
 
     track_offsets = _run_starts(scene_run, agent, tracks["segment"].to_numpy())
-    criteria = kernels.compute_behavior_criteria(
+    return kernels.compute_behavior_criteria(
         cent, tracks["t"].to_numpy().astype(np.float64), track_offsets, cumulative_degree=cfg.degree == "paper"
     )
-    feats = pl.DataFrame({name: criteria[:, i] for i, name in enumerate(FEATURE_COLUMNS)})
-    return pl.concat([tracks.select(KEY_COLUMNS), feats], how="horizontal")

@@ -277,7 +277,8 @@ def train_feature_stats(features: pl.DataFrame, samples: pl.DataFrame) -> dict:
     """Sums for standardising features, over the feature rows of agents in training samples.
 
     The agents are the targets and neighbours of the chunk's training samples: what the model is
-    fed while it trains. Returned as count, sum and sum of squares per column (float64), so
+    fed while it trains; the rows, all of theirs that were computed (on Argoverse by default those
+    a sample at t can read, see ``FeaturesConfig.frames``; the null rows are left out). Returned as count, sum and sum of squares per column (float64), so
     chunks and shards add up exactly in a fixed order; the manifest turns them into mean / std.
     """
     from .features import FEATURE_COLUMNS
@@ -287,6 +288,6 @@ def train_feature_stats(features: pl.DataFrame, samples: pl.DataFrame) -> dict:
         train.select("scene", "agent"),
         train.select("scene", pl.col("neighbours").alias("agent")).explode("agent").drop_nulls(),
     ]).unique()
-    rows = features.join(agents, on=["scene", "agent"], how="semi").select(FEATURE_COLUMNS)
+    rows = features.join(agents, on=["scene", "agent"], how="semi").select(FEATURE_COLUMNS).drop_nulls()
     x = rows.to_numpy().astype(np.float64)
     return {"n": int(x.shape[0]), "sum": x.sum(0).tolist(), "sumsq": (x * x).sum(0).tolist()}

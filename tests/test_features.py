@@ -71,13 +71,17 @@ def test_imputed_agents_are_not_graph_nodes_and_are_interpolated(ngsim_tracks):
 @pytest.mark.slow
 def test_real_argoverse_scenarios_have_finite_features(argo_out):
     """All 1,200 real scenarios: the default features (from the preprocessed folder) are finite and
-    non-negative; so are the paper-literal variants at the largest radius, on the first 300."""
+    non-negative on every row a sample can read (``available <= 19``) and null on the others; so
+    are the paper-literal variants at the largest radius, on every row of the first 300."""
     tracks = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "tracks").glob("*.parquet"))])
     from conftest import ARGO_REAL
 
     assert tracks["scene"].n_unique() == len(list(ARGO_REAL.glob("*.csv")))
     default = pl.concat([pl.read_parquet(p) for p in sorted((argo_out / "features").glob("*.parquet"))])
     assert default.height == tracks.height
+    later = default.filter(pl.col("available") > 19).select(FEATURE_COLUMNS)
+    assert later.height > 0 and later.null_count().sum_horizontal().item() == later.height * len(FEATURE_COLUMNS)
+    default = default.filter(pl.col("available") <= 19)
     some = tracks.filter(pl.col("scene").is_in(tracks["scene"].unique(maintain_order=True)[:300].implode()))
     variants = compute_features(some, FeaturesConfig(weighting="inverse", closeness="paper", eigenvector="paper",
                                                      power="paper", degree="paper", radius_m=100.0))
@@ -86,3 +90,31 @@ def test_real_argoverse_scenarios_have_finite_features(argo_out):
         values = feats.select(FEATURE_COLUMNS).to_numpy()
         assert np.isfinite(values).all() and (values >= 0).all()
         assert values[:, 0].max() > 0  # somebody has a neighbour
+
+
+@pytest.fixture(scope="module")
+def argoverse_tracks(tmp_path_factory) -> pl.DataFrame:
+    """Generated Argoverse 1 scenarios with 15 % of the rows dropped, imputed: gaps that cross t (step 19)."""
+    raw = tmp_path_factory.mktemp("av1")
+    run_synth("argoverse1", raw, dataclasses.replace(PRESETS["small"], n_scenarios=6, seed=3))
+    ad, cfg = get_adapter("argoverse1"), ParseConfig(dataset="argoverse1")
+    df = pl.concat([ad.read_scene(raw, ref, cfg)[0] for ref in ad.list_scenes(raw, cfg)])
+    keep = np.random.default_rng(2).random(df.height) > 0.15
+    return compute_imputed(df.filter(pl.Series(keep)), ImputeConfig(max_gap_s=1.0), 10.0)
+
+
+def test_history_rows_are_those_of_all_frames_and_the_rest_null(argoverse_tracks):
+    """``until`` (Argoverse's prediction time): the rows a sample at t can read are bit for bit those
+    of the whole table, every other row is null, imputed rows whose next observation is after t included."""
+    t, cfg = 19, FeaturesConfig()
+    full = compute_features(argoverse_tracks, cfg)
+    hist = compute_features(argoverse_tracks, cfg, until=t)
+    assert hist.select("scene", "agent", "frame", "available").equals(full.select("scene", "agent", "frame", "available"))
+    readable = pl.col("available") <= t
+    assert hist.filter(readable).equals(full.filter(readable))  # bit-identical
+    later = hist.filter(~readable)
+    assert later.height > 0 and all(later[c].null_count() == later.height for c in FEATURE_COLUMNS)
+    assert hist.filter(readable).select(FEATURE_COLUMNS).null_count().sum_horizontal().item() == 0
+    crossing = argoverse_tracks.filter(~pl.col("observed") & (pl.col("frame") <= t) & (pl.col("available") > t))
+    assert crossing.height > 0  # the case the rule exists for: known only from a later observation
+    assert full.filter(pl.col("frame") > t).select(FEATURE_COLUMNS).null_count().sum_horizontal().item() == 0

@@ -14,10 +14,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import ARGO_REAL
-from mftraj.config import ImputeConfig, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
+from mftraj.config import FeaturesConfig, ImputeConfig, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
 from mftraj.model.reader import ShardReader
 from mftraj.pipeline.impute import compute_imputed
 from mftraj.pipeline.samples import compute_samples, resolve, scene_splits
+from mftraj.pipeline.stages.manifest import read_manifest
 from mftraj.pipeline.stages.preprocess import run_preprocess
 from mftraj.pipeline.synth import PRESETS, run_synth
 from mftraj.pipeline.synth.argoverse2 import write_argoverse2
@@ -96,6 +97,21 @@ def test_perturbing_argoverse1_after_t_changes_no_input(tmp_path):
     samples = ShardReader(tmp_path / "out-a").chunk_tables("samples")
     assert (samples["frame"] == 19).all() and samples.height > 24  # the AGENTs and some moving actors
     _same_inputs(tmp_path / "out-a", tmp_path / "out-b", min_common=24)
+
+
+def test_argoverse_feature_statistics_see_nothing_after_t(tmp_path):
+    """With the AGENT as the target (chosen at t), the standardisation statistics are computed
+    from rows up to t only (``--frames history``): perturbing every position after t leaves them
+    bit-identical; ``--frames all`` sums the later rows too, which the perturbation moves."""
+    a, b = _av1_folders(tmp_path)
+    for frames in ("history", "all"):
+        cfg = PreprocessConfig(features=FeaturesConfig(frames=frames),
+                               samples=SamplesConfig(split="ordered", split_counts=(16, 8)))
+        outs = [tmp_path / f"{frames}-{raw.name}" for raw in (a, b)]
+        for raw, out in zip((a, b), outs):
+            run_preprocess("argoverse1", raw, out, cfg, workers=1, progress=False)
+        stats = [read_manifest(out).feature_stats for out in outs]
+        assert (stats[0] == stats[1]) == (frames == "history"), frames
 
 
 def test_perturbing_argoverse2_after_t_changes_no_input(tmp_path):

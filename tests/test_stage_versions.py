@@ -46,7 +46,7 @@ PLATFORM = f"{platform.system()}-{platform.machine()}"  # bytes are checked per 
 # where each version is bumped, for the failure message
 WHERE = {"parse": "STAGE_VERSION['parse'] in pipeline/stages/preprocess.py",
          "tracks": "STAGE_VERSION['tracks'] in pipeline/stages/preprocess.py",
-         "features": "KERNEL_VERSION in pipeline/features.py",
+         "features": "FEATURES_VERSION in pipeline/features.py",
          "samples": "STAGE_VERSION['samples'] in pipeline/stages/preprocess.py",
          "missing": "MISSING_VERSION in pipeline/stages/make_missing.py",
          "reader": "READER_VERSION in model/reader.py"}
@@ -189,7 +189,7 @@ def test_the_guard_fails_on_changed_bytes_without_a_bump(outputs, monkeypatch):
     stage, dataset = "features", "ngsim"
     assert table[dataset][stage][version_key(stage)] == outputs[dataset][stage]
     monkeypatch.setitem(outputs[dataset], stage, "0" * 64)
-    with pytest.raises(AssertionError, match=r"features of ngsim: the output changed .* bump KERNEL_VERSION"):
+    with pytest.raises(AssertionError, match=r"features of ngsim: the output changed .* bump FEATURES_VERSION"):
         test_stage_outputs_match_their_versions(outputs)
 
 

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from ... import __version__
 from ...config import DATASET_REGISTRY, PreprocessConfig, config_hash, key_form
 from ..adapters import SceneRef, canonical_name, get_adapter
-from ..features import FEATURE_COLUMNS, KERNEL_VERSION, _run_starts, compute_features
+from ..features import FEATURE_COLUMNS, FEATURES_VERSION, _run_starts, compute_features
 from ..impute import compute_imputed
 from ..rawio import walk_raw, walk_tree
 from ..samples import compute_samples, scene_splits, train_feature_stats
@@ -49,7 +49,7 @@ STAGES = {"parse": "parsed", "tracks": "tracks", "features": "features", "sample
 # bump on output change. samples 2: Argoverse's t is the dataset's step (19, 49), no longer the first
 # frame + history - 1, so a folder made with another --history-s (or --train-targets moving with one)
 # holds other samples; at the default windows every sample is unchanged.
-STAGE_VERSION = {"parse": 1, "tracks": 1, "features": KERNEL_VERSION, "samples": 2}
+STAGE_VERSION = {"parse": 1, "tracks": 1, "features": FEATURES_VERSION, "samples": 2}
 DEFAULT_CHUNK_SCENES = {name: spec.chunk_scenes for name, spec in DATASET_REGISTRY.items()}
 
 
@@ -192,7 +192,8 @@ class _ChunkStages:
         return df, {**store.parquet_meta(self.paths["parse"]), "imputed": df.height - parsed.height}
 
     def _compute_features(self) -> tuple[pl.DataFrame, dict]:
-        df = compute_features(self.get("tracks"), self.cfg.features)
+        history = self.proto.per_scenario and self.cfg.features.frames == "history"
+        df = compute_features(self.get("tracks"), self.cfg.features, self.proto.t_step if history else None)
         return df.with_columns(pl.col(FEATURE_COLUMNS).cast(pl.Float32)), {}
 
     def _compute_samples(self) -> tuple[pl.DataFrame, dict]:
