@@ -12,12 +12,19 @@ times on one thread, CPU seconds (``time.process_time``), best of three:
 - the exact dense alternative for the Perron pair, LAPACK ``eigh`` of each component's dense A
   (``eigvalsh`` beside it, the eigenvalues alone), printed as a ratio against the Lanczos part.
 
-It also prints how many components of each size the frames hold: the kernels' cost sits in the
-components of 10-40 agents, where it is arithmetic, not per-call overhead.
+It also prints how many components of each size the frames hold (the kernels' cost sits in the
+components of 10-40 agents), and, last, the power series over whole rows of T_j against the same
+series over each row's band of reachable columns, on generated components of 16-200 agents
+(a 60 m patch, and a road of 4 m per agent): why ``POWER_FULL_ROWS`` is 64.
 
 Usage::
 
-    python bench/kernels.py [--scenarios 200]
+    python bench/kernels.py [--scenarios 200] [--frames history|all]
+
+Side by side with an older checkout on the same frames (every frame, as before features version 3),
+this script on both: ``PYTHONPATH=OLD_PP python bench/kernels.py --frames all`` and
+``python bench/kernels.py --frames all``; per scenario, this checkout's default (``--frames
+history``) is what a preprocess costs now.
 """
 
 from __future__ import annotations
@@ -38,7 +45,15 @@ from mftraj.config import WEIGHTINGS, FeaturesConfig  # noqa: E402
 from mftraj.pipeline import features, kernels  # noqa: E402
 from mftraj.pipeline.kernels.graph import _build_graph, _components, _local_graph  # noqa: E402
 from mftraj.pipeline.kernels.paths import _paths  # noqa: E402
-from mftraj.pipeline.kernels.spectral import _dense, _katz, _perron_sparse, _power_cheb  # noqa: E402
+from mftraj.pipeline.kernels.spectral import (  # noqa: E402
+    POWER_FULL_ROWS,
+    _cheb_banded,
+    _cheb_full_rows,
+    _dense,
+    _katz,
+    _perron_sparse,
+    _power_cheb,
+)
 from mftraj.pipeline.stages.preprocess import run_preprocess  # noqa: E402
 from mftraj.pipeline.synth.argoverse2 import write_argoverse2  # noqa: E402
 
@@ -46,8 +61,17 @@ PARTS = ["graph and components", "Perron pair (Lanczos)", "power (Chebyshev)", "
          "closeness + betweenness", "Perron pair, dense eigh", "eigenvalues, dense eigvalsh"]
 
 
-def kernel_inputs(n_scenarios: int) -> tuple[np.ndarray, np.ndarray]:
-    """(positions, frame offsets) the kernels get in a preprocess of ``n_scenarios`` generated scenarios."""
+def kernel_inputs(n_scenarios: int, frames: str = "history") -> tuple[np.ndarray, np.ndarray]:
+    """(positions, frame offsets) the kernels get in a preprocess of ``n_scenarios`` generated scenarios,
+    of the frames up to t (``frames="history"``, the default since features version 3) or of all."""
+    from mftraj.config import PreprocessConfig
+
+    if "frames" in FeaturesConfig.__dataclass_fields__:
+        cfg = PreprocessConfig(features=FeaturesConfig(frames=frames))
+    elif frames == "all":  # a checkout before features version 3 (bench/compare.sh): every frame
+        cfg = PreprocessConfig()
+    else:
+        raise SystemExit("this checkout computes the features of every frame: run it with --frames all")
     seen = []
     real = features._centralities
 
@@ -59,7 +83,7 @@ def kernel_inputs(n_scenarios: int) -> tuple[np.ndarray, np.ndarray]:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             write_argoverse2(Path(tmp) / "raw", n_scenarios, seed=0)
-            run_preprocess("argoverse2", Path(tmp) / "raw", Path(tmp) / "out", workers=1, progress=False)
+            run_preprocess("argoverse2", Path(tmp) / "raw", Path(tmp) / "out", cfg, workers=1, progress=False)
     finally:
         features._centralities = real
     pos = np.concatenate([p for p, _ in seen])
@@ -70,7 +94,7 @@ def kernel_inputs(n_scenarios: int) -> tuple[np.ndarray, np.ndarray]:
     return pos, np.append(np.concatenate(starts), base).astype(np.int64)
 
 
-@njit(cache=True)
+@njit  # not cached: numba would keep the kernels it inlined when only their files changed
 def _drive(pos, off, radius_m, weighting, d_min_m, part):
     """Every frame's graph (agents sorted by x, as ``_frame`` does), then ``part`` on each component."""
     acc = 0.0
@@ -114,7 +138,7 @@ def _drive(pos, off, radius_m, weighting, d_min_m, part):
     return acc
 
 
-@njit(cache=True)
+@njit
 def _sizes(pos, off, radius_m, weighting, d_min_m):
     """How many components of each size (index) the frames' graphs hold."""
     count = np.zeros(pos.shape[0] + 1, np.int64)
@@ -138,9 +162,11 @@ def best_cpu(fn, repeats: int = 3) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", type=int, default=200)
+    ap.add_argument("--frames", choices=("history", "all"), default="history",
+                    help="the frames up to t (what a preprocess computes) or all of them (before features version 3)")
     args = ap.parse_args()
     cfg = FeaturesConfig()
-    pos, off = kernel_inputs(args.scenarios)
+    pos, off = kernel_inputs(args.scenarios, args.frames)
     frames = len(off) - 1
     kernels.set_threads(1)
     graph_args = (cfg.radius_m, WEIGHTINGS[cfg.weighting], cfg.d_min_m)
@@ -170,6 +196,37 @@ def main() -> None:
         if part >= 5:
             line += f"; / Lanczos {(t - base) / lanczos:.2f}"
         print(line)
+
+    rows_vs_bands(cfg)
+
+
+def _component(rng, n: int, length_m: float, cfg: FeaturesConfig):
+    """A connected component of ``n`` agents spread uniformly over ``length_m`` x 15 m: (lptr, lnbr, ahat)."""
+    while True:
+        pos = np.c_[rng.uniform(0, length_m, n), rng.uniform(0, 15, n)]
+        pos = pos[np.argsort(pos[:, 0], kind="mergesort")].copy()
+        indptr, nbr, weight, _ = _build_graph(pos, cfg.radius_m, WEIGHTINGS[cfg.weighting], cfg.d_min_m)
+        members, comp_ptr = _components(indptr, nbr)
+        if len(comp_ptr) == 2:
+            lptr, lnbr, lw, _ = _local_graph(members, np.arange(n), indptr, nbr, weight)
+            strength = np.add.reduceat(lw, lptr[:-1])
+            return lptr, lnbr, lw / np.sqrt(strength[np.repeat(np.arange(n), np.diff(lptr))] * strength[lnbr])
+
+
+def rows_vs_bands(cfg: FeaturesConfig) -> None:
+    rng = np.random.default_rng(0)
+    print(f"power series, us per component (whole rows up to {POWER_FULL_ROWS} agents, bands above):")
+    for n in (16, 32, 64, 96, 128, 200):
+        for length in (60.0, 4.0 * n):
+            lptr, lnbr, ahat = _component(rng, n, length, cfg)
+            out = np.empty(n)
+            reps = max(20, 20000 // n)
+            times = []
+            for fn in (_cheb_full_rows, _cheb_banded):
+                fn(lptr, lnbr, ahat, out)
+                times.append(best_cpu(lambda: [fn(lptr, lnbr, ahat, out) for _ in range(reps)]) / reps * 1e6)
+            print(f"  {n:4d} agents over {length:4.0f} m, {len(lnbr) / n:5.1f} neighbours: whole rows "
+                  f"{times[0]:8.1f}, bands {times[1]:8.1f} (rows / bands {times[0] / times[1]:.2f})")
 
 
 if __name__ == "__main__":

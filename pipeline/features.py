@@ -27,9 +27,11 @@ from ..config import WEIGHTINGS, FeaturesConfig
 from . import kernels
 from .schema import STATIC_TYPES
 
-KERNEL_VERSION = 2  # bump when a kernel's output changes (2: sparse Lanczos/Chebyshev spectral paths)
-# bump when the stage's output changes, a kernel's included (2: KERNEL_VERSION 2; 3: Argoverse rows that no
-# sample can read are null, frames="history")
+# bump when a kernel's output changes (2: sparse Lanczos/Chebyshev spectral paths; 3: the power series to
+# degree 12, over whole rows on components of up to 64 agents: last bits)
+KERNEL_VERSION = 3
+# bump when the stage's output changes, a kernel's included (2: KERNEL_VERSION 2; 3: KERNEL_VERSION 3, and on
+# Argoverse the rows no sample can read are null, frames="history")
 FEATURES_VERSION = 3
 FEATURE_COLUMNS: list[str] = list(kernels.CRITERIA_COLUMNS)
 KEY_COLUMNS = ["scene", "agent", "frame", "available"]

@@ -7,6 +7,50 @@ looks at every loaded module of the package that holds kernels, the batch reader
 
 from __future__ import annotations
 
+import hashlib
+import os
+from pathlib import Path
+
+STAMP = "mftraj-kernels.sha256"  # beside the kernels' caches: the digest of the sources they were compiled from
+
+
+def drop_stale_caches(modules: list) -> bool:
+    """Make numba recompile every cached kernel of ``modules`` when any of their files changed; True if it will.
+
+    numba keys a cached kernel by a digest of its own file only, so ``graph._frame``, which calls
+    (and LLVM inlines) ``spectral._power_cheb``, would keep running the old power series after a
+    change to ``spectral.py`` alone: an edit or a ``git pull`` of one file, and a feature cache
+    recomputed under a new version with the old code (numba issue #1833; its docs: "Cache
+    invalidation fails to recognize changes in functions defined in a different file"). So the
+    digest of all their sources is kept beside their caches, and when it differs every kernel's
+    cache index is removed, before any is loaded (numba loads a cache at a kernel's first call).
+    Call it right after importing the modules that call each other.
+    """
+    from numba.core.registry import CPUDispatcher
+
+    files = sorted({Path(m.__file__) for m in modules})
+    digest = hashlib.sha256(b"".join(f.name.encode() + b"\0" + f.read_bytes() for f in files)).hexdigest()
+    indexes = [Path(fn._cache._cache_file._index_path) for m in modules for fn in vars(m).values()
+               if isinstance(fn, CPUDispatcher) and fn.__module__ == m.__name__
+               and hasattr(getattr(fn._cache, "_cache_file", None), "_index_path")]
+    if not indexes:
+        return False
+    stamp = indexes[0].parent / STAMP
+    try:
+        if stamp.read_text() == digest:
+            return False
+    except OSError:
+        pass
+    try:
+        for index in indexes:
+            index.unlink(missing_ok=True)
+        tmp = stamp.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(digest)
+        os.replace(tmp, stamp)
+    except OSError:  # a read-only cache folder: numba compiles in memory there and caches nothing
+        return False
+    return True
+
 
 def uncompiled_kernels(prefixes: tuple[str, ...] = ("mftraj.pipeline", "mftraj.model")) -> list[str]:
     """The numba kernels of the loaded modules under ``prefixes`` that no run has compiled yet (compiled on first use).

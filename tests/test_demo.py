@@ -100,3 +100,25 @@ def test_highway_sample_figures_have_an_error_panel_and_a_stretched_lateral_axis
         assert ax_map.get_aspect() == "auto" and "stretched" in ax_map.get_ylabel()
         assert ax_err.get_xlabel() == "prediction time (s)" and len(ax_err.lines) == 5  # 2 x (x, y) + zero line
     assert all(ax.get_aspect() == "auto" for ax in figures[-1].axes if ax.lines)
+
+
+@pytest.mark.slow
+def test_a_changed_callee_file_recompiles_its_cached_callers(tmp_path):
+    """numba keys a cached kernel by its own file only: a caller in one file keeps the old code of
+    a callee changed in another (numba issue #1833) unless ``drop_stale_caches`` sees the digest of
+    their files move and removes their cache indexes, as ``mftraj.pipeline.kernels`` does on import."""
+    (tmp_path / "callee.py").write_text("from numba import njit\n\n@njit(cache=True)\ndef f():\n    return 1\n")
+    (tmp_path / "caller.py").write_text("from numba import njit\nfrom callee import f\n\n"
+                                        "@njit(cache=True)\ndef g():\n    return f()\n")
+    code = (f"import sys; sys.path.insert(0, {str(tmp_path)!r}); import callee, caller; "
+            "from mftraj.pipeline.jit import drop_stale_caches; print(drop_stale_caches([callee, caller])); "
+            "print(caller.g())")
+
+    def run() -> list[str]:
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+
+    assert run() == ["True", "1"]  # first run: stamped, compiled, cached
+    assert run() == ["False", "1"]  # unchanged: the caches are kept
+    assert list((tmp_path / "__pycache__").glob("caller.g-*.nbi"))  # cached where numba caches
+    (tmp_path / "callee.py").write_text("from numba import njit\n\n@njit(cache=True)\ndef f():\n    return 2\n")
+    assert run() == ["True", "2"]  # the caller's own cache would still return 1

@@ -6,6 +6,8 @@ specification (definitions, options, the paper's formulas, numerics and which al
 remain and why) is ``docs/features.md``; the public API is re-exported here.
 """
 
+from ..jit import drop_stale_caches
+from . import criteria, graph, paths, spectral
 from .criteria import CRITERIA_COLUMNS, compute_behavior_criteria
 from .graph import (
     BINARY,
@@ -20,6 +22,8 @@ from .graph import (
     get_threads,
     set_threads,
 )
+
+drop_stale_caches([criteria, graph, paths, spectral])  # they call across files; before any kernel is loaded
 
 __all__ = [
     "BINARY",

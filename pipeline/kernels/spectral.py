@@ -9,7 +9,8 @@ import math
 import numpy as np
 from numba import njit
 
-CHEB_DEGREE = 14  # Chebyshev degree of exp(A_hat); truncation < sum_{k>14} 2 I_k(1) < 5e-17
+CHEB_DEGREE = 12  # Chebyshev degree of exp(A_hat); truncation < sum_{k>12} 2 I_k(1) < 4.2e-14
+POWER_FULL_ROWS = 64  # components up to this size run the power series over whole rows (_cheb_full_rows)
 
 _DBL_MAX = 1.7976931348623157e308
 
@@ -225,16 +226,12 @@ def _power_cheb(lptr, lnbr, lw, out):
     """diag(expm(A_hat)), A_hat = D^-1/2 A D^-1/2, of one component by a Chebyshev series.
 
     exp(x) = I_0(1) + 2 sum_k I_k(1) T_k(x) on [-1, 1] (A_hat's spectrum), truncated at degree
-    CHEB_DEGREE = 14: error < sum_{k>14} 2 I_k(1) < 5e-17 (|T_k(A_hat)_ii| <= 1) against a value
+    CHEB_DEGREE = 12: error < sum_{k>12} 2 I_k(1) < 4.2e-14 (|T_k(A_hat)_ii| <= 1) against a value
     >= 1/e. With T_j (dense, symmetric, by the recurrence T_(j+1) = 2 A_hat T_j - T_(j-1) on the
     sparse A_hat), diag T_(2j) = 2 sum_c T_j[i, c]^2 - 1 and diag T_(2j-1) = 2 sum_c T_(j-1)[i, c]
-    T_j[i, c] - A_hat_ii (= 0: no self-loops), so T_1..T_7 (6 products) give every degree <= 14.
-    Row i of T_j lives in columns lo_j[i]..hi_j[i] (the index range reached in <= j hops, widened to
-    contain that of T_(j-1)); only those are computed, so a banded A_hat (agents sorted by x) costs
-    O(n b j) per product instead of O(n^2 deg).
+    T_j[i, c] - A_hat_ii (= 0: no self-loops), so T_1..T_6 (5 products) give every degree <= 12.
     """
     nc = lptr.shape[0] - 1
-    half = CHEB_DEGREE // 2
     strength = np.zeros(nc)
     for a in range(nc):
         for p in range(lptr[a], lptr[a + 1]):
@@ -243,6 +240,61 @@ def _power_cheb(lptr, lnbr, lw, out):
     for a in range(nc):
         for p in range(lptr[a], lptr[a + 1]):
             ahat[p] = lw[p] / math.sqrt(strength[a] * strength[lnbr[p]])
+    if nc <= POWER_FULL_ROWS:
+        _cheb_full_rows(lptr, lnbr, ahat, out)
+    else:
+        _cheb_banded(lptr, lnbr, ahat, out)
+
+
+@njit(cache=True)
+def _cheb_full_rows(lptr, lnbr, ahat, out):
+    """``_power_cheb``'s series over whole rows of T_j: loops of fixed length from 0, which LLVM
+    vectorises; on a small component that beats skipping the zeros (``_cheb_banded``), whose
+    per-row slices cost more than the arithmetic they save (bench/kernels.py)."""
+    nc = lptr.shape[0] - 1
+    prev = np.zeros((nc, nc))  # T_0 = I
+    cur = np.zeros((nc, nc))  # T_1 = A_hat
+    nxt = np.empty((nc, nc))
+    for a in range(nc):
+        prev[a, a] = 1.0
+        for p in range(lptr[a], lptr[a + 1]):
+            cur[a, lnbr[p]] = ahat[p]
+    acc = np.empty(nc)
+    for a in range(nc):  # degrees 0, 1 (diag T_1 = 0), 2
+        even = 0.0
+        for c in range(nc):
+            even += cur[a, c] * cur[a, c]
+        acc[a] = _CHEB_EXP[0] + _CHEB_EXP[2] * (2.0 * even - 1.0)
+    for j in range(2, CHEB_DEGREE // 2 + 1):  # nxt = T_j = 2 A_hat T_(j-1) - T_(j-2); then degrees 2j - 1, 2j
+        for a in range(nc):
+            for c in range(nc):
+                nxt[a, c] = -prev[a, c]
+            for p in range(lptr[a], lptr[a + 1]):
+                b = lnbr[p]
+                coef = 2.0 * ahat[p]
+                for c in range(nc):
+                    nxt[a, c] += coef * cur[b, c]
+            odd = 0.0
+            even = 0.0
+            for c in range(nc):
+                odd += cur[a, c] * nxt[a, c]
+                even += nxt[a, c] * nxt[a, c]
+            acc[a] += _CHEB_EXP[2 * j - 1] * (2.0 * odd) + _CHEB_EXP[2 * j] * (2.0 * even - 1.0)
+        prev, cur, nxt = cur, nxt, prev
+    for a in range(nc):
+        out[a] = acc[a]
+
+
+@njit(cache=True)
+def _cheb_banded(lptr, lnbr, ahat, out):
+    """``_power_cheb``'s series on a large component, row i of T_j only where it can be non-zero.
+
+    Row i of T_j lives in columns lo_j[i]..hi_j[i] (the index range reached in <= j hops, widened to
+    contain that of T_(j-1)); only those are computed, so a banded A_hat (agents sorted by x, a
+    highway frame) costs O(n b j) per product instead of O(n^2 deg).
+    """
+    nc = lptr.shape[0] - 1
+    half = CHEB_DEGREE // 2
     lo = np.empty((half + 1, nc), np.int64)
     hi = np.empty((half + 1, nc), np.int64)
     for a in range(nc):
@@ -378,3 +430,4 @@ def _spectrum(lptr, lnbr, lw, first, paper_power, power_terms, power):
         v1 = vec[:, nc - 1].copy()
     _power_cheb(lptr, lnbr, lw, power)
     return lam1, v1
+
