@@ -223,7 +223,8 @@ def rows_vs_bands(cfg: FeaturesConfig) -> None:
             for fn, out in zip((_cheb_full_rows, _cheb_banded), outs):
                 fn(lptr, lnbr, ahat, out)
                 times.append(best_cpu(lambda: [fn(lptr, lnbr, ahat, out) for _ in range(reps)]) / reps * 1e6)
-            same = "the same bits" if np.array_equal(outs[0], outs[1]) else f"differ by {np.abs(outs[0] - outs[1]).max():.1e}"
+            gap = np.abs(outs[0] - outs[1]).max()
+            same = "the same bits" if np.array_equal(outs[0], outs[1]) else f"differ by {gap:.1e}"
             print(f"  {n:4d} agents over {length:4.0f} m, {len(lnbr) / n:5.1f} neighbours: whole rows "
                   f"{times[0]:8.1f}, bands {times[1]:8.1f} (rows / bands {times[0] / times[1]:.2f}; {same})")
 

@@ -48,16 +48,19 @@ def compare(before: Path, after: Path, name: str) -> None:
                 cols = ta.columns[4:]
                 va, vb = ta[cols].to_numpy(), tb[cols].to_numpy()  # nulls read as NaN
                 keep = ~(np.isnan(va).any(1) | np.isnan(vb).any(1))
-                gap = float(np.max(np.abs(va[keep] - vb[keep]) / np.maximum(np.abs(va[keep]), 1e-6))) if keep.any() else 0.0
+                rel = np.abs(va[keep] - vb[keep]) / np.maximum(np.abs(va[keep]), 1e-6)
+                gap = float(rel.max()) if keep.any() else 0.0
                 worst, nulls = max(worst, gap), nulls + int((~keep).sum())
                 equal += ta.select(ta.columns[:4]).equals(tb.select(tb.columns[:4])) and gap == 0.0 and keep.all()
             else:
                 equal += ta.equals(tb)
             if stage == "samples":
-                moved += parquet_meta(a[chunk]).get("train_feature_stats") != parquet_meta(b[chunk]).get("train_feature_stats")
+                stats = [parquet_meta(p).get("train_feature_stats") for p in (a[chunk], b[chunk])]
+                moved += stats[0] != stats[1]
         line = f"  {stage}: {equal} of {len(a)} chunks equal as tables ({rows:,} rows)"
         if stage == "features":
-            line += f"; rows computed on both sides: largest relative difference {worst:.1e}; null on one side: {nulls:,}"
+            line += (f"; rows computed on both sides: largest relative difference {worst:.1e}; "
+                     f"null on one side: {nulls:,}")
         if stage == "samples":
             line += f"; training-feature statistics moved in {moved} of {len(a)}"
         print(line)

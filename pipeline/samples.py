@@ -278,8 +278,9 @@ def train_feature_stats(features: pl.DataFrame, samples: pl.DataFrame) -> dict:
 
     The agents are the targets and neighbours of the chunk's training samples: what the model is
     fed while it trains; the rows, all of theirs that were computed (on Argoverse by default those
-    a sample at t can read, see ``FeaturesConfig.frames``; the null rows are left out). Returned as count, sum and sum of squares per column (float64), so
-    chunks and shards add up exactly in a fixed order; the manifest turns them into mean / std.
+    a sample at t can read, see ``FeaturesConfig.frames``; the null rows are left out). Returned as
+    count, sum and sum of squares per column (float64), so chunks and shards add up exactly in a
+    fixed order; the manifest turns them into mean / std.
     """
     from .features import FEATURE_COLUMNS
 
