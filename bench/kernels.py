@@ -51,6 +51,7 @@ from mftraj.pipeline.kernels.spectral import (  # noqa: E402
     _cheb_full_rows,
     _dense,
     _katz,
+    _normalised,
     _perron_sparse,
     _power_cheb,
 )
@@ -209,8 +210,7 @@ def _component(rng, n: int, length_m: float, cfg: FeaturesConfig):
         members, comp_ptr = _components(indptr, nbr)
         if len(comp_ptr) == 2:
             lptr, lnbr, lw, _ = _local_graph(members, np.arange(n), indptr, nbr, weight)
-            strength = np.add.reduceat(lw, lptr[:-1])
-            return lptr, lnbr, lw / np.sqrt(strength[np.repeat(np.arange(n), np.diff(lptr))] * strength[lnbr])
+            return lptr, lnbr, _normalised(lptr, lnbr, lw)
 
 
 def rows_vs_bands(cfg: FeaturesConfig) -> None:

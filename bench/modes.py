@@ -2,9 +2,10 @@
 
 The single-guess metrics score the most probable mode; with ``--anchor-weight`` > 0, mode 0 (the
 anchor) is regressed on every sample as a K = 1 model's one mode is. This prints, on a split of
-the run's folder, the FDE (at each sample's last observed future step) of every mode index
-answered alone, of the most probable mode and of the best of K, and the top-1 hit rate: how far
-the score head's pick is from always answering with one fixed mode.
+the run's folder and by ``mftraj.model.metrics``' rules (the samples whose last future step is
+observed, FDE at that step), the minFDE of every mode index answered alone, of the most probable
+mode and of the best of K, and the top-1 hit rate: how far the score head's pick is from always
+answering with one fixed mode.
 
 Usage::
 
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mftraj.model.metrics import l2_errors, ranked_per_sample
 from mftraj.model.reader import ShardReader
 from mftraj.model.train import load_run, model_predictor
 
@@ -34,26 +36,26 @@ def main() -> None:
     reader = ShardReader(args.out_dir, feature_stats=ck["feature_stats"])  # the checkpoint's standardisation
     idx = reader.indices(args.split)
     predict = model_predictor(model, torch.device("cpu"), probabilities=True)
-    dists, tops = [], []
-    for i in range(0, len(idx), 64):
-        b = reader.batch(idx[i:i + 64])
+    alone, top, best, hit, picked = [], [], [], [], []  # per scored sample: scalars, not [N, K, F] errors
+    for i in range(0, len(idx), 256):
+        b = reader.batch(idx[i:i + 256])
         pred, prob = predict(b)
-        fm = b["fut_mask"]
-        seen = fm.any(1)
-        last = fm.shape[1] - 1 - np.argmax(fm[:, ::-1], axis=1)
-        rows = np.arange(len(last))
-        d = np.linalg.norm(pred[rows, :, last] - b["fut"][rows, last][:, None], axis=-1)  # [B, K]
-        dists.append(d[seen])
-        tops.append(prob.argmax(1)[seen])
-    d, top = np.concatenate(dists), np.concatenate(tops)
-    rows = np.arange(len(d))
-    print(f"{args.run} ({args.checkpoint}), {args.split} split, {len(d)} samples with an observed future, K = {d.shape[1]}")
-    for k in range(d.shape[1]):
-        print(f"  mode {k} alone          minFDE {d[:, k].mean():6.3f} m   most probable on {np.mean(top == k):6.1%}")
-    print(f"  most probable mode    minFDE {d[rows, top].mean():.3f} m")
-    print(f"  best of K             minFDE {d.min(1).mean():.3f} m")
-    print(f"  top-1 hit rate        {np.mean(top == d.argmin(1)):.1%}")
-
+        err, mask = l2_errors(pred, b["fut"]), b["fut_mask"]
+        k = err.shape[1]
+        alone.append(err[mask[:, -1], :, -1])
+        top.append(ranked_per_sample(err, prob, mask, 1)["fde"])
+        ranked = ranked_per_sample(err, prob, mask, k)
+        best.append(ranked["fde"])
+        hit.append(ranked["hit"])
+        picked.append(prob[mask[:, -1]].argmax(1))
+    alone, picked = np.concatenate(alone), np.concatenate(picked)
+    print(f"{args.run} ({args.checkpoint}), {args.split} split, {len(alone)} scored samples, K = {alone.shape[1]}")
+    for m in range(alone.shape[1]):
+        print(f"  mode {m} alone          minFDE {alone[:, m].mean():6.3f} m   "
+              f"most probable on {np.mean(picked == m):6.1%}")
+    print(f"  most probable mode    minFDE {np.concatenate(top).mean():6.3f} m")
+    print(f"  best of K             minFDE {np.concatenate(best).mean():6.3f} m")
+    print(f"  top-1 hit rate        {np.concatenate(hit).mean():.1%}")
 
 if __name__ == "__main__":
     main()

@@ -26,13 +26,9 @@ def drop_stale_caches(modules: list) -> bool:
     cache index is removed, before any is loaded (numba loads a cache at a kernel's first call).
     Call it right after importing the modules that call each other.
     """
-    from numba.core.registry import CPUDispatcher
-
     files = sorted({Path(m.__file__) for m in modules})
     digest = hashlib.sha256(b"".join(f.name.encode() + b"\0" + f.read_bytes() for f in files)).hexdigest()
-    indexes = [Path(fn._cache._cache_file._index_path) for m in modules for fn in vars(m).values()
-               if isinstance(fn, CPUDispatcher) and fn.__module__ == m.__name__
-               and hasattr(getattr(fn._cache, "_cache_file", None), "_index_path")]
+    indexes = [Path(cache_file._index_path) for m in modules for cache_file in _cache_files(m).values()]
     if not indexes:
         return False
     stamp = indexes[0].parent / STAMP
@@ -65,17 +61,23 @@ def uncompiled_kernels(prefixes: tuple[str, ...] = ("mftraj.pipeline", "mftraj.m
     """
     import sys
 
-    from numba.core.registry import CPUDispatcher
-
     missing = []
     for name, module in list(sys.modules.items()):
         if not name.startswith(prefixes) or module is None:
             continue
-        cached = {}
-        for fn in vars(module).values():
-            cache_file = getattr(getattr(fn, "_cache", None), "_cache_file", None)
-            if isinstance(fn, CPUDispatcher) and hasattr(cache_file, "_load_index") and fn.__module__ == name:
-                cached[f"{name}.{fn.__name__}"] = bool(cache_file._load_index())
+        cached = {f"{name}.{fn}": bool(cache_file._load_index()) for fn, cache_file in _cache_files(module).items()}
         if cached and not any(cached.values()):
             missing += list(cached)
     return missing
+
+
+def _cache_files(module) -> dict:
+    """Kernel name -> numba's cache file, for each cached kernel ``module`` defines (not the ones it imports)."""
+    from numba.core.registry import CPUDispatcher
+
+    found = {}
+    for fn in vars(module).values():
+        cache_file = getattr(getattr(fn, "_cache", None), "_cache_file", None)
+        if isinstance(fn, CPUDispatcher) and fn.__module__ == module.__name__ and hasattr(cache_file, "_load_index"):
+            found[fn.__name__] = cache_file
+    return found

@@ -232,6 +232,17 @@ def _power_cheb(lptr, lnbr, lw, out):
     T_j[i, c] - A_hat_ii (= 0: no self-loops), so T_1..T_6 (5 products) give every degree <= 12.
     """
     nc = lptr.shape[0] - 1
+    ahat = _normalised(lptr, lnbr, lw)
+    if nc <= POWER_FULL_ROWS:
+        _cheb_full_rows(lptr, lnbr, ahat, out)
+    else:
+        _cheb_banded(lptr, lnbr, ahat, out)
+
+
+@njit(cache=True)
+def _normalised(lptr, lnbr, lw):
+    """A_hat = D^-1/2 A D^-1/2 on the local CSR: each edge's weight over the root of its ends' strengths."""
+    nc = lptr.shape[0] - 1
     strength = np.zeros(nc)
     for a in range(nc):
         for p in range(lptr[a], lptr[a + 1]):
@@ -240,10 +251,7 @@ def _power_cheb(lptr, lnbr, lw, out):
     for a in range(nc):
         for p in range(lptr[a], lptr[a + 1]):
             ahat[p] = lw[p] / math.sqrt(strength[a] * strength[lnbr[p]])
-    if nc <= POWER_FULL_ROWS:
-        _cheb_full_rows(lptr, lnbr, ahat, out)
-    else:
-        _cheb_banded(lptr, lnbr, ahat, out)
+    return ahat
 
 
 @njit(cache=True)
