@@ -206,6 +206,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--glibc-malloc", action="store_true",
+                    help="leave glibc's allocator at its defaults (mftraj train keeps freed memory, "
+                         "mftraj.model.memory)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--train-batches", default="32,128")
     ap.add_argument("--infer-batches", default="8,32,128,256")
@@ -214,8 +217,10 @@ def main() -> None:
     from mftraj.model.model import MFTraj
     from mftraj.model.reader import ShardReader
     from mftraj.model.train import fitted_model_config
-    from train import bench_device, bench_folder, describe, measurement_set  # bench/train.py's choices
+    # bench/train.py's choices
+    from train import allocator_policy, bench_device, bench_folder, describe, measurement_set
 
+    print(f"allocator: {allocator_policy(args.glibc_malloc)}")
     out, dev = bench_folder(args.out), bench_device(args.device)
     reader = ShardReader(out)
     peak = matmul_flops(dev)

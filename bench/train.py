@@ -69,6 +69,22 @@ def describe(reader, sample: np.ndarray) -> str:
     return f"{len(sample)} samples, {a.mean():.1f} agents and {(a * (a - 1)).mean():.0f} edges per sample"
 
 
+def allocator_policy(glibc_defaults: bool) -> str:
+    """As ``mftraj train`` runs (freed memory kept, :mod:`mftraj.model.memory`) unless ``glibc_defaults``.
+
+    Process-wide: with ``--old`` both sides run under it. A checkout from before the policy has no
+    such module and runs at glibc's defaults.
+    """
+    if glibc_defaults:
+        return "glibc defaults (--glibc-malloc)"
+    try:
+        from mftraj.model.memory import keep_freed_memory
+    except ImportError:
+        return "glibc defaults (this package has no mftraj.model.memory)"
+    kept = keep_freed_memory()
+    return "freed memory kept, as mftraj train runs" if kept else "unchanged (not glibc, or MALLOC_* set)"
+
+
 def bench_device(name: str) -> torch.device:
     """``auto``: CUDA where there is one, else the CPU."""
     if name == "auto":
@@ -122,11 +138,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--glibc-malloc", action="store_true",
+                    help="leave glibc's allocator at its defaults (mftraj train keeps freed memory, "
+                         "mftraj.model.memory)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--old", type=Path, help="an older checkout whose model runs beside this one")
     ap.add_argument("--train-batches", default="32,128")
     ap.add_argument("--infer-batches", default="8,32,128,256")
     args = ap.parse_args()
+    print(f"allocator: {allocator_policy(args.glibc_malloc)}")
     from mftraj.model import model as model_mod
     from mftraj.model import train as train_mod
     from mftraj.model.reader import ShardReader
