@@ -25,7 +25,7 @@ import polars as pl
 
 from ..config import WEIGHTINGS, FeaturesConfig
 from . import kernels
-from .schema import STATIC_TYPES
+from .schema import STATIC_TYPES, sort_order
 
 # bump when a kernel's output changes (2: sparse Lanczos/Chebyshev spectral paths; 3: the power series to
 # degree 12, over whole rows on components of up to 64 agents: last bits)
@@ -120,7 +120,7 @@ def _criteria(tracks: pl.DataFrame, cfg: FeaturesConfig) -> np.ndarray:
     scene_run = tracks["scene"].rle_id().to_numpy()
     agent, frame = tracks["agent"].to_numpy(), tracks["frame"].to_numpy()
     obs_rows = np.flatnonzero(node)
-    obs_rows = obs_rows[np.lexsort((agent[obs_rows], frame[obs_rows], scene_run[obs_rows]))]
+    obs_rows = obs_rows[sort_order(scene_run[obs_rows], frame[obs_rows], agent[obs_rows])]
     if obs_rows.size:
         positions = tracks.select("x", "y").to_numpy()[obs_rows]
         cent[obs_rows] = _centralities(positions, _run_starts(scene_run[obs_rows], frame[obs_rows]), cfg)

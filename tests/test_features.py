@@ -118,3 +118,15 @@ def test_history_rows_are_those_of_all_frames_and_the_rest_null(argoverse_tracks
     crossing = argoverse_tracks.filter(~pl.col("observed") & (pl.col("frame") <= t) & (pl.col("available") > t))
     assert crossing.height > 0  # the case the rule exists for: known only from a later observation
     assert full.filter(pl.col("frame") > t).select(FEATURE_COLUMNS).null_count().sum_horizontal().item() == 0
+
+
+def test_sort_order_is_lexsorts_permutation():
+    # the features' node order and Argoverse 2's row order: one integer argsort standing in for np.lexsort
+    from mftraj.pipeline.schema import sort_order
+
+    rng = np.random.default_rng(5)
+    for n, hi in [(0, 3), (1, 3), (500, 3), (2000, 40), (3000, 10**6)]:
+        keys = [rng.integers(-hi, hi, n), rng.integers(0, hi, n), rng.integers(-5, 5, n)]  # ties included
+        assert np.array_equal(sort_order(*keys), np.lexsort(keys[::-1]))
+    big = [rng.integers(0, 2**40, 100), rng.integers(0, 2**40, 100)]  # a combined key past int64: lexsort itself
+    assert np.array_equal(sort_order(*big), np.lexsort(big[::-1]))

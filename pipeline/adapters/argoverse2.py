@@ -33,7 +33,7 @@ import pyarrow.parquet as pq
 from ...config import ConfigError, ParseConfig
 from ..formats import ARGOVERSE2, ARGOVERSE2_OPTIONAL, ARGOVERSE2_RATE_HZ, arrow_kind
 from ..rawio import SceneRef, check_columns, identify_header, walk_tree
-from ..schema import InputError, conform, frame_time, validate_tracks
+from ..schema import InputError, conform, frame_time, sort_order, validate_tracks
 
 RATE_HZ = ARGOVERSE2_RATE_HZ
 DATASET = "argoverse2"
@@ -293,7 +293,7 @@ def read_scenes(raw_dir: Path, refs: list[SceneRef], cfg: ParseConfig) -> tuple[
     out = pl.concat(parts)
     # sorted by (file, agent, frame) as conform sorts one file; by numpy, several times faster than
     # polars' three-key sort here, and skipped where a file's rows already are in that order
-    order = np.lexsort((out["frame"].to_numpy(), out["agent"].to_numpy(), out["_i"].to_numpy()))
+    order = sort_order(out["_i"].to_numpy(), out["agent"].to_numpy(), out["frame"].to_numpy())
     if np.any(order[1:] < order[:-1]):
         out = out[order]
     out = validate_tracks(conform(out.drop("_i")), f"{raw_dir} ({len(refs)} scenarios from {refs[0].name})")
