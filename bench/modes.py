@@ -5,7 +5,9 @@ anchor) is regressed on every sample as a K = 1 model's one mode is. This prints
 the run's folder and by ``mftraj.model.metrics``' rules (the samples whose last future step is
 observed, FDE at that step), the minFDE of every mode index answered alone, of the most probable
 mode and of the best of K, and the top-1 hit rate: how far the score head's pick is from always
-answering with one fixed mode.
+answering with one fixed mode. Last, brier-minFDE's probability term, (1 - p)^2 with p the FDE-best
+mode's probability, beside the same term for constant probabilities (each mode's share of the
+winners on the split): how much the head knows, sample by sample, about which mode wins.
 
 Usage::
 
@@ -36,7 +38,7 @@ def main() -> None:
     reader = ShardReader(args.out_dir, feature_stats=ck["feature_stats"])  # the checkpoint's standardisation
     idx = reader.indices(args.split)
     predict = model_predictor(model, torch.device("cpu"), probabilities=True)
-    alone, top, best, hit, picked = [], [], [], [], []  # per scored sample: scalars, not [N, K, F] errors
+    alone, top, best, hit, picked, p_best = [], [], [], [], [], []  # per scored sample: scalars, not [N, K, F] errors
     for i in range(0, len(idx), 256):
         b = reader.batch(idx[i:i + 256])
         pred, prob = predict(b)
@@ -48,7 +50,10 @@ def main() -> None:
         best.append(ranked["fde"])
         hit.append(ranked["hit"])
         picked.append(prob[mask[:, -1]].argmax(1))
-    alone, picked = np.concatenate(alone), np.concatenate(picked)
+        p_best.append(np.take_along_axis(prob[mask[:, -1]], alone[-1].argmin(1)[:, None], 1)[:, 0])
+    alone, picked, p_best = np.concatenate(alone), np.concatenate(picked), np.concatenate(p_best)
+    winner = alone.argmin(1)  # the FDE-best mode, whose probability brier-minFDE reads
+    freq = np.bincount(winner, minlength=alone.shape[1]) / len(winner)
     print(f"{args.run} ({args.checkpoint}), {args.split} split, {len(alone)} scored samples, K = {alone.shape[1]}")
     for m in range(alone.shape[1]):
         print(f"  mode {m} alone          minFDE {alone[:, m].mean():6.3f} m   "
@@ -56,6 +61,10 @@ def main() -> None:
     print(f"  most probable mode    minFDE {np.concatenate(top).mean():6.3f} m")
     print(f"  best of K             minFDE {np.concatenate(best).mean():6.3f} m")
     print(f"  top-1 hit rate        {np.concatenate(hit).mean():.1%}")
+    # brier-minFDE = minFDE_kK + this term; beside it the term of a head that answers every sample
+    # with the same probabilities, each mode's share of the winners on this split (fitted on it)
+    print(f"  brier term (1 - p)^2  {np.mean((1 - p_best) ** 2):.3f}   "
+          f"with each mode's share of the winners as constant probabilities {np.mean((1 - freq[winner]) ** 2):.3f}")
 
 if __name__ == "__main__":
     main()
