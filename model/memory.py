@@ -4,7 +4,9 @@ A training step allocates and frees the same activations at every step, most of 
 each. glibc's defaults give freed memory back to the kernel once more than 2x the (adaptive) mmap
 threshold sits free at the top of the heap, and serve blocks above that threshold with fresh
 ``mmap`` calls, so the next step touches new pages and takes a minor page fault per 4 KB: on
-Argoverse 1 that was 7-10 % of a training step's CPU time, spent in the kernel (bench/RESULTS.md).
+Argoverse 1 that was 8-11 % of a training step's CPU time, spent in the kernel, and 4-5 % at batch
+32 under this policy (bench/RESULTS.md). Blocks above 32 MB (the position LSTM's oneDNN workspace,
+82 MB per layer at batch 128) are still mapped afresh at every step.
 
 :func:`keep_freed_memory` sets, for this process only, what the ``MALLOC_*_`` environment
 variables would: blocks up to 32 MB (the largest mmap threshold glibc accepts) come from the heap,
