@@ -11,7 +11,12 @@ winners on the split): how much the head knows, sample by sample, about which mo
 
 Usage::
 
-    python bench/modes.py OUT_DIR RUN [--split val] [--checkpoint last]
+    python bench/modes.py OUT_DIR RUN [--split val] [--checkpoint last] [--probe]
+
+``--probe`` asks whether the winner can be told from what the head could read: a multinomial
+logistic regression (L2 weight 1e-3, fitted by LBFGS on the training split's scored samples) from
+the score head's input (the target's context) and every mode's points at steps 10, 20 and 30 to the
+FDE-best mode, scored on the split by the same probability term.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ def main() -> None:
     ap.add_argument("run")
     ap.add_argument("--split", default="val")
     ap.add_argument("--checkpoint", default="last")
+    ap.add_argument("--probe", action="store_true", help="also fit a logistic head on the training split (see above)")
     args = ap.parse_args()
     model, ck = load_run(args.out_dir, args.run, args.checkpoint)
     reader = ShardReader(args.out_dir, feature_stats=ck["feature_stats"])  # the checkpoint's standardisation
@@ -65,6 +71,53 @@ def main() -> None:
     # with the same probabilities, each mode's share of the winners on this split (fitted on it)
     print(f"  brier term (1 - p)^2  {np.mean((1 - p_best) ** 2):.3f}   "
           f"with each mode's share of the winners as constant probabilities {np.mean((1 - freq[winner]) ** 2):.3f}")
+
+    if args.probe:
+        train = probe_inputs(model, reader, reader.indices("train"))
+        split = probe_inputs(model, reader, idx)
+        p_train, p_split = logistic_probe(train, split, alone.shape[1])
+        term = lambda p, w: np.mean((1 - p[np.arange(len(w)), w]) ** 2)  # noqa: E731
+        print(f"  probe: a logistic head on the context and the modes' points, fitted on {len(train[1])} "
+              f"training samples: (1 - p)^2 {term(p_split, split[1]):.3f} on this split, "
+              f"{term(p_train, train[1]):.3f} on the training one")
+
+
+def probe_inputs(model, reader, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per scored sample: the score head's input and the modes' points at steps 10/20/30; its FDE-best mode."""
+    seen = {}
+    hook = model.score.register_forward_pre_hook(lambda mod, a: seen.__setitem__("ctx", a[0].detach().float()))
+    xs, ws = [], []
+    with torch.inference_mode():
+        for i in range(0, len(idx), 256):
+            b = reader.batch(idx[i:i + 256])
+            pred = model(b, losses=False)["pred"].float().numpy()
+            m = b["fut_mask"][:, -1]
+            steps = pred[m][:, :, [9, 19, 29]].reshape(int(m.sum()), -1)
+            xs.append(np.concatenate([seen["ctx"].numpy()[m], steps], 1))
+            ws.append(l2_errors(pred, b["fut"])[m, :, -1].argmin(1))
+    hook.remove()
+    return np.concatenate(xs), np.concatenate(ws)
+
+
+def logistic_probe(train: tuple, split: tuple, k: int, l2: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Probabilities of a multinomial logistic regression fitted on ``train`` (standardised inputs)."""
+    (xt, wt), (xs, _) = train, split
+    mu, sd = xt.mean(0), xt.std(0) + 1e-6
+    xt, xs = (torch.tensor((x - mu) / sd, dtype=torch.float64) for x in (xt, xs))
+    lin = torch.nn.Linear(xt.shape[1], k).double()
+    opt = torch.optim.LBFGS(lin.parameters(), max_iter=300, line_search_fn="strong_wolfe")
+    y = torch.as_tensor(wt)
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.cross_entropy(lin(xt), y) + l2 * lin.weight.pow(2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        return torch.softmax(lin(xt), -1).numpy(), torch.softmax(lin(xs), -1).numpy()
+
 
 if __name__ == "__main__":
     main()
