@@ -30,7 +30,8 @@ STAGES = ("parsed", "tracks", "features", "samples")
 
 
 def chunks(folder: Path, stage: str) -> dict[str, Path]:
-    return {p.name.split("-")[0] + "-" + p.name.split("-")[1]: p for p in sorted((folder / stage).glob("*.parquet"))}
+    """Chunk name (the file name's first two fields; the rest is the cache key) -> file."""
+    return {"-".join(p.name.split("-")[:2]): p for p in sorted((folder / stage).glob("*.parquet"))}
 
 
 def compare(before: Path, after: Path, name: str) -> None:

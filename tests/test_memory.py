@@ -30,8 +30,8 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
-def _faults(mode: str, env: dict | None = None) -> int:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")} | (env or {})
+def _faults(mode: str) -> int:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}  # glibc defaults, whatever was set
     out = subprocess.run([sys.executable, "-c", STEPS, mode], capture_output=True, text=True, env=env, check=True)
     return int(out.stdout.split()[-1])
 

@@ -438,4 +438,3 @@ def _spectrum(lptr, lnbr, lw, first, paper_power, power_terms, power):
         v1 = vec[:, nc - 1].copy()
     _power_cheb(lptr, lnbr, lw, power)
     return lam1, v1
-
