@@ -36,9 +36,9 @@ edges (every ordered pair of present agents in a sample) in blocks, recomputed i
 instead of a padded [B, A, A, 2D] pair tensor whose size grew with the largest scene of the batch;
 as p_ij = pos_i - pos_j, its share of r_ij W is a per-node product too, so an edge costs a sum and
 the gate. The recurrent encoders run over each agent's visible steps only (:class:`Visible`): the
-LSTM and the behavior GRU in one call over the whole sequence, the VRNN dropping an agent after its
-last step and computing its prior and decoder (which never feed its state) after the loop, over
-all steps at once.
+LSTM in one call over the whole sequence, the behavior GRU in one call over the visible steps' rows
+(a PackedSequence), the VRNN dropping an agent after its last step and computing its prior and
+decoder (which never feed its state) after the loop, over all steps at once.
 """
 
 from __future__ import annotations
@@ -60,10 +60,10 @@ class Visible:
     """Each agent's visible steps moved to the front, in time order (m [N, H], the agents' step masks).
 
     A recurrent encoder that skips an agent's hidden steps (its state unchanged there) is the same
-    encoder run over that agent's visible steps alone. In that form the LSTM and the GRUs run over
-    whole sequences in one call each, and the VRNN's loop drops an agent after its last visible
-    step, instead of masking a state update of every agent at every step (a quarter of the
-    (agent, step) slots of Argoverse are hidden).
+    encoder run over that agent's visible steps alone. In that form the LSTM and the behavior GRU run
+    over whole sequences in one call each (the GRU over the visible steps' rows only, packed), and
+    the VRNN's loop drops an agent after its last visible step, instead of masking a state update of
+    every agent at every step (a quarter of the (agent, step) slots of Argoverse are hidden).
     """
 
     def __init__(self, m: torch.Tensor):
@@ -107,8 +107,9 @@ class VRNN(nn.Module):
         self.rnn = nn.GRUCell(2 * h_dim, h_dim)
 
     def forward(self, x: torch.Tensor, vis: Visible, losses: bool = True):
-        """x [N, H, X] (``vis.left`` of the features) -> outputs [S, N, 2h] (time-major over the visible
-        steps, S the longest, zeros past each agent's), KL [N], reconstruction NLL [N]; sums over visible steps.
+        """x [N, H, X] (``vis.left`` of the features) -> outputs phi_z(z_t) || h_t [P, 2h], one row per
+        visible step (step-major: ``vis.step`` / ``vis.slot``, a PackedSequence's layout), KL [N],
+        reconstruction NLL [N]; sums over visible steps.
 
         ``losses=False`` (inference) skips the prior and the decoder, which only the KL and the
         reconstruction read: the outputs are the same, KL and NLL are zeros.
@@ -116,7 +117,7 @@ class VRNN(nn.Module):
         n, hd = x.shape[0], self.h_dim
         zero = x.new_zeros(n, dtype=torch.float32)
         if not vis.active:
-            return x.new_zeros(1, n, 2 * hd), zero, zero
+            return x.new_zeros(0, 2 * hd), zero, zero
         xs = x[vis.slot, vis.step]  # [P, X] every visible step, step-major (step t: rows of the first active[t] agents)
         px_all = self.phi_x(xs)  # phi_x does not read the state: every step at once
         zd = self.enc_mean.out_features
@@ -141,8 +142,7 @@ class VRNN(nn.Module):
             pzs.append(pz)
             hns.append(h)
         pz = torch.cat(pzs)  # [P, h]
-        rows = torch.cat([pz, torch.cat(hns).to(pz.dtype)], -1)  # [P, 2h]
-        out = rows.new_zeros(len(vis.active), n, 2 * hd).index_put_((vis.step, vis.slot), rows)
+        out = torch.cat([pz, torch.cat(hns).to(pz.dtype)], -1)  # [P, 2h]
         if not losses:
             return out, zero, zero
         # the prior and the decoder read the state but never feed it: all steps in one product each, after the loop
@@ -167,11 +167,16 @@ class BehaviorEncoder(nn.Module):
 
     def forward(self, feat: torch.Tensor, vis: Visible, losses: bool = True):
         """feat [N, H, X] (hidden steps zero), vis: the agents' :class:`Visible` -> O_behavior [N, D], KL [N], NLL [N]."""
-        o, kl, nll = self.vrnn(vis.left(feat), vis, losses)  # [S, N, 2h]
-        g = self.gru  # the cell's weights, run over the whole sequence in one call
-        seq, _ = torch.gru(o, o.new_zeros(1, o.shape[1], self.d), (g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh),
-                           True, 1, 0.0, self.training, False, False)
-        return vis.last(seq), kl, nll
+        o, kl, nll = self.vrnn(vis.left(feat), vis, losses)  # [P, 2h], step-major
+        out = o.new_zeros(feat.shape[0], self.d)
+        if not vis.active:
+            return out, kl, nll
+        # the rows are a PackedSequence's data (agents longest first, vis.active per step): the GRU
+        # runs over the visible steps only, and its final state is each agent's at its last one
+        g, sizes = self.gru, torch.tensor(vis.active)  # batch sizes stay on the CPU, as torch asks
+        _, h = torch.gru(o, sizes, o.new_zeros(1, vis.active[0], self.d),
+                         (g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh), True, 1, 0.0, self.training, False)
+        return out.index_copy(0, vis.rank[: vis.active[0]], h[0].to(out.dtype)), kl, nll
 
 
 class PositionEncoder(nn.Module):

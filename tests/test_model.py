@@ -248,6 +248,27 @@ def test_encoders_over_visible_steps_equal_the_masked_stepwise_loops(train, monk
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_behavior_encoder_cost_follows_the_visible_steps():
+    """The VRNN and the behavior GRU run over the visible (agent, step) rows only: hiding half the
+    agents' steps but one cuts the behavior encoder's matmul FLOPs in the proportion of the visible
+    rows (the GRU once ran over every agent's padded steps, whatever was hidden)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    beh = BehaviorEncoder(ModelConfig()).eval()
+    feat = torch.randn(10, H, X)
+
+    def flops(m):
+        fc = FlopCounterMode(display=False)
+        with fc, torch.no_grad():
+            beh(feat * m[..., None], Visible(m), losses=False)
+        return fc.get_total_flops()
+
+    full = torch.ones(10, H, dtype=torch.bool)
+    short = full.clone()
+    short[5:, :-1] = False  # five agents seen at t only
+    assert flops(short) / flops(full) == pytest.approx(short.sum().item() / full.sum().item(), rel=1e-3)
+
+
 @pytest.mark.parametrize("ab", ["F", "A"])
 def test_encoders_in_blocks_of_agents_change_nothing(models, ab, monkeypatch):
     """ENCODER_CHUNK: the encoders in blocks of 3 agents give the predictions, KL and reconstruction of one block."""
