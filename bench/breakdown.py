@@ -131,9 +131,9 @@ def flops_per_sample(model, batch, train: bool) -> tuple[float, dict[str, float]
 def profile(model, reader, order, bs: int, dev, train: bool, flop_batch) -> dict:
     """Time ``order``'s batches of ``bs`` (the first one warms up and is not counted); FLOPs per
     sample counted on ``flop_batch`` (the same samples for every batch size)."""
-    from mftraj.model.train import to_torch
+    from mftraj.model.train import adam, to_torch
 
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3) if train else None
+    opt = adam(model, 1e-3) if train else None  # the trainer's optimizer
     model.train(train)
     timer = ModuleTimer(model, dev)
     phases: dict[str, float] = defaultdict(float)

@@ -159,7 +159,7 @@ from pathlib import Path
 from mftraj.model.model import MFTraj
 from mftraj.model.reader import ShardReader
 from mftraj.model.data import epoch_order
-from mftraj.model.train import fitted_model_config, model_predictor, to_torch
+from mftraj.model.train import adam, fitted_model_config, model_predictor, to_torch
 
 out, steps, n_inf = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 me = psutil.Process()
@@ -170,7 +170,7 @@ idx = reader.indices("train")
 n_agents = reader.n_agents()
 torch.manual_seed(0)
 model = MFTraj(fitted_model_config(None, reader))
-opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+opt = adam(model, 1e-3)
 bs = 32
 order = epoch_order(idx, n_agents[idx], bs, seed=0, epoch=0)
 steps = min(steps, len(order) // bs - 1)

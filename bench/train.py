@@ -182,7 +182,9 @@ def main() -> None:
                 torch.manual_seed(0)  # the same initial weights on both sides
                 models[name] = mod.MFTraj(train.fitted_model_config(None, reader)).to(dev).train(kind == "train")
                 if kind == "train":
-                    opts[name] = torch.optim.Adam(models[name].parameters(), lr=1e-3)
+                    # each side's trainer's optimizer (plain Adam before model.train.adam)
+                    make = getattr(train, "adam", lambda m, lr: torch.optim.Adam(m.parameters(), lr=lr))
+                    opts[name] = make(models[name], 1e-3)
             # bucketed as in training, within the measurement set (a multiple of bs: no repeats)
             order = np.concatenate([warm[:bs], epoch_order(sample, n_agents[sample], bs, seed=0, epoch=0)])
             total = dict.fromkeys(sides, 0.0)
