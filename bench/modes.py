@@ -16,7 +16,10 @@ Usage::
 ``--probe`` asks whether the winner can be told from what the head could read: a multinomial
 logistic regression (L2 weight 1e-3, fitted by LBFGS on the training split's scored samples) from
 the score head's input (the target's context) and every mode's points at steps 10, 20 and 30 to the
-FDE-best mode, scored on the split by the same probability term.
+FDE-best mode, scored on the split by the same probability term; the same with the target's own
+observed history added (positions, its last five displacements, the step mask: what the context
+might have lost); and constant probabilities fitted on the training split's winners (a head that
+answers every sample alike without seeing the scored split, where the constant above has seen it).
 """
 
 from __future__ import annotations
@@ -75,28 +78,38 @@ def main() -> None:
     if args.probe:
         train = probe_inputs(model, reader, reader.indices("train"))
         split = probe_inputs(model, reader, idx)
-        p_train, p_split = logistic_probe(train, split, alone.shape[1])
+        k = alone.shape[1]
         term = lambda p, w: np.mean((1 - p[np.arange(len(w)), w]) ** 2)  # noqa: E731
-        print(f"  probe: a logistic head on the context and the modes' points, fitted on {len(train[1])} "
-              f"training samples: (1 - p)^2 {term(p_split, split[1]):.3f} on this split, "
-              f"{term(p_train, train[1]):.3f} on the training one")
+        shares = np.bincount(train[1], minlength=k) / len(train[1])
+        print(f"  constant probabilities, each mode's share of the winners on the training split: "
+              f"(1 - p)^2 {np.mean((1 - shares[split[1]]) ** 2):.3f} on this split")
+        for name, n in (("the context and the modes' points", 2), ("them and the target's own history", 3)):
+            tx, sx = (np.concatenate(x[0][:n], 1) for x in (train, split))
+            p_train, p_split = logistic_probe((tx, train[1]), (sx, split[1]), k)
+            print(f"  probe: a logistic head on {name}, fitted on {len(train[1])} training samples: "
+                  f"(1 - p)^2 {term(p_split, split[1]):.3f} on this split, {term(p_train, train[1]):.3f} on the training one")
 
 
-def probe_inputs(model, reader, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per scored sample: the score head's input and the modes' points at steps 10/20/30; its FDE-best mode."""
+def probe_inputs(model, reader, idx: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """Per scored sample: [the score head's input, the modes' points at steps 10/20/30, the target's own
+    history (positions, last five displacements, step mask)]; its FDE-best mode."""
     seen = {}
     hook = model.score.register_forward_pre_hook(lambda mod, a: seen.__setitem__("ctx", a[0].detach().float()))
-    xs, ws = [], []
+    parts, ws = [], []
     with torch.inference_mode():
         for i in range(0, len(idx), 256):
             b = reader.batch(idx[i:i + 256])
             pred = model(b, losses=False)["pred"].float().numpy()
             m = b["fut_mask"][:, -1]
             steps = pred[m][:, :, [9, 19, 29]].reshape(int(m.sum()), -1)
-            xs.append(np.concatenate([seen["ctx"].numpy()[m], steps], 1))
+            seen_at = b["mask"][:, 0][m]
+            own = np.where(seen_at[..., None], b["hist"][:, 0][m], 0.0)  # [n, H, 2]
+            hist = np.concatenate([own.reshape(len(own), -1), np.diff(own, axis=1)[:, -5:].reshape(len(own), -1),
+                                   seen_at], 1)
+            parts.append((seen["ctx"].numpy()[m], steps, hist))
             ws.append(l2_errors(pred, b["fut"])[m, :, -1].argmin(1))
     hook.remove()
-    return np.concatenate(xs), np.concatenate(ws)
+    return [np.concatenate(x) for x in zip(*parts)], np.concatenate(ws)
 
 
 def logistic_probe(train: tuple, split: tuple, k: int, l2: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
