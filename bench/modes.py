@@ -7,7 +7,9 @@ observed, FDE at that step), the minFDE of every mode index answered alone, of t
 mode and of the best of K, and the top-1 hit rate: how far the score head's pick is from always
 answering with one fixed mode. Last, brier-minFDE's probability term, (1 - p)^2 with p the FDE-best
 mode's probability, beside the same term for constant probabilities (each mode's share of the
-winners on the split): how much the head knows, sample by sample, about which mode wins.
+winners on the split): how much the head knows, sample by sample, about which mode wins; and the
+probabilities' calibration: the mean probability of the most probable mode beside the top-1 hit
+rate, and the expected calibration error over every (sample, mode) probability.
 
 Usage::
 
@@ -47,7 +49,7 @@ def main() -> None:
     reader = ShardReader(args.out_dir, feature_stats=ck["feature_stats"])  # the checkpoint's standardisation
     idx = reader.indices(args.split)
     predict = model_predictor(model, torch.device("cpu"), probabilities=True)
-    alone, top, best, hit, picked, p_best = [], [], [], [], [], []  # per scored sample: scalars, not [N, K, F] errors
+    alone, top, best, hit, picked, p_best, probs = [], [], [], [], [], [], []  # per scored sample, not [N, K, F] errors
     for i in range(0, len(idx), 256):
         b = reader.batch(idx[i:i + 256])
         pred, prob = predict(b)
@@ -60,7 +62,8 @@ def main() -> None:
         hit.append(ranked["hit"])
         picked.append(prob[mask[:, -1]].argmax(1))
         p_best.append(np.take_along_axis(prob[mask[:, -1]], alone[-1].argmin(1)[:, None], 1)[:, 0])
-    alone, picked, p_best = np.concatenate(alone), np.concatenate(picked), np.concatenate(p_best)
+        probs.append(prob[mask[:, -1]])
+    alone, picked, p_best, probs = (np.concatenate(x) for x in (alone, picked, p_best, probs))
     winner = alone.argmin(1)  # the FDE-best mode, whose probability brier-minFDE reads
     freq = np.bincount(winner, minlength=alone.shape[1]) / len(winner)
     print(f"{args.run} ({args.checkpoint}), {args.split} split, {len(alone)} scored samples, K = {alone.shape[1]}")
@@ -74,6 +77,8 @@ def main() -> None:
     # with the same probabilities, each mode's share of the winners on this split (fitted on it)
     print(f"  brier term (1 - p)^2  {np.mean((1 - p_best) ** 2):.3f}   "
           f"with each mode's share of the winners as constant probabilities {np.mean((1 - freq[winner]) ** 2):.3f}")
+    print(f"  calibration           mean top-1 probability {probs.max(1).mean():.3f} (hit rate above); "
+          f"expected calibration error {calibration_error(probs, winner):.3f}")
 
     if args.probe:
         train = probe_inputs(model, reader, reader.indices("train"))
@@ -88,6 +93,14 @@ def main() -> None:
             p_train, p_split = logistic_probe((tx, train[1]), (sx, split[1]), k)
             print(f"  probe: a logistic head on {name}, fitted on {len(train[1])} training samples: "
                   f"(1 - p)^2 {term(p_split, split[1]):.3f} on this split, {term(p_train, train[1]):.3f} on the training one")
+
+
+def calibration_error(probs: np.ndarray, winner: np.ndarray, bins: int = 10) -> float:
+    """Expected calibration error of every (sample, mode) probability: over 10 equal-width bins of p,
+    the share-weighted |mean p - how often those modes won|. 0: a mode given p wins with frequency p."""
+    p, won = probs.ravel(), (np.arange(probs.shape[1]) == winner[:, None]).ravel()
+    b = np.minimum((p * bins).astype(int), bins - 1)
+    return float(sum(abs(p[b == i].mean() - won[b == i].mean()) * np.mean(b == i) for i in np.unique(b)))
 
 
 def probe_inputs(model, reader, idx: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
