@@ -49,7 +49,7 @@ def main() -> None:
     reader = ShardReader(args.out_dir, feature_stats=ck["feature_stats"])  # the checkpoint's standardisation
     idx = reader.indices(args.split)
     predict = model_predictor(model, torch.device("cpu"), probabilities=True)
-    alone, top, best, hit, picked, p_best, probs = [], [], [], [], [], [], []  # per scored sample, not [N, K, F] errors
+    alone, top, best, hit, probs = [], [], [], [], []  # per scored sample: not [N, K, F] errors
     for i in range(0, len(idx), 256):
         b = reader.batch(idx[i:i + 256])
         pred, prob = predict(b)
@@ -60,14 +60,12 @@ def main() -> None:
         ranked = ranked_per_sample(err, prob, mask, k)
         best.append(ranked["fde"])
         hit.append(ranked["hit"])
-        picked.append(prob[mask[:, -1]].argmax(1))
-        p_best.append(np.take_along_axis(prob[mask[:, -1]], alone[-1].argmin(1)[:, None], 1)[:, 0])
         probs.append(prob[mask[:, -1]])
-    alone, picked, p_best, probs = (np.concatenate(x) for x in (alone, picked, p_best, probs))
-    winner = alone.argmin(1)  # the FDE-best mode, whose probability brier-minFDE reads
-    freq = np.bincount(winner, minlength=alone.shape[1]) / len(winner)
-    print(f"{args.run} ({args.checkpoint}), {args.split} split, {len(alone)} scored samples, K = {alone.shape[1]}")
-    for m in range(alone.shape[1]):
+    alone, probs = np.concatenate(alone), np.concatenate(probs)
+    picked, winner = probs.argmax(1), alone.argmin(1)  # winner: the FDE-best mode, read by brier-minFDE
+    k = alone.shape[1]
+    print(f"{args.run} ({args.checkpoint}), {args.split} split, {len(alone)} scored samples, K = {k}")
+    for m in range(k):
         print(f"  mode {m} alone          minFDE {alone[:, m].mean():6.3f} m   "
               f"most probable on {np.mean(picked == m):6.1%}")
     print(f"  most probable mode    minFDE {np.concatenate(top).mean():6.3f} m")
@@ -75,24 +73,35 @@ def main() -> None:
     print(f"  top-1 hit rate        {np.concatenate(hit).mean():.1%}")
     # brier-minFDE = minFDE_kK + this term; beside it the term of a head that answers every sample
     # with the same probabilities, each mode's share of the winners on this split (fitted on it)
-    print(f"  brier term (1 - p)^2  {np.mean((1 - p_best) ** 2):.3f}   "
-          f"with each mode's share of the winners as constant probabilities {np.mean((1 - freq[winner]) ** 2):.3f}")
+    constant = brier_term(shares(winner, k), winner)
+    print(f"  brier term (1 - p)^2  {brier_term(probs, winner):.3f}   "
+          f"with each mode's share of the winners as constant probabilities {constant:.3f}")
     print(f"  calibration           mean top-1 probability {probs.max(1).mean():.3f} (hit rate above); "
           f"expected calibration error {calibration_error(probs, winner):.3f}")
 
     if args.probe:
         train = probe_inputs(model, reader, reader.indices("train"))
         split = probe_inputs(model, reader, idx)
-        k = alone.shape[1]
-        term = lambda p, w: np.mean((1 - p[np.arange(len(w)), w]) ** 2)  # noqa: E731
-        shares = np.bincount(train[1], minlength=k) / len(train[1])
         print(f"  constant probabilities, each mode's share of the winners on the training split: "
-              f"(1 - p)^2 {np.mean((1 - shares[split[1]]) ** 2):.3f} on this split")
+              f"(1 - p)^2 {brier_term(shares(train[1], k), split[1]):.3f} on this split")
         for name, n in (("the context and the modes' points", 2), ("them and the target's own history", 3)):
             tx, sx = (np.concatenate(x[0][:n], 1) for x in (train, split))
             p_train, p_split = logistic_probe((tx, train[1]), (sx, split[1]), k)
             print(f"  probe: a logistic head on {name}, fitted on {len(train[1])} training samples: "
-                  f"(1 - p)^2 {term(p_split, split[1]):.3f} on this split, {term(p_train, train[1]):.3f} on the training one")
+                  f"(1 - p)^2 {brier_term(p_split, split[1]):.3f} on this split, "
+                  f"{brier_term(p_train, train[1]):.3f} on the training one")
+
+
+def brier_term(probs: np.ndarray, winner: np.ndarray) -> float:
+    """brier-minFDE's probability term, the mean of (1 - p)^2 with p the winner's probability; ``probs``
+    [N, K] or one row [K] given to every sample."""
+    p = np.broadcast_to(probs, (len(winner), probs.shape[-1]))
+    return float(np.mean((1 - p[np.arange(len(winner)), winner]) ** 2))
+
+
+def shares(winner: np.ndarray, k: int) -> np.ndarray:
+    """Each mode's share of the winners [K]: the constant probabilities that know only that."""
+    return np.bincount(winner, minlength=k) / len(winner)
 
 
 def calibration_error(probs: np.ndarray, winner: np.ndarray, bins: int = 10) -> float:
