@@ -329,18 +329,21 @@ def evaluate(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **o
         from .flows.run import evaluate_run
 
         res = evaluate_run(out_dir, cfg.run, use.checkpoint, split=use.split, hide=cfg.hide, name=cfg.name,
-                           progress=progress, device=use.device, annotations=cfg.annotations)
+                           progress=progress, device=use.device, annotations=cfg.annotations,
+                           probabilities=cfg.probabilities)
     elif cfg.predictions:
         from .model.predictions import run_evaluate_predictions
 
         res = run_evaluate_predictions(out_dir, cfg.predictions, split=use.split, name=cfg.name, progress=progress,
-                                       annotations=cfg.annotations)
+                                       annotations=cfg.annotations, probabilities=cfg.probabilities)
     else:
         from .model.annotations import open_reader
 
-        name = cfg.name or (f"baseline-{cfg.baseline}" if cfg.baseline else "baselines")
+        name = cfg.name or (f"baseline-{cfg.baseline}" if cfg.baseline else "baselines") + (
+            "" if cfg.probabilities == "given" else f"-{cfg.probabilities}")
         res = run_evaluate(out_dir, None, split=use.split, name=name, baselines=(cfg.baseline,) if cfg.baseline
-                           else BASELINES, progress=progress, reader=open_reader(out_dir, cfg.annotations))
+                           else BASELINES, progress=progress, reader=open_reader(out_dir, cfg.annotations),
+                           probabilities=cfg.probabilities)
     typer.echo((res.folder / "metrics.md").read_text())
     typer.echo(f"written: {res.folder}/metrics.json, metrics.md, horizon.png ({res.metrics['split']} split)")
 
@@ -561,7 +564,7 @@ def predict(
     use = build_config(ctx, opts, DEVICE_OPTION, UseConfig)
     cfg = build_config(ctx, opts, PREDICT_OPTIONS, PredictConfig)
     res = run_predict(checkpoint, raw, cfg.output, dataset=cfg.dataset, work_dir=cfg.work_dir, progress=progress,
-                      device=use.device)
+                      device=use.device, probabilities=cfg.probabilities)
     typer.echo(f"{res.targets} targets, {res.modes} trajectories of {res.steps} future steps each (mode 0 the most "
                f"probable): {res.rows} rows in {res.path}")
 

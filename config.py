@@ -486,6 +486,11 @@ class UseConfig:
 
 
 BASELINES = ("cv", "linear", "linear_features")  # every report's, as ``baseline_<name>``
+# how evaluate and predict read a K > 1 predictor's probabilities: as given, or mapped to the ones
+# that minimise brier-minFDE's expected term (mftraj.model.metrics.brier_optimal)
+PROBABILITIES = ("given", "brier")
+PROBABILITIES_HELP = ("K > 1: the probabilities as the predictor gives them (given), or mapped to those that minimise "
+                      "brier-minFDE's expected term (brier: sharper, the same order; docs/samples.md)")
 BASELINE_CHOICES = BASELINES + ("knn",)  # knn: K nearest futures, beside a K > 1 model or when asked for
 HIDEABLE = ("neighbours", "features")  # inputs a model can be scored without (mftraj.model.train.hide_inputs)
 
@@ -506,6 +511,7 @@ class EvaluateConfig:
                                             "docs/predictions.md) beside the baselines")
     annotations: Path | None = option(None, "Argoverse 2: score the test split against the released test "
                                             "annotations (Parquet; docs/predictions.md)")
+    probabilities: Literal[PROBABILITIES] = option("given", PROBABILITIES_HELP)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -574,6 +580,7 @@ class PredictConfig:
     dataset: str | None = option(None, "the raw files' dataset (default: the checkpoint's)")
     output: Path = option(Path("predictions.parquet"), "predictions table (Parquet)", aliases=("-o",))
     work_dir: Path | None = option(None, "keep the preprocessed scenes here (default: a temporary folder)")
+    probabilities: Literal[PROBABILITIES] = option("given", PROBABILITIES_HELP)
 
 
 def check_choice(value: str, choices: tuple[str, ...], option_name: str) -> str:

@@ -26,10 +26,10 @@ import numpy as np
 import polars as pl
 import torch
 
-from ..config import DATASET_REGISTRY, ConfigError, PreprocessConfig, from_dict
+from ..config import DATASET_REGISTRY, PROBABILITIES, ConfigError, PreprocessConfig, check_choice, from_dict
 from ..pipeline.schema import InputError
 from ..model.device import resolve_device
-from ..model.metrics import order_modes
+from ..model.metrics import brier_optimal, order_modes
 from ..model.model import MFTraj
 from ..model.predictions import reader_source_ids
 from ..model.reader import ShardReader
@@ -81,8 +81,14 @@ class PredictResult:
 
 
 def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None = None, work_dir: Path | None = None,
-                workers: int | None = None, progress: bool = True, device: str = "auto") -> PredictResult:
-    """Predict every sample of the raw scenes in ``raw``; write the predictions table to ``output``."""
+                workers: int | None = None, progress: bool = True, device: str = "auto",
+                probabilities: str = "given") -> PredictResult:
+    """Predict every sample of the raw scenes in ``raw``; write the predictions table to ``output``.
+
+    ``probabilities``: ``given`` writes the model's own (calibrated) probabilities; ``brier`` writes
+    them mapped by :func:`mftraj.model.metrics.brier_optimal`, for a leaderboard scored by
+    brier-minFDE (the same trajectories in the same order; the file's metadata records the reading)."""
+    check_choice(probabilities, PROBABILITIES, "probabilities")
     dev = resolve_device(device)
     model, ck = load_for_predict(checkpoint, dev)
     dataset = canonical_name(dataset or ck["dataset"])
@@ -104,14 +110,24 @@ def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None =
                              f"the model expects {ck['protocol']['history']}/{ck['protocol']['future']}")
         # full precision, as evaluate --run scores the model: the file then scores exactly as the run does
         predict = model_predictor(model, dev, probabilities=True)
+        if probabilities == "brier":
+            predict = _brier_read(predict)
         res = write_predictions(reader, predict, Path(output), meta={"checkpoint": str(checkpoint),
-                                                                     "model_config": ck["model_config"]})
+                                                                     "model_config": ck["model_config"],
+                                                                     "probabilities": probabilities})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return res
 
 
 Predict = Callable[[dict], tuple[np.ndarray, np.ndarray]]  # blind batch -> (pred [B, K, F, 2], prob [B, K])
+
+
+def _brier_read(predict: Predict) -> Predict:
+    def read(batch: dict) -> tuple[np.ndarray, np.ndarray]:
+        pred, prob = predict(batch)
+        return pred, brier_optimal(np.asarray(prob, dtype=np.float64))
+    return read
 
 
 def iter_predictions(reader: ShardReader, predict: Predict, batch_size: int = 256) -> Iterator[pl.DataFrame]:

@@ -86,25 +86,29 @@ def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run:
 
 def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str | None = None,
                  hide: tuple[str, ...] = (), name: str | None = None, progress: bool = True,
-                 device: str = "auto", annotations: Path | None = None) -> EvaluateResult:
-    """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/<run>-<checkpoint>[-no-<input>]/``),
+                 device: str = "auto", annotations: Path | None = None, probabilities: str = "given") -> EvaluateResult:
+    """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/<run>-<checkpoint>[-no-<input>][-brier]/``),
     a K > 1 model also beside the K nearest futures.
 
     ``hide``: inputs the model is scored without (see :func:`mftraj.model.train.hide_inputs`);
-    ``annotations``: Argoverse 2's test annotations (:mod:`mftraj.model.annotations`).
+    ``annotations``: Argoverse 2's test annotations (:mod:`mftraj.model.annotations`);
+    ``probabilities``: ``brier`` reads every predictor's probabilities for brier-minFDE
+    (:func:`mftraj.model.evaluate.score`).
     """
     EvaluateConfig(run=run, hide=tuple(hide))  # its check of the hidden inputs' names
     dev = resolve_device(device)
     model, _ = load_run(out_dir, run, checkpoint, dev)
     suffix = "".join(f"-no-{h}" for h in hide)
     preds = {f"mftraj:{run}:{checkpoint}{suffix}": model_predictor(model, dev, hide=hide, probabilities=True)}
-    return run_evaluate(out_dir, preds, split=split, name=name or eval_name(run, checkpoint, hide), progress=progress,
-                        knn_modes=model.cfg.n_modes, reader=open_reader(out_dir, annotations))
+    return run_evaluate(out_dir, preds, split=split, name=name or eval_name(run, checkpoint, hide, probabilities),
+                        progress=progress, knn_modes=model.cfg.n_modes, reader=open_reader(out_dir, annotations),
+                        probabilities=probabilities)
 
 
-def eval_name(run: str, checkpoint: str, hide: tuple[str, ...] = ()) -> str:
-    """The report folder of a run's evaluation under ``OUT_DIR/eval/``."""
-    return f"{run}-{checkpoint}" + "".join(f"-no-{h}" for h in hide)
+def eval_name(run: str, checkpoint: str, hide: tuple[str, ...] = (), probabilities: str = "given") -> str:
+    """The report folder of a run's evaluation under ``OUT_DIR/eval/``: one per reading, never overwritten by another."""
+    return f"{run}-{checkpoint}" + "".join(f"-no-{h}" for h in hide) + ("" if probabilities == "given" else
+                                                                        f"-{probabilities}")
 
 
 def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,

@@ -12,7 +12,10 @@ behavior features (one guess each, fit on the training split only) on the same s
 a model of K > 1 guesses, also nearest futures with K guesses (``baseline_knn``). Single-guess
 numbers (RMSE, minADE / minFDE / MR, ``_k1``) are the most probable guess's and are compared with
 the single-guess baselines (``vs_linear_minFDE``); best-of-k numbers carry ``_k<k>`` and are
-compared with the K-guess baseline only (``vs_knn_minFDE_k<K>``).
+compared with the K-guess baseline only (``vs_knn_minFDE_k<K>``). ``probabilities="brier"``
+scores every predictor's probabilities mapped by :func:`mftraj.model.metrics.brier_optimal` (the
+same guesses in the same order, so only brier-minFDE and the calibration error change); the report
+records which reading it scored.
 Output under ``OUT_DIR/eval/<name>/``: ``metrics.json``, ``metrics.md`` and ``horizon.png``.
 """
 
@@ -25,11 +28,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..config import BASELINE_CHOICES, BASELINES, ConfigError
+from ..config import BASELINE_CHOICES, BASELINES, PROBABILITIES, ConfigError, check_choice
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .baselines import LinearBaseline, NearestFutures, predict_cv
-from .metrics import LEADERBOARD_K, MetricSums, check_probabilities, l2_errors, order_modes, paired_bootstrap
+from .metrics import (LEADERBOARD_K, MetricSums, brier_optimal, check_probabilities, l2_errors, order_modes,
+                      paired_bootstrap)
 from .reader import ShardReader
 
 Predictor = Callable[[dict], np.ndarray | tuple[np.ndarray, np.ndarray]]  # pred, or (pred, prob)
@@ -75,11 +79,15 @@ def fit_knn(reader: ShardReader, k: int, bank: int = 100_000, seed: int = 0, bat
 
 
 def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor], batch_size: int = 256,
-          progress: bool = False) -> dict[str, dict]:
+          progress: bool = False, probabilities: str = "given") -> dict[str, dict]:
     """Metrics of every predictor on samples ``idx``: the keys of
     :meth:`mftraj.model.metrics.MetricSums.result` (the most probable guess's RMSE by second, minADE,
     minFDE, MR, the leaderboard's ``_k1`` keys; for K > 1 the best-of-k keys), and, for paired
-    comparisons, ``per_sample_FDE`` and ``per_sample_minFDE`` (most probable guess, best of all K)."""
+    comparisons, ``per_sample_FDE`` and ``per_sample_minFDE`` (most probable guess, best of all K).
+    ``probabilities``: ``given``, or ``brier`` to score each predictor's probabilities through
+    :func:`~mftraj.model.metrics.brier_optimal` (but a predictor whose ``brier_read`` attribute is
+    true, whose probabilities are mapped already)."""
+    check_choice(probabilities, PROBABILITIES, "probabilities")
     sums: dict[str, MetricSums] = {}
     F = reader.protocol.future
     for b in tqdm(reader.batches(idx, batch_size), total=-(-len(idx) // batch_size), desc="evaluate",
@@ -95,7 +103,10 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
             if name in sums and sums[name].k != k:
                 raise ValueError(f"predictor {name} returned {k} trajectories, {sums[name].k} before")
             prob = np.asarray(got[1], dtype=np.float64) if isinstance(got, tuple) else np.full((n, k), 1.0 / k)
-            pred, prob = order_modes(pred, check_probabilities(prob, n, k, f"predictor {name}"))
+            prob = check_probabilities(prob, n, k, f"predictor {name}")
+            if probabilities == "brier" and not getattr(fn, "brier_read", False):  # a file mapped by predict
+                prob = brier_optimal(prob)
+            pred, prob = order_modes(pred, prob)
             sums.setdefault(name, MetricSums(k, F)).add(
                 l2_errors(pred.astype(np.float64), b["fut"].astype(np.float64)), prob, b["fut_mask"])
     out = {}
@@ -120,13 +131,15 @@ class EvaluateResult:
 
 def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, split: str | None = None,
                  name: str = "baselines", baselines: tuple[str, ...] = BASELINES, knn_modes: int | None = None,
-                 progress: bool = True, reader: ShardReader | None = None) -> EvaluateResult:
+                 progress: bool = True, reader: ShardReader | None = None,
+                 probabilities: str = "given") -> EvaluateResult:
     """Score ``predictors`` (and the baselines) on a split; write metrics.json, metrics.md, horizon.png.
 
     ``knn_modes``: the guesses of the nearest-futures baseline, scored when it is above 1 or
     ``baselines`` names ``knn`` (default there: 6); pass a K > 1 model's K to score it beside that model.
     ``reader``: the folder's reader when the caller has one (or one whose futures come from elsewhere,
     :class:`mftraj.model.annotations.AnnotatedReader`); default ``ShardReader(out_dir)``.
+    ``probabilities``: how every predictor's probabilities are read (:func:`score`), recorded in metrics.json.
     """
     if any(b not in BASELINE_CHOICES for b in baselines):
         raise ConfigError(f"baselines: choose from {', '.join(BASELINE_CHOICES)}, got {', '.join(baselines)}")
@@ -145,7 +158,7 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     knn_k = knn_modes if knn_modes and knn_modes > 1 else (LEADERBOARD_K if "knn" in baselines else None)
     if knn_k:
         preds["baseline_knn"] = fit_knn(reader, knn_k, progress=progress).predict
-    scores = score(reader, idx, preds, progress=progress)
+    scores = score(reader, idx, preds, progress=progress, probabilities=probabilities)
     if scores[next(iter(scores))]["n_scored"] == 0:
         raise InputError(f"{out_dir}: the {split} split has no samples with an observed future to score")
     models = [k for k in scores if not k.startswith("baseline_")]
@@ -161,7 +174,7 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     for v in scores.values():
         v.pop("per_sample_FDE")
         v.pop("per_sample_minFDE")
-    result: dict = {"dataset": reader.dataset, "split": split, "rate_hz": reader.rate_hz}
+    result: dict = {"dataset": reader.dataset, "split": split, "rate_hz": reader.rate_hz, "probabilities": probabilities}
     if len(models) == 1:
         result.update(scores[models[0]])
         result["model"] = models[0]
@@ -170,18 +183,19 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     result.update({k: v for k, v in scores.items() if k.startswith("baseline_")})
     folder = Path(out_dir) / "eval" / name
     store.atomic_write_json(folder / "metrics.json", result)
-    store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset).encode())
+    store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset, probabilities).encode())
     plot_horizon(scores, reader.rate_hz, folder / "horizon.png")
     return EvaluateResult(folder, result)
 
 
-def markdown_table(scores: dict[str, dict], split: str, dataset: str) -> str:
+def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilities: str = "given") -> str:
     """One row per predictor: RMSE at each second, minADE, minFDE, MR (the most probable trajectory),
     samples; when a predictor gives several trajectories, also K and the best of the 6 most
-    probable: minFDE, MR, brier-minFDE and the top-1 hit rate. Then each model's paired edges."""
+    probable: minFDE, MR, brier-minFDE, the top-1 hit rate and the probabilities' expected calibration
+    error. Then each model's paired edges."""
     secs = max(len(s["rmse"]) for s in scores.values())
     multi = any(s["k"] > 1 for s in scores.values())
-    extra = ["K", "minFDE K=6 (m)", "MR K=6 (%)", "brier-minFDE K=6 (m)", "top-1 hit K=6 (%)"] if multi else []
+    extra = ["K", "minFDE K=6 (m)", "MR K=6 (%)", "brier-minFDE K=6 (m)", "top-1 hit K=6 (%)", "ECE K=6"] if multi else []
     head = [f"RMSE {k + 1}s (m)" for k in range(secs)] + ["minADE (m)", "minFDE (m)", "MR (%)"] + extra + ["samples"]
     lines = [f"{dataset}, {split} split", "", "| predictor | " + " | ".join(head) + " |",
              "|---" * (len(head) + 1) + "|"]
@@ -189,11 +203,17 @@ def markdown_table(scores: dict[str, dict], split: str, dataset: str) -> str:
         cells = [f"{v:.2f}" for v in s["rmse"]] + [f"{s['minADE']:.2f}", f"{s['minFDE']:.2f}", f"{100 * s['MR']:.1f}"]
         if multi:
             cells += [str(s["k"])] + ([f"{s['minFDE_k6']:.2f}", f"{100 * s['MR_k6']:.1f}", f"{s['brier_minFDE_k6']:.2f}",
-                                       f"{100 * s['top1_hit_k6']:.1f}"] if "minFDE_k6" in s else ["-"] * 4)
+                                       f"{100 * s['top1_hit_k6']:.1f}", f"{s['ece_k6']:.3f}"]
+                                      if "minFDE_k6" in s else ["-"] * 5)
         lines.append(f"| {name} | " + " | ".join(cells + [str(s["n_samples"])]) + " |")
     if multi:
         lines.append("\nRMSE, minADE, minFDE and MR: the most probable trajectory of each predictor (the "
-                     "leaderboard's K=1); K=6: the best of its 6 most probable, compared only with each other.")
+                     "leaderboard's K=1); K=6: the best of its 6 most probable, compared only with each other. "
+                     "ECE: expected calibration error of those 6 probabilities (0: a trajectory given p is the "
+                     "best one with frequency p).")
+        if probabilities == "brier":
+            lines.append("\nProbabilities read for brier-minFDE (--probabilities brier): each predictor's mapped to "
+                         "those that minimise brier-minFDE's expected term; sharper than calibrated, the same order.")
     for name, s in scores.items():
         if "vs_linear_minFDE" in s:
             b = s["vs_linear_minFDE"]

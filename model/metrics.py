@@ -6,6 +6,9 @@
   its ADE reported) and MR, the share of samples whose minFDE exceeds 2.0 m.
 * Argoverse 2's leaderboard (:func:`ranked_metrics`): the same three over the k most probable
   guesses (k = 1 and k = 6), and brier-minFDE at k = 6.
+* Whether the probabilities mean what they say: the expected calibration error of the k most
+  probable guesses' probabilities (:func:`calibration_error`), and, since brier-minFDE's term is not
+  a proper score, the probabilities that minimise its expectation (:func:`brier_optimal`).
 
 A predictor's K guesses are put in order of probability first (:func:`order_modes`), so mode 0 is
 the most probable. Every single-guess number (RMSE, minADE / minFDE / MR without a suffix, the
@@ -22,6 +25,7 @@ import numpy as np
 MISS_THRESHOLD_M = 2.0
 BOOTSTRAP_BLOCK = 1 << 21  # resample draws held at once: 2 M int64 indices and their 2 M values, 32 MB
 LEADERBOARD_K = 6  # Argoverse 2's best-of-k
+CALIBRATION_BINS = 10  # equal-width bins of p for the expected calibration error
 
 
 def l2_errors(pred: np.ndarray, fut: np.ndarray) -> np.ndarray:
@@ -128,7 +132,8 @@ def check_probabilities(prob: np.ndarray, n: int, k: int, name: str = "predictor
 def ranked_per_sample(err: np.ndarray, prob: np.ndarray, mask: np.ndarray, k: int) -> dict[str, np.ndarray]:
     """Per scored sample, over the ``k`` most probable guesses: ``ade``, ``fde`` (the best guess's),
     ``brier`` (its brier-minFDE) and ``hit`` (the most probable guess is a best one), each [N'];
-    see :func:`ranked_metrics` for the rules."""
+    ``p`` [N', k'] the kept probabilities (normalised, most probable first) and ``won`` [N'] the
+    column of the best guess among them; see :func:`ranked_metrics` for the rules."""
     valid = mask[:, -1]
     e, m = err[valid], mask[valid]
     p = check_probabilities(prob, len(err), err.shape[1])[valid]
@@ -142,7 +147,58 @@ def ranked_per_sample(err: np.ndarray, prob: np.ndarray, mask: np.ndarray, k: in
     best = top[r, j]
     ade = np.where(m, e[r, best], 0.0).sum(1) / m.sum(1)
     min_fde = fde[r, j]
-    return {"ade": ade, "fde": min_fde, "brier": min_fde + (1.0 - pk[r, j]) ** 2, "hit": fde[:, 0] <= min_fde}
+    return {"ade": ade, "fde": min_fde, "brier": min_fde + (1.0 - pk[r, j]) ** 2, "hit": fde[:, 0] <= min_fde,
+            "p": pk, "won": j}
+
+
+def calibration_bins(p: np.ndarray, won: np.ndarray, bins: int = CALIBRATION_BINS) -> np.ndarray:
+    """[bins, 3] sums over every (sample, guess) probability of ``p`` [N, k]: how many fell in each
+    equal-width bin of p, their summed p and how many of them were the sample's best guess (column
+    ``won`` [N]). Sums, so that batches add up (:class:`MetricSums`)."""
+    p = np.asarray(p, dtype=np.float64)
+    hit = np.arange(p.shape[1]) == np.asarray(won)[:, None]
+    b = np.minimum((p * bins).astype(np.int64), bins - 1).ravel()
+    return np.stack([np.bincount(b, minlength=bins), np.bincount(b, p.ravel(), bins),
+                     np.bincount(b, hit.ravel(), bins)], 1).astype(np.float64)
+
+
+def calibration_error(sums: np.ndarray) -> float:
+    """Expected calibration error from :func:`calibration_bins`' sums: over the bins, the share of
+    probabilities in the bin times |their mean p - how often those guesses were the best|. 0: a guess
+    given p is the best one with frequency p; it says nothing of how sharp the probabilities are."""
+    n = sums[:, 0]
+    if n.sum() == 0:
+        return float("nan")
+    used = n > 0
+    return float(np.sum(np.abs(sums[used, 1] - sums[used, 2])) / n.sum())
+
+
+def brier_optimal(prob: np.ndarray) -> np.ndarray:
+    """The probabilities [N, K] that minimise brier-minFDE's expected term given ``prob`` [N, K].
+
+    If guess k is the best one with probability q_k, the expected term of answering p is
+    sum_k q_k (1 - p_k)^2. That is not a proper score: it is least not at p = q but at
+    p_k = max(0, 1 - c / q_k), c > 0 making them sum to 1 (the Lagrange conditions of a strictly
+    convex problem on the simplex; the guesses kept are those with q_k > c). So a calibrated head
+    loses brier-minFDE to a sharpened copy of itself. The map keeps the order of the guesses (the
+    most probable guess, every single-guess number and every best-of-k set are unchanged); its
+    output is no longer calibrated. Rows are normalised first, as brier-minFDE does.
+    """
+    q = np.asarray(prob, dtype=np.float64)
+    q = q / q.sum(1, keepdims=True)
+    order = np.argsort(-q, axis=1, kind="stable")
+    r = np.take_along_axis(q, order, 1)  # most probable first
+    with np.errstate(divide="ignore"):
+        inv = np.cumsum(1.0 / r, axis=1)  # inf once a q is 0: such a guess is never kept
+    m = np.arange(1, q.shape[1] + 1)
+    c_m = (m - 1) / inv  # c if the first m guesses are kept
+    keep = (r > c_m).sum(1)  # the kept guesses are a prefix; the first always satisfies it (c_1 = 0)
+    c = c_m[np.arange(len(q)), keep - 1][:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p_sorted = np.where(m <= keep[:, None], 1.0 - c / r, 0.0)
+    out = np.empty_like(q)
+    np.put_along_axis(out, order, p_sorted, 1)
+    return out
 
 
 def ranked_metrics(err: np.ndarray, prob: np.ndarray, mask: np.ndarray, k: int) -> dict[str, float]:
@@ -199,7 +255,8 @@ class MetricSums:
     ``rmse_by_step``, ``minADE``, ``minFDE``, ``MR``, ``n_scored`` and the leaderboard's ``_k1``
     keys, which are equal to them), and for K > 1, for each k of :func:`best_of`, the best of
     the k most probable guesses: ``minADE_k<k>``, ``minFDE_k<k>``, ``MR_k<k>``,
-    ``brier_minFDE_k<k>`` and ``top1_hit_k<k>`` (:func:`ranked_metrics`). ``fde`` and ``min_fde``
+    ``brier_minFDE_k<k>``, ``top1_hit_k<k>`` (:func:`ranked_metrics`) and ``ece_k<k>``, the
+    expected calibration error of those k probabilities (:func:`calibration_error`). ``fde`` and ``min_fde``
     hold each scored sample's FDE of the most probable guess and of the best of all K, in
     sample order, for paired comparisons.
     """
@@ -209,6 +266,7 @@ class MetricSums:
         self.sq, self.n_step = np.zeros(future), np.zeros(future, np.int64)
         self.n_samples = 0
         self.sums = {kk: np.zeros(5) for kk in (1, *self.ks)}  # ade, fde, misses, brier, hits
+        self.calibration = {kk: np.zeros((CALIBRATION_BINS, 3)) for kk in self.ks}
         self._fde: list[np.ndarray] = []
         self._min_fde: list[np.ndarray] = self._fde if k == 1 else []  # the best of one guess is that guess
 
@@ -220,6 +278,8 @@ class MetricSums:
             s = ranked_per_sample(err, prob, mask, kk)
             self.sums[kk] += [s["ade"].sum(), s["fde"].sum(), (s["fde"] > MISS_THRESHOLD_M).sum(), s["brier"].sum(),
                               s["hit"].sum()]
+            if kk in self.calibration:
+                self.calibration[kk] += calibration_bins(s["p"], s["won"])
             if kk == 1:
                 self._fde.append(s["fde"])
             elif kk == self.k:
@@ -245,4 +305,5 @@ class MetricSums:
         for kk in self.ks:
             out |= {f"{name}_k{kk}": float(v) for name, v in zip(("minADE", "minFDE", "MR", "brier_minFDE", "top1_hit"),
                                                                  mean[kk])}
+            out[f"ece_k{kk}"] = calibration_error(self.calibration[kk])
         return out | {"n_samples": self.n_samples, "k": self.k}

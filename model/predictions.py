@@ -18,14 +18,16 @@ id) and the frame of the prediction time t (step s predicts frame ``t_frame + s`
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 
-from ..config import DATASET_REGISTRY
+from ..config import DATASET_REGISTRY, ConfigError
 from ..pipeline.schema import InputError
+from ..pipeline.stages import store
 from .annotations import open_reader
 from .evaluate import EvaluateResult, default_split, run_evaluate
 from .reader import ShardReader
@@ -50,7 +52,9 @@ class FilePredictor:
     """A :data:`~mftraj.model.evaluate.Predictor` over a predictions file: ``batch -> (pred, prob)``.
 
     ``xy`` [N, K, F, 2] scene-frame positions and ``prob`` [N, K] of the samples ``idx`` (in its
-    order); ``pos`` [n_samples] each sample's row in them (-1: not predicted).
+    order); ``pos`` [n_samples] each sample's row in them (-1: not predicted). ``brier_read``: the
+    file's metadata says its probabilities are mapped for brier-minFDE already
+    (``mftraj predict --probabilities brier``), so :func:`mftraj.model.evaluate.score` does not map them again.
     """
 
     path: Path
@@ -58,6 +62,7 @@ class FilePredictor:
     pos: np.ndarray
     xy: np.ndarray
     prob: np.ndarray
+    brier_read: bool = False
 
     def __call__(self, batch: dict) -> tuple[np.ndarray, np.ndarray]:
         p = self.pos[batch["index"]]
@@ -183,19 +188,28 @@ def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray) -> FilePr
     prob = df["probability"].to_numpy().reshape(n, k, F)[:, :, 0].copy()
     pos = np.full(reader.n_samples, -1, dtype=np.int64)
     pos[np.asarray(idx)] = np.arange(n)
-    return FilePredictor(path, np.asarray(idx), pos, xy, prob)
+    meta = json.loads(store.parquet_metadata(path).get(store.META_FIELD) or "{}")
+    return FilePredictor(path, np.asarray(idx), pos, xy, prob, brier_read=meta.get("probabilities") == "brier")
 
 
 def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None = None, name: str | None = None,
-                             progress: bool = True, annotations: Path | None = None) -> EvaluateResult:
-    """Score a predictions file beside the baselines (``OUT_DIR/eval/<name>/``, default ``predictions-<stem>``);
-    ``annotations``: Argoverse 2's test annotations (:mod:`mftraj.model.annotations`)."""
+                             progress: bool = True, annotations: Path | None = None,
+                             probabilities: str = "given") -> EvaluateResult:
+    """Score a predictions file beside the baselines (``OUT_DIR/eval/<name>/``, default
+    ``predictions-<stem>[-brier]``); ``annotations``: Argoverse 2's test annotations
+    (:mod:`mftraj.model.annotations`); ``probabilities``: see :func:`mftraj.model.evaluate.score`
+    (a file written by ``mftraj predict --probabilities brier`` is mapped already: score it as given)."""
     reader = open_reader(out_dir, annotations)
     split = split or default_split(reader)
     idx = reader.indices(split)
     if len(idx) == 0:
         raise InputError(f"{out_dir}: no {split} samples to evaluate")
     predictor = read_predictions(predictions, reader, idx)
+    if predictor.brier_read and probabilities != "brier":
+        raise ConfigError(f"{predictions}: its probabilities are mapped for brier-minFDE (mftraj predict "
+                          "--probabilities brier); score it with --probabilities brier, which reads the baselines' "
+                          "the same way and the file's as they are")
     label = f"predictions:{Path(predictions).name}"
-    return run_evaluate(out_dir, {label: predictor}, split=split, name=name or f"predictions-{Path(predictions).stem}",
-                        knn_modes=predictor.xy.shape[1], progress=progress, reader=reader)
+    default = f"predictions-{Path(predictions).stem}" + ("" if probabilities == "given" else f"-{probabilities}")
+    return run_evaluate(out_dir, {label: predictor}, split=split, name=name or default, knn_modes=predictor.xy.shape[1],
+                        progress=progress, reader=reader, probabilities=probabilities)

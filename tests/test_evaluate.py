@@ -383,7 +383,14 @@ def test_k_mode_model_is_compared_like_with_like(ngsim_out):
     assert not any(k.startswith("vs_knn") for k in lin) and "minFDE_k2" not in lin and "minFDE_k6" in knn
     md = (out / "eval" / "two" / "metrics.md").read_text()
     assert "| baseline_knn |" in md and "nearest futures minus model minFDE, best of 2 each" in md
-    assert "top-1 hit K=6 (%)" in md
+    assert "top-1 hit K=6 (%)" in md and "ECE K=6" in md and m["probabilities"] == "given"
+    # the oracle's 0.2 / 0.8 are not calibrated (the 0.2 guess is always the best one): ECE 0.8
+    assert m["ece_k2"] == pytest.approx(0.8) and 0 <= m["baseline_knn"]["ece_k2"] <= 1
+    # read for brier-minFDE: the report says so, and two guesses map to themselves
+    b = run_evaluate(out, {"two": _oracle_two_modes(reader)}, split="test", name="two-brier", knn_modes=2,
+                     progress=False, probabilities="brier").metrics
+    assert b["probabilities"] == "brier" and b["brier_minFDE_k2"] == pytest.approx(m["brier_minFDE_k2"])
+    assert "--probabilities brier" in (out / "eval" / "two-brier" / "metrics.md").read_text()
     # asked for alone: the 6 nearest futures
     alone = run_evaluate(out, split="test", name="knn", baselines=("knn",), progress=False).metrics
     assert alone["baseline_knn"]["k"] == 6 and set(alone) >= {"baseline_knn"} and "baseline_cv" not in alone

@@ -10,11 +10,15 @@ from mftraj.model.baselines import NearestFutures, history_descriptor
 from mftraj.model.evaluate import score
 from mftraj.model.metrics import (
     MetricSums,
+    brier_optimal,
+    calibration_bins,
+    calibration_error,
     min_ade_fde,
     order_modes,
     paired_bootstrap,
     ranked_metrics,
     rmse_by_step,
+    ranked_per_sample,
 )
 
 
@@ -90,12 +94,15 @@ def test_sums_over_batches_are_the_whole_split_metrics(k):
         assert (r["minADE_k1"], r["minFDE_k1"], r["MR_k1"]) == pytest.approx((top["minADE"], top["minFDE"], top["MR"]))
         suffixed = {n for n in r if "_k" in n and not n.endswith("_k1")}
         want = set() if k == 1 else {f"{n}_k{kk}" for kk in {6, k}
-                                     for n in ("minADE", "minFDE", "MR", "brier_minFDE", "top1_hit")}
+                                     for n in ("minADE", "minFDE", "MR", "brier_minFDE", "top1_hit", "ece")}
         assert suffixed == want and r["k"] == k and r["n_samples"] == N
         for kk in {6, k} - {1} if k > 1 else ():
             best = ranked_metrics(err, prob, mask, kk)
             for n in ("minADE", "minFDE", "MR", "brier_minFDE", "top1_hit"):
                 assert r[f"{n}_k{kk}"] == pytest.approx(best[n], rel=1e-12)
+            whole = ranked_per_sample(err, prob, mask, kk)
+            assert r[f"ece_k{kk}"] == pytest.approx(calibration_error(calibration_bins(whole["p"], whole["won"])),
+                                                   rel=1e-12)
         scored = mask[:, -1]
         np.testing.assert_allclose(acc.fde, e[scored, 0, -1])
         np.testing.assert_allclose(acc.min_fde, e[scored, :, -1].min(1))
@@ -182,3 +189,85 @@ def test_nearest_futures_by_hand():
         small.partial_fit(_bank_batch([[[0, 0], [0, 0]]], [[True, True]], [[[1, 0], [2, 0]]], [[True, True]]))
         small.finish()
 
+
+
+def test_calibration_error_by_hand():
+    # two samples, both 0.8 / 0.2; each guess is the best once: in the 0.8 bin the mean p is 0.8 and
+    # the hit rate 0.5, in the 0.2 bin 0.2 and 0.5; each bin holds half the probabilities: ECE 0.3
+    p = np.array([[0.8, 0.2], [0.8, 0.2]])
+    assert calibration_error(calibration_bins(p, np.array([0, 1]))) == pytest.approx(0.3)
+    # the 0.8 guess wins 4 times of 5: calibrated, ECE 0
+    p5 = np.tile([0.8, 0.2], (5, 1))
+    assert calibration_error(calibration_bins(p5, np.array([0, 0, 0, 0, 1]))) == pytest.approx(0.0, abs=1e-15)
+    # sums of batches are the sums of the whole
+    both = calibration_bins(p, np.array([0, 1])) + calibration_bins(p5, np.array([0, 0, 0, 0, 1]))
+    whole = calibration_bins(np.concatenate([p, p5]), np.array([0, 1, 0, 0, 0, 0, 1]))
+    np.testing.assert_array_equal(both, whole)
+    assert np.isnan(calibration_error(np.zeros((10, 3))))
+
+
+def test_brier_optimal_by_hand():
+    """p_k = 1 - c / q_k over the kept guesses: 0.4 / 0.3 / 0.3 -> c = 12/55 -> 5/11, 3/11, 3/11;
+    0.9 / 0.05 / 0.05 -> c = 9/185 -> 35/37, 1/37, 1/37; 0.7 / 0.25 / 0.05 drops the last guess
+    (0.05 < c = 7/38) -> 14/19, 5/19, 0. Two guesses map to themselves (c = q_1 q_2)."""
+    got = brier_optimal(np.array([[0.4, 0.3, 0.3], [0.05, 0.9, 0.05], [0.05, 0.7, 0.25], [0.2, 0.2, 0.6]]))
+    want = [[5 / 11, 3 / 11, 3 / 11], [1 / 37, 35 / 37, 1 / 37], [0, 14 / 19, 5 / 19]]
+    np.testing.assert_allclose(got[:3], want, rtol=1e-12, atol=1e-15)
+    c = 2 / (5 + 5 + 1 / 0.6)  # all three kept
+    np.testing.assert_allclose(got[3], [1 - c / 0.2, 1 - c / 0.2, 1 - c / 0.6], rtol=1e-12)
+    np.testing.assert_allclose(brier_optimal(np.array([[0.3, 0.7], [0.9, 0.1]])), [[0.3, 0.7], [0.9, 0.1]], rtol=1e-12)
+    np.testing.assert_array_equal(brier_optimal(np.array([[0.5], [1.0]])), [[1.0], [1.0]])
+    np.testing.assert_allclose(brier_optimal(np.full((2, 6), 1 / 6)), np.full((2, 6), 1 / 6), rtol=1e-12)
+    # unnormalised rows are read as brier-minFDE reads them, normalised; a zero stays zero
+    np.testing.assert_allclose(brier_optimal(np.array([[0.8, 0.6, 0.6, 0.0]])), [[5 / 11, 3 / 11, 3 / 11, 0]],
+                               rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("k", [3, 6, 9])
+def test_brier_optimal_minimises_the_expected_term(k):
+    """For probabilities q of which guess is the best, the expected term sum_k q_k (1 - p_k)^2 is no
+    lower at q itself, at any of 400 random points of the simplex or a step along any of its edges
+    than at brier_optimal(q); the map keeps the guesses' order, and its rows are probabilities."""
+    rng = np.random.default_rng(k)
+    q = rng.dirichlet(np.full(k, 0.6), 500)
+    q[:50, -1] = 0.0  # a guess given 0
+    q /= q.sum(1, keepdims=True)
+    p = brier_optimal(q)
+
+    def term(x):
+        return (q * (1 - x) ** 2).sum(1)
+
+    best = term(p)
+    assert (p >= 0).all() and np.allclose(p.sum(1), 1, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.argsort(-p, 1, kind="stable")[:, 0], np.argsort(-q, 1, kind="stable")[:, 0])
+    # strictly better, mostly (the rows with a guess at 0 and K = 3 are two guesses: the identity)
+    assert (best <= term(q) + 1e-12).all() and (best[50:] < term(q)[50:] - 1e-6).mean() > 0.9
+    for _ in range(400):
+        assert (best <= term(rng.dirichlet(np.ones(k), len(q))) + 1e-12).all()
+    for i in range(k):  # move 1e-4 of mass from guess i to guess j, where i has any
+        for j in range(k):
+            if i != j:
+                x = p.copy()
+                d = np.minimum(1e-4, x[:, i])
+                x[:, i] -= d
+                x[:, j] += d
+                assert (best <= term(x) + 1e-12).all()
+
+
+def test_brier_reading_changes_brier_and_calibration_only():
+    """Three guesses, exact at p 0.5 and 5 m off at 0.25 each: brier-minFDE's term (1 - 0.5)^2 = 0.25
+    as given, (1 - 0.6)^2 = 0.16 read for brier (0.6 / 0.2 / 0.2); every other number is equal."""
+    fut = np.stack([np.arange(1.0, 6.0), np.zeros(5)], -1)[None]
+    reader = FakeReader(fut, np.ones((1, 5), bool))
+    pred = np.stack([fut[0] + [5.0, 0.0], fut[0], fut[0] + [0.0, 5.0]])[None]
+
+    def predict(batch):
+        return pred[batch["index"]], np.array([[0.25, 0.5, 0.25]])
+
+    given = score(reader, np.arange(1), {"m": predict})["m"]
+    brier = score(reader, np.arange(1), {"m": predict}, probabilities="brier")["m"]
+    assert given["brier_minFDE_k6"] == pytest.approx(0.25) and brier["brier_minFDE_k6"] == pytest.approx(0.16)
+    same = {k for k in given if not k.startswith(("brier_", "ece_", "per_sample"))}
+    assert {k: given[k] for k in same} == {k: brier[k] for k in same} and given["minFDE"] == 0.0
+    with pytest.raises(Exception, match="probabilities must be one of given, brier"):
+        score(reader, np.arange(1), {"m": predict}, probabilities="sharp")

@@ -20,6 +20,7 @@ from mftraj.model.predictions import run_evaluate_predictions
 from mftraj.model.reader import ShardReader
 from mftraj.model.train import run_train
 from mftraj.pipeline.schema import InputError
+from mftraj.pipeline.stages import store
 from mftraj.pipeline.stages.preprocess import run_preprocess
 from mftraj.pipeline.synth import PRESETS, run_synth
 from mftraj.pipeline.synth.argoverse2 import scenario_table, write_argoverse2
@@ -88,6 +89,17 @@ def test_round_trip_on_argoverse2_with_six_modes(tmp_path):
     by_file = run_evaluate_predictions(out, tmp_path / "p.parquet", progress=False).metrics
     assert by_run["split"] == "val" and by_run["k"] == 6 and "brier_minFDE_k6" in by_run
     assert _numbers(by_file) == _numbers(by_run)
+    # probabilities written for brier-minFDE score as the run read for it, the baselines read alike
+    run_predict(out / "runs" / "k6" / "best.pt", raw, tmp_path / "b.parquet", workers=1, progress=False, device="cpu",
+                probabilities="brier")
+    b_run = evaluate_run(out, "k6", progress=False, device="cpu", probabilities="brier")
+    b_file = run_evaluate_predictions(out, tmp_path / "b.parquet", progress=False, probabilities="brier")
+    assert b_run.folder.name == "k6-best-brier" and b_file.folder.name == "predictions-b-brier"
+    assert _numbers(b_file.metrics) == _numbers(b_run.metrics) and b_run.metrics["probabilities"] == "brier"
+    # (brier-minFDE is lower only in expectation and for calibrated probabilities: a one-epoch model's are not)
+    assert b_run.metrics["brier_minFDE_k6"] != by_run["brier_minFDE_k6"]
+    assert {k: by_run[k] for k in ("minFDE", "minFDE_k6", "top1_hit_k6")} == {
+        k: b_run.metrics[k] for k in ("minFDE", "minFDE_k6", "top1_hit_k6")}
 
 
 def test_evaluate_predictions_cli_writes_the_report(folder):
@@ -100,6 +112,22 @@ def test_evaluate_predictions_cli_writes_the_report(folder):
     assert bad.exit_code == 2 and "--predictions and --run" in bad.output
     gone = CliRunner().invoke(app, ["evaluate", str(out), "--predictions", str(out / "none.parquet")])
     assert gone.exit_code == 2 and gone.output.strip() == f"error: {out / 'none.parquet'}: no such predictions file"
+
+
+def test_a_file_mapped_for_brier_is_not_scored_as_calibrated(folder, tmp_path):
+    """A file whose metadata says its probabilities are mapped for brier-minFDE (predict --probabilities
+    brier) is refused as given, in one line: the baselines beside it would be read otherwise."""
+    _, out, pred = folder
+    path = tmp_path / "mapped.parquet"
+    with store.ParquetStream(path, key="predictions", meta={"probabilities": "brier"}) as stream:
+        stream.write(pl.read_parquet(pred))
+    res = CliRunner().invoke(app, ["evaluate", str(out), "--predictions", str(path), "--no-progress"])
+    assert res.exit_code == 2 and res.output.count("\n") == 1 and "--probabilities brier" in res.output
+    assert res.output.startswith(f"error: {path}: its probabilities are mapped for brier-minFDE")
+    ok = CliRunner().invoke(app, ["evaluate", str(out), "--predictions", str(path), "--probabilities", "brier",
+                                  "--no-progress"])
+    assert ok.exit_code == 0, ok.output
+    assert json.loads((out / "eval" / "predictions-mapped-brier" / "metrics.json").read_text())["probabilities"] == "brier"
 
 
 def _broken(folder, tmp_path, change) -> str:
