@@ -9,7 +9,10 @@ answering with one fixed mode. Last, brier-minFDE's probability term, (1 - p)^2 
 mode's probability, beside the same term for constant probabilities (each mode's share of the
 winners on the split): how much the head knows, sample by sample, about which mode wins; and the
 probabilities' calibration: the mean probability of the most probable mode beside the top-1 hit
-rate, and the expected calibration error over every (sample, mode) probability.
+rate, and the expected calibration error over every (sample, mode) probability
+(``mftraj.model.metrics.calibration_error``, ``ece_k6`` of ``mftraj evaluate``); and the term of the
+same probabilities read for brier-minFDE (``mftraj.model.metrics.brier_optimal``, ``mftraj evaluate
+--probabilities brier``).
 
 Usage::
 
@@ -32,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mftraj.model.metrics import l2_errors, ranked_per_sample
+from mftraj.model.metrics import brier_optimal, calibration_bins, calibration_error, l2_errors, ranked_per_sample
 from mftraj.model.reader import ShardReader
 from mftraj.model.train import load_run, model_predictor
 
@@ -77,7 +80,9 @@ def main() -> None:
     print(f"  brier term (1 - p)^2  {brier_term(probs, winner):.3f}   "
           f"with each mode's share of the winners as constant probabilities {constant:.3f}")
     print(f"  calibration           mean top-1 probability {probs.max(1).mean():.3f} (hit rate above); "
-          f"expected calibration error {calibration_error(probs, winner):.3f}")
+          f"expected calibration error {calibration_error(calibration_bins(probs, winner)):.3f}")
+    print(f"  read for brier-minFDE (1 - p)^2 {brier_term(brier_optimal(probs), winner):.3f}, expected calibration "
+          f"error {calibration_error(calibration_bins(brier_optimal(probs), winner)):.3f}")
 
     if args.probe:
         train = probe_inputs(model, reader, reader.indices("train"))
@@ -102,14 +107,6 @@ def brier_term(probs: np.ndarray, winner: np.ndarray) -> float:
 def shares(winner: np.ndarray, k: int) -> np.ndarray:
     """Each mode's share of the winners [K]: the constant probabilities that know only that."""
     return np.bincount(winner, minlength=k) / len(winner)
-
-
-def calibration_error(probs: np.ndarray, winner: np.ndarray, bins: int = 10) -> float:
-    """Expected calibration error of every (sample, mode) probability: over 10 equal-width bins of p,
-    the share-weighted |mean p - how often those modes won|. 0: a mode given p wins with frequency p."""
-    p, won = probs.ravel(), (np.arange(probs.shape[1]) == winner[:, None]).ravel()
-    b = np.minimum((p * bins).astype(int), bins - 1)
-    return float(sum(abs(p[b == i].mean() - won[b == i].mean()) * np.mean(b == i) for i in np.unique(b)))
 
 
 def probe_inputs(model, reader, idx: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
