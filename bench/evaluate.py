@@ -4,6 +4,7 @@
     python bench/evaluate.py --quick                  # 30 s and 60 s: a few minutes
     python bench/evaluate.py --duration-s 900         # one whole 15-minute recording (~180,000 test samples)
     python bench/evaluate.py --old /tmp/old           # + an older checkout at the smallest size (its PYTHONPATH)
+    python bench/evaluate.py --quick --predictions 6  # mftraj evaluate --predictions FILE instead (6 modes)
 
 Each size is one ``full``-preset recording (``mftraj synth ngsim RAW --preset full --recordings 1
 --duration-s D``: the traffic density of a 15-minute NGSIM recording, cut to D seconds), preprocessed
@@ -16,6 +17,13 @@ the test samples it scored per second (every predictor: the model and the three 
 wall time includes start-up, the linear fits over the training split and the bootstraps).
 Peak RSS should not grow with the recording: compare the sizes. With ``--old``, the older
 checkout evaluates the smallest size in the same way (its bootstrap holds 10,000 x N indices).
+
+``--predictions K`` scores a predictions file instead of the run: ``mftraj evaluate OUT
+--predictions FILE --split test``, FILE holding every sample of the folder (all three splits, as
+``mftraj predict`` of the recording writes it) with K modes, the run's trajectory and K - 1 copies
+shifted by 0.5 m steps across the road, each at probability 1 / K (written once per size and
+cached). Its reader keeps the scored rows only, a chunk of the file at a time; before, it held
+the whole file.
 """
 
 from __future__ import annotations
@@ -63,11 +71,38 @@ def prepare(work: Path, duration_s: float, width: int, train_minutes: float) -> 
     return out
 
 
-def evaluate(out: Path, pythonpath: str | None, name: str) -> dict:
-    """``mftraj evaluate OUT --run bench --split test`` in a child: wall s, peak RSS (bytes), samples scored."""
+def predictions_file(out: Path, k: int) -> Path:
+    """The run's predictions of every sample of ``out`` as K modes (see the module's text), streamed to a file."""
+    import numpy as np
+    import torch
+
+    from mftraj.flows.predict import write_predictions
+    from mftraj.model.reader import ShardReader
+    from mftraj.model.train import load_run, model_predictor
+
+    path = out / f"bench-predictions-k{k}.parquet"
+    if not path.exists():
+        model, ck = load_run(out, "bench", "best")
+        one = model_predictor(model, torch.device("cpu"), probabilities=True)
+        shift = np.zeros((1, k, 1, 2))
+        shift[0, :, 0, 1] = 0.5 * np.arange(k)
+
+        def predict(batch):
+            pred, _ = one(batch)
+            return pred[:, :1] + shift, np.full((len(pred), k), 1.0 / k)
+
+        res = write_predictions(ShardReader(out, feature_stats=ck["feature_stats"]), predict, path)
+        print(f"wrote {res.rows:,} rows of {res.targets:,} samples to {path}", flush=True)
+    return path
+
+
+def evaluate(out: Path, pythonpath: str | None, name: str, predictions: Path | None = None) -> dict:
+    """``mftraj evaluate OUT --run bench --split test`` (or ``--predictions FILE``) in a child: wall s,
+    peak RSS (bytes), samples scored."""
     env = {**os.environ, **({"PYTHONPATH": pythonpath} if pythonpath else {})}
-    cmd = [sys.executable, "-m", "mftraj.cli", "evaluate", str(out), "--run", "bench", "--split", "test",
-           "--name", name, "--no-progress", "--device", "cpu"]
+    what = ["--predictions", str(predictions)] if predictions else ["--run", "bench"]
+    cmd = [sys.executable, "-m", "mftraj.cli", "evaluate", str(out), *what, "--split", "test",
+           "--name", name, "--no-progress", *([] if predictions else ["--device", "cpu"])]
     t0 = time.perf_counter()
     with open(out / f"{name}.log", "w") as log:
         proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
@@ -87,6 +122,8 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=16, help="the model's widths (d_behavior, d_position, vrnn_hidden)")
     ap.add_argument("--train-minutes", type=float, default=0.5, help="training budget of each size's run")
     ap.add_argument("--old", default=None, help="PYTHONPATH of an older checkout, run at the smallest size")
+    ap.add_argument("--predictions", type=int, default=None, metavar="K",
+                    help="score a predictions file of K modes instead of the run (see above)")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mftraj-bench-evaluate")
     args = ap.parse_args()
     sizes = [float(s) for s in (args.duration_s or ("30,60" if args.quick else "60,180")).split(",")]
@@ -94,12 +131,14 @@ def main() -> None:
     rows = []
     for i, d in enumerate(sizes):
         out = prepare(args.work, d, args.width, args.train_minutes)
-        rows.append((f"{d:g} s, this checkout", evaluate(out, None, "bench-new")))
+        pred = predictions_file(out, args.predictions) if args.predictions else None
+        rows.append((f"{d:g} s, this checkout", evaluate(out, None, "bench-new", pred)))
         print(rows[-1], flush=True)
         if args.old and i == 0:
-            rows.append((f"{d:g} s, older checkout", evaluate(out, args.old, "bench-old")))
+            rows.append((f"{d:g} s, older checkout", evaluate(out, args.old, "bench-old", pred)))
             print(rows[-1], flush=True)
-    print(f"\nmftraj evaluate --run (width {args.width}) on one generated full-scale NGSIM recording, test split:")
+    what = f"--predictions (a file of {args.predictions} modes)" if args.predictions else f"--run (width {args.width})"
+    print(f"\nmftraj evaluate {what} on one generated full-scale NGSIM recording, test split:")
     print(f"  {'recording':<26} {'test samples':>12} {'wall s':>8} {'CPU s':>8} {'system':>7} {'samples/s':>10} {'peak RSS':>10}  "
           "minFDE, linear edge 95 % interval")
     for label, r in rows:

@@ -78,9 +78,8 @@ def _fail(path: Path, row: int, what: str) -> InputError:
     return InputError(f"{path}: row {row}: {what}")
 
 
-def _read(path: Path, dataset: str) -> pl.DataFrame:
-    """The columns scored, with a ``row`` index (0-based, the file's order); checked for presence, type and values."""
-    path = Path(path)
+def _columns(path: Path, dataset: str) -> dict:
+    """The columns scored and their types, checked against the file's schema."""
     if not path.is_file():
         raise InputError(f"{path}: no such predictions file")
     target = target_column(dataset)
@@ -94,24 +93,46 @@ def _read(path: Path, dataset: str) -> pl.DataFrame:
     if missing:
         raise InputError(f"{path}: no column {', '.join(missing)} (a {dataset} predictions file needs "
                          f"{', '.join(want)}; see docs/predictions.md)")
-    df = pl.read_parquet(path, columns=list(want)).with_row_index("row")
     for c, dt in want.items():
         kind_ok = schema[c].is_numeric() if dt != pl.String else schema[c] in (pl.String, pl.Categorical)
         if not kind_ok or (dt == pl.Int64 and not schema[c].is_integer()):
             raise InputError(f"{path}: column {c} is {schema[c]}, expected {dt}")
-    df = df.with_columns(pl.col(c).cast(dt) for c, dt in want.items())
+    return want
+
+
+def _chunks(path: Path, want: dict, rows: int):
+    """The file's scored columns, ``rows`` rows at a time in the file's order, with a ``row`` index (0-based)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    start = 0
+    for batch in pq.ParquetFile(path).iter_batches(batch_size=rows, columns=list(want)):
+        df = pl.from_arrow(pa.Table.from_batches([batch])).with_row_index("row", offset=start)
+        start += batch.num_rows
+        yield df.with_columns(pl.col(c).cast(dt) for c, dt in want.items())
+
+
+def _row_checks(df: pl.DataFrame, want: dict, tg: pl.DataFrame, target: str, F: int, folder: Path):
+    """Each per-row refusal in the order it is reported, as (its rows of ``df``, the message of one);
+    and ``df`` joined to the targets. A file's error is the first refusal with a row, at its first row."""
+    checks = []
     for c in want:
-        bad = df["row"].filter(df[c].is_null() | (df[c].is_nan() if want[c] == pl.Float64 else False))
-        if len(bad):
-            raise _fail(path, int(bad[0]), f"{c} is missing (null or NaN)")
+        nan = pl.col(c).is_nan() if want[c] == pl.Float64 else pl.lit(False)
+        checks.append((df.filter(pl.col(c).is_null() | nan), lambda r, c=c: f"{c} is missing (null or NaN)"))
     for c in ("x", "y", "probability"):
-        bad = df["row"].filter(~df[c].is_finite())
-        if len(bad):
-            raise _fail(path, int(bad[0]), f"{c} is not finite ({df[c][int(bad[0])]})")
-    bad = df["row"].filter((df["probability"] < 0) | (df["probability"] > 1))
-    if len(bad):
-        raise _fail(path, int(bad[0]), f"probability {df['probability'][int(bad[0])]} is not in [0, 1]")
-    return df
+        checks.append((df.filter(~pl.col(c).is_finite()), lambda r, c=c: f"{c} is not finite ({r[c]})"))
+    checks.append((df.filter((pl.col("probability") < 0) | (pl.col("probability") > 1)),
+                   lambda r: f"probability {r['probability']} is not in [0, 1]"))
+    df = df.rename({target: "_target"}).join(tg, on=["scene", "_target"], how="left", maintain_order="left")
+    checks.append((df.filter(pl.col("agent").is_null()),
+                   lambda r: f"{target} {r['_target']!r} of scene {r['scene']!r} is not a target in {folder} "
+                             "(an extra sample)"))
+    checks.append((df.filter((pl.col("t_frame") < pl.col("f0")) | (pl.col("t_frame") > pl.col("f1"))),
+                   lambda r: f"t_frame {r['t_frame']} lies outside frames {r['f0']}..{r['f1']} of {target} "
+                             f"{r['_target']!r} in scene {r['scene']!r} (an extra sample)"))
+    checks.append((df.filter((pl.col("step") < 1) | (pl.col("step") > F) | (pl.col("mode") < 0)),
+                   lambda r: f"mode {r['mode']}, step {r['step']}: modes count from 0, steps from 1 to {F}"))
+    return checks, df
 
 
 def _targets(reader: ShardReader) -> pl.DataFrame:
@@ -123,7 +144,17 @@ def _targets(reader: ShardReader) -> pl.DataFrame:
     ).select("scene", "agent", pl.col(target).alias("_target"), "f0", "f1")
 
 
-def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray) -> FilePredictor:
+CHUNK_ROWS = 1 << 16  # file rows read at once: ~3 MB of them, ~150 MB at most with their joins
+NONE = np.iinfo(np.int64).max  # "no row yet"
+
+
+def _first_rows(keys: np.ndarray, rows: np.ndarray, into: np.ndarray) -> None:
+    """``into[key]``: the lowest row of each key, given ``rows`` increasing (the file's order)."""
+    u, i = np.unique(keys, return_index=True)
+    into[u] = np.minimum(into[u], rows[i])
+
+
+def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray, chunk_rows: int | None = None) -> FilePredictor:
     """The predictor of a predictions file for samples ``idx`` of ``reader``, or a one-line
     :class:`InputError` naming the file and the first offending row.
 
@@ -134,62 +165,92 @@ def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray) -> FilePr
     the others; a mode whose probability differs between its steps; a sample whose probabilities
     sum to 0. Rows of targets and frames of the folder that ``idx`` does not hold (other splits,
     or frames with no future to score) are not scored.
+
+    The file is read ``chunk_rows`` rows at a time (default :data:`CHUNK_ROWS`) and only the scored
+    values are kept, so memory is one chunk plus ~30 bytes per scored (sample, mode, step), whatever
+    else the file holds; the refusal is the same for any chunk size.
     """
     path, F, ds = Path(path), reader.protocol.future, reader.dataset
     target = target_column(ds)
-    df = _read(path, ds)
+    want = _columns(path, ds)
     tg = _targets(reader)
-    df = df.rename({target: "_target"}).join(tg, on=["scene", "_target"], how="left", maintain_order="left")
-    unknown = df.filter(pl.col("agent").is_null())
-    if unknown.height:
-        r = unknown.row(0, named=True)
-        raise _fail(path, r["row"], f"{target} {r['_target']!r} of scene {r['scene']!r} is not a target in "
-                                    f"{reader.out_dir} (an extra sample)")
-    outside = df.filter((pl.col("t_frame") < pl.col("f0")) | (pl.col("t_frame") > pl.col("f1")))
-    if outside.height:
-        r = outside.row(0, named=True)
-        raise _fail(path, r["row"], f"t_frame {r['t_frame']} lies outside frames {r['f0']}..{r['f1']} of {target} "
-                                    f"{r['_target']!r} in scene {r['scene']!r} (an extra sample)")
-    bad = df.filter((pl.col("step") < 1) | (pl.col("step") > F) | (pl.col("mode") < 0))
-    if bad.height:
-        r = bad.row(0, named=True)
-        raise _fail(path, r["row"], f"mode {r['mode']}, step {r['step']}: modes count from 0, steps from 1 to {F}")
     samples = reader.chunk_tables("samples", ["scene", "agent", "frame"]).with_row_index("i")
     chosen = pl.DataFrame({"i": np.asarray(idx, dtype=np.uint32)}).with_row_index("pos")
-    samples = samples.join(chosen, on="i", how="inner")
-    df = df.join(samples.rename({"frame": "t_frame"}), on=["scene", "agent", "t_frame"], how="inner")
-    df = df.sort("row")
-    dup = df.filter(~pl.struct("pos", "mode", "step").is_first_distinct())
-    if dup.height:
-        raise _fail(path, int(dup["row"][0]), f"a second row for mode {dup['mode'][0]}, step {dup['step'][0]} of "
-                                              "its sample")
-    per = df.group_by("pos").agg(pl.col("row").min(), n=pl.len(), k=pl.col("mode").max() + 1,
-                                 p=pl.col("probability").filter(pl.col("step") == pl.col("step").min()).sum())
-    missing = chosen.join(per, on="pos", how="anti").sort("pos")
-    if missing.height:
-        s = samples.filter(pl.col("pos") == missing["pos"][0]).join(tg, on=["scene", "agent"]).row(0, named=True)
-        raise InputError(f"{path}: no rows for sample scene {s['scene']!r}, {target} {s['_target']!r}, t_frame "
-                         f"{s['frame']} (the first of {missing.height} of the {len(idx)} samples scored)")
-    k = int(per["k"].max())
-    short = per.filter(pl.col("n") != k * F).sort("row")
-    if short.height:
-        raise _fail(path, int(short["row"][0]), f"its sample has {short['n'][0]} rows, not {k} modes x {F} steps "
-                                                "(every sample needs the same modes, each with every step)")
-    varies = df.group_by("pos", "mode").agg(pl.col("row").min(), n=pl.col("probability").n_unique()).filter(
-        pl.col("n") > 1).sort("row")
-    if varies.height:
-        raise _fail(path, int(varies["row"][0]), "the probability of its mode differs between the mode's steps")
-    zero = per.filter(pl.col("p") <= 0).sort("row")
-    if zero.height:
-        raise _fail(path, int(zero["row"][0]), "the probabilities of its sample's modes sum to 0")
-    df = df.sort("pos", "mode", "step")
+    samples = samples.join(chosen, on="i", how="inner").rename({"frame": "t_frame"})
     n = len(idx)
-    xy = df.select("x", "y").to_numpy().reshape(n, k, F, 2)
-    prob = df["probability"].to_numpy().reshape(n, k, F)[:, :, 0].copy()
+    # a complete file has K F rows for each of the n samples: a mode beyond rows / (n F) makes some
+    # sample short (refused below), so the arrays never hold more modes than the file has rows for
+    n_rows = pl.scan_parquet(path).select(pl.len()).collect().item()
+    top = pl.scan_parquet(path).select(pl.col("mode").max()).collect().item()
+    ka = max(1, min(int(top) + 1 if top is not None and top >= 0 else 1, n_rows // (n * F)))
+    xy = np.zeros((n, ka, F, 2))
+    seen = np.zeros(n * ka * F, bool)
+    prob = np.full(n * ka, np.nan)
+    mode_first = np.full(n * ka, NONE)  # first row of each (sample, mode)
+    varies = np.zeros(n * ka, bool)
+    first, count = np.full(n, NONE), np.zeros(n, np.int64)  # first row and rows of each sample
+    failed: dict[int, tuple[int, str]] = {}  # refusal -> its first row and message
+    dup, k_seen = (NONE, 0, 0), -1
+    for chunk in _chunks(path, want, chunk_rows or CHUNK_ROWS):
+        checks, chunk = _row_checks(chunk, want, tg, target, F, reader.out_dir)
+        for c, (bad, message) in enumerate(checks):
+            if bad.height and c not in failed:  # chunks come in order: its first bad row is the file's
+                r = bad.row(0, named=True)
+                failed[c] = (r["row"], message(r))
+        if failed:  # refused already; the rest of the file may still hold an earlier refusal
+            continue
+        got = chunk.join(samples, on=["scene", "agent", "t_frame"], how="inner", maintain_order="left")
+        if not got.height:
+            continue
+        pos, mode, step, row = (got[c].to_numpy().astype(np.int64) for c in ("pos", "mode", "step", "row"))
+        _first_rows(pos, row, first)
+        count += np.bincount(pos, minlength=n)
+        k_seen = max(k_seen, int(mode.max()))
+        keep = mode < ka
+        pos, mode, step, row = pos[keep], mode[keep], step[keep], row[keep]
+        x, y, p = (got[c].to_numpy()[keep] for c in ("x", "y", "probability"))
+        cell = (pos * ka + mode) * F + step - 1
+        again = np.ones(len(cell), bool)
+        again[np.unique(cell, return_index=True)[1]] = False
+        again |= seen[cell]
+        if again.any():
+            j = int(np.flatnonzero(again)[0])
+            dup = min(dup, (int(row[j]), int(mode[j]), int(step[j])))
+        seen[cell] = True
+        xy.reshape(-1, 2)[cell[~again]] = np.stack([x, y], 1)[~again]
+        pm = pos * ka + mode
+        new = mode_first[pm] == NONE
+        _first_rows(pm[new], row[new], mode_first)
+        u, i = np.unique(pm[new], return_index=True)
+        prob[u] = p[new][i]
+        varies[pm[p != prob[pm]]] = True
+    if failed:
+        row, message = failed[min(failed)]
+        raise _fail(path, row, message)
+    if dup[0] != NONE:
+        raise _fail(path, dup[0], f"a second row for mode {dup[1]}, step {dup[2]} of its sample")
+    if (count == 0).any():
+        miss = np.flatnonzero(count == 0)
+        s = samples.filter(pl.col("pos") == miss[0]).join(tg, on=["scene", "agent"]).row(0, named=True)
+        raise InputError(f"{path}: no rows for sample scene {s['scene']!r}, {target} {s['_target']!r}, t_frame "
+                         f"{s['t_frame']} (the first of {len(miss)} of the {n} samples scored)")
+    k = k_seen + 1
+    short = count != k * F
+    if short.any():
+        j = int(np.flatnonzero(short)[np.argmin(first[short])])
+        raise _fail(path, int(first[j]), f"its sample has {count[j]} rows, not {k} modes x {F} steps "
+                                         "(every sample needs the same modes, each with every step)")
+    if varies.any():
+        raise _fail(path, int(mode_first[varies].min()), "the probability of its mode differs between the mode's steps")
+    prob = prob.reshape(n, ka)[:, :k]
+    zero = prob.sum(1) <= 0
+    if zero.any():
+        raise _fail(path, int(first[zero].min()), "the probabilities of its sample's modes sum to 0")
     pos = np.full(reader.n_samples, -1, dtype=np.int64)
     pos[np.asarray(idx)] = np.arange(n)
     meta = json.loads(store.parquet_metadata(path).get(store.META_FIELD) or "{}")
-    return FilePredictor(path, np.asarray(idx), pos, xy, prob, brier_read=meta.get("probabilities") == "brier")
+    return FilePredictor(path, np.asarray(idx), pos, xy[:, :k], prob.copy(),
+                         brier_read=meta.get("probabilities") == "brier")
 
 
 def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None = None, name: str | None = None,
