@@ -102,14 +102,10 @@ def _columns(path: Path, dataset: str) -> dict:
 
 def _chunks(path: Path, want: dict, rows: int):
     """The file's scored columns, ``rows`` rows at a time in the file's order, with a ``row`` index (0-based)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     start = 0
-    for batch in pq.ParquetFile(path).iter_batches(batch_size=rows, columns=list(want)):
-        df = pl.from_arrow(pa.Table.from_batches([batch])).with_row_index("row", offset=start)
-        start += batch.num_rows
-        yield df.with_columns(pl.col(c).cast(dt) for c, dt in want.items())
+    for df in store.parquet_chunks(path, list(want), rows):
+        yield df.with_row_index("row", offset=start).with_columns(pl.col(c).cast(dt) for c, dt in want.items())
+        start += df.height
 
 
 def _row_checks(df: pl.DataFrame, want: dict, tg: pl.DataFrame, target: str, F: int, folder: Path):

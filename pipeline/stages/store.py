@@ -58,6 +58,16 @@ def write_parquet(df: pl.DataFrame, path: Path, key: str, meta: dict | None = No
     os.replace(tmp, path)
 
 
+def parquet_chunks(path: Path, columns: list[str], rows: int):
+    """The ``columns`` of a Parquet file as polars frames of at most ``rows`` rows, in the file's order:
+    the reading side of :class:`ParquetStream`, for files larger than memory should hold at once."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for batch in pq.ParquetFile(path).iter_batches(batch_size=rows, columns=columns):
+        yield pl.from_arrow(pa.Table.from_batches([batch]))
+
+
 class ParquetStream:
     """A Parquet file written block by block that appears under its name only when closed.
 
