@@ -182,7 +182,9 @@ def brier_optimal(prob: np.ndarray) -> np.ndarray:
     convex problem on the simplex; the guesses kept are those with q_k > c). So a calibrated head
     loses brier-minFDE to a sharpened copy of itself. The map keeps the order of the guesses (the
     most probable guess, every single-guess number and every best-of-k set are unchanged); its
-    output is no longer calibrated. Rows are normalised first, as brier-minFDE does.
+    output is no longer calibrated. Rows are normalised first, as brier-minFDE does. For K > 6 the
+    map is over all K guesses, and brier-minFDE at k = 6 renormalises the six most probable of its
+    output, which is close to but not the optimum for those six (exact for K <= 6).
     """
     q = np.asarray(prob, dtype=np.float64)
     q = q / q.sum(1, keepdims=True)
