@@ -255,7 +255,8 @@ def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None
     """Score a predictions file beside the baselines (``OUT_DIR/eval/<name>/``, default
     ``predictions-<stem>[-brier]``); ``annotations``: Argoverse 2's test annotations
     (:mod:`mftraj.model.annotations`); ``probabilities``: see :func:`mftraj.model.evaluate.score`
-    (a file written by ``mftraj predict --probabilities brier`` is mapped already: score it as given)."""
+    (a file written by ``mftraj predict --probabilities brier`` is mapped already: it is refused as
+    given, and with ``brier`` its own probabilities are left as they are while the baselines' are mapped)."""
     reader = open_reader(out_dir, annotations)
     split = split or default_split(reader)
     idx = reader.indices(split)
