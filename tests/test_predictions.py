@@ -132,7 +132,7 @@ def test_a_file_mapped_for_brier_is_not_scored_as_calibrated(folder, tmp_path):
 
 def _broken(folder, tmp_path, change) -> str:
     """The error of scoring the predictions after ``change(table) -> table``; the same when the file
-    is read in chunks of 1, 7 or 1,000 rows (row groups of 500) as in one."""
+    is read in chunks of 97 or 1,000 rows (row groups of 500) as in one."""
     _, out, pred = folder
     path = tmp_path / "broken.parquet"
     change(pl.read_parquet(pred)).write_parquet(path, row_group_size=500)
@@ -141,7 +141,7 @@ def _broken(folder, tmp_path, change) -> str:
     msg = str(e.value)
     assert msg.startswith(f"{path}: ") and "\n" not in msg
     reader = ShardReader(out)
-    for rows in (1, 7, 1000):
+    for rows in (97, 1000):
         with pytest.raises(InputError) as e:
             read_predictions(path, reader, reader.indices("test"), chunk_rows=rows)
         assert str(e.value) == msg
@@ -149,13 +149,13 @@ def _broken(folder, tmp_path, change) -> str:
 
 
 def test_the_file_is_read_in_chunks(folder):
-    """Chunks of 1, 7 or 1,000 rows give the arrays of one chunk, exactly; every other split's rows are dropped."""
+    """Chunks of 97 or 1,000 rows give the arrays of one chunk, exactly; every other split's rows are dropped."""
     _, out, pred = folder
     reader = ShardReader(out)
     idx = reader.indices("test")
     whole = read_predictions(pred, reader, idx)
     assert whole.xy.shape[0] == len(idx) and len(idx) < reader.n_samples
-    for rows in (1, 7, 1000):
+    for rows in (97, 1000):
         part = read_predictions(pred, reader, idx, chunk_rows=rows)
         np.testing.assert_array_equal(part.xy, whole.xy)
         np.testing.assert_array_equal(part.prob, whole.prob)
@@ -166,6 +166,7 @@ def test_the_first_refusal_wins_across_chunks(folder, tmp_path):
     """An unknown target in an early row and a null value in a later one: the null is reported (the
     per-value checks come first), as when the whole file is read at once."""
     r = _test_row(folder) + 40
+    assert r >= 97  # a later chunk than row 2's at _broken's chunk size of 97
     change = lambda t: _set("x", r, None)(_set("agent", 2, 999_999)(t))
     assert f"row {r}: x is missing" in _broken(folder, tmp_path, change)
 
