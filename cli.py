@@ -46,6 +46,7 @@ from .config import (
     from_dict,
     parse_shard,
     read_config_file,
+    reading_suffix,
     to_dict,
 )
 from .pipeline.synth.config import SynthOptions
@@ -339,8 +340,8 @@ def evaluate(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **o
     else:
         from .model.annotations import open_reader
 
-        name = cfg.name or (f"baseline-{cfg.baseline}" if cfg.baseline else "baselines") + (
-            "" if cfg.probabilities == "given" else f"-{cfg.probabilities}")
+        name = cfg.name or (f"baseline-{cfg.baseline}" if cfg.baseline else "baselines") + reading_suffix(
+            cfg.probabilities)
         res = run_evaluate(out_dir, None, split=use.split, name=name, baselines=(cfg.baseline,) if cfg.baseline
                            else BASELINES, progress=progress, reader=open_reader(out_dir, cfg.annotations),
                            probabilities=cfg.probabilities)

@@ -491,6 +491,14 @@ BASELINES = ("cv", "linear", "linear_features")  # every report's, as ``baseline
 PROBABILITIES = ("given", "brier")
 PROBABILITIES_HELP = ("K > 1: the probabilities as the predictor gives them (given), or mapped to those that minimise "
                       "brier-minFDE's expected term (brier: sharper, the same order; docs/samples.md)")
+
+
+def reading_suffix(probabilities: str) -> str:
+    """What a report folder's default name gets for a reading of the probabilities: nothing as given,
+    ``-brier`` read for brier-minFDE, so that neither reading overwrites the other."""
+    return "" if probabilities == "given" else f"-{probabilities}"
+
+
 BASELINE_CHOICES = BASELINES + ("knn",)  # knn: K nearest futures, beside a K > 1 model or when asked for
 HIDEABLE = ("neighbours", "features")  # inputs a model can be scored without (mftraj.model.train.hide_inputs)
 

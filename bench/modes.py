@@ -81,8 +81,9 @@ def main() -> None:
           f"with each mode's share of the winners as constant probabilities {constant:.3f}")
     print(f"  calibration           mean top-1 probability {probs.max(1).mean():.3f} (hit rate above); "
           f"expected calibration error {calibration_error(calibration_bins(probs, winner)):.3f}")
-    print(f"  read for brier-minFDE (1 - p)^2 {brier_term(brier_optimal(probs), winner):.3f}, expected calibration "
-          f"error {calibration_error(calibration_bins(brier_optimal(probs), winner)):.3f}")
+    sharp = brier_optimal(probs)
+    print(f"  read for brier-minFDE (1 - p)^2 {brier_term(sharp, winner):.3f}, expected calibration "
+          f"error {calibration_error(calibration_bins(sharp, winner)):.3f}")
 
     if args.probe:
         train = probe_inputs(model, reader, reader.indices("train"))

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import torch
 
-from ..config import ABLATIONS, ConfigError, EvaluateConfig, ModelConfig, PreprocessConfig, TrainConfig, UseConfig
+from ..config import (ABLATIONS, ConfigError, EvaluateConfig, ModelConfig, PreprocessConfig, TrainConfig, UseConfig,
+                      reading_suffix)
 from ..model.annotations import open_reader
 from ..model.device import resolve_device
 from ..model.evaluate import EvaluateResult, run_evaluate
@@ -107,8 +108,7 @@ def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str |
 
 def eval_name(run: str, checkpoint: str, hide: tuple[str, ...] = (), probabilities: str = "given") -> str:
     """The report folder of a run's evaluation under ``OUT_DIR/eval/``: one per reading, never overwritten by another."""
-    return f"{run}-{checkpoint}" + "".join(f"-no-{h}" for h in hide) + ("" if probabilities == "given" else
-                                                                        f"-{probabilities}")
+    return f"{run}-{checkpoint}" + "".join(f"-no-{h}" for h in hide) + reading_suffix(probabilities)
 
 
 def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from ..config import DATASET_REGISTRY, ConfigError
+from ..config import DATASET_REGISTRY, ConfigError, reading_suffix
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .annotations import open_reader
@@ -176,8 +176,7 @@ def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray, chunk_row
     n = len(idx)
     # a complete file has K F rows for each of the n samples: a mode beyond rows / (n F) makes some
     # sample short (refused below), so the arrays never hold more modes than the file has rows for
-    n_rows = pl.scan_parquet(path).select(pl.len()).collect().item()
-    top = pl.scan_parquet(path).select(pl.col("mode").max()).collect().item()
+    n_rows, top = pl.scan_parquet(path).select(pl.len(), pl.col("mode").max()).collect().row(0)
     ka = max(1, min(int(top) + 1 if top is not None and top >= 0 else 1, n_rows // (n * F)))
     xy = np.zeros((n, ka, F, 2))
     seen = np.zeros(n * ka * F, bool)
@@ -215,10 +214,9 @@ def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray, chunk_row
         seen[cell] = True
         xy.reshape(-1, 2)[cell[~again]] = np.stack([x, y], 1)[~again]
         pm = pos * ka + mode
-        new = mode_first[pm] == NONE
-        _first_rows(pm[new], row[new], mode_first)
+        new = np.flatnonzero(mode_first[pm] == NONE)  # modes first seen in this chunk: their first row, p
         u, i = np.unique(pm[new], return_index=True)
-        prob[u] = p[new][i]
+        mode_first[u], prob[u] = row[new[i]], p[new[i]]
         varies[pm[p != prob[pm]]] = True
     if failed:
         row, message = failed[min(failed)]
@@ -268,6 +266,6 @@ def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None
                           "--probabilities brier); score it with --probabilities brier, which reads the baselines' "
                           "the same way and the file's as they are")
     label = f"predictions:{Path(predictions).name}"
-    default = f"predictions-{Path(predictions).stem}" + ("" if probabilities == "given" else f"-{probabilities}")
+    default = f"predictions-{Path(predictions).stem}" + reading_suffix(probabilities)
     return run_evaluate(out_dir, {label: predictor}, split=split, name=name or default, knn_modes=predictor.xy.shape[1],
                         progress=progress, reader=reader, probabilities=probabilities)
