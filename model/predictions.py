@@ -109,26 +109,27 @@ def _chunks(path: Path, want: dict, rows: int):
 
 
 def _row_checks(df: pl.DataFrame, want: dict, tg: pl.DataFrame, target: str, F: int, folder: Path):
-    """Each per-row refusal in the order it is reported, as (its rows of ``df``, the message of one);
-    and ``df`` joined to the targets. A file's error is the first refusal with a row, at its first row."""
+    """``df`` joined to the targets, and each per-row refusal in the order it is reported, as (the
+    condition of its rows, the message of one). A file's error is the first refusal with a row, at its first row."""
     checks = []
     for c in want:
-        nan = pl.col(c).is_nan() if want[c] == pl.Float64 else pl.lit(False)
-        checks.append((df.filter(pl.col(c).is_null() | nan), lambda r, c=c: f"{c} is missing (null or NaN)"))
+        col = pl.col("_target" if c == target else c)  # read after the join, which renames the target's column
+        nan = col.is_nan() if want[c] == pl.Float64 else pl.lit(False)
+        checks.append((col.is_null() | nan, lambda r, c=c: f"{c} is missing (null or NaN)"))
     for c in ("x", "y", "probability"):
-        checks.append((df.filter(~pl.col(c).is_finite()), lambda r, c=c: f"{c} is not finite ({r[c]})"))
-    checks.append((df.filter((pl.col("probability") < 0) | (pl.col("probability") > 1)),
+        checks.append((~pl.col(c).is_finite(), lambda r, c=c: f"{c} is not finite ({r[c]})"))
+    checks.append(((pl.col("probability") < 0) | (pl.col("probability") > 1),
                    lambda r: f"probability {r['probability']} is not in [0, 1]"))
-    df = df.rename({target: "_target"}).join(tg, on=["scene", "_target"], how="left", maintain_order="left")
-    checks.append((df.filter(pl.col("agent").is_null()),
+    checks.append((pl.col("agent").is_null(),
                    lambda r: f"{target} {r['_target']!r} of scene {r['scene']!r} is not a target in {folder} "
                              "(an extra sample)"))
-    checks.append((df.filter((pl.col("t_frame") < pl.col("f0")) | (pl.col("t_frame") > pl.col("f1"))),
+    checks.append(((pl.col("t_frame") < pl.col("f0")) | (pl.col("t_frame") > pl.col("f1")),
                    lambda r: f"t_frame {r['t_frame']} lies outside frames {r['f0']}..{r['f1']} of {target} "
                              f"{r['_target']!r} in scene {r['scene']!r} (an extra sample)"))
-    checks.append((df.filter((pl.col("step") < 1) | (pl.col("step") > F) | (pl.col("mode") < 0)),
+    checks.append(((pl.col("step") < 1) | (pl.col("step") > F) | (pl.col("mode") < 0),
                    lambda r: f"mode {r['mode']}, step {r['step']}: modes count from 0, steps from 1 to {F}"))
-    return checks, df
+    df = df.rename({target: "_target"}).join(tg, on=["scene", "_target"], how="left", maintain_order="left")
+    return df, checks
 
 
 def _targets(reader: ShardReader) -> pl.DataFrame:
@@ -187,11 +188,13 @@ def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray, chunk_row
     failed: dict[int, tuple[int, str]] = {}  # refusal -> its first row and message
     dup, k_seen = (NONE, 0, 0), -1
     for chunk in _chunks(path, want, chunk_rows or CHUNK_ROWS):
-        checks, chunk = _row_checks(chunk, want, tg, target, F, reader.out_dir)
-        for c, (bad, message) in enumerate(checks):
-            if bad.height and c not in failed:  # chunks come in order: its first bad row is the file's
-                r = bad.row(0, named=True)
-                failed[c] = (r["row"], message(r))
+        chunk, checks = _row_checks(chunk, want, tg, target, F, reader.out_dir)
+        # every check's first bad row of the chunk, in one pass over it
+        firsts = chunk.select(pl.col("row").filter(cond).first().alias(str(c))
+                              for c, (cond, _) in enumerate(checks)).row(0)
+        for c, r0 in enumerate(firsts):
+            if r0 is not None and c not in failed:  # chunks come in order: its first bad row is the file's
+                failed[c] = (r0, checks[c][1](chunk.filter(pl.col("row") == r0).row(0, named=True)))
         if failed:  # refused already; the rest of the file may still hold an earlier refusal
             continue
         got = chunk.join(samples, on=["scene", "agent", "t_frame"], how="inner", maintain_order="left")
