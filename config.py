@@ -217,7 +217,7 @@ class FeaturesConfig:
         check_fields(self)
 
 
-SPLITS = ("vehicle-id", "stdan", "folder", "ordered")
+SPLITS = ("vehicle-id", "stdan", "folder", "ordered", "kfold")
 WINDOWS = ("protocol", "paper")
 PAPER_WINDOWS_S = (2.0, 4.0)  # the paper's text for highway data: 2 s observed, 4 s predicted
 
@@ -243,9 +243,13 @@ class SamplesConfig:
     future_s: float | None = option(None, "predicted window (default: by --windows)", unit="s", gt=0)
     full_future: bool = option(False, "highway: keep only samples whose whole future is observed")
     split: Literal[SPLITS] | None = option(None, "vehicle-id (CS-LSTM) or stdan (rows, 70/10/20) for highway; "
-                                                 "folder or ordered for Argoverse")
+                                                 "folder, ordered or kfold for Argoverse")
     split_fractions: tuple[float, float] = option((0.7, 0.8), "vehicle-id / stdan: TRAIN,VAL cut points")
     split_counts: tuple[int, int] = option((1000, 200), "--split ordered: N_TRAIN,N_VAL scenes in sorted order")
+    folds: int = option(5, "--split kfold: folds of the folder's scenes, by a hash of each scene's name", ge=2,
+                        key_if_set=True)
+    fold: int = option(0, "--split kfold: the fold held out as test (0 to FOLDS - 1); val is a FOLDS-th of the "
+                          "others", ge=0, key_if_set=True)
     neighbours: Literal["grid", "radius"] | None = option(None, "grid (CS-LSTM 13x3, highway default) or radius "
                                                                 "(Argoverse default)")
     grid_half_length_m: float = option(27.432, "grid reach along the road, 90 ft (13 cells of 15 ft)", unit="m", gt=0)
@@ -269,6 +273,10 @@ class SamplesConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.fold >= self.folds:
+            raise ConfigError(f"samples: --fold {self.fold} of --folds {self.folds}: the folds are 0 to {self.folds - 1}")
+        if self.split != "kfold" and (self.fold, self.folds) != (0, 5):
+            raise ConfigError("samples: --fold and --folds are options of --split kfold")
 
 
 @dataclass(frozen=True)

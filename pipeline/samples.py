@@ -13,7 +13,7 @@ The protocols (``docs/samples.md``):
   future = the 30 steps after it; neighbours = the actors seen at some step <= t whose last
   position seen by t (the row of the largest frame among those with ``available <= t``) is
   within 50 m of the target at t. Split = the folder of the scenario file (train / val / test),
-  or ``ordered`` counts.
+  ``ordered`` counts, or ``kfold`` (:func:`scene_fold`: fold ``fold`` of ``folds`` is test).
 * Argoverse 2 (the official single-agent protocol): the same with the focal track as target at
   t = step 49 (5 s of history, 50 steps including t) and the 60 steps after it; ``train_targets
   scored`` adds the scored tracks observed at t of the training scenes.
@@ -31,6 +31,7 @@ This module is pure (tables and arrays in, a table out).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 
@@ -90,8 +91,8 @@ def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
     future = round(future_s * rate_hz)
     split = cfg.split or ("folder" if argo else "vehicle-id")
     if argo and split in ("vehicle-id", "stdan"):
-        raise ConfigError(f"samples: split {split!r} is for highway recordings; Argoverse takes folder or ordered")
-    if not argo and split in ("folder", "ordered"):
+        raise ConfigError(f"samples: split {split!r} is for highway recordings; Argoverse takes folder, ordered or kfold")
+    if not argo and split in ("folder", "ordered", "kfold"):
         raise ConfigError(f"samples: split {split!r} is for Argoverse; highway data takes vehicle-id or stdan")
     if history < 2 or future < 1:
         raise ConfigError("samples: need at least 2 history steps and 1 future step")
@@ -107,12 +108,31 @@ def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
                     cfg.heading_steps, role, scen.t_step if scen else None, cfg.need_future)
 
 
+def scene_fold(scene: str, folds: int) -> tuple[int, bool]:
+    """A scene's fold of ``folds`` and whether it is a validation scene when its fold is trained on.
+
+    Both come from one SHA-256 of the scene's name, so they depend on nothing else: not on the
+    other scenes of the folder, the machine, the process (Python's ``hash`` of a string is salted
+    per process) or the order of the files. The fold is the hash modulo ``folds``; the next base-``folds``
+    digit of it being 0 makes a validation scene, a ``folds``-th of the trained-on folds on average."""
+    h = int.from_bytes(hashlib.sha256(scene.encode()).digest()[:8], "big")
+    return h % folds, (h // folds) % folds == 0
+
+
 def scene_splits(scenes: dict[str, list[str]], proto: Protocol, cfg: SamplesConfig) -> dict[str, str]:
-    """Scene-level splits (Argoverse): by the folder of each scene's file, or by sorted order."""
+    """Scene-level splits (Argoverse): by the folder of each scene's file, by sorted order, or by
+    k-fold (``kfold``: the scenes of fold ``cfg.fold`` are test, the others train or val by
+    :func:`scene_fold`; over the folds every scene is test exactly once)."""
     names = sorted(scenes)
     if proto.split == "ordered":
         n_train, n_val = cfg.split_counts
         return {s: "train" if i < n_train else "val" if i < n_train + n_val else "test" for i, s in enumerate(names)}
+    if proto.split == "kfold":
+        out = {}
+        for s in names:
+            fold, val = scene_fold(s, cfg.folds)
+            out[s] = "test" if fold == cfg.fold else "val" if val else "train"
+        return out
     out = {}
     for s in names:
         parts = [p.lower() for p in scenes[s][0].replace("\\", "/").split("/")[:-1]]

@@ -3,7 +3,7 @@
 import polars as pl
 import pytest
 from mftraj.config import SamplesConfig
-from mftraj.pipeline.samples import compute_samples, resolve, scene_splits
+from mftraj.pipeline.samples import compute_samples, resolve, scene_fold, scene_splits
 from mftraj.pipeline.schema import conform
 
 RATE = 5.0
@@ -97,6 +97,46 @@ def test_scene_splits_by_folder_and_order():
     cfg = SamplesConfig(split="ordered", split_counts=(1, 1))
     assert scene_splits({"b": ["b.csv"], "a": ["a.csv"], "c": ["c.csv"]}, resolve(cfg, "argoverse1", 10.0), cfg) == \
         {"a": "train", "b": "val", "c": "test"}
+
+
+def test_kfold_scores_every_scene_once():
+    """--split kfold: over the folds every scene is test exactly once; a fold's train and val come
+    from the other folds only; the assignment is the scene name's hash, not its place in the folder."""
+    names = [str(i) for i in range(0, 3000, 7)] + ["a/b", "scénario"]
+    scenes = {s: [f"{s}.csv"] for s in names}
+    runs = []
+    for fold in range(5):
+        cfg = SamplesConfig(split="kfold", folds=5, fold=fold)
+        runs.append(scene_splits(scenes, resolve(cfg, "argoverse1", 10.0), cfg))
+    for s in names:
+        roles = [r[s] for r in runs]
+        assert roles.count("test") == 1  # scored once, by the fold that held it out
+        f, val = scene_fold(s, 5)
+        assert runs[f][s] == "test"
+        # trained on (or validated on) in every other fold, and the same role in each of them
+        assert set(roles[:f] + roles[f + 1:]) == {"val" if val else "train"}
+    sizes = [sum(v == "test" for v in r.values()) for r in runs]
+    assert sum(sizes) == len(names) and min(sizes) > 0.7 * len(names) / 5
+    n_val = sum(v == "val" for v in runs[0].values())
+    assert 0.5 < n_val / (len(names) - sizes[0]) * 5 < 1.5  # val is about a fifth of the other folds
+    # the fold of a scene does not depend on the other scenes or their order
+    cfg = SamplesConfig(split="kfold", folds=5, fold=2)
+    few = {s: scenes[s] for s in reversed(names[:9])}
+    assert scene_splits(few, resolve(cfg, "argoverse1", 10.0), cfg) == {s: runs[2][s] for s in names[:9]}
+    # SHA-256 of the name, fixed across processes and machines: values recorded once, so a change of
+    # the assignment (which would mix the folds of earlier runs) fails here
+    assert [scene_fold(s, 5) for s in ("10", "1000", "abc")] == [(0, False), (1, False), (4, False)]
+
+
+def test_kfold_options_are_checked():
+    with pytest.raises(ValueError, match="the folds are 0 to 4"):
+        SamplesConfig(split="kfold", folds=5, fold=5)
+    with pytest.raises(ValueError, match="options of --split kfold"):
+        SamplesConfig(split="ordered", fold=1)
+    with pytest.raises(ValueError, match="folds"):
+        SamplesConfig(split="kfold", folds=1)
+    with pytest.raises(ValueError, match="Argoverse"):
+        resolve(SamplesConfig(split="kfold"), "ngsim", 5.0)
 
 
 @pytest.mark.slow
