@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
+from tqdm.auto import tqdm
 
 from ..config import BASELINE_CHOICES, BASELINES, PROBABILITIES, ConfigError, check_choice
 from ..pipeline.schema import InputError

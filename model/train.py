@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
+from tqdm.auto import tqdm
 
 from ..config import CHECKPOINTS, ConfigError, ModelConfig, TrainConfig, check_choice, config_hash, from_dict, to_dict
 from ..pipeline.schema import InputError

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import polars as pl
-from tqdm import tqdm
+from tqdm.auto import tqdm
 
-from ... import __version__
+from ...version import __version__
 from ...config import ConfigError, MissingConfig, PreprocessConfig, config_hash, to_dict
 from ..features import FEATURE_COLUMNS, KERNEL_VERSION
 from ..missing import drop_and_refill, window_features, window_name, window_rows

@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import polars as pl
-from tqdm import tqdm
+from tqdm.auto import tqdm
 
-from ... import __version__
+from ...version import __version__
 from ...config import DATASET_REGISTRY, PreprocessConfig, config_hash, key_form
 from ..adapters import SceneRef, canonical_name, get_adapter
 from ..features import FEATURE_COLUMNS, FEATURES_VERSION, _run_starts, compute_features
