@@ -26,9 +26,9 @@ from typing import Annotated, Any, Literal
 
 import typer
 
-from . import __version__
+from . import api
+from .version import __version__
 from .config import (
-    BASELINES,
     ConfigError,
     AblateConfig,
     EvaluateConfig,
@@ -44,9 +44,7 @@ from .config import (
     UseConfig,
     UserError,
     from_dict,
-    parse_shard,
     read_config_file,
-    reading_suffix,
     to_dict,
 )
 from .pipeline.synth.config import SynthOptions
@@ -267,12 +265,9 @@ def preprocess(
     **opts,
 ) -> None:
     """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
-    from .pipeline.stages.preprocess import run_preprocess
-
     ex = build_config(ctx, opts, EXECUTION_OPTIONS, ExecutionConfig)
     cfg = build_config(ctx, opts, PREPROCESS_OPTIONS, PreprocessConfig, _recorded(config, "preprocess")["preprocess"])
-    res = run_preprocess(dataset, raw_dir, out_dir, cfg, workers=ex.workers, shard=parse_shard(ex.shard),
-                         chunk_scenes=ex.chunk_scenes, progress=progress, executor=ex.executor, address=ex.address)
+    res = api.preprocess(dataset, raw_dir, out_dir, cfg, ex, progress=progress)
     done = ", ".join(f"{st} {n}" for st, n in res.computed.items())
     typer.echo(f"{res.n_scenes} scenes, {res.rows} track rows in {out_dir} (chunks computed: {done})")
     if res.skipped:
@@ -296,19 +291,18 @@ def train(
     **opts,
 ) -> None:
     """Train MFTraj on a preprocessed folder (plain PyTorch; torchrun for several GPUs/processes)."""
-    from .model.train import describe_model, run_train
-
     rec = _recorded(config, "model", "train")
     model_cfg = build_config(ctx, opts, MODEL_OPTIONS, ModelConfig, rec["model"])
     cfg = build_config(ctx, opts, TRAIN_OPTIONS, TrainConfig, rec["train"])
     use = build_config(ctx, opts, DEVICE_OPTION, UseConfig)
     if print_model:
         from .model.reader import ShardReader
+        from .model.train import describe_model
 
         proto = ShardReader(out_dir).protocol
         typer.echo(describe_model(dataclasses.replace(model_cfg, future_steps=proto.future, history_steps=proto.history)))
         return
-    res = run_train(out_dir, model_cfg, cfg, run=run, resume=resume, device=use.device, progress=progress)
+    res = api.train(out_dir, model_cfg, cfg, run=run, resume=resume, device=use.device, progress=progress)
     if res.epochs:
         typer.echo(f"run {res.run}: {len(res.epochs)} epochs, last train loss {res.epochs[-1]['train_loss']:.3f}, "
                    f"best val minFDE {res.best['val_minFDE']:.3f} (epoch {res.best['epoch']}) in {res.folder}")
@@ -322,29 +316,9 @@ EVALUATE_OPTIONS = config_options(EvaluateConfig)
 @_with_options(EVALUATE_OPTIONS, USE_OPTIONS)
 def evaluate(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **opts) -> None:
     """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
-    from .model.evaluate import run_evaluate
-
     use = build_config(ctx, opts, USE_OPTIONS, UseConfig)
     cfg = build_config(ctx, opts, EVALUATE_OPTIONS, EvaluateConfig)
-    if cfg.run:
-        from .flows.run import evaluate_run
-
-        res = evaluate_run(out_dir, cfg.run, use.checkpoint, split=use.split, hide=cfg.hide, name=cfg.name,
-                           progress=progress, device=use.device, annotations=cfg.annotations,
-                           probabilities=cfg.probabilities)
-    elif cfg.predictions:
-        from .model.predictions import run_evaluate_predictions
-
-        res = run_evaluate_predictions(out_dir, cfg.predictions, split=use.split, name=cfg.name, progress=progress,
-                                       annotations=cfg.annotations, probabilities=cfg.probabilities)
-    else:
-        from .model.annotations import open_reader
-
-        name = cfg.name or (f"baseline-{cfg.baseline}" if cfg.baseline else "baselines") + reading_suffix(
-            cfg.probabilities)
-        res = run_evaluate(out_dir, None, split=use.split, name=name, baselines=(cfg.baseline,) if cfg.baseline
-                           else BASELINES, progress=progress, reader=open_reader(out_dir, cfg.annotations),
-                           probabilities=cfg.probabilities)
+    res = api.evaluate(out_dir, cfg, use, progress=progress)
     typer.echo((res.folder / "metrics.md").read_text())
     typer.echo(f"written: {res.folder}/metrics.json, metrics.md, horizon.png ({res.metrics['split']} split)")
 
@@ -560,12 +534,9 @@ def predict(
     **opts,
 ) -> None:
     """Apply a trained model to raw scenes: same parsing, imputation and features; one row per target and step."""
-    from .flows.predict import run_predict
-
     use = build_config(ctx, opts, DEVICE_OPTION, UseConfig)
     cfg = build_config(ctx, opts, PREDICT_OPTIONS, PredictConfig)
-    res = run_predict(checkpoint, raw, cfg.output, dataset=cfg.dataset, work_dir=cfg.work_dir, progress=progress,
-                      device=use.device, probabilities=cfg.probabilities)
+    res = api.predict(checkpoint, raw, cfg, device=use.device, progress=progress)
     typer.echo(f"{res.targets} targets, {res.modes} trajectories of {res.steps} future steps each (mode 0 the most "
                f"probable): {res.rows} rows in {res.path}")
 

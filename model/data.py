@@ -46,18 +46,43 @@ examples; :func:`feature_table` gives the cached features as a polars table for 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 import polars as pl
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from ..config import ConfigError
+from ..config import BASELINES, ConfigError
 from ..pipeline.features import FEATURE_COLUMNS
 from ..pipeline.schema import InputError
 from ..pipeline.stages.manifest import read_manifest
+from .evaluate import Scores, compare
 from .reader import SPLIT_CODES, ShardReader
+
+
+class Batch(TypedDict):
+    """One batch of the contract above, as :class:`Batches` yields it (CPU tensors). ``fut`` and
+    ``fut_mask`` are the ground truth: for the loss and scoring only, never a model input
+    (:meth:`Folder.score` hands a predictor the batch without them)."""
+
+    hist: torch.Tensor  # [B, A, H, 2] float32
+    disp: torch.Tensor  # [B, A, H, 2] float32
+    rel: torch.Tensor  # [B, A, H, 2] float32
+    feat: torch.Tensor  # [B, A, H, 18] float32, standardised
+    mask: torch.Tensor  # [B, A, H] bool
+    agent_mask: torch.Tensor  # [B, A] bool
+    fut: torch.Tensor  # [B, F, 2] float32: loss only
+    fut_mask: torch.Tensor  # [B, F] bool: loss only
+    origin: torch.Tensor  # [B, 2] float64
+    rotation: torch.Tensor  # [B, 2, 2] float64
+    index: torch.Tensor  # [B] int64
+
+
+# a predictor of Folder.score: a Batch without fut/fut_mask -> [B, K, F, 2], or (that, prob [B, K]); tensors or arrays
+TorchPredictor = Callable[[dict], "torch.Tensor | np.ndarray | tuple"]
 
 BUCKET_BATCHES = 32  # bucketing sorts each run of this many steps' samples by agent count
 
@@ -138,8 +163,45 @@ class Folder:
         """:func:`feature_table` of this folder."""
         return feature_table(self.out_dir)
 
+    @property
+    def protocol(self):
+        """The sample protocol (history and future steps, rate, the scored target; :class:`mftraj.pipeline.samples.Protocol`)."""
+        return self.reader.protocol
 
-class Batches(IterableDataset):
+    def score(self, predictors: dict[str, TorchPredictor], split: str | None = None, *,
+              baselines: tuple[str, ...] = BASELINES, knn_modes: int | None = None, probabilities: str = "given",
+              progress: bool = True) -> Scores:
+        """Score your predictors beside the baselines, as ``mftraj evaluate`` scores a run: the same
+        metrics, baselines (fit on the training split) and paired bootstrap, on ``split`` (default:
+        test, or val where test has no futures). Nothing is written.
+
+        A predictor takes a :class:`Batch` without ``fut``/``fut_mask`` (tensors, as :meth:`batches`
+        yields them, run under ``torch.no_grad()``) and returns ``[B, K, F, 2]`` in the local frame,
+        or ``(pred, prob [B, K])``; tensors or arrays. ``knn_modes``: score K nearest futures beside a
+        K > 1 model (``mftraj evaluate --run`` does this for the run's K)."""
+
+        wrapped = {name: _from_tensors(fn) for name, fn in predictors.items()}
+        split, scores = compare(self.reader, wrapped, split, baselines, knn_modes, progress, probabilities)
+        return Scores(self.dataset, split, self.rate_hz, scores, probabilities)
+
+
+def _numpy(x):
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def _from_tensors(fn: TorchPredictor):
+    """A torch predictor as :func:`mftraj.model.evaluate.score` calls one: numpy batch in, arrays out."""
+
+    @torch.no_grad()
+    def predict(batch: dict):
+        got = fn({k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
+                  for k, v in batch.items()})
+        return tuple(_numpy(g) for g in got) if isinstance(got, tuple) else _numpy(got)
+
+    return predict
+
+
+class Batches(IterableDataset[Batch]):
     """Whole batches of one split (dicts of CPU tensors, the module's batch contract), for
     ``DataLoader(dataset, batch_size=None, ...)`` or a plain ``for`` loop.
 
@@ -199,7 +261,7 @@ class Batches(IterableDataset):
             yield to_tensors(reader.batch(order[s * self.batch_size : (s + 1) * self.batch_size]))
 
 
-def to_tensors(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+def to_tensors(batch: dict[str, np.ndarray]) -> Batch:
     """The reader's numpy batch as CPU tensors sharing its memory (dtypes as the batch contract)."""
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
 

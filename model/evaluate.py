@@ -129,6 +129,58 @@ class EvaluateResult:
     metrics: dict
 
 
+def compare(reader: ShardReader, predictors: dict[str, Predictor] | None = None, split: str | None = None,
+            baselines: tuple[str, ...] = BASELINES, knn_modes: int | None = None, progress: bool = True,
+            probabilities: str = "given") -> tuple[str, dict[str, dict]]:
+    """``(split, scores)``: :func:`score` of ``predictors`` and the baselines on a split (default
+    :func:`default_split`), each model's paired bootstrap against them under ``vs_linear_minFDE`` (and
+    ``vs_knn_minFDE_k<K>``), the per-sample errors kept. What ``mftraj evaluate`` and
+    :meth:`mftraj.Folder.score` report; see :func:`run_evaluate` for the arguments."""
+    if any(b not in BASELINE_CHOICES for b in baselines):
+        raise ConfigError(f"baselines: choose from {', '.join(BASELINE_CHOICES)}, got {', '.join(baselines)}")
+    split = split or default_split(reader)
+    idx = reader.indices(split)
+    if len(idx) == 0:
+        raise InputError(f"{reader.out_dir}: no {split} samples to evaluate")
+    preds = dict(predictors or {})
+    if "cv" in baselines:
+        preds["baseline_cv"] = predict_cv
+    linear = tuple(b for b in ("linear", "linear_features") if b in baselines)
+    if linear:
+        fits = fit_linear(reader, progress=progress, features=tuple(b == "linear_features" for b in linear))
+        preds |= {f"baseline_{b}": fit.predict for b, fit in zip(linear, fits)}
+    knn_k = knn_modes if knn_modes and knn_modes > 1 else (LEADERBOARD_K if "knn" in baselines else None)
+    if knn_k:
+        preds["baseline_knn"] = fit_knn(reader, knn_k, progress=progress).predict
+    scores = score(reader, idx, preds, progress=progress, probabilities=probabilities)
+    if scores[next(iter(scores))]["n_scored"] == 0:
+        raise InputError(f"{reader.out_dir}: the {split} split has no samples with an observed future to score")
+    # is a model's edge over a baseline more than the noise of these samples? Like with like: the
+    # most probable guess against the one-guess linear fit, the best of K against the K nearest futures
+    for k in (k for k in scores if not k.startswith("baseline_")):
+        if "baseline_linear" in scores:
+            scores[k]["vs_linear_minFDE"] = paired_bootstrap(scores["baseline_linear"]["per_sample_FDE"],
+                                                             scores[k]["per_sample_FDE"])
+        if knn_k and scores[k]["k"] == knn_k:
+            scores[k][f"vs_knn_minFDE_k{knn_k}"] = paired_bootstrap(scores["baseline_knn"]["per_sample_minFDE"],
+                                                                    scores[k]["per_sample_minFDE"])
+    return split, scores
+
+
+def metrics_record(dataset: str, rate_hz: float, split: str, scores: dict[str, dict], probabilities: str = "given") -> dict:
+    """What ``metrics.json`` holds for :func:`compare`'s scores (the per-sample errors left out)."""
+    scores = {k: {m: v for m, v in s.items() if not m.startswith("per_sample_")} for k, s in scores.items()}
+    models = [k for k in scores if not k.startswith("baseline_")]
+    result: dict = {"dataset": dataset, "split": split, "rate_hz": rate_hz, "probabilities": probabilities}
+    if len(models) == 1:
+        result.update(scores[models[0]])
+        result["model"] = models[0]
+    else:
+        result.update({k: scores[k] for k in models})
+    result.update({k: v for k, v in scores.items() if k.startswith("baseline_")})
+    return result
+
+
 def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, split: str | None = None,
                  name: str = "baselines", baselines: tuple[str, ...] = BASELINES, knn_modes: int | None = None,
                  progress: bool = True, reader: ShardReader | None = None,
@@ -144,48 +196,48 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     if any(b not in BASELINE_CHOICES for b in baselines):
         raise ConfigError(f"baselines: choose from {', '.join(BASELINE_CHOICES)}, got {', '.join(baselines)}")
     reader = reader or ShardReader(out_dir)
-    split = split or default_split(reader)
-    idx = reader.indices(split)
-    if len(idx) == 0:
-        raise InputError(f"{out_dir}: no {split} samples to evaluate")
-    preds = dict(predictors or {})
-    if "cv" in baselines:
-        preds["baseline_cv"] = predict_cv
-    linear = tuple(b for b in ("linear", "linear_features") if b in baselines)
-    if linear:
-        fits = fit_linear(reader, progress=progress, features=tuple(b == "linear_features" for b in linear))
-        preds |= {f"baseline_{b}": fit.predict for b, fit in zip(linear, fits)}
-    knn_k = knn_modes if knn_modes and knn_modes > 1 else (LEADERBOARD_K if "knn" in baselines else None)
-    if knn_k:
-        preds["baseline_knn"] = fit_knn(reader, knn_k, progress=progress).predict
-    scores = score(reader, idx, preds, progress=progress, probabilities=probabilities)
-    if scores[next(iter(scores))]["n_scored"] == 0:
-        raise InputError(f"{out_dir}: the {split} split has no samples with an observed future to score")
-    models = [k for k in scores if not k.startswith("baseline_")]
-    # is a model's edge over a baseline more than the noise of these samples? Like with like: the
-    # most probable guess against the one-guess linear fit, the best of K against the K nearest futures
-    for k in models:
-        if "baseline_linear" in scores:
-            scores[k]["vs_linear_minFDE"] = paired_bootstrap(scores["baseline_linear"]["per_sample_FDE"],
-                                                             scores[k]["per_sample_FDE"])
-        if knn_k and scores[k]["k"] == knn_k:
-            scores[k][f"vs_knn_minFDE_k{knn_k}"] = paired_bootstrap(scores["baseline_knn"]["per_sample_minFDE"],
-                                                                    scores[k]["per_sample_minFDE"])
-    for v in scores.values():
-        v.pop("per_sample_FDE")
-        v.pop("per_sample_minFDE")
-    result: dict = {"dataset": reader.dataset, "split": split, "rate_hz": reader.rate_hz, "probabilities": probabilities}
-    if len(models) == 1:
-        result.update(scores[models[0]])
-        result["model"] = models[0]
-    else:
-        result.update({k: scores[k] for k in models})
-    result.update({k: v for k, v in scores.items() if k.startswith("baseline_")})
+    split, scores = compare(reader, predictors, split, baselines, knn_modes, progress, probabilities)
+    result = metrics_record(reader.dataset, reader.rate_hz, split, scores, probabilities)
     folder = Path(out_dir) / "eval" / name
     store.atomic_write_json(folder / "metrics.json", result)
     store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset, probabilities).encode())
     plot_horizon(scores, reader.rate_hz, folder / "horizon.png")
     return EvaluateResult(folder, result)
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Predictors scored beside the baselines on one split (:meth:`mftraj.Folder.score`): the numbers
+    of ``mftraj evaluate``'s ``metrics.md``, without writing a report.
+
+    ``scores[name]``: the keys of :meth:`mftraj.model.metrics.MetricSums.result` (``minADE``,
+    ``minFDE``, ``MR``, ``rmse`` by second, ...), a model's paired bootstrap against the linear fit
+    under ``vs_linear_minFDE``, and the per-sample errors ``per_sample_FDE`` / ``per_sample_minFDE``.
+    In a notebook the object shows as its table.
+    """
+
+    dataset: str
+    split: str
+    rate_hz: float
+    scores: dict[str, dict]
+    probabilities: str = "given"
+
+    def __getitem__(self, name: str) -> dict:
+        return self.scores[name]
+
+    def table(self) -> str:
+        """The markdown table of ``mftraj evaluate`` (one row per predictor, then each model's paired edge)."""
+        return markdown_table(self.scores, self.split, self.dataset, self.probabilities)
+
+    def to_dict(self) -> dict:
+        """What ``mftraj evaluate`` writes to ``metrics.json`` for these scores (JSON-ready)."""
+        return metrics_record(self.dataset, self.rate_hz, self.split, self.scores, self.probabilities)
+
+    def _repr_markdown_(self) -> str:
+        return self.table()
+
+    def __str__(self) -> str:
+        return self.table()
 
 
 def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilities: str = "given") -> str:

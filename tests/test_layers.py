@@ -243,7 +243,7 @@ def test_the_cycle_check_sees_lazy_and_by_name_imports(tmp_path):
 def test_architecture_doc_names_files_that_exist():
     text = DOC.read_text()
     # source paths (outputs such as manifest.json are not files of the repository)
-    sources = r"(?:config\.py|cli\.py|optional\.py|__init__\.py|(?:pipeline|model|flows|tests|docs|data_manifests|bench)/[\w./-]+)"
+    sources = r"(?:config\.py|cli\.py|api\.py|version\.py|optional\.py|__init__\.py|(?:pipeline|model|flows|tests|docs|data_manifests|bench)/[\w./-]+)"
     named = set(re.findall(rf"`({sources})`", text))
     assert len(named) >= 20, "the recipes name the files they touch"
     # a module or its package (pipeline/kernels: one module or a folder of them)

@@ -7,13 +7,10 @@
 
 import sys
 
+import mftraj
 import torch
-from mftraj.model.baselines import predict_cv
-from mftraj.model.data import Folder
-from mftraj.model.evaluate import default_split, fit_linear, markdown_table, score
-from mftraj.model.metrics import paired_bootstrap
 
-folder = Folder(sys.argv[1])
+folder = mftraj.Folder(sys.argv[1])
 H, F = folder.history_steps, folder.future_steps
 torch.manual_seed(0)
 # the target's own history (positions and mask, local frame, m) -> its future; a user's model reads any batch key
@@ -37,16 +34,6 @@ for epoch in range(30):
         opt.step()
 
 
-@torch.no_grad()
-def own(batch: dict):  # score's predictor: a numpy batch without the future -> [B, K = 1, F, 2]
-    return forward({k: torch.from_numpy(batch[k]) for k in ("hist", "mask")})[:, None].numpy()
-
-
-reader = folder.reader
-split = default_split(reader)
-linear, linear_features = fit_linear(reader, features=(False, True))
-scores = score(reader, reader.indices(split), {"own": own, "baseline_cv": predict_cv, "baseline_linear": linear.predict,
-                                               "baseline_linear_features": linear_features.predict})
-scores["own"]["vs_linear_minFDE"] = paired_bootstrap(scores["baseline_linear"]["per_sample_FDE"],
-                                                     scores["own"]["per_sample_FDE"])
-print(markdown_table(scores, split, folder.dataset))
+# beside constant velocity and both linear fits, with the paired interval against the linear fit,
+# on the split `mftraj evaluate` scores: the predictor sees the batch without `fut`/`fut_mask`
+print(folder.score({"own": lambda b: forward(b)[:, None]}).table())
