@@ -45,6 +45,9 @@ class DatasetSpec:
     # None: highway recordings under CS-LSTM's protocol; else one sample per scenario (docs/samples.md)
     scenario: Scenario | None = None
     scored_tracks: bool = False  # the scenes mark scored tracks (--train-targets scored)
+    # preprocess: chunks never span two raw files and follow the file's order (WOMD: a chunk is
+    # one TFRecord shard, read front to back), instead of cutting the name-sorted scene list
+    chunk_by_file: bool = False
 
 
 # The one dataset registry. Append only: the order seeds synth's generators (writers.recording_rng).
@@ -55,6 +58,9 @@ DATASET_REGISTRY: dict[str, DatasetSpec] = {
     "argoverse1": DatasetSpec(aliases=("argoverse", "av1"), chunk_scenes=256, scenario=Scenario(2.0, 3.0, "agent", 19, 50)),
     "argoverse2": DatasetSpec(aliases=("av2",), chunk_scenes=256, scenario=Scenario(5.0, 6.0, "focal", 49, 110),
                               scored_tracks=True),
+    # Waymo Open Motion: 11 observed (t = step 10) + 80 predicted steps; targets = tracks_to_predict
+    "waymo": DatasetSpec(aliases=("womd",), chunk_scenes=512, scenario=Scenario(1.1, 8.0, "target", 10, 91),
+                         chunk_by_file=True),
 }
 DATASETS = tuple(DATASET_REGISTRY)
 _ALIASES = {a: name for name, spec in DATASET_REGISTRY.items() for a in spec.aliases}
@@ -260,7 +266,7 @@ class SamplesConfig:
                                      "without the target's)", ge=0)
     stride: int = option(1, "highway: a sample every N frames of each target", ge=1)
     train_targets: Literal["agent", "moving", "scored"] = option(
-        "agent", "Argoverse training scenes: agent (the AGENT / Argoverse 2's focal track only), moving (also every "
+        "agent", "Argoverse/WOMD training scenes: agent (the AGENT / Argoverse 2's focal track / WOMD's tracks_to_predict only), moving (also every "
                  "other complete, moving actor) or scored (Argoverse 2: also the scored tracks)")
     min_travel_m: float = option(2.0, "--train-targets moving: net displacement over the scenario "
                                       "(parked cars teach nothing)", unit="m", ge=0)

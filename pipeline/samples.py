@@ -17,6 +17,11 @@ The protocols (``docs/samples.md``):
 * Argoverse 2 (the official single-agent protocol): the same with the focal track as target at
   t = step 49 (5 s of history, 50 steps including t) and the 60 steps after it; ``train_targets
   scored`` adds the scored tracks observed at t of the training scenes.
+* Waymo Open Motion (the official motion-prediction protocol): targets = the ``tracks_to_predict``
+  (role ``target``, up to 8 per scenario, every agent type) at t = step 10 (11 history steps,
+  1.1 s), 80 future steps (8 s); neighbours by radius as on Argoverse; split by the folders
+  ``training/``, ``validation/``, ``testing/``; ``train_targets moving`` widens training as on
+  Argoverse 1.
 
 Argoverse's t is the dataset's constant (:data:`PER_SCENARIO`), never derived from the windows:
 a shorter ``history_s`` truncates the window that ends at t, a shorter ``future_s`` the one that
@@ -44,6 +49,8 @@ from .neighbours import GRID, RADIUS, compute_neighbours
 from .schema import InputError
 
 SPLITS = ("train", "val", "test")
+# Waymo Open Motion's folder names (and their _interactive / _20s variants) for the three splits
+FOLDER_SPLITS = {"training": "train", "validation": "val", "testing": "test"}
 SAMPLE_SCHEMA = {
     "scene": pl.String(), "agent": pl.Int64(), "frame": pl.Int64(), "split": pl.String(),
     "n_future": pl.Int32(), "neighbours": pl.List(pl.Int64()),
@@ -136,6 +143,7 @@ def scene_splits(scenes: dict[str, list[str]], proto: Protocol, cfg: SamplesConf
     out = {}
     for s in names:
         parts = [p.lower() for p in scenes[s][0].replace("\\", "/").split("/")[:-1]]
+        parts = [FOLDER_SPLITS.get(p.split("_", 1)[0], p) for p in parts]
         found = [sp for p in parts for sp in SPLITS if p == sp or p.startswith(sp + "_")]
         if not found:
             raise InputError(

@@ -9,7 +9,7 @@ Columns
 ========== ======== =======================================================================
 column     dtype    meaning (units)
 ========== ======== =======================================================================
-dataset    str      ``ngsim``, ``highd``, ``argoverse1``, ``argoverse2``
+dataset    str      ``ngsim``, ``highd``, ``argoverse1``, ``argoverse2``, ``waymo``
 scene      str      one recording (NGSIM file or Location+period, highD recording+direction,
                     one Argoverse scenario); scenes never share agents
 agent      int64    agent id, unique within the scene (NGSIM/highD: the source's vehicle id,
@@ -32,10 +32,13 @@ segment    int32    continuous piece of the agent's track; a gap longer than the
 agent_type str      ``car``, ``truck``, ``motorcycle``, ``vehicle`` (class unknown); Argoverse 2
                     keeps its object_type: also ``pedestrian``, ``motorcyclist``, ``cyclist``,
                     ``bus``, ``riderless_bicycle``, ``unknown`` and the non-agents ``static``,
-                    ``background``, ``construction`` (:data:`STATIC_TYPES`)
+                    ``background``, ``construction`` (:data:`STATIC_TYPES`); Waymo Open Motion:
+                    ``vehicle``, ``pedestrian``, ``cyclist``, ``other``, ``unknown`` (type unset)
 role       str      ``agent`` (Argoverse 1's AGENT), ``av`` (the recording vehicle), ``other``;
                     Argoverse 2's object_category: ``focal``, ``scored``, ``unscored``,
-                    ``fragment`` (the AV is ``av`` whatever its category)
+                    ``fragment`` (the AV is ``av`` whatever its category); Waymo Open Motion:
+                    ``target`` (tracks_to_predict), else ``av`` (the SDC), ``interest``
+                    (objects_of_interest), ``other``
 lane       int16    the source's lane id, numbered as the source does (NGSIM US-101 lanes >= 6
                     merged into 6; highD ids grow to the driver's left in the upper direction);
                     adjacent lanes differ by 1; null if none
@@ -88,8 +91,8 @@ OPTIONAL_SCHEMA: dict[str, pl.DataType] = {"heading": pl.Float64(), "vx": pl.Flo
 SORT_KEY: list[str] = ["scene", "agent", "frame"]
 STATIC_TYPES = ("static", "background", "construction")  # Argoverse 2 objects that are not agents
 AGENT_TYPES = ("car", "truck", "motorcycle", "vehicle", "pedestrian", "motorcyclist", "cyclist", "bus",
-               "riderless_bicycle", "unknown", *STATIC_TYPES)
-ROLES = ("agent", "av", "other", "focal", "scored", "unscored", "fragment")
+               "riderless_bicycle", "unknown", *STATIC_TYPES, "other")
+ROLES = ("agent", "av", "other", "focal", "scored", "unscored", "fragment", "target", "interest")
 FEET_TO_M = 0.3048
 
 

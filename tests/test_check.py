@@ -13,7 +13,7 @@ from mftraj.config import SamplesConfig
 from mftraj.pipeline import formats
 from mftraj.pipeline.adapters import argoverse1 as av1
 from mftraj.pipeline.adapters import argoverse2 as av2
-from mftraj.pipeline.adapters import get_adapter, highd, ngsim
+from mftraj.pipeline.adapters import get_adapter, highd, ngsim, waymo
 from mftraj.pipeline.check import identify_header, load_manifest, manifest_names, run_check
 from mftraj.pipeline.samples import resolve
 from mftraj.pipeline.schema import FEET_TO_M
@@ -72,7 +72,7 @@ def highd_raw(tmp_path: Path) -> Path:
 
 
 def test_manifests_are_complete() -> None:
-    assert manifest_names() == ["argoverse1", "argoverse2", "highd", "mocad", "ngsim"]
+    assert manifest_names() == ["argoverse1", "argoverse2", "highd", "mocad", "ngsim", "waymo"]
     for name in manifest_names():
         m = load_manifest(name)
         assert m["dataset"] == name and m["license"]["name"] and "access" in m["source"]
@@ -144,6 +144,7 @@ def test_manifests_match_the_code() -> None:
     adapters = {"ngsim": ngsim, "highd": highd, "argoverse1": av1, "argoverse2": av2, "mocad": ngsim}
     raw = {"ngsim": formats.NGSIM_RATE_HZ, "highd": formats.HIGHD_RATE_HZ, "argoverse1": formats.ARGOVERSE1_RATE_HZ,
            "argoverse2": formats.ARGOVERSE2_RATE_HZ}
+    adapters["waymo"], raw["waymo"] = waymo, waymo.RATE_HZ
     for name in manifest_names():
         m = load_manifest(name)
         assert get_adapter(m["adapter"]) is adapters[name]
@@ -152,7 +153,11 @@ def test_manifests_match_the_code() -> None:
         # the protocol windows and split the sample stage uses by default
         p = m["protocol"]
         proto = resolve(SamplesConfig(), m["adapter"], m["canonical_rate_hz"])
-        if m["adapter"] in ("argoverse1", "argoverse2"):
+        if m["adapter"] == "waymo":  # t = step 10: 11 observed steps including t, 80 predicted
+            assert (p["observed_steps"], p["predicted_steps"], p["reference_step"]) == (proto.history, proto.future,
+                                                                                       proto.t_step) == (11, 80, 10)
+            assert p["split"]["folders"] == {"train": "training", "val": "validation", "test": "testing"}
+        elif m["adapter"] in ("argoverse1", "argoverse2"):
             assert (p["observed_steps"], p["predicted_steps"]) == (proto.history, proto.future)
             assert p["observed_s"] * p["rate_hz"] == proto.history and proto.split == "folder"
             assert (p["split"]["folders"]["train"], p["split"]["folders"]["val"]) == ("train", "val")

@@ -92,13 +92,23 @@ class PreprocessResult:
         return skipped_scenes(self.chunks)
 
 
-def plan_chunks(scenes: list[SceneRef], chunk_scenes: int) -> list[Chunk]:
-    """Group the (name-sorted) scenes into chunks of ``chunk_scenes`` consecutive scenes."""
+def plan_chunks(scenes: list[SceneRef], chunk_scenes: int, by_file: bool = False) -> list[Chunk]:
+    """Group the (name-sorted) scenes into chunks of ``chunk_scenes`` consecutive scenes; ``by_file``:
+    the scenes of each raw file in their order there (``select``), a chunk never spanning two files."""
+    if by_file:
+        order = sorted(scenes, key=lambda s: (s.files, s.select))
+        chunks: list[list[SceneRef]] = []
+        for s in order:
+            if not chunks or chunks[-1][-1].files != s.files or len(chunks[-1]) == chunk_scenes:
+                chunks.append([])
+            chunks[-1].append(s)
     scenes = sorted(scenes, key=lambda s: s.name)
     dups = sorted(n for n, k in Counter(s.name for s in scenes).items() if k > 1)
     if dups:
         dup = dups[0]
         raise InputError(f"two raw files give the same scene name {dup!r}; rename one")
+    if by_file:
+        return [Chunk(i, tuple(c)) for i, c in enumerate(chunks)]
     return [Chunk(i, tuple(scenes[j : j + chunk_scenes])) for i, j in enumerate(range(0, len(scenes), chunk_scenes))]
 
 
@@ -379,7 +389,7 @@ def run_preprocess(
     cache_dir = out_dir / ".cache"
 
     scenes = list_scenes_cached(dataset, raw_dir, cfg, cache_dir)
-    chunks = plan_chunks(scenes, chunk_scenes or DEFAULT_CHUNK_SCENES[dataset])
+    chunks = plan_chunks(scenes, chunk_scenes or DEFAULT_CHUNK_SCENES[dataset], DATASET_REGISTRY[dataset].chunk_by_file)
     i_shard, n_shards = shard
     mine = [c for c in chunks if c.index % n_shards == i_shard]
     fingerprints = store.fingerprint_files(raw_dir, sorted({f for c in mine for f in c.files}),
