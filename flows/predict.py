@@ -29,7 +29,7 @@ import torch
 from ..config import DATASET_REGISTRY, PROBABILITIES, ConfigError, PreprocessConfig, check_choice, from_dict
 from ..pipeline.schema import InputError
 from ..model.device import resolve_device
-from ..model.metrics import brier_optimal, order_modes
+from ..model.metrics import order_modes, order_then_map
 from ..model.model import MFTraj
 from ..model.predictions import reader_source_ids
 from ..model.reader import ShardReader
@@ -125,8 +125,9 @@ Predict = Callable[[dict], tuple[np.ndarray, np.ndarray]]  # blind batch -> (pre
 
 def _brier_read(predict: Predict) -> Predict:
     def read(batch: dict) -> tuple[np.ndarray, np.ndarray]:
+        # ranked by the model's probabilities, then mapped: the modes the map sets to 0 keep that order
         pred, prob = predict(batch)
-        return pred, brier_optimal(np.asarray(prob, dtype=np.float64))
+        return order_then_map(np.asarray(pred), np.asarray(prob, dtype=np.float64), brier=True)
     return read
 
 

@@ -32,8 +32,7 @@ from ..config import BASELINE_CHOICES, BASELINES, PROBABILITIES, ConfigError, ch
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .baselines import LinearBaseline, NearestFutures, predict_cv
-from .metrics import (LEADERBOARD_K, MetricSums, brier_optimal, check_probabilities, l2_errors, order_modes,
-                      paired_bootstrap)
+from .metrics import LEADERBOARD_K, MetricSums, check_probabilities, l2_errors, order_then_map, paired_bootstrap
 from .reader import ShardReader
 
 Predictor = Callable[[dict], np.ndarray | tuple[np.ndarray, np.ndarray]]  # pred, or (pred, prob)
@@ -86,7 +85,8 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
     comparisons, ``per_sample_FDE`` and ``per_sample_minFDE`` (most probable guess, best of all K).
     ``probabilities``: ``given``, or ``brier`` to score each predictor's probabilities through
     :func:`~mftraj.model.metrics.brier_optimal` (but a predictor whose ``brier_read`` attribute is
-    true, whose probabilities are mapped already)."""
+    true, whose probabilities are mapped already). The guesses are ranked by the probabilities as the
+    predictor gave them, then mapped (:func:`~mftraj.model.metrics.order_then_map`)."""
     check_choice(probabilities, PROBABILITIES, "probabilities")
     sums: dict[str, MetricSums] = {}
     F = reader.protocol.future
@@ -104,9 +104,9 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
                 raise ValueError(f"predictor {name} returned {k} trajectories, {sums[name].k} before")
             prob = np.asarray(got[1], dtype=np.float64) if isinstance(got, tuple) else np.full((n, k), 1.0 / k)
             prob = check_probabilities(prob, n, k, f"predictor {name}")
-            if probabilities == "brier" and not getattr(fn, "brier_read", False):  # a file mapped by predict
-                prob = brier_optimal(prob)
-            pred, prob = order_modes(pred, prob)
+            # a file mapped by predict is read as it is; sorted by its own (mapped) probabilities
+            mapped = getattr(fn, "brier_read", False)
+            pred, prob = order_then_map(pred, prob, brier=probabilities == "brier" and not mapped)
             sums.setdefault(name, MetricSums(k, F)).add(
                 l2_errors(pred.astype(np.float64), b["fut"].astype(np.float64)), prob, b["fut_mask"])
     out = {}
@@ -258,6 +258,12 @@ def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilit
                                        f"{100 * s['top1_hit_k6']:.1f}", f"{s['ece_k6']:.3f}"]
                                       if "minFDE_k6" in s else ["-"] * 5)
         lines.append(f"| {name} | " + " | ".join(cells + [str(s["n_samples"])]) + " |")
+    for name, s in scores.items():
+        if 1 < s["k"] < LEADERBOARD_K:  # its best of k is not a best of six: its own line, named by its k
+            k = s["k"]
+            lines.append(f"\n{name} gives {k} trajectories, not 6: its K=6 cells are empty; the best of its {k}: "
+                         f"minFDE {s[f'minFDE_k{k}']:.2f} m, MR {100 * s[f'MR_k{k}']:.1f} %, brier-minFDE "
+                         f"{s[f'brier_minFDE_k{k}']:.2f} m (metrics.json: _k{k}), comparable only with other bests of {k}")
     if multi:
         lines.append("\nRMSE, minADE, minFDE and MR: the most probable trajectory of each predictor (the "
                      "leaderboard's K=1); K=6: the best of its 6 most probable, compared only with each other. "

@@ -41,6 +41,14 @@ def order_modes(pred: np.ndarray, prob: np.ndarray) -> tuple[np.ndarray, np.ndar
     return pred[rows, order], prob[rows, order]
 
 
+def order_then_map(pred: np.ndarray, prob: np.ndarray, brier: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`order_modes` by the given probabilities, then, with ``brier``, :func:`brier_optimal`
+    of them: the guesses keep the order of the probabilities the predictor gave. Mapping first would
+    rank the guesses it sets to 0 (tied) by their index, and so choose another six of K > 6."""
+    pred, prob = order_modes(pred, prob)
+    return pred, (brier_optimal(prob) if brier else prob)
+
+
 def rmse_by_step(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """RMSE [F] of the first guess: errors [N, K, F] (or [N, F]), mask [N, F]; NaN where no sample.
 
@@ -185,6 +193,9 @@ def brier_optimal(prob: np.ndarray) -> np.ndarray:
     output is no longer calibrated. Rows are normalised first, as brier-minFDE does. For K > 6 the
     map is over all K guesses, and brier-minFDE at k = 6 renormalises the six most probable of its
     output, which is close to but not the optimum for those six (exact for K <= 6).
+
+    The guesses the map sets to 0 tie: a caller that ranks them (the six most probable of K > 6)
+    ranks by the given ``prob`` first and maps after (:func:`order_then_map`), never by the output.
     """
     q = np.asarray(prob, dtype=np.float64)
     q = q / q.sum(1, keepdims=True)
@@ -231,20 +242,25 @@ def ranked_metrics(err: np.ndarray, prob: np.ndarray, mask: np.ndarray, k: int) 
 
 def leaderboard_metrics(err: np.ndarray, prob: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     """The JSON keys of Argoverse 2's leaderboard: ``minADE_k1``, ``minFDE_k1``, ``MR_k1`` for every
-    predictor; ``minADE_k6``, ``minFDE_k6``, ``MR_k6``, ``brier_minFDE_k6`` only for one that gives
-    more than one trajectory (for a single one they would repeat K = 1, with a Brier term of 0)."""
+    predictor; ``minADE_k6``, ``minFDE_k6``, ``MR_k6``, ``brier_minFDE_k6`` for one that gives at
+    least six trajectories (for a single one they would repeat K = 1, with a Brier term of 0). A
+    predictor of 1 < K < 6 trajectories gets the same four keys named by the K actually scored
+    (``_k3``): a best of three is never reported as a best of six."""
     one = ranked_metrics(err, prob, mask, 1)
     out = {f"{n}_k1": one[n] for n in ("minADE", "minFDE", "MR")}
     if err.shape[1] > 1:
-        six = ranked_metrics(err, prob, mask, 6)
-        out |= {f"{n}_k6": six[n] for n in ("minADE", "minFDE", "MR", "brier_minFDE")}
+        kk = min(LEADERBOARD_K, err.shape[1])
+        six = ranked_metrics(err, prob, mask, kk)
+        out |= {f"{n}_k{kk}": six[n] for n in ("minADE", "minFDE", "MR", "brier_minFDE")}
     return out
 
 
 def best_of(k: int) -> tuple[int, ...]:
-    """The best-of-k sets scored for a predictor of ``k`` guesses: the leaderboard's 6 and all ``k``
-    (none for one guess)."""
-    return () if k == 1 else tuple(sorted({LEADERBOARD_K, k}))
+    """The best-of-k sets scored for a predictor of ``k`` guesses: the leaderboard's 6 (when it has
+    six) and all ``k``; none for one guess. Each set is named by its size (``_k<k>``), so a model of
+    three guesses has ``_k3`` keys and no ``_k6`` ones: its best of three is not comparable with
+    another's best of six."""
+    return () if k == 1 else tuple(sorted({min(LEADERBOARD_K, k), k}))
 
 
 class MetricSums:
@@ -309,3 +325,4 @@ class MetricSums:
                                                                  mean[kk])}
             out[f"ece_k{kk}"] = calibration_error(self.calibration[kk])
         return out | {"n_samples": self.n_samples, "k": self.k}
+

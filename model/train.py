@@ -36,6 +36,7 @@ from ..pipeline.stages import store
 from .data import Batches, Folder
 from .device import resolve_device, rng_state, set_rng_state
 from .evaluate import fit_linear, score
+from .metrics import LEADERBOARD_K
 from .memory import keep_freed_memory
 from .model import MFTraj, param_counts
 from .reader import ShardReader
@@ -413,7 +414,8 @@ def _validate(reader: ShardReader, val_idx: np.ndarray, model: MFTraj, dev: torc
     v = score(reader, val_idx, {"model": model_predictor(model, dev, dev.type == "cuda", probabilities=True)})["model"]
     line = {f"val_{k}": v[k] for k in ("minADE", "minFDE", "MR")} | {"val_rmse": v["rmse"]}
     if n_modes > 1:  # the leaderboard's view; at K = 1 it repeats the keys above
-        line |= {f"val_{k}": v[k] for k in ("minFDE_k1", "minFDE_k6", "MR_k6", "brier_minFDE_k6")}
+        kk = min(LEADERBOARD_K, n_modes)  # named by the K scored: a best of three is _k3, not _k6
+        line |= {f"val_{k}": v[k] for k in ("minFDE_k1", f"minFDE_k{kk}", f"MR_k{kk}", f"brier_minFDE_k{kk}")}
     return line
 
 

@@ -80,9 +80,10 @@ def test_leaderboard_metrics_by_hand():
     assert six["minADE"] == pytest.approx((5 / 3 + 1.25) / 2)
     assert six["brier_minFDE"] == pytest.approx(((1 + (1 - 1 / 6) ** 2) + (1.5 + 0.5**2)) / 2)
     keys = leaderboard_metrics(err, prob, mask)
+    # named by the three scored: a best of three is never reported as a best of six
     assert keys == {"minADE_k1": one["minADE"], "minFDE_k1": one["minFDE"], "MR_k1": one["MR"],
-                    "minADE_k6": six["minADE"], "minFDE_k6": six["minFDE"], "MR_k6": six["MR"],
-                    "brier_minFDE_k6": six["brier_minFDE"]}
+                    "minADE_k3": six["minADE"], "minFDE_k3": six["minFDE"], "MR_k3": six["MR"],
+                    "brier_minFDE_k3": six["brier_minFDE"]}
     # a single trajectory: K = 1 keys only
     assert set(leaderboard_metrics(err[:, :1], np.ones((3, 1)), mask)) == {"minADE_k1", "minFDE_k1", "MR_k1"}
 
@@ -380,7 +381,7 @@ def test_k_mode_model_is_compared_like_with_like(ngsim_out):
     assert m["vs_linear_minFDE"]["mean"] == pytest.approx(lin["minFDE"] - cv["minFDE"])
     edge = m["vs_knn_minFDE_k2"]
     assert edge["mean"] == pytest.approx(knn["minFDE_k2"]) and edge["ci95"][0] > 0
-    assert not any(k.startswith("vs_knn") for k in lin) and "minFDE_k2" not in lin and "minFDE_k6" in knn
+    assert not any(k.startswith("vs_knn") for k in lin) and "minFDE_k2" not in lin and "minFDE_k6" not in knn
     md = (out / "eval" / "two" / "metrics.md").read_text()
     assert "| baseline_knn |" in md and "nearest futures minus model minFDE, best of 2 each" in md
     assert "top-1 hit K=6 (%)" in md and "ECE K=6" in md and m["probabilities"] == "given"

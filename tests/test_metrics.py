@@ -53,12 +53,14 @@ def test_single_guess_numbers_are_the_most_probable_modes():
     m = _two_modes(0.1, 0.9)
     assert m["rmse"] == [0.0] * 5 and m["rmse_by_step"] == [0.0] * 5
     assert m["minADE"] == m["minFDE"] == m["MR"] == m["minFDE_k1"] == 0.0
-    assert m["minFDE_k6"] == 0.0 and m["brier_minFDE_k6"] == pytest.approx(0.1**2) and m["top1_hit_k6"] == 1.0
+    # two modes: the best of two, named by the two scored (no best-of-six key for a best of two)
+    assert m["minFDE_k2"] == 0.0 and m["brier_minFDE_k2"] == pytest.approx(0.1**2) and m["top1_hit_k2"] == 1.0
+    assert not any(k.endswith("_k6") for k in m)
     # the same two modes with the probabilities swapped: the single guess is the 5 m one
     w = _two_modes(0.9, 0.1)
     assert w["rmse"] == pytest.approx([5.0] * 5) and w["minFDE"] == pytest.approx(5.0) and w["MR"] == 1.0
     assert w["minFDE_k1"] == pytest.approx(5.0) and w["minADE"] == pytest.approx(5.0)
-    assert w["minFDE_k6"] == 0.0 and w["brier_minFDE_k6"] == pytest.approx(0.9**2) and w["top1_hit_k6"] == 0.0
+    assert w["minFDE_k2"] == 0.0 and w["brier_minFDE_k2"] == pytest.approx(0.9**2) and w["top1_hit_k2"] == 0.0
     assert w["per_sample_FDE"].tolist() == [5.0] and w["per_sample_minFDE"].tolist() == [0.0]
 
 
@@ -73,7 +75,8 @@ def test_order_modes_by_hand():
 @pytest.mark.parametrize("k", [1, 3, 6, 8])
 def test_sums_over_batches_are_the_whole_split_metrics(k):
     """Accumulated in batches of 1, 7 or all 60, the metrics equal the whole-array functions on the
-    ordered guesses; best-of-k keys exist for k = 6 and k = K only, each named _k<k>."""
+    ordered guesses; best-of-k keys exist for k = min(6, K) and k = K only, each named _k<k> (a
+    best of three has _k3 keys, no _k6 ones)."""
     rng = np.random.default_rng(k)
     N, F = 60, 4
     err = rng.gamma(2.0, 1.0, (N, k, F))
@@ -93,10 +96,10 @@ def test_sums_over_batches_are_the_whole_split_metrics(k):
         top = ranked_metrics(err, prob, mask, 1)  # the leaderboard's, on the unordered guesses
         assert (r["minADE_k1"], r["minFDE_k1"], r["MR_k1"]) == pytest.approx((top["minADE"], top["minFDE"], top["MR"]))
         suffixed = {n for n in r if "_k" in n and not n.endswith("_k1")}
-        want = set() if k == 1 else {f"{n}_k{kk}" for kk in {6, k}
+        want = set() if k == 1 else {f"{n}_k{kk}" for kk in {min(6, k), k}
                                      for n in ("minADE", "minFDE", "MR", "brier_minFDE", "top1_hit", "ece")}
         assert suffixed == want and r["k"] == k and r["n_samples"] == N
-        for kk in {6, k} - {1} if k > 1 else ():
+        for kk in {min(6, k), k} - {1} if k > 1 else ():
             best = ranked_metrics(err, prob, mask, kk)
             for n in ("minADE", "minFDE", "MR", "brier_minFDE", "top1_hit"):
                 assert r[f"{n}_k{kk}"] == pytest.approx(best[n], rel=1e-12)
@@ -266,7 +269,7 @@ def test_brier_reading_changes_brier_and_calibration_only():
 
     given = score(reader, np.arange(1), {"m": predict})["m"]
     brier = score(reader, np.arange(1), {"m": predict}, probabilities="brier")["m"]
-    assert given["brier_minFDE_k6"] == pytest.approx(0.25) and brier["brier_minFDE_k6"] == pytest.approx(0.16)
+    assert given["brier_minFDE_k3"] == pytest.approx(0.25) and brier["brier_minFDE_k3"] == pytest.approx(0.16)
     same = {k for k in given if not k.startswith(("brier_", "ece_", "per_sample"))}
     assert {k: given[k] for k in same} == {k: brier[k] for k in same} and given["minFDE"] == 0.0
     with pytest.raises(Exception, match="probabilities must be one of given, brier"):
