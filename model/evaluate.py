@@ -77,6 +77,19 @@ def fit_knn(reader: ShardReader, k: int, bank: int = 100_000, seed: int = 0, bat
     return knn.finish()
 
 
+def check_reading(predictors: dict[str, Predictor], probabilities: str) -> dict[str, bool]:
+    """Which predictors' probabilities are mapped for brier already (their ``brier_read``); a
+    :class:`ConfigError` if one is to be read as ``given``: they are not the given ones."""
+    check_choice(probabilities, PROBABILITIES, "probabilities")
+    mapped = {name: bool(getattr(fn, "brier_read", False)) for name, fn in predictors.items()}
+    if probabilities == "given" and any(mapped.values()):
+        name = next(n for n, m in mapped.items() if m)
+        raise ConfigError(f"{getattr(predictors[name], 'path', name)}: its probabilities are mapped for brier-minFDE "
+                          "(mftraj predict --probabilities brier), not given; score it with --probabilities brier, "
+                          "which reads the baselines' the same way and the file's as they are")
+    return mapped
+
+
 def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor], batch_size: int = 256,
           progress: bool = False, probabilities: str = "given") -> dict[str, dict]:
     """Metrics of every predictor on samples ``idx``: the keys of
@@ -85,9 +98,10 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
     comparisons, ``per_sample_FDE`` and ``per_sample_minFDE`` (most probable guess, best of all K).
     ``probabilities``: ``given``, or ``brier`` to score each predictor's probabilities through
     :func:`~mftraj.model.metrics.brier_optimal` (but a predictor whose ``brier_read`` attribute is
-    true, whose probabilities are mapped already). The guesses are ranked by the probabilities as the
+    true, whose probabilities are mapped already; such a predictor is refused with ``given``, since
+    its probabilities are not the given ones). The guesses are ranked by the probabilities as the
     predictor gave them, then mapped (:func:`~mftraj.model.metrics.order_then_map`)."""
-    check_choice(probabilities, PROBABILITIES, "probabilities")
+    mapped = check_reading(predictors, probabilities)
     sums: dict[str, MetricSums] = {}
     F = reader.protocol.future
     for b in tqdm(reader.batches(idx, batch_size), total=-(-len(idx) // batch_size), desc="evaluate",
@@ -105,8 +119,7 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
             prob = np.asarray(got[1], dtype=np.float64) if isinstance(got, tuple) else np.full((n, k), 1.0 / k)
             prob = check_probabilities(prob, n, k, f"predictor {name}")
             # a file mapped by predict is read as it is; sorted by its own (mapped) probabilities
-            mapped = getattr(fn, "brier_read", False)
-            pred, prob = order_then_map(pred, prob, brier=probabilities == "brier" and not mapped)
+            pred, prob = order_then_map(pred, prob, brier=probabilities == "brier" and not mapped[name])
             sums.setdefault(name, MetricSums(k, F)).add(
                 l2_errors(pred.astype(np.float64), b["fut"].astype(np.float64)), prob, b["fut_mask"])
     out = {}
@@ -195,6 +208,7 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     """
     if any(b not in BASELINE_CHOICES for b in baselines):
         raise ConfigError(f"baselines: choose from {', '.join(BASELINE_CHOICES)}, got {', '.join(baselines)}")
+    check_reading(predictors or {}, probabilities)  # score's refusal, before the baselines are fit
     reader = reader or ShardReader(out_dir)
     split, scores = compare(reader, predictors, split, baselines, knn_modes, progress, probabilities)
     result = metrics_record(reader.dataset, reader.rate_hz, split, scores, probabilities)

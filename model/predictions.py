@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from ..config import DATASET_REGISTRY, ConfigError, reading_suffix
+from ..config import DATASET_REGISTRY, reading_suffix
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .annotations import open_reader
@@ -256,18 +256,14 @@ def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None
     """Score a predictions file beside the baselines (``OUT_DIR/eval/<name>/``, default
     ``predictions-<stem>[-brier]``); ``annotations``: Argoverse 2's test annotations
     (:mod:`mftraj.model.annotations`); ``probabilities``: see :func:`mftraj.model.evaluate.score`
-    (a file written by ``mftraj predict --probabilities brier`` is mapped already: it is refused as
-    given, and with ``brier`` its own probabilities are left as they are while the baselines' are mapped)."""
+    (a file written by ``mftraj predict --probabilities brier`` is mapped already: :func:`score` refuses
+    it as given, and with ``brier`` leaves its own probabilities as they are while the baselines' are mapped)."""
     reader = open_reader(out_dir, annotations)
     split = split or default_split(reader)
     idx = reader.indices(split)
     if len(idx) == 0:
         raise InputError(f"{out_dir}: no {split} samples to evaluate")
     predictor = read_predictions(predictions, reader, idx)
-    if predictor.brier_read and probabilities != "brier":
-        raise ConfigError(f"{predictions}: its probabilities are mapped for brier-minFDE (mftraj predict "
-                          "--probabilities brier); score it with --probabilities brier, which reads the baselines' "
-                          "the same way and the file's as they are")
     label = f"predictions:{Path(predictions).name}"
     default = f"predictions-{Path(predictions).stem}" + reading_suffix(probabilities)
     return run_evaluate(out_dir, {label: predictor}, split=split, name=name or default, knn_modes=predictor.xy.shape[1],

@@ -1,10 +1,12 @@
 """K modes, like with like (issue 38 §3): the six most probable of K > 6 chosen by the given
-probabilities under either reading, and best-of-k keys named by the k scored."""
+probabilities under either reading, and best-of-k keys named by the k scored; and (§9) a
+brier-mapped predictor refused as given by ``score`` itself."""
 
 import types
 
 import numpy as np
 import pytest
+from mftraj.config import ConfigError
 from mftraj.model.evaluate import markdown_table, score
 from mftraj.model.metrics import MetricSums, best_of, brier_optimal
 
@@ -83,3 +85,13 @@ def test_fewer_than_six_modes_are_named_by_their_k():
     row = next(line for line in md.splitlines() if line.startswith("| three |"))
     assert row.count("| - ") == 5  # no best-of-six number for a best of three
     assert "three gives 3 trajectories, not 6" in md and "minFDE 1.00 m" in md and "_k3" in md
+
+
+def test_score_refuses_a_brier_mapped_predictor_as_given():
+    """§9: ``score`` itself refuses ``probabilities="given"`` for a predictor whose probabilities
+    are mapped for brier (a file of ``mftraj predict --probabilities brier``), in one place."""
+    mapped = type("Mapped", (), {"brier_read": True, "path": "mapped.parquet",
+                                 "__call__": lambda self, b: _ten_modes()})()
+    with pytest.raises(ConfigError, match=r"^mapped.parquet: its probabilities are mapped for brier-minFDE"):
+        score(_Reader(), np.arange(1), {"m": mapped})
+    assert score(_Reader(), np.arange(1), {"m": mapped}, probabilities="brier")["m"]["minFDE_k6"] == pytest.approx(0.1)
