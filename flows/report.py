@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from ..config import DATASET_REGISTRY, PreprocessConfig, from_dict
+from ..model.metrics import best_criterion
 from ..model.reader import describe
 from ..pipeline.stages import store
 from ..pipeline.stages.manifest import MANIFEST, read_manifest
@@ -36,6 +37,9 @@ def _runs(folder: Path) -> list[dict]:
                     "modes": rec["model_config"].get("n_modes", 1),
                     "epochs_done": len(lines), "epochs": rec["train_config"]["epochs"],
                     "best_epoch": best["epoch"] if best else None,
+                    # best.pt's criterion by name: old runs chose it by the best of K (model.metrics.best_criterion)
+                    "best_criterion": (lines[-1].get("best_criterion") if lines else None)
+                    or best_criterion({"model_config": rec["model_config"], "history": lines}),
                     **{f"val_{k}": best.get(f"val_{k}") if best else None
                        for k in ("minADE", "minFDE", "MR", "minFDE_k6", "brier_minFDE_k6")}})
     return out
@@ -106,12 +110,13 @@ def format_info(info: dict) -> str:
                          f"{_mb(d['size']):>10}")
     if info["runs"]:
         lines += ["", "run                  model   K  epochs   best  val minADE  val minFDE  val MR  "
-                  "val minFDE K=6  val brier-minFDE K=6"]
+                  "val minFDE K=6  val brier-minFDE K=6  best.pt by"]
         for r in info["runs"]:
             lines.append(f"{r['run']:<20} {r['ablation']:<6} {r.get('modes', 1):>2} {r['epochs_done']:>3}/{r['epochs']:<3} "
                          f"{_num(r['best_epoch'], 'd'):>5}  {_num(r['val_minADE'], '.3f'):>10}  "
                          f"{_num(r['val_minFDE'], '.3f'):>10}  {_num(r['val_MR'] and 100 * r['val_MR'], '.1f'):>6}  "
-                         f"{_num(r.get('val_minFDE_k6'), '.3f'):>14}  {_num(r.get('val_brier_minFDE_k6'), '.3f'):>20}")
+                         f"{_num(r.get('val_minFDE_k6'), '.3f'):>14}  {_num(r.get('val_brier_minFDE_k6'), '.3f'):>20}  "
+                         f"{r['best_criterion']}")
     else:
         lines += ["", "runs: none (mftraj train OUT_DIR)"]
     if info["evaluations"]:

@@ -326,3 +326,30 @@ class MetricSums:
             out[f"ece_k{kk}"] = calibration_error(self.calibration[kk])
         return out | {"n_samples": self.n_samples, "k": self.k}
 
+
+# How best.pt is chosen, by name (model/train.py): the lowest validation minFDE of the most probable mode (for
+# K = 1, the one mode), or the last epoch when there is no validation split. Runs trained before f322f22
+# chose it by the best of K modes, under the same key val_minFDE and the same file name; their
+# checkpoints carry no criterion (best_criterion reads them).
+BEST_CRITERION = "val_minFDE_k1"
+OLD_BEST_OF_K = "val_minFDE_best_of_k"
+LAST_EPOCH = "last_epoch"
+
+
+def best_criterion(ck: dict) -> str:
+    """The criterion ``best.pt`` of checkpoint record ``ck`` was chosen by: the one it records, or,
+    for a checkpoint from before the record, what its trainer used. No epoch line with a
+    ``val_minFDE``: the last epoch (no validation split). One mode: its minFDE (the best of one).
+    Else ``val_minFDE`` was the best of K before f322f22: its lines hold no ``val_minFDE_k1`` or
+    a lower ``val_minFDE`` than it; since then the two are equal (the most probable mode's)."""
+    best = ck.get("best") or {}
+    if "criterion" in best:
+        return best["criterion"]
+    lines = [h for h in ck.get("history") or [] if "val_minFDE" in h]
+    if not lines:
+        return LAST_EPOCH
+    if (ck.get("model_config") or {}).get("n_modes", 1) == 1:
+        return BEST_CRITERION
+    if all("val_minFDE_k1" in h and h["val_minFDE"] == h["val_minFDE_k1"] for h in lines):
+        return BEST_CRITERION
+    return OLD_BEST_OF_K

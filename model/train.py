@@ -4,8 +4,10 @@ Seed, build, loop over epochs, validate, checkpoint: nothing hidden. The batches
 (shuffle, bucketing, a rank's share) are :mod:`mftraj.model.data`'s, as a user's own model gets
 them. The run folder ``OUT_DIR/runs/NAME/`` holds ``config.json`` (model, training and data configuration, and the
 manifest key of the data it was trained on), ``metrics.jsonl`` (one JSON line per epoch: train
-loss, learning rate, throughput, validation metrics), ``last.pt`` and ``best.pt`` (best validation
-minFDE). Every file is written atomically. ``resume`` continues from ``last.pt`` to the same
+loss, learning rate, throughput, validation metrics, and ``best_criterion``), ``last.pt`` and
+``best.pt`` (the lowest validation minFDE of the most probable mode, or the last epoch without a
+validation split, recorded by name as ``best["criterion"]``; old checkpoints are read as what they
+were, :func:`mftraj.model.metrics.best_criterion`). Every file is written atomically. ``resume`` continues from ``last.pt`` to the same
 weights an uninterrupted run reaches: the shuffle of epoch e is seeded by (seed, e) and the torch
 RNG state is saved with the weights.
 
@@ -36,7 +38,7 @@ from ..pipeline.stages import store
 from .data import Batches, Folder
 from .device import resolve_device, rng_state, set_rng_state
 from .evaluate import fit_linear, score
-from .metrics import LEADERBOARD_K
+from .metrics import BEST_CRITERION, LAST_EPOCH, LEADERBOARD_K, OLD_BEST_OF_K, best_criterion
 from .memory import keep_freed_memory
 from .model import MFTraj, param_counts
 from .reader import ShardReader
@@ -171,6 +173,8 @@ def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[MFT
         raise InputError(f"{path}: a {model.cfg.n_modes}-mode checkpoint from before the score head; "
                          "retrain it (mftraj train --modes)")
     model.load_state_dict(ck["model"])
+    if "best" in ck:  # by name, old checkpoints as what they were (chosen by the best of K before f322f22)
+        ck["best"] = {**ck["best"], "criterion": best_criterion(ck)}
     return model.to(device), ck
 
 
@@ -269,7 +273,8 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
         if resume:
             start, history, best = _resume(folder, record, model, opt, proc.device)
         else:
-            start, history, best = 0, [], {"epoch": -1, "val_minFDE": float("inf")}
+            start, history, best = 0, [], {"epoch": -1, "val_minFDE": float("inf"),
+                                           "criterion": BEST_CRITERION if len(reader.indices("val")) else LAST_EPOCH}
             _start(folder, record, proc.rank)
         ddp = model
         if proc.world > 1:
@@ -357,6 +362,9 @@ def _resume(folder: Path, record: dict, model: MFTraj, opt: torch.optim.Optimize
     differs = run_differences(ck, record, train=False)
     if differs:
         raise ConfigError(f"{folder}: the checkpoint was made with other data or model options ({differs})")
+    if best_criterion(ck) == OLD_BEST_OF_K:  # its best.pt would be compared across two criteria
+        raise ConfigError(f"{folder}: best.pt was chosen by {OLD_BEST_OF_K} (a run from before the most probable "
+                          f"mode's {BEST_CRITERION}); resuming would mix the two criteria; train a new run")
     model.load_state_dict(ck["model"])
     opt.load_state_dict(ck["optimizer"])
     set_rng_state(ck["rng"], dev)
@@ -425,8 +433,10 @@ def _checkpoint(folder: Path, record: dict, model: MFTraj, opt: torch.optim.Opti
     line = history[-1]
     state = {**record, "model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
              "rng": rng_state(dev), "history": history, "best": best, "finished": finished}
+    criterion = BEST_CRITERION if has_val else LAST_EPOCH
+    line["best_criterion"] = criterion  # by name, in metrics.jsonl as in the checkpoint
     if line.get("val_minFDE", -epoch) <= best["val_minFDE"] or not has_val:
-        best = {"epoch": epoch + 1, "val_minFDE": line.get("val_minFDE", float("nan"))}
+        best = {"epoch": epoch + 1, "val_minFDE": line.get("val_minFDE", float("nan")), "criterion": criterion}
         state["best"] = best
         _save(folder / "best.pt", state)
     # the checkpoint first: a run killed between the two writes resumes from last.pt, whose

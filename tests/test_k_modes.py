@@ -1,14 +1,19 @@
 """K modes, like with like (issue 38 §3): the six most probable of K > 6 chosen by the given
-probabilities under either reading, and best-of-k keys named by the k scored; and (§9) a
-brier-mapped predictor refused as given by ``score`` itself."""
+probabilities under either reading, best-of-k keys named by the k scored, and best.pt's criterion
+by name (old checkpoints read as what they were); and (§9) a brier-mapped predictor refused as given
+by ``score`` itself."""
 
+import dataclasses
+import json
 import types
 
 import numpy as np
 import pytest
-from mftraj.config import ConfigError
+import torch
+from mftraj.config import ConfigError, ModelConfig, TrainConfig
 from mftraj.model.evaluate import markdown_table, score
-from mftraj.model.metrics import MetricSums, best_of, brier_optimal
+from mftraj.model.metrics import (BEST_CRITERION, LAST_EPOCH, OLD_BEST_OF_K, MetricSums, best_criterion, best_of,
+                                  brier_optimal)
 
 F = 4
 # ten modes; the true one (index 5 after sorting, FDE 0.1) is the sixth most probable at p = 0.04,
@@ -85,6 +90,64 @@ def test_fewer_than_six_modes_are_named_by_their_k():
     row = next(line for line in md.splitlines() if line.startswith("| three |"))
     assert row.count("| - ") == 5  # no best-of-six number for a best of three
     assert "three gives 3 trajectories, not 6" in md and "minFDE 1.00 m" in md and "_k3" in md
+
+
+def test_best_criterion_of_old_and_new_records():
+    """A record with a criterion says it; one without is read as its trainer chose: best of K when
+    its lines' val_minFDE was below val_minFDE_k1 or had none beside it (before f322f22), the most
+    probable mode since; one mode: its own; no validation line: the last epoch."""
+    k3 = {"n_modes": 3}
+    assert best_criterion({"best": {"criterion": "x"}}) == "x"
+    old = {"model_config": k3, "history": [{"val_minFDE": 1.0, "val_minFDE_k1": 1.5}]}
+    older = {"model_config": k3, "history": [{"val_minFDE": 1.0}]}
+    new = {"model_config": k3, "history": [{"val_minFDE": 1.5, "val_minFDE_k1": 1.5}]}
+    assert best_criterion(old) == best_criterion(older) == OLD_BEST_OF_K and best_criterion(new) == BEST_CRITERION
+    assert best_criterion({"model_config": {"n_modes": 1}, "history": [{"val_minFDE": 1.0}]}) == BEST_CRITERION
+    assert best_criterion({"model_config": k3, "history": [{"loss": 1.0}]}) == LAST_EPOCH
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    from mftraj.config import PreprocessConfig, SamplesConfig
+    from mftraj.pipeline.stages.preprocess import run_preprocess
+    from mftraj.pipeline.synth import PRESETS, run_synth
+
+    raw = tmp_path_factory.mktemp("raw")
+    run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], n_recordings=1, duration_s=30.0, seed=4))
+    out = tmp_path_factory.mktemp("out")
+    run_preprocess("ngsim", raw, out, PreprocessConfig(samples=SamplesConfig(stride=15)), workers=1, progress=False)
+    return out
+
+
+SMALL = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
+                    gn_groups=4, n_modes=2)
+
+
+def test_best_pt_records_its_criterion_and_old_checkpoints_read_as_they_were(data):
+    """best.pt and metrics.jsonl name the criterion; a checkpoint edited to look like one from before
+    f322f22 (no criterion, val_minFDE the best of K) loads as chosen by the best of K, and resuming it
+    is refused; K = 2's validation keys are _k2, not _k6."""
+    from mftraj.flows.report import folder_info
+    from mftraj.model.train import load_run, run_train
+
+    torch.set_num_threads(1)
+    res = run_train(data, SMALL, TrainConfig(epochs=1, batch_size=32), run="two", progress=False)
+    folder = data / "runs" / "two"
+    ck = torch.load(folder / "best.pt", weights_only=False)
+    assert ck["best"]["criterion"] == BEST_CRITERION == res.best["criterion"]
+    line = json.loads((folder / "metrics.jsonl").read_text().splitlines()[-1])
+    assert line["best_criterion"] == BEST_CRITERION
+    assert "val_minFDE_k2" in line and not any(k.endswith("_k6") for k in line)
+    assert next(r for r in folder_info(data)["runs"] if r["run"] == "two")["best_criterion"] == BEST_CRITERION
+
+    old = {**ck, "best": {k: v for k, v in ck["best"].items() if k != "criterion"},
+           "history": [{**h, "val_minFDE": h["val_minFDE_k1"] - 0.5} for h in ck["history"]]}
+    for name in ("best.pt", "last.pt"):
+        torch.save(old, folder / name)
+    _, loaded = load_run(data, "two")
+    assert loaded["best"]["criterion"] == OLD_BEST_OF_K
+    with pytest.raises(ConfigError, match="best.pt was chosen by val_minFDE_best_of_k"):
+        run_train(data, SMALL, TrainConfig(epochs=2, batch_size=32), run="two", resume=True, progress=False)
 
 
 def test_score_refuses_a_brier_mapped_predictor_as_given():
