@@ -270,6 +270,8 @@ def test_old_manifest_with_samples_radius_m_reads_as_neighbour_radius(tmp_path):
     old["samples"]["radius_m"] = old["samples"].pop("neighbour_radius_m") + 5.0
     old["samples"].pop("windows")  # manifests written before the fields
     old["samples"].pop("need_future")
+    old["samples"].pop("folds")
+    old["samples"].pop("fold")
     cfg = from_dict(PreprocessConfig, old)
     assert cfg.samples.neighbour_radius_m == 55.0 and cfg.samples.windows == "protocol"
     # the cache keys hash the former name and leave out a default windows: old folders stay current
