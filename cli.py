@@ -15,6 +15,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import dataclasses
+import difflib
 import functools
 import inspect
 import logging
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import typer
+from typer.core import TyperGroup
 
 from . import api
 from .version import __version__
@@ -49,8 +51,36 @@ from .config import (
 )
 from .pipeline.synth.config import SynthOptions
 
+class _Commands(TyperGroup):
+    """The app's command group: an option that no command has is answered with the closest one it has
+    (``--radius`` -> ``--radius-m``), not click's list of near matches."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except Exception as e:
+            if type(e).__name__ == "NoSuchOption" and getattr(e, "ctx", None) is not None:
+                best = closest_option(e.option_name, e.ctx.command)
+                if best:
+                    e.message, e.possibilities = f"No such option: {e.option_name}. Did you mean {best}?", None
+            raise
+
+
+def closest_option(typed: str, command) -> str | None:
+    """The option of ``command`` meant by a misspelt ``typed``: the only one it begins, else the closest."""
+    names = sorted({o for p in command.params for o in (*p.opts, *p.secondary_opts) if o.startswith("--")})
+    begun = [n for n in names if n.startswith(typed)]
+    if len(begun) == 1:
+        return begun[0]
+    close = difflib.get_close_matches(typed, names, n=1, cutoff=0.6)
+    return close[0] if close else None
+
+
 app = typer.Typer(
-    help="MFTraj: map-free, behavior-driven trajectory prediction. Raw data -> cached features -> model.",
+    cls=_Commands,
+    help="MFTraj: map-free, behavior-driven trajectory prediction. Raw data -> cached features -> model.\n\n"
+         "Example: mftraj demo (a generated recording, preprocessed, a model trained and scored), then "
+         "mftraj info mftraj-demo/out",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -264,7 +294,10 @@ def preprocess(
     progress: Progress = True,
     **opts,
 ) -> None:
-    """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable)."""
+    """Raw dataset -> canonical tracks -> imputed -> behavior features -> sample index (cached, resumable).
+
+    Example: mftraj preprocess ngsim raw/ngsim out/ngsim --workers 2
+    """
     ex = build_config(ctx, opts, EXECUTION_OPTIONS, ExecutionConfig)
     cfg = build_config(ctx, opts, PREPROCESS_OPTIONS, PreprocessConfig, _recorded(config, "preprocess")["preprocess"])
     res = api.preprocess(dataset, raw_dir, out_dir, cfg, ex, progress=progress)
@@ -290,7 +323,10 @@ def train(
     progress: Progress = True,
     **opts,
 ) -> None:
-    """Train MFTraj on a preprocessed folder (plain PyTorch; torchrun for several GPUs/processes)."""
+    """Train MFTraj on a preprocessed folder (plain PyTorch; torchrun for several GPUs/processes).
+
+    Example: mftraj train out/ngsim --run first --epochs 10
+    """
     rec = _recorded(config, "model", "train")
     model_cfg = build_config(ctx, opts, MODEL_OPTIONS, ModelConfig, rec["model"])
     cfg = build_config(ctx, opts, TRAIN_OPTIONS, TrainConfig, rec["train"])
@@ -315,7 +351,10 @@ EVALUATE_OPTIONS = config_options(EvaluateConfig)
 @_friendly
 @_with_options(EVALUATE_OPTIONS, USE_OPTIONS)
 def evaluate(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **opts) -> None:
-    """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side."""
+    """Score predictors with the paper's metrics (RMSE by second, minADE/minFDE/MR), baselines side by side.
+
+    Example: mftraj evaluate out/ngsim --run first --split val
+    """
     use = build_config(ctx, opts, USE_OPTIONS, UseConfig)
     cfg = build_config(ctx, opts, EVALUATE_OPTIONS, EvaluateConfig)
     res = api.evaluate(out_dir, cfg, use, progress=progress)
@@ -335,7 +374,10 @@ def make_missing(
     progress: Progress = True,
     **opts,
 ) -> None:
-    """Derive the missing-frame variant of a feature set: drop K steps per window, refill, recompute features."""
+    """Derive the missing-frame variant of a feature set: drop K steps per window, refill, recompute features.
+
+    Example: mftraj make-missing out/ngsim --drop 5
+    """
     from .pipeline.stages.make_missing import find_out_dir, run_make_missing, summary
 
     cfg = build_config(ctx, opts, MISSING_OPTIONS, MissingConfig)
@@ -356,7 +398,10 @@ ROBUSTNESS_TRAIN = config_options(TrainConfig, only={"epochs"})
 @_friendly
 @_with_options(ROBUSTNESS_OPTIONS, ROBUSTNESS_MISSING, ROBUSTNESS_TRAIN, USE_OPTIONS)
 def robustness(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **opts) -> None:
-    """Score one model and the baselines across missing-frame levels: a table and a plot (paper Table 1)."""
+    """Score one model and the baselines across missing-frame levels: a table and a plot (paper Table 1).
+
+    Example: mftraj robustness out/ngsim --run first --drops 0,3,5,8,10
+    """
     from .flows.robustness import level_configs, run_robustness
 
     use = build_config(ctx, opts, USE_OPTIONS, UseConfig)
@@ -379,7 +424,10 @@ CHECK_OPTIONS = config_options(ParseConfig, only={"location"})
 @_friendly
 @_with_options(CHECK_OPTIONS)
 def check(ctx: typer.Context, dataset: Dataset, raw_dir: RawDir, **opts) -> None:
-    """Validate a raw folder against the dataset's data manifest and print what is missing or wrong."""
+    """Validate a raw folder against the dataset's data manifest and print what is missing or wrong.
+
+    Example: mftraj check ngsim raw/ngsim
+    """
     from .pipeline.adapters import canonical_name
     from .pipeline.check import run_check
 
@@ -395,7 +443,10 @@ def check(ctx: typer.Context, dataset: Dataset, raw_dir: RawDir, **opts) -> None
 @app.command()
 @_friendly
 def verify(out_dir: OutDir) -> None:
-    """Check a preprocessed folder: missing shards, missing or stale output files; list the skipped scenes."""
+    """Check a preprocessed folder: missing shards, missing or stale output files; list the skipped scenes.
+
+    Example: mftraj verify out/ngsim
+    """
     from .pipeline.stages.manifest import skipped_lines
     from .pipeline.stages.manifest import verify as run_verify
 
@@ -421,7 +472,10 @@ def synth(
     out_dir: Annotated[Path, typer.Argument(help="folder to write raw files into")],
     **opts,
 ) -> None:
-    """Generate a seeded highway microsimulation (IDM + MOBIL) in a dataset's exact raw layout."""
+    """Generate a seeded highway microsimulation (IDM + MOBIL) in a dataset's exact raw layout.
+
+    Example: mftraj synth ngsim raw/gen --recordings 1 --duration-s 60
+    """
     from .pipeline.synth import run_synth
 
     o = build_config(ctx, opts, SYNTH_OPTIONS, SynthOptions)
@@ -457,7 +511,10 @@ def run_command(
     progress: Progress = True,
     **opts,
 ) -> None:
-    """Raw data -> preprocess -> train -> evaluate in one command, every stage cached (same options as each stage)."""
+    """Raw data -> preprocess -> train -> evaluate in one command, every stage cached (same options as each stage).
+
+    Example: mftraj run ngsim raw/ngsim out/ngsim --run first --epochs 10
+    """
     from .flows.run import run_chain
 
     use = build_config(ctx, opts, RUN_USE, UseConfig)
@@ -487,7 +544,10 @@ def demo(
     progress: Progress = True,
     **opts,
 ) -> None:
-    """Generate a small NGSIM-like sample and run the whole chain on it: metrics side by side, plots."""
+    """Generate a small NGSIM-like sample and run the whole chain on it: metrics side by side, plots.
+
+    Example: mftraj demo mftraj-demo
+    """
     from .flows.run import run_demo
 
     use = build_config(ctx, opts, DEVICE_OPTION, UseConfig)
@@ -510,7 +570,10 @@ PLOT_OPTIONS = config_options(PlotConfig)
 @_friendly
 @_with_options(PLOT_OPTIONS, USE_OPTIONS)
 def plot(ctx: typer.Context, out_dir: OutDir, **opts) -> None:
-    """Pictures of predictions: target red, neighbours blue, ground truth, MFTraj and constant velocity, graph at t."""
+    """Pictures of predictions: target red, neighbours blue, ground truth, MFTraj and constant velocity, graph at t.
+
+    Example: mftraj plot out/ngsim --run first --select worst
+    """
     from .model.plot import run_plot
 
     use = build_config(ctx, opts, USE_OPTIONS, UseConfig)
@@ -533,7 +596,10 @@ def predict(
     progress: Progress = True,
     **opts,
 ) -> None:
-    """Apply a trained model to raw scenes: same parsing, imputation and features; one row per target and step."""
+    """Apply a trained model to raw scenes: same parsing, imputation and features; one row per target and step.
+
+    Example: mftraj predict out/av2/runs/first/best.pt raw/av2/test --dataset av2 -o predictions.parquet
+    """
     use = build_config(ctx, opts, DEVICE_OPTION, UseConfig)
     cfg = build_config(ctx, opts, PREDICT_OPTIONS, PredictConfig)
     res = api.predict(checkpoint, raw, cfg, device=use.device, progress=progress)
@@ -549,7 +615,10 @@ ABLATE_TRAIN = config_options(TrainConfig, only={"epochs", "max_minutes", "batch
 @_friendly
 @_with_options(ABLATE_OPTIONS, ABLATE_TRAIN, USE_OPTIONS)
 def ablate(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **opts) -> None:
-    """Train and evaluate models A-F of the paper's Table 4 with one seed and budget; write the table."""
+    """Train and evaluate models A-F of the paper's Table 4 with one seed and budget; write the table.
+
+    Example: mftraj ablate out/ngsim --epochs 5
+    """
     from .flows.run import run_ablation
 
     use = build_config(ctx, opts, USE_OPTIONS, UseConfig)
@@ -564,7 +633,10 @@ def ablate(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **opt
 @app.command()
 @_friendly
 def report(out_dir: OutDir) -> None:
-    """Collect every evaluation, robustness table, ablation and figure of a folder into OUT_DIR/report.md."""
+    """Collect every evaluation, robustness table, ablation and figure of a folder into OUT_DIR/report.md.
+
+    Example: mftraj report out/ngsim
+    """
     from .flows.report import write_report
 
     typer.echo(f"written: {write_report(out_dir)}")
@@ -573,10 +645,15 @@ def report(out_dir: OutDir) -> None:
 @app.command()
 @_friendly
 def info(out_dir: OutDir) -> None:
-    """What is cached in a folder: stages, options, sizes, samples per split, missing-frame sets, runs."""
-    from .flows.report import folder_info, format_info
+    """What is cached in a folder: stages, options, sizes, samples per split, missing-frame sets, runs.
 
-    typer.echo(format_info(folder_info(out_dir)))
+    Example: mftraj info out/ngsim
+    """
+    from .flows.report import folder_info, format_info, next_command
+
+    found = folder_info(out_dir)
+    typer.echo(format_info(found))
+    typer.echo("\n" + next_command(found))
 
 
 def main() -> None:

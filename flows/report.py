@@ -9,6 +9,7 @@ and its missing-frame sets into ``OUT_DIR/report.md``, with relative links to th
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 from ..config import DATASET_REGISTRY, PreprocessConfig, from_dict
@@ -156,3 +157,16 @@ def write_report(out_dir: Path) -> Path:
     path = out_dir / "report.md"
     store.atomic_write_bytes(path, "\n".join(parts).encode())
     return path
+
+
+def next_command(info: dict) -> str:
+    """The command to run next on a folder (``mftraj info``'s last line): train a first model, score the
+    newest run not yet evaluated, or collect everything into a report."""
+    folder = shlex.quote(str(info["folder"]))
+    if not info["runs"]:
+        return f"next: mftraj train {folder} --run first   (or mftraj evaluate {folder}: the baselines alone)"
+    scored = {e["name"] for e in info["evaluations"]}
+    unscored = [r["run"] for r in info["runs"] if not any(n.startswith(f"{r['run']}-") for n in scored)]
+    if unscored:
+        return f"next: mftraj evaluate {folder} --run {shlex.quote(unscored[-1])}"
+    return f"next: mftraj report {folder}   (every evaluation, table and figure in one page)"
