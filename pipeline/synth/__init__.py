@@ -2,7 +2,8 @@
 
 :mod:`.config` holds the knobs (:class:`SynthConfig`, :data:`PRESETS`, the command's
 :class:`SynthOptions`), :mod:`.highway` the traffic (:func:`~.highway.simulate_highway`),
-:mod:`.writers` the raw file layouts, :mod:`.argoverse2` Argoverse 2's urban scenarios;
+:mod:`.writers` the raw file layouts, :mod:`.argoverse2` Argoverse 2's urban scenarios, :mod:`.waymo`
+Waymo Open Motion's TFRecord shards;
 :func:`run_synth`, the entry point, sits above them so that none of them imports another's caller.
 """
 
@@ -24,7 +25,8 @@ def run_synth(dataset: str, out_dir: Path, cfg: SynthConfig, layout: str = "txt"
     dataset : {"ngsim", "highd", "argoverse1", "argoverse2"}
         or an alias the adapters accept (``argoverse``, ``av1``, ``av2``). Argoverse 2's urban
         scenarios come from their own generator (:mod:`.argoverse2`), which reads only
-        ``cfg.n_scenarios`` and ``cfg.seed``.
+        ``cfg.n_scenarios`` and ``cfg.seed``; so do Waymo Open Motion's (:mod:`.waymo`), which also
+        reads ``cfg.shard_scenarios``.
     out_dir : Path
         created if missing; only the dataset's own files are written there.
     cfg : SynthConfig
@@ -42,13 +44,15 @@ def run_synth(dataset: str, out_dir: Path, cfg: SynthConfig, layout: str = "txt"
         raise ConfigError(f"unknown layout {layout!r}; choose txt or csv")
     # imported here: the simulation loads numba, and the CLI reads SynthOptions at every start
     from .argoverse2 import write_argoverse2
+    from .waymo import write_waymo
     from .writers import write_argoverse1, write_highd, write_ngsim
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     writers = {"ngsim": lambda: write_ngsim(cfg, out_dir, layout), "highd": lambda: write_highd(cfg, out_dir),
                "argoverse1": lambda: write_argoverse1(cfg, out_dir),
-               "argoverse2": lambda: write_argoverse2(out_dir, cfg.n_scenarios, seed=cfg.seed)}
+               "argoverse2": lambda: write_argoverse2(out_dir, cfg.n_scenarios, seed=cfg.seed),
+               "waymo": lambda: write_waymo(out_dir, cfg.n_scenarios, seed=cfg.seed, shard_scenarios=cfg.shard_scenarios)}
     if name not in writers:  # a registered dataset synth has no generator for
         raise ConfigError(f"synth has no generator for {name}; it writes {', '.join(writers)}")
     return writers[name]()

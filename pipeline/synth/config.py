@@ -80,14 +80,15 @@ class SynthConfig:
     highd_lanes_per_direction: int = 3
     n_scenarios: int = 50  # Argoverse only: files to write
     argo_radius_m: float = 80.0  # Argoverse: OTHERS are tracked within this distance of the AV
+    shard_scenarios: int = 100  # Waymo Open Motion: scenarios per TFRecord shard (the release: ~490)
 
     def __post_init__(self) -> None:
         if self.n_lanes < 1 or self.highd_lanes_per_direction < 1:
             raise ConfigError("need at least one lane")
         if self.duration_s <= 0 or self.road_length_m <= 0 or self.inflow_veh_per_h <= 0:
             raise ConfigError("duration_s, road_length_m and inflow_veh_per_h must be > 0")
-        if self.n_recordings < 1 or self.n_scenarios < 1:
-            raise ConfigError("n_recordings and n_scenarios must be >= 1")
+        if self.n_recordings < 1 or self.n_scenarios < 1 or self.shard_scenarios < 1:
+            raise ConfigError("n_recordings, n_scenarios and shard_scenarios must be >= 1")
 
 
 PRESETS: dict[str, SynthConfig] = {
@@ -112,6 +113,7 @@ PRESETS: dict[str, SynthConfig] = {
     ),
 }  # fmt: skip
 ARGOVERSE2_SCENARIOS = {"small": 200, "full": 2000}  # per preset: Argoverse 2's own generator writes these many
+WAYMO_SCENARIOS = {"small": 200, "full": 2000}  # and Waymo Open Motion's
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,7 @@ class SynthOptions:
     scenarios: int | None = option(None, "Argoverse: scenarios to write (default: the preset's)", ge=1)
     layout: Literal["txt", "csv"] = option("txt", "NGSIM: txt (original files) or csv (data.transportation.gov "
                                                   "export)")
+    shard_scenarios: int | None = option(None, "Waymo Open Motion: scenarios per TFRecord shard (default 100)", ge=1)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -136,5 +139,8 @@ class SynthOptions:
         base = PRESETS[self.preset]
         if canonical_name(dataset) == "argoverse2":
             base = dataclasses.replace(base, n_scenarios=ARGOVERSE2_SCENARIOS[self.preset])
-        changes = {"n_recordings": self.recordings, "duration_s": self.duration_s, "n_scenarios": self.scenarios}
+        if canonical_name(dataset) == "waymo":
+            base = dataclasses.replace(base, n_scenarios=WAYMO_SCENARIOS[self.preset])
+        changes = {"n_recordings": self.recordings, "duration_s": self.duration_s, "n_scenarios": self.scenarios,
+                   "shard_scenarios": self.shard_scenarios}
         return dataclasses.replace(base, seed=self.seed, **{k: v for k, v in changes.items() if v is not None})
