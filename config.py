@@ -48,6 +48,10 @@ class DatasetSpec:
     # preprocess: chunks never span two raw files and follow the file's order (WOMD: a chunk is
     # one TFRecord shard, read front to back), instead of cutting the name-sorted scene list
     chunk_by_file: bool = False
+    # evaluate: also the Waymo Open Motion challenge's metrics at 3 / 5 / 8 s (model/womd_metrics.py)
+    challenge_metrics: bool = False
+    # predictions files name a target by ``agent``: the dataset's own (integer) track ids are the agents
+    agent_ids: bool = False
 
 
 # The one dataset registry. Append only: the order seeds synth's generators (writers.recording_rng).
@@ -60,7 +64,7 @@ DATASET_REGISTRY: dict[str, DatasetSpec] = {
                               scored_tracks=True),
     # Waymo Open Motion: 11 observed (t = step 10) + 80 predicted steps; targets = tracks_to_predict
     "waymo": DatasetSpec(aliases=("womd",), chunk_scenes=512, scenario=Scenario(1.1, 8.0, "target", 10, 91),
-                         chunk_by_file=True),
+                         chunk_by_file=True, challenge_metrics=True, agent_ids=True),
 }
 DATASETS = tuple(DATASET_REGISTRY)
 _ALIASES = {a: name for name, spec in DATASET_REGISTRY.items() for a in spec.aliases}

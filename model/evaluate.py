@@ -28,12 +28,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..config import BASELINE_CHOICES, BASELINES, PROBABILITIES, ConfigError, check_choice
+from ..config import BASELINE_CHOICES, BASELINES, DATASET_REGISTRY, PROBABILITIES, ConfigError, check_choice
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .baselines import LinearBaseline, NearestFutures, predict_cv
 from .metrics import LEADERBOARD_K, MetricSums, check_probabilities, l2_errors, order_then_map, paired_bootstrap
 from .reader import ShardReader
+from .womd_metrics import WaymoMetricSums, target_states
+from .womd_metrics import markdown as womd_markdown
 
 Predictor = Callable[[dict], np.ndarray | tuple[np.ndarray, np.ndarray]]  # pred, or (pred, prob)
 HIDDEN = ("fut", "fut_mask")
@@ -100,10 +102,19 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
     :func:`~mftraj.model.metrics.brier_optimal` (but a predictor whose ``brier_read`` attribute is
     true, whose probabilities are mapped already; such a predictor is refused with ``given``, since
     its probabilities are not the given ones). The guesses are ranked by the probabilities as the
-    predictor gave them, then mapped (:func:`~mftraj.model.metrics.order_then_map`)."""
+    predictor gave them, then mapped (:func:`~mftraj.model.metrics.order_then_map`). On Waymo Open
+    Motion also ``challenge``, the challenge's minADE / minFDE / miss rate at 3, 5 and 8 s by agent
+    type (:class:`mftraj.model.womd_metrics.WaymoMetricSums`)."""
     mapped = check_reading(predictors, probabilities)
     sums: dict[str, MetricSums] = {}
     F = reader.protocol.future
+    # Waymo Open Motion: also the challenge's metrics, which need the targets' headings and speeds
+    # from the tracks (a derived missing-frame set keeps only its windows' history there)
+    spec = DATASET_REGISTRY.get(reader.dataset)
+    challenge = bool(spec and spec.challenge_metrics) and not getattr(reader, "derived", True) and F >= 80
+    wsums: dict[str, WaymoMetricSums] = {}
+    ctx = target_states(reader.out_dir, reader.manifest.chunks, idx, F) if challenge else {}
+    at = 0
     for b in tqdm(reader.batches(idx, batch_size), total=-(-len(idx) // batch_size), desc="evaluate",
                   disable=not progress):
         blind = {k: v for k, v in b.items() if k not in HIDDEN}
@@ -122,10 +133,19 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
             pred, prob = order_then_map(pred, prob, brier=probabilities == "brier" and not mapped[name])
             sums.setdefault(name, MetricSums(k, F)).add(
                 l2_errors(pred.astype(np.float64), b["fut"].astype(np.float64)), prob, b["fut_mask"])
+            if challenge:  # the errors back in the scene frame (scene = origin + local @ rotation.T)
+                local = pred.astype(np.float64) - b["fut"].astype(np.float64)[:, None]
+                sl = slice(at, at + n)
+                wsums.setdefault(name, WaymoMetricSums(k)).add(
+                    np.einsum("bkfi,bji->bkfj", local, b["rotation"]), b["fut_mask"], ctx["heading"][sl],
+                    ctx["speed"][sl], ctx["agent_type"][sl])
+        at += len(b["index"])
     out = {}
     for name in predictors:
         acc = sums.get(name) or MetricSums(1, F)
         out[name] = {**acc.result(reader.rate_hz), "per_sample_FDE": acc.fde, "per_sample_minFDE": acc.min_fde}
+        if name in wsums:
+            out[name]["challenge"] = wsums[name].result()
     return out
 
 
@@ -286,6 +306,9 @@ def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilit
         if probabilities == "brier":
             lines.append("\nProbabilities read for brier-minFDE (--probabilities brier): each predictor's mapped to "
                          "those that minimise brier-minFDE's expected term; sharper than calibrated, the same order.")
+    for name, s in scores.items():
+        if "challenge" in s:
+            lines += womd_markdown(name, s["challenge"])
     for name, s in scores.items():
         if "vs_linear_minFDE" in s:
             b = s["vs_linear_minFDE"]

@@ -43,8 +43,9 @@ def reader_source_ids(reader: ShardReader) -> pl.DataFrame:
 
 
 def target_column(dataset: str) -> str:
-    """The file's column naming a sample's target: ``source_id`` for Argoverse, ``agent`` for highway data."""
-    return "source_id" if dataset in ARGOVERSE else "agent"
+    """The file's column naming a sample's target: ``source_id`` for Argoverse, ``agent`` for highway data
+    and Waymo Open Motion (whose integer track ids are the agents: its tables have no ``source_id``)."""
+    return "source_id" if dataset in ARGOVERSE and not DATASET_REGISTRY[dataset].agent_ids else "agent"
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ Raw folders are laid out in tmp_path."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import os
 import struct
@@ -341,3 +342,134 @@ def test_real_scenario_preprocesses_and_checks(tmp_path) -> None:
     broken = lay_out(tmp_path / "bad", data=_broken("data crc"))
     res = runner.invoke(app, ["check", "waymo", str(broken)])
     assert res.exit_code != 0 and "bad CRC of the record data" in res.output, res.output
+
+
+# ------------------------------------------------------------------------- generated shards (synth waymo)
+def _synth(root: Path, n: int = 20, seed: int = 3, per_shard: int = 8) -> list[Path]:
+    from mftraj.pipeline.synth import PRESETS, run_synth
+
+    cfg = dataclasses.replace(PRESETS["small"], n_scenarios=n, seed=seed, shard_scenarios=per_shard)
+    return run_synth("waymo", root, cfg)
+
+
+def test_synth_writes_multi_scenario_shards_the_reader_and_the_wire_format_agree_on(tmp_path) -> None:
+    files = _synth(tmp_path / "a")
+    assert [f.relative_to(tmp_path / "a").as_posix() for f in files] == [
+        "training/training.tfrecord-00000-of-00002", "training/training.tfrecord-00001-of-00002",
+        "validation/validation.tfrecord-00000-of-00001", "testing/testing.tfrecord-00000-of-00001"]
+    assert [f.read_bytes() for f in _synth(tmp_path / "b")] == [f.read_bytes() for f in files]  # seeded
+    refs = waymo.list_scenes(tmp_path / "a", CFG)
+    assert len(refs) == 20 and len({r.name for r in refs}) == 20
+    df, stats = waymo.read_scenes(tmp_path / "a", refs, CFG)
+    wire = [wire_scenario(r) for f in files for r in _wire_records(f)]
+    # each scenario named by its id, found at its shard and record index (shards front to back)
+    where = {w["id"]: (f.relative_to(tmp_path / "a").as_posix(), i) for f in files
+             for i, w in enumerate(wire_scenario(r) for r in _wire_records(f))}
+    assert {r.name: (r.files[0], r.select[0]) for r in refs} == where
+    for w in wire:
+        st = stats[w["id"]]
+        ids = [t[1] for t in w["tracks"]]
+        assert st["tracks_to_predict"] == [ids[i] for i in w["predict"]] and 1 <= len(w["predict"]) <= 8
+        assert st["sdc_track_id"] == ids[w["sdc"]] and st["objects_of_interest"] == w["interest"]
+        rows = df.filter(pl.col("scene") == w["id"]).sort("agent", "frame")
+        want = sorted((t[1], k, s["x"]) for t in w["tracks"] for k, s in enumerate(t["states"]) if s["valid"])
+        assert rows.select("agent", "frame", "x").rows() == want
+        assert len(w["tracks"][0]["states"]) == (11 if st["shard"].startswith("testing/") else 91)
+    types = set(df["agent_type"])
+    assert {"vehicle", "pedestrian", "cyclist"} <= types
+    targets = df.filter(pl.col("role") == "target")
+    assert {"vehicle", "pedestrian", "cyclist"} <= set(targets["agent_type"])
+    # dropped steps inside tracks: holes for the imputation stage
+    spans = df.group_by("scene", "agent").agg(n=pl.len(), span=pl.col("frame").max() - pl.col("frame").min() + 1)
+    assert (spans["span"] > spans["n"]).sum() > 0
+
+
+def _lateral_predictions(raw: Path, path: Path, offsets: tuple[float, ...]) -> list[dict]:
+    """A predictions file for every validation target, read from the raw shards by the wire format:
+    mode m = the truth moved ``offsets[m]`` to the left of the truth's heading at each step; and per
+    target its speed at t, type and which future steps are valid (the independent truth)."""
+    rows, targets = [], []
+    types = {1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
+    for f in sorted((raw / "validation").iterdir()):
+        for rec in _wire_records(f):
+            w = wire_scenario(rec)
+            for i in w["predict"]:
+                tr = w["tracks"][i]
+                st = tr["states"]
+                targets.append({"speed": float(np.hypot(st[10]["vx"], st[10]["vy"])), "type": types[tr[2]],
+                                "valid": [s["valid"] for s in st[11:]]})
+                for m, d in enumerate(offsets):
+                    for step in range(1, 81):
+                        s = st[10 + step]
+                        x, y = s["x"] - d * np.sin(s["heading"]), s["y"] + d * np.cos(s["heading"])
+                        rows.append((w["id"], tr[1], 10, m, step, x, y, 0.5 if m == 0 else 0.1))
+    pl.DataFrame(rows, schema={"scene": pl.String, "agent": pl.Int64, "t_frame": pl.Int64, "mode": pl.Int64,
+                               "step": pl.Int64, "x": pl.Float64, "y": pl.Float64, "probability": pl.Float64},
+                 orient="row").write_parquet(path)
+    return targets
+
+
+def test_challenge_metrics_of_shifted_truths_equal_the_raw_scenarios_hand_count(tmp_path) -> None:
+    """Predictions keyed by (scenario_id, track id): the truth shifted 2.5 m sideways (mode 0, the most
+    probable) and 20 m (modes 1-5). At 8 s the lateral threshold is 3.0 m x the speed scale, so a
+    target misses iff 2.5 > 3.0 * scale(speed at t), i.e. below 1.4 + (2.5 / 3 - 0.5) / 0.5 * 9.6 m/s;
+    at 3 and 5 s (1.0 and 1.8 m) every target misses; minFDE = minADE = 2.5 m wherever measured."""
+    from mftraj.model.predictions import run_evaluate_predictions
+    from mftraj.pipeline.stages.preprocess import run_preprocess
+
+    raw, out = tmp_path / "raw", tmp_path / "out"
+    _synth(raw)
+    run_preprocess("waymo", raw, out, workers=1, progress=False)
+    targets = _lateral_predictions(raw, tmp_path / "p.parquet", (2.5, 20, 20, 20, 20, 20))
+    m = run_evaluate_predictions(out, tmp_path / "p.parquet", split="val", progress=False).metrics
+    assert m["n_scored"] == sum(t["valid"][-1] for t in targets) and m["k"] == 6
+    slow = 1.4 + (2.5 / 3 - 0.5) / 0.5 * 9.6
+    for k in ("k1", "k6"):
+        womd = m["challenge"][k]
+        for kind in ["all", *sorted({t["type"] for t in targets})]:
+            mine = [t for t in targets if kind in ("all", t["type"])]
+            at8 = [t for t in mine if t["valid"][79]]
+            r = womd[kind]
+            assert r["8s"]["n_MR"] == r["8s"]["n_FDE"] == len(at8) and r["3s"]["n_FDE"] == sum(t["valid"][29] for t in mine)
+            assert r["8s"]["MR"] == pytest.approx(np.mean([t["speed"] < slow for t in at8]))
+            assert r["3s"]["MR"] == r["5s"]["MR"] == 1.0
+            for sec in ("3s", "5s", "8s"):
+                assert r[sec]["minFDE"] == pytest.approx(2.5, abs=2e-3) and r[sec]["minADE"] == pytest.approx(2.5, abs=2e-3)
+    assert 0 < m["challenge"]["k6"]["all"]["8s"]["MR"] < 1  # the set holds slow and fast targets
+    assert "challenge" in m["baseline_cv"] and "k6" in m["baseline_knn"]["challenge"]
+    md = (out / "eval" / "predictions-p" / "metrics.md").read_text()
+    assert "Waymo Open Motion challenge metrics" in md and "| 6 | pedestrian |" in md
+
+
+@pytest.mark.slow
+def test_short_k6_training_and_predict_keyed_by_scenario_and_track(tmp_path) -> None:
+    """A one-epoch K = 6 run on generated scenes: its evaluation carries the challenge keys, and
+    ``predict`` on the raw shards writes one row per (scenario_id, track id of tracks_to_predict, mode,
+    step), which ``evaluate --predictions`` scores exactly as the run."""
+    import torch
+    from mftraj.config import ModelConfig, TrainConfig
+    from mftraj.flows.predict import run_predict
+    from mftraj.flows.run import evaluate_run
+    from mftraj.model.predictions import run_evaluate_predictions
+    from mftraj.model.train import run_train
+    from mftraj.pipeline.stages.preprocess import run_preprocess
+
+    torch.set_num_threads(1)
+    raw, out = tmp_path / "raw", tmp_path / "out"
+    _synth(raw, n=30)
+    run_preprocess("waymo", raw, out, workers=1, progress=False)
+    small = ModelConfig(d_behavior=16, d_position=16, vrnn_hidden=16, vrnn_latent=4, n_heads=2, lin_k=4, d_ff=32,
+                        gn_groups=4, n_modes=6)
+    run_train(out, small, TrainConfig(epochs=1, batch_size=16), run="k6", progress=False)
+    by_run = evaluate_run(out, "k6", split="val", progress=False, device="cpu").metrics
+    assert by_run["k"] == 6 and set(by_run["challenge"]) == {"k1", "k6"}
+    assert set(by_run["challenge"]["k6"]["all"]) == {"3s", "5s", "8s"}
+    run_predict(out / "runs" / "k6" / "best.pt", raw / "validation", tmp_path / "p.parquet", workers=1,
+                progress=False, device="cpu")
+    p = pl.read_parquet(tmp_path / "p.parquet")
+    want = {(w["id"], w["tracks"][i][1]) for f in (raw / "validation").iterdir() for r in _wire_records(f)
+            for w in [wire_scenario(r)] for i in w["predict"]}
+    assert set(p.select("scene", "agent").unique().rows()) == want
+    assert p.group_by("scene", "agent").len()["len"].unique().to_list() == [6 * 80]
+    by_file = run_evaluate_predictions(out, tmp_path / "p.parquet", split="val", progress=False).metrics
+    assert {k: v for k, v in by_file.items() if k != "model"} == {k: v for k, v in by_run.items() if k != "model"}
