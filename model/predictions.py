@@ -119,6 +119,10 @@ def _row_checks(df: pl.DataFrame, want: dict, tg: pl.DataFrame, target: str, F: 
         checks.append((col.is_null() | nan, lambda r, c=c: f"{c} is missing (null or NaN)"))
     for c in ("x", "y", "probability"):
         checks.append((~pl.col(c).is_finite(), lambda r, c=c: f"{c} is not finite ({r[c]})"))
+    for c in ("x", "y"):  # held at float32 as the truth is: a finite float64 beyond its range turns to inf there
+        checks.append((pl.col(c).cast(pl.Float32).is_infinite(),
+                       lambda r, c=c: f"{c} is {r[c]!r}, finite but not at float32, at which positions are held "
+                                      f"and scored (|{c}| must stay below {F32_MAX:.4g})"))
     checks.append(((pl.col("probability") < 0) | (pl.col("probability") > 1),
                    lambda r: f"probability {r['probability']} is not in [0, 1]"))
     checks.append((pl.col("agent").is_null(),
@@ -142,6 +146,10 @@ def _targets(reader: ShardReader) -> pl.DataFrame:
     ).select("scene", "agent", pl.col(target).alias("_target"), "f0", "f1")
 
 
+F32_MAX = float(np.finfo(np.float32).max)
+# the farthest a first predicted step may lie from the target's position at t: one step at MAX_SPEED_MS
+# plus FRAME_SLACK_M. A file in another frame (the target's own, most often) misses it by far more
+MAX_SPEED_MS, FRAME_SLACK_M = 70.0, 10.0
 CHUNK_ROWS = 1 << 16  # file rows read at once: ~3 MB of them, ~150 MB at most with their joins
 NONE = np.iinfo(np.int64).max  # "no row yet"
 
@@ -150,6 +158,30 @@ def _first_rows(keys: np.ndarray, rows: np.ndarray, into: np.ndarray) -> None:
     """``into[key]``: the lowest row of each key, given ``rows`` increasing (the file's order)."""
     u, i = np.unique(keys, return_index=True)
     into[u] = np.minimum(into[u], rows[i])
+
+
+def _check_frame(path: Path, reader: ShardReader, idx: np.ndarray, step1: np.ndarray, first: np.ndarray) -> None:
+    """Refuse a file whose first predicted steps ``step1`` [n, K, 2] do not lie near the targets'
+    positions at t (``first``: each sample's first row, for the message): its positions are not in the
+    scene's frame, which scores as errors of kilometres rather than as a mistake."""
+    origin = reader.origins(idx)
+    gap = np.linalg.norm(step1 - origin[:, None], axis=-1).min(1)  # the nearest of the sample's modes
+    bound = FRAME_SLACK_M + MAX_SPEED_MS / reader.rate_hz
+    far = gap > bound
+    if not far.any():
+        return
+    j = int(np.flatnonzero(far)[np.argmin(first[far])])
+    frame = "the city frame" if reader.dataset in ARGOVERSE else "the canonical road frame, in metres"
+    if np.linalg.norm(step1[j], axis=-1).min() <= bound:  # near (0, 0): relative to the target at t
+        cause = ("positions relative to the target (its own frame, origin at its position at t): add that "
+                 "position, and rotate back by its heading where that frame is rotated")
+    else:
+        cause = "positions in another frame or unit, or a t_frame that is not the time they predict from"
+    raise _fail(path, int(first[j]), f"the first predicted step of its sample lies {gap[j]:.0f} m from the target's "
+                                     f"position at t ({origin[j, 0]:.1f}, {origin[j, 1]:.1f}), farther than one step "
+                                     f"can reach ({bound:.0f} m), as in {int(far.sum())} of the {len(gap)} samples; "
+                                     f"positions must be in the scene's frame ({frame}, as mftraj predict writes "
+                                     f"them); the likely cause: {cause}")
 
 
 def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray, chunk_rows: int | None = None) -> FilePredictor:
@@ -244,6 +276,7 @@ def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray, chunk_row
     zero = prob.sum(1) <= 0
     if zero.any():
         raise _fail(path, int(first[zero].min()), "the probabilities of its sample's modes sum to 0")
+    _check_frame(path, reader, idx, xy[:, :k, 0], first)
     pos = np.full(reader.n_samples, -1, dtype=np.int64)
     pos[np.asarray(idx)] = np.arange(n)
     meta = json.loads(store.parquet_metadata(path).get(store.META_FIELD) or "{}")

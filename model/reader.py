@@ -391,6 +391,19 @@ class ShardReader:
             raise ConfigError(f"unknown split {split!r}; choose train, val or test")
         return np.flatnonzero(np.asarray(self.a["s_split"]) == SPLIT_CODES[split])
 
+    def origins(self, idx: np.ndarray) -> np.ndarray:
+        """[len(idx), 2] each sample's target position at t in the scene frame (its batch's ``origin``),
+        by index arithmetic alone: no batch is gathered."""
+        a = self.a
+        idx = np.asarray(idx, dtype=np.int64)
+        uid = np.asarray(a["s_uid"])[idx].astype(np.int64)
+        off = np.asarray(a["s_t"])[idx].astype(np.int64) - np.asarray(a["t_f0"])[uid]
+        d = np.asarray(a["t_dense"])[uid]
+        row = np.asarray(a["t_base"])[uid] + off
+        holes = d >= 0
+        row[holes] = np.asarray(a["dense"])[d[holes] + off[holes]]
+        return np.asarray(a["xy"])[row].astype(np.float64)
+
     def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """The padded arrays of samples ``idx`` (see the module docstring for the layout)."""
         a, H, F = self.a, self.protocol.history, self.protocol.future

@@ -211,6 +211,53 @@ def test_bad_value_is_named(folder, tmp_path, col, value, words):
     assert f"row {r}: {words}" in _broken(folder, tmp_path, _set(col, r, value))
 
 
+def test_a_position_finite_only_at_float64_is_named(folder, tmp_path):
+    """1e39 is finite as written and inf once held at float32 (as positions are scored): one line
+    naming the file and row, not a report of minADE = inf."""
+    r = _test_row(folder) + 7
+    msg = _broken(folder, tmp_path, _set("x", r, 1e39))
+    assert f"row {r}: x is 1e+39, finite but not at float32" in msg
+    edge = _broken(folder, tmp_path, _set("y", r, -3.5e38))
+    assert f"row {r}: y is -3.5e+38, finite but not at float32" in edge
+
+
+def _relative(folder):
+    """The file's positions in each target's own frame: minus its position at t (NGSIM's is not rotated)."""
+    _, out, _ = folder
+    reader = ShardReader(out)
+    o = reader.origins(np.arange(reader.n_samples))
+    s = reader.chunk_tables("samples", ["scene", "agent", "frame"]).rename({"frame": "t_frame"}).with_columns(
+        ox=o[:, 0], oy=o[:, 1])
+
+    def change(t):
+        t = t.join(s, on=["scene", "agent", "t_frame"], how="left", maintain_order="left")
+        return t.with_columns(x=pl.col("x") - pl.col("ox"), y=pl.col("y") - pl.col("oy")).drop("ox", "oy")
+    return change
+
+
+def test_positions_not_in_the_scene_frame_are_named(folder, tmp_path):
+    """The target's own frame (a common mistake) scores as errors of hundreds of metres; refused in
+    one line naming the file, the first sample's row, the distance and the likely cause; in feet,
+    another cause. The predictions of an untrained model (first steps up to ~7 m off) pass."""
+    r = _test_row(folder)
+    msg = _broken(folder, tmp_path, _relative(folder))
+    assert f"row {r}: the first predicted step of its sample lies" in msg
+    assert "positions must be in the scene's frame (the canonical road frame, in metres" in msg
+    assert "the likely cause: positions relative to the target (its own frame" in msg
+    far = _broken(folder, tmp_path, lambda t: t.with_columns(x=pl.col("x") * 3.28084, y=pl.col("y") * 3.28084))
+    assert "the first predicted step" in far and "in another frame or unit" in far  # feet: not near (0, 0) either
+    _, out, pred = folder
+    reader = ShardReader(out)
+    read_predictions(pred, reader, reader.indices("test"))  # the folder's own predictions pass
+
+
+def test_origins_are_the_batches_origins(folder):
+    _, out, _ = folder
+    reader = ShardReader(out)
+    idx = np.arange(reader.n_samples)
+    np.testing.assert_array_equal(reader.origins(idx), reader.batch(idx)["origin"])
+
+
 def test_probabilities_summing_to_zero_are_refused(folder, tmp_path):
     r = _test_row(folder)
     first = pl.read_parquet(folder[2]).row(r, named=True)
