@@ -103,7 +103,7 @@ _CLICK_ERROR = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "Clic
 
 
 def _friendly(fn):
-    """Bad input or options (:class:`~mftraj.config.UserError`, a missing file or folder) become one
+    """Bad input or options (:class:`~mftraj.config.UserError`, a missing file or folder among them) become one
     line ``error: ...`` and exit status 2; anything else is a bug: its traceback, a line asking to
     report it, and exit status 1. With ``--debug`` (or ``MFTRAJ_DEBUG=1``) every error shows its
     traceback. A bug reads differently from bad input, so an internal shape error is never
@@ -116,7 +116,7 @@ def _friendly(fn):
             return fn(*args, **kwargs)
         except (typer.Exit, typer.Abort, _CLICK_ERROR):
             raise
-        except (UserError, FileNotFoundError, NotADirectoryError) as e:
+        except UserError as e:  # every path the user names is checked where it is read (InputError)
             if _debug():
                 traceback.print_exc()
             typer.echo(f"error: {e}", err=True)
@@ -488,9 +488,9 @@ def synth(
 
 def _scores_table(metrics: dict) -> str:
     rows = [("MFTraj", metrics), ("linear", metrics["baseline_linear"]), ("constant velocity", metrics["baseline_cv"])]
-    lines = ["predictor            minADE (m)  minFDE (m)  MR (%)  samples"]
-    lines += [f"{n:<20} {m['minADE']:>10.2f}  {m['minFDE']:>10.2f}  {100 * m['MR']:>6.1f}  {m['n_samples']:>7}"
-              for n, m in rows]
+    lines = ["predictor            minADE (m)  minFDE (m)  MR (%)  samples  scored"]
+    lines += [f"{n:<20} {m['minADE']:>10.2f}  {m['minFDE']:>10.2f}  {100 * m['MR']:>6.1f}  {m['n_samples']:>7}  "
+              f"{m['n_scored']:>6}" for n, m in rows]
     return "\n".join(lines)
 
 

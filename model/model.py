@@ -50,10 +50,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import ABLATIONS, ModelConfig  # noqa: F401  (re-exported: the network and its config)
+from ..pipeline.schema import InputError
 
 
 ENCODER_CHUNK = 512  # agents per block of the recurrent encoders: their temporaries stay a few MB
 MIN_SCALE = 0.01  # m, the floor of a mode's Laplace scale (score_target "mixture"): a finite likelihood
+
+
+class WindowMismatch(InputError):
+    """A batch whose history length is not the one the model was built for: data preprocessed with
+    other windows than its run's (the user's input, not a bug)."""
 
 
 class Visible:
@@ -440,7 +446,9 @@ class MFTraj(nn.Module):
         pred = self.decoder(ctx)  # [B, K, F, 2]
         if self.residual is not None:
             if steps != self.cfg.history_steps:
-                raise ValueError(f"model: built for {self.cfg.history_steps} history steps, batch has {steps}")
+                raise WindowMismatch(f"model: built for {self.cfg.history_steps} history steps, the batch has {steps}: "
+                                     "its data was preprocessed with other windows (--history-s) than the model's; "
+                                     "preprocess it with the options of the model's run")
             own = torch.cat([hist[:, 0].reshape(b, -1), m[:, 0].float()], -1)  # [B, 3H]
             pred = pred + self.residual(own).view_as(pred)
         if self.score is None:

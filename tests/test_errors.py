@@ -54,6 +54,31 @@ def test_input_and_option_errors_stay_one_line(monkeypatch, tmp_path, exc):
     assert r.exit_code == 2 and r.output.strip().splitlines() == [f"error: {exc}"], r.output
 
 
+def test_an_internal_missing_file_is_a_bug(monkeypatch, tmp_path):
+    """A FileNotFoundError raised inside mftraj (a cache array it wrote itself, say) is not the
+    user's: the paths a user names are checked where they are read, as InputError."""
+    def broken(out_dir):
+        raise FileNotFoundError(2, "No such file or directory", str(tmp_path / "reader" / "0a1b" / "s_nb.npy"))
+
+    monkeypatch.setattr(manifest, "verify", broken)
+    r = CliRunner().invoke(app, ["verify", str(tmp_path)])
+    assert r.exit_code == 1 and "Traceback" in r.output, r.output
+    assert r.output.strip().splitlines()[-1].startswith("internal error (FileNotFoundError): this is a bug")
+
+
+@pytest.mark.parametrize("args, words", [
+    (["preprocess", "ngsim", "{x}", "{x}-out"], "{x}: raw folder does not exist"),
+    (["evaluate", "{x}"], "{x}/manifest.json: no complete manifest"),
+    (["predict", "{x}/best.pt", "{x}", "-o", "{x}/p.parquet"], "{x}/best.pt: no such checkpoint file"),
+    (["train", "{x}", "--config", "{x}.json"], "{x}.json: no such config file"),
+])
+def test_a_missing_path_the_user_names_is_still_one_line(tmp_path, args, words):
+    x = str(tmp_path / "nowhere")
+    r = CliRunner().invoke(app, [a.format(x=x) for a in args])
+    assert r.exit_code == 2 and r.output.strip().splitlines() == [r.output.strip()], r.output
+    assert r.output.startswith(f"error: {words.format(x=x)}"), r.output
+
+
 def test_a_real_bad_folder_is_one_line(tmp_path):
     r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "nowhere")])
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1 and r.output.startswith("error: "), r.output

@@ -20,8 +20,10 @@ from mftraj.model.model import (
     ResidualDecoder,
     Visible,
     MIN_SCALE,
+    WindowMismatch,
     param_counts,
 )
+from mftraj.pipeline.schema import InputError
 
 H, FUT, X = 20, 30, 18
 
@@ -721,8 +723,11 @@ def test_linear_residual_is_a_linear_map_of_the_target_history():
         own = torch.cat([hist[:, 0].reshape(2, -1), torch.as_tensor(batch["mask"])[:, 0].float()], -1)
         want = off(batch)["pred"] + model.residual(own).view(2, 1, -1, 2)
         torch.testing.assert_close(model(batch)["pred"], want, rtol=0, atol=1e-5)
-    with pytest.raises(ValueError, match="history steps"):
+    # another history length is the user's data (preprocessed with other windows), not a bug: typed as input
+    with pytest.raises(WindowMismatch, match=r"^model: built for 20 history steps, the batch has 19: its data was "
+                                             r"preprocessed with other windows \(--history-s\)"):
         model({k: v[:, :, 1:] if k in ("hist", "disp", "rel", "feat", "mask") else v for k, v in batch.items()})
+    assert issubclass(WindowMismatch, InputError)
 
 
 def _dense_gcn(layer: AdaptiveGCNLayer, z: torch.Tensor, pos: torch.Tensor, am: torch.Tensor) -> torch.Tensor:
