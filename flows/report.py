@@ -57,7 +57,7 @@ def _evaluations(folder: Path) -> list[dict]:
         if not scored:
             scored = {k: v for k, v in m.items() if isinstance(v, dict) and k.startswith("baseline_")}
         out.append({"name": path.parent.name, "split": m.get("split"),
-                    "scores": {k: {n: v.get(n) for n in ("k", "minFDE_k1", "minFDE_k6", "brier_minFDE_k6")}
+                    "scores": {k: {n: v.get(n) for n in ("k", "minFDE_k1", "minFDE_k6", "brier_minFDE_k6", "n_scored")}
                                for k, v in scored.items()}})
     return out
 
@@ -122,12 +122,12 @@ def format_info(info: dict) -> str:
         lines += ["", "runs: none (mftraj train OUT_DIR)"]
     if info["evaluations"]:
         lines += ["", "evaluation                     split  predictor                          K  minFDE K=1  "
-                  "minFDE K=6  brier-minFDE K=6"]
+                  "minFDE K=6  brier-minFDE K=6  scored"]
         for e in info["evaluations"]:
             for name, s in e["scores"].items():
                 lines.append(f"{e['name']:<30} {e['split'] or '-':<6} {name:<34} {_num(s['k'], 'd'):>2}  "
                              f"{_num(s['minFDE_k1'], '.3f'):>10}  {_num(s['minFDE_k6'], '.3f'):>10}  "
-                             f"{_num(s['brier_minFDE_k6'], '.3f'):>16}")
+                             f"{_num(s['brier_minFDE_k6'], '.3f'):>16}  {_num(s['n_scored'], 'd'):>6}")
     return "\n".join(lines)
 
 

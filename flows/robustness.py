@@ -82,7 +82,8 @@ def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8
                   progress=progress)
         rows.append({"drop": k, "folder": str(folder.relative_to(out_dir)) if folder != out_dir else ".",
                      **{f"{p}_{m}": s[p][m] for p in s for m in METRICS},
-                     **{f"{p}_rmse": s[p]["rmse"] for p in s}, "n_samples": s["model"]["n_samples"]})
+                     **{f"{p}_rmse": s[p]["rmse"] for p in s}, "n_samples": s["model"]["n_samples"],
+                     "n_scored": s["model"]["n_scored"]})
     result = {"dataset": base.dataset, "split": split, "run": run, "checkpoint": checkpoint, "pattern": pattern,
               "seed": seed, "train_per_level": train_per_level, "history": base.protocol.history, "rows": rows}
     folder = out_dir / "robustness" / f"{run}-{pattern}-seed{seed}{'-per-level' if train_per_level else ''}"
@@ -99,12 +100,12 @@ def markdown(result: dict) -> str:
     lines = [f"{result['dataset']}, {result['split']} split, run {result['run']} ({result['checkpoint']}), "
              f"{result['pattern']} drops of {result['history']} observed steps, seed {result['seed']}"
              + (", one model per level" if result["train_per_level"] else ""), "",
-             "| dropped | " + " | ".join(head) + " | samples |", "|---" * (len(head) + 2) + "|"]
+             "| dropped | " + " | ".join(head) + " | samples | scored |", "|---" * (len(head) + 3) + "|"]
     for r in result["rows"]:
         cells = []
         for p in preds:
             cells += [f"{r[f'{p}_minADE']:.2f}", f"{r[f'{p}_minFDE']:.2f}", f"{100 * r[f'{p}_MR']:.1f}"]
-        lines.append(f"| {r['drop']} | " + " | ".join(cells) + f" | {r['n_samples']} |")
+        lines.append(f"| {r['drop']} | " + " | ".join(cells) + f" | {r['n_samples']} | {r.get('n_scored', '-')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -145,7 +145,7 @@ def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...
 
         rows.append({"variant": v, "run": f"ablation-{v}", "epochs": len(trained.epochs),
                      "parameters": param_counts(MFTraj(cfg))["total"],
-                     **{k: m[k] for k in ("minADE", "minFDE", "MR")}, "rmse": m["rmse"],
+                     **{k: m[k] for k in ("minADE", "minFDE", "MR", "n_samples", "n_scored")}, "rmse": m["rmse"],
                      "linear_minFDE": m["baseline_linear"]["minFDE"], "cv_minFDE": m["baseline_cv"]["minFDE"]})
     result = {"split": m["split"], "dataset": m["dataset"], "checkpoint": checkpoint,
               "train_config": dataclasses.asdict(train_cfg), "rows": rows}
@@ -164,10 +164,12 @@ def ablation_markdown(result: dict) -> str:
     lines = [f"{result['dataset']}, {result['split']} split, {result['checkpoint']} checkpoints; every model: "
              f"seed {t['seed']}, {t['epochs']} epochs" + (f" or {t['max_minutes']} min" if t["max_minutes"] else "")
              + f", batch {t['batch_size']}, lr {t['lr']} -> {t['lr_final']}", "",
-             "| model | variant | parameters | epochs | minADE (m) | minFDE (m) | MR (%) |", "|---" * 7 + "|"]
+             "| model | variant | parameters | epochs | minADE (m) | minFDE (m) | MR (%) | samples | scored |",
+             "|---" * 9 + "|"]
     for r in result["rows"]:
         lines.append(f"| {r['variant']} | {ABLATION_NAMES[r['variant']]} | {r['parameters']:,} | {r['epochs']} | "
-                     f"{r['minADE']:.2f} | {r['minFDE']:.2f} | {100 * r['MR']:.1f} |")
+                     f"{r['minADE']:.2f} | {r['minFDE']:.2f} | {100 * r['MR']:.1f} | {r.get('n_samples', '-')} | "
+                     f"{r.get('n_scored', '-')} |")
     r0 = result["rows"][0]
     lines += ["", f"Same samples: constant velocity minFDE {r0['cv_minFDE']:.2f} m, linear {r0['linear_minFDE']:.2f} m."]
     return "\n".join(lines) + "\n"

@@ -276,13 +276,15 @@ class Scores:
 
 def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilities: str = "given") -> str:
     """One row per predictor: RMSE at each second, minADE, minFDE, MR (the most probable trajectory),
-    samples; when a predictor gives several trajectories, also K and the best of the 6 most
-    probable: minFDE, MR, brier-minFDE, the top-1 hit rate and the probabilities' expected calibration
+    samples and how many of them were scored (an observed last future step); when a predictor gives
+    several trajectories, also K and the best of the 6 most probable: minFDE, MR, brier-minFDE, the top-1 hit rate and the probabilities' expected calibration
     error. Then each model's paired edges."""
     secs = max(len(s["rmse"]) for s in scores.values())
     multi = any(s["k"] > 1 for s in scores.values())
     extra = ["K", "minFDE K=6 (m)", "MR K=6 (%)", "brier-minFDE K=6 (m)", "top-1 hit K=6 (%)", "ECE K=6"] if multi else []
-    head = [f"RMSE {k + 1}s (m)" for k in range(secs)] + ["minADE (m)", "minFDE (m)", "MR (%)"] + extra + ["samples"]
+    # scored: the samples with an observed last future step, over which minADE / minFDE / MR are taken
+    head = [f"RMSE {k + 1}s (m)" for k in range(secs)] + ["minADE (m)", "minFDE (m)", "MR (%)"] + extra + ["samples",
+                                                                                                           "scored"]
     lines = [f"{dataset}, {split} split", "", "| predictor | " + " | ".join(head) + " |",
              "|---" * (len(head) + 1) + "|"]
     for name, s in scores.items():
@@ -291,7 +293,7 @@ def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilit
             cells += [str(s["k"])] + ([f"{s['minFDE_k6']:.2f}", f"{100 * s['MR_k6']:.1f}", f"{s['brier_minFDE_k6']:.2f}",
                                        f"{100 * s['top1_hit_k6']:.1f}", f"{s['ece_k6']:.3f}"]
                                       if "minFDE_k6" in s else ["-"] * 5)
-        lines.append(f"| {name} | " + " | ".join(cells + [str(s["n_samples"])]) + " |")
+        lines.append(f"| {name} | " + " | ".join(cells + [str(s["n_samples"]), str(s["n_scored"])]) + " |")
     for name, s in scores.items():
         if 1 < s["k"] < LEADERBOARD_K:  # its best of k is not a best of six: its own line, named by its k
             k = s["k"]

@@ -225,3 +225,28 @@ def test_extra_columns_are_ignored_and_named_once(tmp_path):
     with pytest.raises(InputError, match=r"missing columns \['CITY_NAME'\]; extra columns \['Z'\]"):
         run_preprocess("argoverse1", bad, tmp_path / "bad-out", AV1_ORDERED, workers=1, progress=False)
 
+
+
+# ------------------------------------------------------------------------------ nothing to score
+
+
+def test_a_val_scenario_without_a_future_is_said_and_the_table_counts_the_scored(tmp_path, caplog):
+    """A test-layout scenario (50 steps, no future) in val/ becomes a sample with nothing to score:
+    preprocessing names it in one line, and the report's table says samples 3, scored 2 (its MR
+    is over 2), where it said only "samples 3"."""
+    from mftraj.model.evaluate import run_evaluate
+
+    files = _av2(tmp_path / "raw", n=3)
+    _edit(files[0], keep=lambda t: _steps(t) < 50)  # the focal track's (and every track's) future cut off
+    sid = files[0].parent.name
+    with caplog.at_level("WARNING", logger="mftraj.pipeline.stages.preprocess"):
+        res = run_preprocess("argoverse2", tmp_path / "raw", tmp_path / "out", workers=1, progress=False)
+    assert res.no_future == (sid,)
+    said = [r.getMessage() for r in caplog.records if "no future to score" in r.getMessage()]
+    assert said == [f"1 scenarios of the train/val splits have no future to score (a test-layout file, only the "
+                    f"observed steps, outside a test/ folder?): {sid}"]
+    m = run_evaluate(tmp_path / "out", split="val", baselines=("cv",), progress=False).metrics
+    assert (m["baseline_cv"]["n_samples"], m["baseline_cv"]["n_scored"]) == (3, 2)
+    md = (tmp_path / "out" / "eval" / "baselines" / "metrics.md").read_text()
+    assert "| samples | scored |" in md and next(x for x in md.splitlines() if x.startswith("| baseline_cv |")).endswith(
+        "| 3 | 2 |")

@@ -77,6 +77,7 @@ class PreprocessResult:
     chunks: tuple[ChunkRecord, ...]  # this shard's chunks
     computed: dict[str, int]  # stage -> chunks computed now (the others were reused)
     placement: dict[str, dict] = field(default_factory=dict)  # --executor ray: chunk -> where its task ran
+    no_future: tuple[str, ...] = ()  # scenarios of train or val whose target has no future step to score
 
     @property
     def rows(self) -> int:
@@ -400,7 +401,27 @@ def run_preprocess(
     computed = {st: sum(st in ran for _, ran in records) for st in STAGES}
     part = _shard_manifest(dataset, raw_dir, out_dir, cfg, chunks, fingerprints, [r for r, _ in records])
     manifest_path = write_shard_manifest(out_dir, part, shard)
-    return PreprocessResult(manifest_path, part.chunks, computed, placement)
+    no_future = _without_future(out_dir, part.chunks) if DATASET_REGISTRY[dataset].scenario else ()
+    return PreprocessResult(manifest_path, part.chunks, computed, placement, no_future)
+
+
+NAMED = 10  # scenarios named in the line on those without a future (then a count)
+
+
+def _without_future(out_dir: Path, chunks: tuple[ChunkRecord, ...]) -> tuple[str, ...]:
+    """The train and val scenarios whose target has no observed future step (a test-layout file,
+    Argoverse 2's 50 steps, in a train/ or val/ folder), said in one line: their samples count in a
+    report's samples but not in its scored ones. Read from the samples tables (three columns), so
+    a cached folder says it too."""
+    names = pl.concat([pl.read_parquet(c.path(out_dir, "samples"), columns=["scene", "split", "n_future"])
+                       for c in chunks] or [pl.DataFrame(schema={"scene": pl.String, "split": pl.String,
+                                                                 "n_future": pl.Int32})])
+    names = names.filter((pl.col("split") != "test") & (pl.col("n_future") == 0))["scene"].unique(maintain_order=True)
+    if len(names):
+        shown = ", ".join(names[:NAMED].to_list()) + (f" and {len(names) - NAMED} more" if len(names) > NAMED else "")
+        log.warning("%d scenarios of the train/val splits have no future to score (a test-layout file, only "
+                    "the observed steps, outside a test/ folder?): %s", len(names), shown)
+    return tuple(names.to_list())
 
 
 def _prepare_out_dir(out_dir: Path) -> None:
