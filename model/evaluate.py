@@ -110,7 +110,7 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
     F = reader.protocol.future
     # Waymo Open Motion: also the challenge's metrics, which need the targets' headings and speeds
     # from the tracks (a derived missing-frame set keeps only its windows' history there)
-    spec = DATASET_REGISTRY.get(reader.dataset)
+    spec = DATASET_REGISTRY.get(getattr(reader, "dataset", None))  # a reader-like object may name none
     challenge = bool(spec and spec.challenge_metrics) and not getattr(reader, "derived", True) and F >= 80
     wsums: dict[str, WaymoMetricSums] = {}
     ctx = target_states(reader.out_dir, reader.manifest.chunks, idx, F) if challenge else {}
