@@ -161,10 +161,11 @@ def test_skip_bad_records_every_skipped_scenario(tmp_path, chunk_scenes):
         assert str(tmp_path) not in rec["reason"]  # relative to the raw folder, as the manifest's paths are
     r = ShardReader(out)
     assert r.n_samples == 3 and set(r.chunk_tables("samples")["scene"]) == {f.parent.name for f in files} - set(bad)
-    for cmd in ("verify", "info"):
+    said = {"verify": f"{out}: 3 scenes skipped as unusable (--skip-bad):", "info": "skipped scenes (3, --skip-bad):"}
+    for cmd, line in said.items():  # each command's own line, not either one
         res = runner.invoke(app, [cmd, str(out)])
         assert res.exit_code == 0, res.output
-        assert "3 scenes skipped" in res.output or "skipped scenes (3" in res.output, res.output
+        assert line in res.output.splitlines(), res.output
         for name, why in bad.items():
             assert any(name in line and why in line for line in res.output.splitlines()), (cmd, name)
     # a rerun reuses every chunk and records the same skips (the reasons live in the parse files)

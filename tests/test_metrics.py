@@ -6,6 +6,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from mftraj.config import ConfigError
 from mftraj.model.baselines import NearestFutures, history_descriptor
 from mftraj.model.evaluate import score
 from mftraj.model.metrics import (
@@ -272,5 +273,5 @@ def test_brier_reading_changes_brier_and_calibration_only():
     assert given["brier_minFDE_k3"] == pytest.approx(0.25) and brier["brier_minFDE_k3"] == pytest.approx(0.16)
     same = {k for k in given if not k.startswith(("brier_", "ece_", "per_sample"))}
     assert {k: given[k] for k in same} == {k: brier[k] for k in same} and given["minFDE"] == 0.0
-    with pytest.raises(Exception, match="probabilities must be one of given, brier"):
+    with pytest.raises(ConfigError, match=r"^probabilities must be one of given, brier, got 'sharp'$"):
         score(reader, np.arange(1), {"m": predict}, probabilities="sharp")
