@@ -14,6 +14,12 @@ how to record the new version's hash (``MFTRAJ_RECORD_STAGE_HASHES=1``, which on
 entries for versions the table lacks: an entry once recorded is never overwritten, so the only way
 past a changed output is a new version).
 
+The inputs must reach the code a version changes, or the table records one hash for two versions
+and would not catch the change (``SHORT``: Argoverse at a shorter history, where samples version 2
+moved t). The hashes are float bits of numpy, scipy, polars, pyarrow and numba: the table names the
+versions that recorded them (``_recorded_with``), constraints.txt pins the same ones for CI, and a
+failure under other versions says so.
+
 Merging shards is guarded too: the stage versions are part of the plan, and shards written with
 other stage versions refuse to merge, with one line.
 """
@@ -51,6 +57,23 @@ WHERE = {"parse": "STAGE_VERSION['parse'] in pipeline/stages/preprocess.py",
          "missing": "MISSING_VERSION in pipeline/stages/make_missing.py",
          "reader": "READER_VERSION in model/reader.py"}
 ORDER = ("parse", "tracks", "features", "samples")
+# the packages whose versions can change an output's bits; the table names the versions that recorded
+# it ("_recorded_with", per platform), and constraints.txt pins the same ones for CI
+BYTES_FROM = ("numpy", "scipy", "polars", "pyarrow", "numba", "llvmlite")
+RECORDED_WITH = "_recorded_with"
+CONSTRAINTS = Path(__file__).parents[1] / "constraints.txt"
+
+
+def installed() -> dict[str, str]:
+    from importlib.metadata import version
+
+    return {p: version(p) for p in BYTES_FROM}
+
+
+def pinned() -> dict[str, str]:
+    """constraints.txt's ``name==version`` lines."""
+    lines = (x.split("#")[0].strip() for x in CONSTRAINTS.read_text().splitlines())
+    return dict(x.split("==", 1) for x in lines if "==" in x)
 
 
 def versions() -> dict[str, int]:
@@ -118,18 +141,31 @@ INPUTS = {"ngsim": (_ngsim, PreprocessConfig(samples=SamplesConfig(stride=5))),
           "highd": (_highd, PreprocessConfig(samples=SamplesConfig(stride=5))),
           "argoverse1": (_argoverse1, PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(2, 1)))),
           "argoverse2": (_argoverse2, PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(2, 1))))}
+# Inputs that reach the code a samples version changed. Version 2 made Argoverse's t the dataset's
+# step (19, 49) where version 1 derived it as the first frame + history - 1: at the default windows
+# the two agree, so the inputs above record one hash for both versions and would not have caught the
+# change. A shorter history (and moving training targets, whose windows end at that t) does.
+SHORT = {"argoverse1": 1.0, "argoverse2": 2.0}  # s of history: 10 and 20 steps, t still at step 19 / 49
+INPUTS |= {f"{ds} history_s={h:g} moving": (INPUTS[ds][0], PreprocessConfig(samples=SamplesConfig(
+    split="ordered", split_counts=(2, 1), history_s=h, train_targets="moving"))) for ds, h in SHORT.items()}
 
 
 @pytest.fixture(scope="module")
 def outputs(tmp_path_factory) -> dict[str, dict[str, str]]:
     """dataset -> stage -> digest of its outputs on the dataset's tiny input."""
     got: dict[str, dict[str, str]] = {}
-    for dataset, (write, cfg) in INPUTS.items():
+    for label, (write, cfg) in INPUTS.items():
+        dataset = label.split()[0]
         raw, out = tmp_path_factory.mktemp(f"{dataset}-raw"), tmp_path_factory.mktemp(f"{dataset}-out")
         write(raw)
         res = run_preprocess(dataset, raw, out, cfg, workers=1, progress=False)
         assert all(sum(c.samples.values()) > 0 for c in res.chunks), f"{dataset}: the tiny input has no samples"
-        got[dataset] = {st: folder_digest([c.path(out, st) for c in res.chunks]) for st in ORDER}
+        if label in (f"{ds} history_s={h:g} moving" for ds, h in SHORT.items()):  # why this input: see SHORT
+            first = min(pl.read_parquet(c.path(out, "tracks"), columns=["frame"])["frame"].min() for c in res.chunks)
+            history = int(round(cfg.samples.history_s * manifest.read_manifest(out).rate_hz))
+            t = pl.concat([pl.read_parquet(c.path(out, "samples"), columns=["frame"]) for c in res.chunks])["frame"]
+            assert first + history - 1 not in set(t.to_list()), f"{label}: version 1's t would equal version 2's"
+        got[label] = {st: folder_digest([c.path(out, st) for c in res.chunks]) for st in ORDER}
         if dataset == "ngsim":  # the derived stages, on one dataset: they read only the stages above
             miss = run_make_missing(out, MissingConfig(drop=3, splits=("train", "val", "test")), progress=False)
             got[dataset]["missing"] = folder_digest([c.path(miss.folder, st) for c in miss.manifest.chunks
@@ -143,13 +179,21 @@ def outputs(tmp_path_factory) -> dict[str, dict[str, str]]:
 def test_stage_outputs_match_their_versions(outputs):
     table = json.loads(TABLE.read_text()) if TABLE.exists() else {}
     mine = table.setdefault(PLATFORM, {})
+    recorded_with = mine.setdefault(RECORDED_WITH, installed())
+    now = installed()
+    versions_note = ("" if now == recorded_with else
+                     f" The table was recorded with {recorded_with}, this run has {now}: install the tested set "
+                     "(pip install -c constraints.txt -e \".[test]\") before reading a difference as the code's.")
     problems, added = [], []
     for dataset, stages in outputs.items():
         for stage, digest in stages.items():
             key = version_key(stage)
             recorded = mine.setdefault(dataset, {}).setdefault(stage, {})
             if key not in recorded:
-                if os.environ.get(RECORD) == "1":
+                if os.environ.get(RECORD) == "1" and now != recorded_with:
+                    problems.append(f"{stage} of {dataset}: not recorded: this run's {now} are not the versions "
+                                    f"the table was recorded with ({recorded_with})")
+                elif os.environ.get(RECORD) == "1":
                     recorded[key] = digest
                     added.append(f"{dataset} {stage} {key}")
                 else:
@@ -161,13 +205,35 @@ def test_stage_outputs_match_their_versions(outputs):
                     f"{recorded[key][:16]}...) but its version did not. If the change is intended, bump "
                     f"{WHERE[stage]} (users' caches then recompute this stage and the ones after it) and record "
                     f"the new version's hash with {RECORD}=1 python -m pytest tests/test_stage_versions.py -n 0; "
-                    "if it is not, this is a regression")
+                    "if it is not, this is a regression." + versions_note)
     if added:
         TABLE.parent.mkdir(exist_ok=True)
         store.atomic_write_json(TABLE, table)
     assert not problems, ("stage outputs differ from tests/data/stage_hashes.json; for each dataset the first stage "
                           "listed is where the change starts (the stages after it read its output):\n"
                           + "\n".join(problems))
+
+
+def test_the_table_names_the_versions_that_recorded_it():
+    """The golden hashes are float bits of numpy, scipy, polars, pyarrow and numba (llvmlite): the
+    table says which versions recorded them, and constraints.txt pins those same versions, so CI
+    installs the set the hashes hold for (a new release cannot turn it red, or change a number in
+    silence, without a change here)."""
+    recorded = json.loads(TABLE.read_text())[PLATFORM][RECORDED_WITH]
+    pins = pinned()
+    assert set(recorded) == set(BYTES_FROM)
+    assert {p: pins.get(p) for p in BYTES_FROM} == recorded, "constraints.txt and the table's versions differ"
+
+
+def test_constraints_pin_every_direct_dependency():
+    """Every dependency of pyproject.toml, its extras included, is pinned in constraints.txt."""
+    import re
+    import tomllib
+
+    project = tomllib.loads((CONSTRAINTS.parent / "pyproject.toml").read_text())["project"]
+    deps = project["dependencies"] + [d for extra in project["optional-dependencies"].values() for d in extra]
+    names = {re.split(r"[<>=!~\[; ]", d, maxsplit=1)[0].lower() for d in deps}
+    assert names - {n.lower() for n in pinned()} == set()
 
 
 def test_the_digest_sees_values_not_encoding(tmp_path):
