@@ -265,7 +265,8 @@ USE_OPTIONS = config_options(UseConfig)
 DEVICE_OPTION = config_options(UseConfig, only={"device"})
 
 # shared by the commands that have them: I/O plumbing, one definition each
-Dataset = Annotated[str, typer.Argument(help="ngsim, highd, argoverse1 (alias argoverse), argoverse2 (alias av2) or waymo (alias womd)")]
+Dataset = Annotated[str, typer.Argument(help="ngsim, highd, argoverse1 (alias argoverse), argoverse2 (alias av2), waymo "
+                                                "(alias womd), interaction, ind, round, exid or unid (docs/datasets.md)")]
 RawDir = Annotated[Path, typer.Argument(help="folder of raw files")]
 NewOutDir = Annotated[Path, typer.Argument(help="output folder (created; reused as a cache)")]
 OutDir = Annotated[Path, typer.Argument(help="a preprocessed folder")]

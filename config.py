@@ -32,6 +32,17 @@ class Scenario:
 
 
 @dataclass(frozen=True)
+class Recordings:
+    """A drone recording family's protocol defaults (inD, rounD, exiD, uniD): samples at every frame
+    as on highways, but split by whole recordings and with neighbours by radius (no lanes)."""
+
+    history_s: float  # default history, on top of t (as highway data: 3 s = 16 steps at 5 Hz)
+    future_s: float  # default future
+    split: str = "recording"
+    neighbours: str = "radius"
+
+
+@dataclass(frozen=True)
 class DatasetSpec:
     """One entry of :data:`DATASET_REGISTRY`: what the stages must agree on about a dataset.
 
@@ -52,6 +63,7 @@ class DatasetSpec:
     challenge_metrics: bool = False
     # predictions files name a target by ``agent``: the dataset's own (integer) track ids are the agents
     agent_ids: bool = False
+    recordings: Recordings | None = None  # drone recordings: split by recording (docs/datasets.md)
 
 
 # The one dataset registry. Append only: the order seeds synth's generators (writers.recording_rng).
@@ -65,6 +77,13 @@ DATASET_REGISTRY: dict[str, DatasetSpec] = {
     # Waymo Open Motion: 11 observed (t = step 10) + 80 predicted steps; targets = tracks_to_predict
     "waymo": DatasetSpec(aliases=("womd",), chunk_scenes=512, scenario=Scenario(1.1, 8.0, "target", 10, 91),
                          chunk_by_file=True, challenge_metrics=True, agent_ids=True),
+    # INTERACTION's prediction challenge: cases of 10 observed + 30 predicted steps at 10 Hz
+    "interaction": DatasetSpec(chunk_scenes=256, scenario=Scenario(1.0, 3.0, "agent", 9, 40)),
+    # the levelXdata drone family: highD's triplets, 25 Hz, read at 5 Hz as highD
+    "ind": DatasetSpec(recordings=Recordings(2.0, 5.0)),
+    "round": DatasetSpec(aliases=("roundd",), recordings=Recordings(2.0, 5.0)),
+    "exid": DatasetSpec(recordings=Recordings(2.0, 5.0)),
+    "unid": DatasetSpec(recordings=Recordings(2.0, 5.0)),
 }
 DATASETS = tuple(DATASET_REGISTRY)
 _ALIASES = {a: name for name, spec in DATASET_REGISTRY.items() for a in spec.aliases}
@@ -227,7 +246,7 @@ class FeaturesConfig:
         check_fields(self)
 
 
-SPLITS = ("vehicle-id", "stdan", "folder", "ordered", "kfold")
+SPLITS = ("vehicle-id", "stdan", "folder", "ordered", "kfold", "recording")
 WINDOWS = ("protocol", "paper")
 PAPER_WINDOWS_S = (2.0, 4.0)  # the paper's text for highway data: 2 s observed, 4 s predicted
 
@@ -253,8 +272,10 @@ class SamplesConfig:
     future_s: float | None = option(None, "predicted window (default: by --windows)", unit="s", gt=0)
     full_future: bool = option(False, "highway: keep only samples whose whole future is observed")
     split: Literal[SPLITS] | None = option(None, "vehicle-id (CS-LSTM) or stdan (rows, 70/10/20) for highway; "
-                                                 "folder, ordered or kfold for Argoverse")
-    split_fractions: tuple[float, float] = option((0.7, 0.8), "vehicle-id / stdan: TRAIN,VAL cut points")
+                                                 "folder, ordered or kfold for Argoverse and INTERACTION; "
+                                                 "recording (whole recordings, the drone datasets' default) for "
+                                                 "highway or drone recordings")
+    split_fractions: tuple[float, float] = option((0.7, 0.8), "vehicle-id / stdan / recording: TRAIN,VAL cut points")
     split_counts: tuple[int, int] = option((1000, 200), "--split ordered: N_TRAIN,N_VAL scenes in sorted order")
     folds: int = option(5, "--split kfold: folds of the folder's scenes, by a hash of each scene's name", ge=2,
                         key_if_set=True)

@@ -68,6 +68,9 @@ def _header_problem(path: Path, spec: dict, label: str, own: frozenset[str]) -> 
     got = [c.strip() for c in first.split(spec.get("delimiter", ","))]
     fold = (lambda s: s) if spec.get("case_sensitive", True) else str.lower
     got = [fold(c) for c in got]
+    if spec.get("extra_columns") == "ignored":  # the adapter reads what it needs and ignores the rest
+        known = {fold(c) for c in expected}
+        got = [c for c in got if c in known]
     optional = {fold(c["name"]) for c in spec["columns"] if c.get("optional")}
     # Optional columns (NGSIM's Location) count as expected only where the file has them.
     want = [fold(c) for c in expected if fold(c) not in optional or fold(c) in got]

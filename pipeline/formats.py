@@ -59,6 +59,63 @@ HIGHD_RECORDING_META: dict[str, pl.DataType] = {
 HIGHD_SUFFIXES: tuple[str, ...] = ("_tracks.csv", "_tracksMeta.csv", "_recordingMeta.csv")
 HIGHD_RATE_HZ = 25.0  # the frameRate of every released recording (the adapter reads it per file)
 
+# ----------------------------------------------------- the drone family: inD, rounD, exiD, uniD
+
+# levelXdata's later datasets keep highD's triplet (``XX_tracks.csv``, ``XX_tracksMeta.csv``,
+# ``XX_recordingMeta.csv``) but not its columns. What the adapter needs of each file, the same in
+# all four (``docs/datasets.md`` gives the source of every name); any further column is ignored
+# and listed in the manifest of the preprocessed folder. ``frame`` counts from 0.
+LEVELX_TRACKS_NEEDED: dict[str, pl.DataType] = {
+    "recordingId": _I, "trackId": _I, "frame": _I, "xCenter": _F, "yCenter": _F, "heading": _F,
+    "width": _F, "length": _F,
+}  # fmt: skip
+LEVELX_TRACKS_META_NEEDED: dict[str, pl.DataType] = {"trackId": _I, "class": _S}
+LEVELX_RECORDING_META_NEEDED: dict[str, pl.DataType] = {"recordingId": _I, "locationId": _I, "frameRate": _F}
+# The whole layouts as synth writes them: inD's, which rounD and uniD share (ika-rwth-aachen/
+# drone-dataset-tools reads these names). exiD adds lane-level columns, several semicolon-separated
+# where a vehicle is on two lanelets; their names are those public exiD readers use, but their full
+# list and order could not be established from public sources: synth writes these, in this order.
+LEVELX_TRACKS: tuple[str, ...] = (
+    "recordingId", "trackId", "frame", "trackLifetime", "xCenter", "yCenter", "heading", "width",
+    "length", "xVelocity", "yVelocity", "xAcceleration", "yAcceleration", "lonVelocity",
+    "latVelocity", "lonAcceleration", "latAcceleration",
+)  # fmt: skip
+EXID_TRACKS_EXTRA: tuple[str, ...] = (
+    "traveledDistance", "latLaneCenterOffset", "laneWidth", "laneletId", "laneChange", "lonLaneletPos",
+    "laneletLength", "leadId", "rearId", "leftLeadId", "leftRearId", "leftAlongsideId", "rightLeadId",
+    "rightRearId", "rightAlongsideId",
+)  # fmt: skip
+LEVELX_TRACKS_META: tuple[str, ...] = (
+    "recordingId", "trackId", "initialFrame", "finalFrame", "numFrames", "width", "length", "class",
+)  # fmt: skip
+LEVELX_RECORDING_META: tuple[str, ...] = (
+    "recordingId", "locationId", "frameRate", "speedLimit", "weekday", "startTime", "duration",
+    "numTracks", "numVehicles", "numVRUs", "latLocation", "lonLocation", "xUtmOrigin", "yUtmOrigin",
+    "orthoPxToMeter",
+)  # fmt: skip
+# class -> canonical agent_type: the union of the four datasets' classes, as davaxe/dronalize's
+# levelX loader maps them (inD: car, truck_bus, pedestrian, bicycle; rounD and exiD add van,
+# truck, trailer, bus, motorcycle; animal is a class there too)
+LEVELX_CLASSES: dict[str, str] = {
+    "car": "car", "van": "car", "truck": "truck", "truck_bus": "truck", "trailer": "truck", "bus": "bus",
+    "motorcycle": "motorcycle", "bicycle": "cyclist", "pedestrian": "pedestrian", "animal": "unknown",
+}  # fmt: skip
+LEVELX_RATE_HZ = 25.0  # the frameRate of the released recordings (read per file)
+
+# ------------------------------------------------------------------------------ INTERACTION
+
+# ``recorded_trackfiles/<location>/vehicle_tracks_NNN.csv``; the pedestrian files have the first
+# eight columns (ids ``P1``...). The prediction challenge's CSVs put ``case_id`` first (written as
+# a float, ``1.0``); its test files hold 10 frames and add ``track_to_predict`` and
+# ``interesting_agent``. psi_rad, length and width are empty for pedestrians/bicycles.
+INTERACTION_VEHICLE: tuple[str, ...] = (
+    "track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length", "width",
+)  # fmt: skip
+INTERACTION_PEDESTRIAN: tuple[str, ...] = INTERACTION_VEHICLE[:8]
+INTERACTION_CASES: tuple[str, ...] = ("case_id", *INTERACTION_VEHICLE)
+INTERACTION_TEST_EXTRA: tuple[str, ...] = ("track_to_predict", "interesting_agent")
+INTERACTION_RATE_HZ = 10.0  # timestamp_ms advances 100 ms a frame
+
 # ------------------------------------------------------------------------------ Argoverse 1
 
 ARGOVERSE1: dict[str, pl.DataType] = {

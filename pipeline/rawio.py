@@ -108,8 +108,15 @@ def identify_header(columns: list[str]) -> str | None:
     A header is recognised when it holds at least 80 % of a manifest file's columns (compared
     without case), so a file with one column missing is still named for what it is.
     """
+    matches = header_matches(columns)
+    return matches[0] if matches else None
+
+
+def header_matches(columns: list[str]) -> list[str]:
+    """Every known raw file that fits a header best (several where datasets share a layout, as
+    inD, rounD and uniD do), in manifest order; see :func:`identify_header`."""
     got = {c.strip().lower() for c in columns}
-    best, best_share = None, 0.0
+    best, best_share = [], 0.0
     for name in manifest_names():
         man = json.loads(_load_manifest_text(name))
         if man.get("adapter", name) != name:
@@ -120,14 +127,25 @@ def identify_header(columns: list[str]) -> str | None:
                     continue
                 want = {c["name"].lower() for c in spec["columns"]}
                 share = len(got & want) / len(want)
+                label = f"{man['title']} {spec['role']}"
                 if share >= 0.8 and share > best_share:
-                    best, best_share = f"{man['title']} {spec['role']}", share
+                    best, best_share = [label], share
+                elif share >= 0.8 and share == best_share and label not in best:
+                    best.append(label)
     return best
 
 
 # ---------------------------------------------------------------------------------------------
 # Raw-file helpers shared by the adapters (CSV, and the column check of Parquet files)
 # ---------------------------------------------------------------------------------------------
+
+
+def _one_name(labels: list[str]) -> str:
+    """Several datasets' files of one layout as one name: ``exiD, inD, rounD or uniD tracksMeta``."""
+    titles, roles = zip(*(label.split(" ", 1) for label in labels))
+    if len(labels) == 1 or len(set(roles)) > 1:
+        return labels[0]
+    return f"{', '.join(titles[:-1])} or {titles[-1]} {roles[0]}"
 
 
 def check_columns(
@@ -143,8 +161,9 @@ def check_columns(
     """
     if sorted(columns) == sorted(expected) and len(set(columns)) == len(columns):
         return
-    seen = identify_header(columns)
-    if seen is not None and seen.lower() != label.lower() and seen not in own:
+    matches = header_matches(columns)
+    seen = _one_name(matches) if matches else None
+    if seen is not None and label.lower() not in {m.lower() for m in matches} and not own.intersection(matches):
         if parquet:
             raise InputError(f"{path}: not an {label} file: its columns are those of the {seen} layout")
         raise InputError(

@@ -84,10 +84,12 @@ def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
         raise ConfigError("samples: windows 'paper' (2 s / 4 s) is for highway data; Argoverse's scenarios have "
                          "their own windows (give history_s / future_s to change them)")
     scen = PER_SCENARIO.get(dataset)
+    rec = DATASET_REGISTRY[dataset].recordings
     if scen:
         hist_default, fut_default, role = scen.history_s, scen.future_s, scen.target_role
     else:
-        hist_default, fut_default = PAPER_WINDOWS_S if cfg.windows == "paper" else (3.0, 5.0)
+        windows = (rec.history_s, rec.future_s) if rec else (3.0, 5.0)
+        hist_default, fut_default = PAPER_WINDOWS_S if cfg.windows == "paper" else windows
         role = "agent"
     history_s = cfg.history_s if cfg.history_s is not None else hist_default
     future_s = cfg.future_s if cfg.future_s is not None else fut_default
@@ -96,11 +98,13 @@ def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
     # CS-LSTM counts t on top of 3 s (16 steps); Argoverse's 2 s are 20 steps including t.
     history = round(history_s * rate_hz) + (0 if argo else 1)
     future = round(future_s * rate_hz)
-    split = cfg.split or ("folder" if argo else "vehicle-id")
-    if argo and split in ("vehicle-id", "stdan"):
-        raise ConfigError(f"samples: split {split!r} is for highway recordings; Argoverse takes folder, ordered or kfold")
+    split = cfg.split or ("folder" if argo else rec.split if rec else "vehicle-id")
+    if argo and split in ("vehicle-id", "stdan", "recording"):
+        raise ConfigError(f"samples: split {split!r} is for highway and drone recordings; {dataset}'s scenarios take "
+                          "folder, ordered or kfold")
     if not argo and split in ("folder", "ordered", "kfold"):
-        raise ConfigError(f"samples: split {split!r} is for Argoverse; highway data takes vehicle-id or stdan")
+        raise ConfigError(f"samples: split {split!r} is for Argoverse-like scenarios (one sample each); {dataset} takes "
+                          "vehicle-id, stdan or recording")
     if history < 2 or future < 1:
         raise ConfigError("samples: need at least 2 history steps and 1 future step")
     if argo and cfg.heading_steps >= history:
@@ -111,7 +115,8 @@ def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
     if scen and scen.t_step + future >= scen.steps:
         raise ConfigError(f"samples: future_s {future_s:g} s is {future} steps; a {dataset} scenario has "
                           f"{scen.steps - scen.t_step - 1} steps after t = step {scen.t_step}")
-    return Protocol(argo, history, future, split, cfg.neighbours or ("radius" if argo else "grid"), cfg.full_future,
+    neighbours = cfg.neighbours or ("radius" if argo else rec.neighbours if rec else "grid")
+    return Protocol(argo, history, future, split, neighbours, cfg.full_future,
                     cfg.heading_steps, role, scen.t_step if scen else None, cfg.need_future)
 
 
@@ -127,10 +132,13 @@ def scene_fold(scene: str, folds: int) -> tuple[int, bool]:
 
 
 def scene_splits(scenes: dict[str, list[str]], proto: Protocol, cfg: SamplesConfig) -> dict[str, str]:
-    """Scene-level splits (Argoverse): by the folder of each scene's file, by sorted order, or by
-    k-fold (``kfold``: the scenes of fold ``cfg.fold`` are test, the others train or val by
-    :func:`scene_fold`; over the folds every scene is test exactly once)."""
+    """Scene-level splits: by the folder of each scene's file, by sorted order, by k-fold
+    (``kfold``: the scenes of fold ``cfg.fold`` are test, the others train or val by
+    :func:`scene_fold`; over the folds every scene is test exactly once), or by whole recordings
+    (``recording``, :func:`recording_splits`)."""
     names = sorted(scenes)
+    if proto.split == "recording":
+        return recording_splits(scenes, cfg.split_fractions)
     if proto.split == "ordered":
         n_train, n_val = cfg.split_counts
         return {s: "train" if i < n_train else "val" if i < n_train + n_val else "test" for i, s in enumerate(names)}
@@ -152,6 +160,32 @@ def scene_splits(scenes: dict[str, list[str]], proto: Protocol, cfg: SamplesConf
             )
         out[s] = found[-1]
     return out
+
+
+STRIDES = (3, 5, 7, 11, 13, 17, 19, 23)
+
+
+def recording_splits(scenes: dict[str, list[str]], fractions: tuple[float, float]) -> dict[str, str]:
+    """Whole recordings to train / val / test, so that no agent is in two splits.
+
+    A recording is the first raw file of a scene (highD's two scenes of a recording go together).
+    The n recordings, sorted by that path, take slots ``(i * s) mod n`` with ``s`` the first of
+    :data:`STRIDES` coprime to n; slot k is train if ``(k + 0.5) / n < fractions[0]``, val if
+    ``< fractions[1]``, else test. The counts are those of cutting the sorted list (70 / 10 / 20 by
+    default) while each split is spread over the whole list: the drone datasets number their
+    recordings location by location, so a plain cut would leave whole locations out of the test split.
+    """
+    recs = sorted({files[0] for files in scenes.values()})
+    n = len(recs)
+    s = next((p for p in STRIDES if math.gcd(p, n) == 1), 1)
+    lo, hi = fractions
+
+    def split(k: int) -> str:
+        u = (k + 0.5) / n
+        return "train" if u < lo else "val" if u < hi else "test"
+
+    of = {r: split((i * s) % n) for i, r in enumerate(recs)}
+    return {name: of[files[0]] for name, files in scenes.items()}
 
 
 def _round_half_up(v: float) -> int:
@@ -233,7 +267,7 @@ def compute_samples(tracks: pl.DataFrame, proto: Protocol, cfg: SamplesConfig, s
         u = np.random.default_rng(cfg.seed).random(cand.height)
         lo, hi = cfg.split_fractions
         cand = cand.with_columns(split=pl.Series(np.where(u < lo, "train", np.where(u < hi, "val", "test"))))
-    else:
+    else:  # folder, ordered, recording: one split per scene
         cand = cand.with_columns(split=pl.col("scene").replace_strict(splits, return_dtype=pl.String))
 
     return cand.with_columns(neighbours=_neighbours(tracks, cand, proto, cfg)).select(list(SAMPLE_SCHEMA)).sort(

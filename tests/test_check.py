@@ -72,7 +72,8 @@ def highd_raw(tmp_path: Path) -> Path:
 
 
 def test_manifests_are_complete() -> None:
-    assert manifest_names() == ["argoverse1", "argoverse2", "highd", "mocad", "ngsim", "waymo"]
+    assert manifest_names() == ["argoverse1", "argoverse2", "exid", "highd", "ind", "interaction", "mocad", "ngsim",
+                                "round", "unid", "waymo"]
     for name in manifest_names():
         m = load_manifest(name)
         assert m["dataset"] == name and m["license"]["name"] and "access" in m["source"]
@@ -91,6 +92,10 @@ def test_manifests_are_complete() -> None:
     assert any("levelxdata.com" in u for u in load_manifest("highd")["source"]["urls"])
     assert any("highd-dataset.com" in u for u in load_manifest("highd")["source"]["urls"])
     assert any("argoverse.org" in u for u in av["source"]["urls"])
+    for name in ("ind", "round", "exid", "unid"):  # the drone family: levelXdata's pages and tools
+        assert any("levelxdata.com" in u for u in load_manifest(name)["source"]["urls"])
+        assert any("drone-dataset-tools" in u for u in load_manifest(name)["source"]["urls"])
+    assert any("interaction-dataset" in u for u in load_manifest("interaction")["source"]["urls"])
     mocad = load_manifest("mocad")
     assert (
         mocad["adapter"] == "ngsim" and mocad["source"]["urls"] == [] and "NOT public" in mocad["description"]
@@ -117,6 +122,26 @@ def test_manifests_match_the_code() -> None:
         cols = _columns(name, role)
         assert {c["name"]: _TYPE[c["type"]] for c in cols} == schema, (name, role)
         assert [c["name"] for c in cols] == list(schema), (name, role)  # the same order too
+    # the drone family: the columns read are the manifests' required ones, the whole layouts in order
+    for name in ("ind", "round", "exid", "unid"):
+        for role, needed, layout in (("tracks", formats.LEVELX_TRACKS_NEEDED, formats.LEVELX_TRACKS),
+                                     ("tracksMeta", formats.LEVELX_TRACKS_META_NEEDED, formats.LEVELX_TRACKS_META),
+                                     ("recordingMeta", formats.LEVELX_RECORDING_META_NEEDED,
+                                      formats.LEVELX_RECORDING_META)):
+            cols = _columns(name, role)
+            assert {c["name"]: _TYPE[c["type"]] for c in cols if not c.get("optional")} == needed, (name, role)
+            extra = formats.EXID_TRACKS_EXTRA if (name, role) == ("exid", "tracks") else ()
+            assert tuple(c["name"] for c in cols) == (*layout, *extra), (name, role)
+    # INTERACTION: the challenge's case files and the recordings
+    from mftraj.pipeline.adapters import interaction
+
+    assert tuple(c["name"] for c in _columns("interaction", "train cases")) == formats.INTERACTION_CASES
+    assert tuple(c["name"] for c in _columns("interaction", "test cases")) == (
+        *formats.INTERACTION_CASES, *formats.INTERACTION_TEST_EXTRA)
+    assert tuple(c["name"] for c in _columns("interaction", "vehicle tracks")) == formats.INTERACTION_VEHICLE
+    assert tuple(c["name"] for c in _columns("interaction", "pedestrian tracks")) == formats.INTERACTION_PEDESTRIAN
+    read = {c["name"] for c in _columns("interaction", "train cases") if not c.get("optional")}
+    assert read == set(interaction.CASES)
     assert highd.TRACKS_SCHEMA is formats.HIGHD_TRACKS and av1.SCHEMA is formats.ARGOVERSE1
     # Argoverse 2: the manifest's columns are the released schema, in order, with its optional two
     av2_cols = _columns("argoverse2", "scenario")
@@ -142,8 +167,10 @@ def test_manifests_match_the_code() -> None:
         assert {c["unit"] for c in _columns(name, role) if c["name"].lower() in xy} == {"m"}
     # rates: the raw rate the code assumes, the canonical rate of each adapter and its protocol
     adapters = {"ngsim": ngsim, "highd": highd, "argoverse1": av1, "argoverse2": av2, "mocad": ngsim}
+    adapters |= {d: get_adapter(d) for d in ("interaction", "ind", "round", "exid", "unid")}
     raw = {"ngsim": formats.NGSIM_RATE_HZ, "highd": formats.HIGHD_RATE_HZ, "argoverse1": formats.ARGOVERSE1_RATE_HZ,
-           "argoverse2": formats.ARGOVERSE2_RATE_HZ}
+           "argoverse2": formats.ARGOVERSE2_RATE_HZ, "interaction": formats.INTERACTION_RATE_HZ}
+    raw |= {d: formats.LEVELX_RATE_HZ for d in ("ind", "round", "exid", "unid")}
     adapters["waymo"], raw["waymo"] = waymo, waymo.RATE_HZ
     for name in manifest_names():
         m = load_manifest(name)
@@ -157,10 +184,14 @@ def test_manifests_match_the_code() -> None:
             assert (p["observed_steps"], p["predicted_steps"], p["reference_step"]) == (proto.history, proto.future,
                                                                                        proto.t_step) == (11, 80, 10)
             assert p["split"]["folders"] == {"train": "training", "val": "validation", "test": "testing"}
-        elif m["adapter"] in ("argoverse1", "argoverse2"):
+        elif m["adapter"] in ("argoverse1", "argoverse2", "interaction"):
             assert (p["observed_steps"], p["predicted_steps"]) == (proto.history, proto.future)
             assert p["observed_s"] * p["rate_hz"] == proto.history and proto.split == "folder"
             assert (p["split"]["folders"]["train"], p["split"]["folders"]["val"]) == ("train", "val")
+        elif m["adapter"] in ("ind", "round", "exid", "unid"):
+            assert (p["history_steps"], p["future_steps"]) == (proto.history, proto.future)
+            assert p["future_s"] * p["rate_hz"] == proto.future and proto.split == p["split"]["kind"] == "recording"
+            assert (p["split"]["train_upto"], p["split"]["val_upto"]) == SamplesConfig().split_fractions
         else:
             assert (p["history_steps"], p["future_steps"]) == (proto.history, proto.future)
             assert p["future_s"] * p["rate_hz"] == proto.future and proto.split == "vehicle-id"

@@ -257,6 +257,8 @@ def test_architecture_doc_names_files_that_exist():
 # (which datasets it has a generator for, and their seeds, is its own business) and the reader of
 # Argoverse 2's released test annotations (a file format of that one dataset, like an adapter).
 REGISTRY_HOMES = ("config.py", "pipeline/adapters/", "pipeline/synth/", "model/annotations.py")
+# literals that spell a dataset's name but mean something else there
+HOMONYMS = {"model/model.py": {"'interaction'"}}  # MFTraj's interaction module (GCN), not the dataset
 
 
 def dataset_literals(path: Path, names: set[str]) -> list[str]:
@@ -303,7 +305,8 @@ def test_datasets_are_registered_in_one_place():
     found = {}
     for path in _modules():
         rel = path.relative_to(ROOT).as_posix()
-        if not rel.startswith(REGISTRY_HOMES) and (hits := dataset_literals(path, names)):
+        hits = [h for h in dataset_literals(path, names) if h.split(": ", 1)[1] not in HOMONYMS.get(rel, ())]
+        if not rel.startswith(REGISTRY_HOMES) and hits:
             found[rel] = hits
     assert not found, f"dataset names used as data outside DATASET_REGISTRY (config.py): {found}"
 

@@ -38,7 +38,7 @@ def written(tmp_path_factory) -> dict:
         runs = []
         for k, cfg in enumerate((TINY, TINY, dataclasses.replace(TINY, seed=1))):
             d = tmp_path_factory.mktemp(f"{ds}-{layout}-{k}")
-            runs.append(run_synth(ds, d, cfg, layout=layout))
+            runs.append(run_synth(ds, d, cfg, layout=layout if ds == "ngsim" else None))  # one layout elsewhere
         out[ds, layout] = runs
     return out
 

@@ -21,6 +21,7 @@ from ...config import ParseConfig
 from ..formats import HIGHD_RECORDING_META, HIGHD_SUFFIXES, HIGHD_TRACKS, HIGHD_TRACKS_META
 from ..rawio import SceneRef, raise_at_row, read_csv_checked, walk_raw
 from ..schema import InputError, conform, frame_time, validate_tracks
+from .levelx import frame_step, unique_rows  # what the drone family shares with highD
 
 RATE_HZ = 5.0
 DATASET = "highd"
@@ -90,15 +91,7 @@ def _recording(path: Path, rate_hz: float) -> dict:
     if rec.height != 1:
         raise InputError(f"{path}: {rec.height} data rows; a highD recordingMeta file has one")
     fr = rec["frameRate"][0]
-    if not (math.isfinite(fr) and fr > 0):
-        raise InputError(f"{path}: line 2, column frameRate: {fr} is not a positive frame rate")
-    ratio = fr / rate_hz
-    step = round(ratio)
-    # Downsampling keeps whole frames, so the raw rate must be an integer multiple of the target.
-    if step < 1 or abs(ratio - step) > 1e-9:
-        raise InputError(
-            f"{path}: line 2, column frameRate: {fr:g} Hz is not an integer multiple of the canonical rate {rate_hz:g} Hz"
-        )
+    step = frame_step(path, "frameRate", fr, rate_hz)
     out = {"frame_rate_hz": fr, "step": step, "location_id": rec["locationId"][0]}
     for col in ("upperLaneMarkings", "lowerLaneMarkings"):
         text = rec[col][0]
@@ -238,12 +231,7 @@ def _direction_rows(
     rows = tracks.filter(pl.col("id").is_in(ids.implode()))
     for col in ("x", "y", "width", "height"):
         raise_at_row(path, rows, ~pl.col(col).is_finite(), col, "{value} is not a finite number")
-    first = pl.struct("id", "frame").is_first_distinct()
-    n_dup = rows.height - rows.select(first.sum()).item()
-    if n_dup:
-        rows = rows.filter(first)
-    raise_at_row(path, rows, pl.col("frame").diff().over("id") <= 0, "frame",
-                 "frame {value} does not increase over the earlier rows of its id")  # fmt: skip
+    rows, n_dup = unique_rows(path, rows, "id")
     return rows.filter((pl.col("frame") - 1) % step == 0), n_dup
 
 

@@ -435,10 +435,11 @@ def _chunk_jobs(dataset: str, cfg: PreprocessConfig, scenes: list[SceneRef], min
                 fingerprints: dict) -> list[tuple[Chunk, dict[str, str], dict[str, str] | None]]:
     """(chunk, its stage keys, its scenes' splits) for each of this shard's chunks.
 
-    A per-scenario protocol splits the whole folder's scenes, not this shard's, so every shard
-    assigns a scene the same split."""
+    A per-scenario (or per-recording) split is of the whole folder's scenes, not this shard's, so
+    every shard assigns a scene the same split."""
     proto = resolve_protocol(cfg.samples, dataset, cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ)
-    splits = scene_splits({s.name: list(s.files) for s in scenes}, proto, cfg.samples) if proto.per_scenario else None
+    scene_level = proto.per_scenario or proto.split == "recording"
+    splits = scene_splits({s.name: list(s.files) for s in scenes}, proto, cfg.samples) if scene_level else None
     jobs = []
     for c in mine:
         c_splits = {s.name: splits[s.name] for s in c.scenes} if splits else None

@@ -127,8 +127,9 @@ class SynthOptions:
     recordings: int | None = option(None, "recordings to write (default: the preset's)", ge=1)
     duration_s: float | None = option(None, "length of each recording (default: the preset's)", unit="s", gt=0)
     scenarios: int | None = option(None, "Argoverse: scenarios to write (default: the preset's)", ge=1)
-    layout: Literal["txt", "csv"] = option("txt", "NGSIM: txt (original files) or csv (data.transportation.gov "
-                                                  "export)")
+    layout: Literal["txt", "csv", "challenge", "recorded"] | None = option(
+        None, "NGSIM: txt (original files, the default) or csv (data.transportation.gov export); INTERACTION: "
+              "challenge (the prediction challenge's case files, the default) or recorded (recorded_trackfiles)")
     shard_scenarios: int | None = option(None, "Waymo Open Motion: scenarios per TFRecord shard (default 100)", ge=1)
 
     def __post_init__(self) -> None:
