@@ -15,6 +15,7 @@ from pathlib import Path
 from ..config import DATASET_REGISTRY, PreprocessConfig, from_dict
 from ..model.metrics import best_criterion
 from ..model.reader import describe
+from ..pipeline.samples import describe_protocol
 from ..pipeline.stages import store
 from ..pipeline.stages.manifest import MANIFEST, read_manifest
 
@@ -74,6 +75,7 @@ def folder_info(out_dir: Path) -> dict:
         "config": m.config, "runs": _runs(out_dir), "missing": m.missing,
         "evaluations": _evaluations(out_dir),
         "derived": [], "skipped": m.skipped or {}, "ignored_columns": m.ignored_columns or {},
+        "protocol": describe_protocol(m.preprocess_config.samples, m.dataset, m.rate_hz),
     }
     for sub in sorted(out_dir.glob("missing-*/" + MANIFEST)):
         d = folder_info(sub.parent)
@@ -88,6 +90,8 @@ def format_info(info: dict) -> str:
     f, s = cfg.features, cfg.samples
     lines = [f"{info['folder']}: {info['dataset']} at {info['rate_hz']:g} Hz, {info['chunks']} chunks, "
              f"{info['rows']:,} track rows"]
+    if info.get("protocol"):
+        lines.append(f"protocol: {info['protocol']}")
     if info["missing"]:
         mi = info["missing"]
         lines.append(f"missing-frame set: drop {mi['drop']} of {mi['history']} steps, {mi['pattern']}, seed {mi['seed']}")

@@ -29,6 +29,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..config import BASELINE_CHOICES, BASELINES, DATASET_REGISTRY, PROBABILITIES, ConfigError, check_choice
+from ..pipeline.samples import describe_protocol
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .baselines import LinearBaseline, NearestFutures, predict_cv
@@ -232,9 +233,12 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     reader = reader or ShardReader(out_dir)
     split, scores = compare(reader, predictors, split, baselines, knn_modes, progress, probabilities)
     result = metrics_record(reader.dataset, reader.rate_hz, split, scores, probabilities)
+    protocol = describe_protocol(reader.manifest.preprocess_config.samples, reader.dataset, reader.rate_hz)
+    result["protocol"] = protocol
     folder = Path(out_dir) / "eval" / name
     store.atomic_write_json(folder / "metrics.json", result)
-    store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset, probabilities).encode())
+    store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset, probabilities,
+                                                                      protocol).encode())
     plot_horizon(scores, reader.rate_hz, folder / "horizon.png")
     return EvaluateResult(folder, result)
 
@@ -274,7 +278,8 @@ class Scores:
         return self.table()
 
 
-def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilities: str = "given") -> str:
+def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilities: str = "given",
+                   protocol: str | None = None) -> str:
     """One row per predictor: RMSE at each second, minADE, minFDE, MR (the most probable trajectory),
     samples and how many of them were scored (an observed last future step); when a predictor gives
     several trajectories, also K and the best of the 6 most probable: minFDE, MR, brier-minFDE, the top-1 hit rate and the probabilities' expected calibration
@@ -285,7 +290,8 @@ def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilit
     # scored: the samples with an observed last future step, over which minADE / minFDE / MR are taken
     head = [f"RMSE {k + 1}s (m)" for k in range(secs)] + ["minADE (m)", "minFDE (m)", "MR (%)"] + extra + ["samples",
                                                                                                            "scored"]
-    lines = [f"{dataset}, {split} split", "", "| predictor | " + " | ".join(head) + " |",
+    lines = [f"{dataset}, {split} split" + (f"; protocol: {protocol}" if protocol else ""), "",
+             "| predictor | " + " | ".join(head) + " |",
              "|---" * (len(head) + 1) + "|"]
     for name, s in scores.items():
         cells = [f"{v:.2f}" for v in s["rmse"]] + [f"{s['minADE']:.2f}", f"{s['minFDE']:.2f}", f"{100 * s['MR']:.1f}"]

@@ -131,6 +131,31 @@ def scene_fold(scene: str, folds: int) -> tuple[int, bool]:
     return h % folds, (h // folds) % folds == 0
 
 
+def describe_protocol(cfg: SamplesConfig, dataset: str, rate_hz: float) -> str:
+    """One line naming the protocol a folder was built with, for ``info`` and the reports.
+
+    The name is the data manifest's (``protocol.name``, its sources in ``docs/datasets.md``);
+    ``modified`` follows it where ``cfg`` or the rate changes the windows, split, neighbours or
+    target from the dataset's defaults, and the values used follow in every case."""
+    from .rawio import load_manifest  # the manifests are read only here and in the checks
+
+    try:
+        manifest = load_manifest(dataset)
+        name, canonical = manifest["protocol"]["name"], manifest["canonical_rate_hz"]
+    except (ConfigError, OSError):  # a dataset without a data manifest
+        name, canonical = f"{dataset} defaults", rate_hz
+    p = resolve(cfg, dataset, rate_hz)
+    base = resolve(SamplesConfig(), dataset, canonical)
+    keys = ("history", "future", "split", "neighbours", "full_future", "target_role")
+    same = rate_hz == canonical and all(getattr(p, k) == getattr(base, k) for k in keys)
+    same = same and (p.split not in ("vehicle-id", "stdan", "recording") or cfg.split_fractions == SamplesConfig().split_fractions)
+    observed = p.history if p.per_scenario else p.history - 1  # highway: t on top of the history
+    line = (f"{name}{'' if same else ', modified'}: {observed / rate_hz:g} s history "
+            f"({p.history} steps{'' if p.per_scenario else ' with t'}), {p.future / rate_hz:g} s future "
+            f"({p.future} steps) at {rate_hz:g} Hz, split {p.split}, neighbours {p.neighbours}")
+    return line + (f", targets: role {p.target_role} at step {p.t_step}" if p.per_scenario else "")
+
+
 def scene_splits(scenes: dict[str, list[str]], proto: Protocol, cfg: SamplesConfig) -> dict[str, str]:
     """Scene-level splits: by the folder of each scene's file, by sorted order, by k-fold
     (``kfold``: the scenes of fold ``cfg.fold`` are test, the others train or val by

@@ -287,3 +287,7 @@ def test_preprocess_and_evaluate_k6(tmp_path: Path, challenge: Path) -> None:
     knn = res.metrics["baseline_knn"]
     assert knn["k"] == 6 and knn["n_samples"] == samples.filter(pl.col("split") == "val").height
     assert knn["minFDE_k6"] <= knn["minFDE"]
+    named = ("INTERACTION prediction challenge (1 s observed, 3 s predicted): 1 s history (10 steps), 3 s future "
+             "(30 steps) at 10 Hz, split folder, neighbours radius, targets: role agent at step 9")
+    assert res.metrics["protocol"] == named
+    assert (res.folder / "metrics.md").read_text().splitlines()[0] == f"interaction, val split; protocol: {named}"

@@ -279,6 +279,25 @@ def test_preprocess_splits_by_recording(tmp_path: Path) -> None:
     assert samples.group_by("scene", "agent").agg(pl.col("split").n_unique())["split"].max() == 1
     tracks = pl.read_parquet(out / "tracks")
     assert set(tracks["dataset"]) == {"unid"} and tracks["frame"].max() == 20 * 5 - 1
+    # info names the protocol the folder was built with
+    from mftraj.flows.report import folder_info, format_info
+
+    info = folder_info(out)
+    assert info["protocol"] == ("levelX drone recordings: dronalize's 2 s / 5 s windows at highD's 5 Hz, split by "
+                                "recording: 2 s history (11 steps with t), 5 s future (25 steps) at 5 Hz, split "
+                                "recording, neighbours radius")
+    assert format_info(info).splitlines()[1] == f"protocol: {info['protocol']}"
+
+
+def test_protocol_named_modified_where_options_change_it() -> None:
+    from mftraj.pipeline.samples import describe_protocol
+
+    assert ", modified:" not in describe_protocol(SamplesConfig(), "exid", 5.0)
+    for cfg, rate in ((SamplesConfig(split="vehicle-id"), 5.0), (SamplesConfig(history_s=3.0), 5.0),
+                      (SamplesConfig(split_fractions=(0.6, 0.8)), 5.0), (SamplesConfig(), 25.0)):
+        assert ", modified:" in describe_protocol(cfg, "exid", rate), (cfg, rate)
+    assert describe_protocol(SamplesConfig(history_s=3.0), "exid", 5.0).endswith(
+        "3 s history (16 steps with t), 5 s future (25 steps) at 5 Hz, split recording, neighbours radius")
 
 
 def test_drone_files_given_as_highd(raw: Path) -> None:
