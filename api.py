@@ -101,4 +101,4 @@ def predict(checkpoint: Path | str, raw: Path | str, config: PredictConfig | Non
     cfg = config or PredictConfig()
     UseConfig(device=device)
     return run_predict(Path(checkpoint), Path(raw), cfg.output, dataset=cfg.dataset, work_dir=cfg.work_dir,
-                       progress=progress, device=device, probabilities=cfg.probabilities)
+                       progress=progress, device=device, probabilities=cfg.probabilities, stride=cfg.stride)

@@ -628,6 +628,11 @@ class PredictConfig:
     output: Path = option(Path("predictions.parquet"), "predictions table (Parquet)", aliases=("-o",))
     work_dir: Path | None = option(None, "keep the preprocessed scenes here (default: a temporary folder)")
     probabilities: Literal[PROBABILITIES] = option("given", PROBABILITIES_HELP)
+    # not the checkpoint's sample stride: a deployed predictor is asked at every frame
+    stride: int = option(1, "highway data: predict at every N-th frame of each target (1: every frame)", ge=1)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 def check_choice(value: str, choices: tuple[str, ...], option_name: str) -> str:

@@ -82,12 +82,14 @@ class PredictResult:
 
 def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None = None, work_dir: Path | None = None,
                 workers: int | None = None, progress: bool = True, device: str = "auto",
-                probabilities: str = "given") -> PredictResult:
+                probabilities: str = "given", stride: int = 1) -> PredictResult:
     """Predict every sample of the raw scenes in ``raw``; write the predictions table to ``output``.
 
     ``probabilities``: ``given`` writes the model's own (calibrated) probabilities; ``brier`` writes
     them mapped by :func:`mftraj.model.metrics.brier_optimal`, for a leaderboard scored by
-    brier-minFDE (the same trajectories in the same order; the file's metadata records the reading)."""
+    brier-minFDE (the same trajectories in the same order; the file's metadata records the reading).
+    ``stride``: highway data, predict at every ``stride``-th frame of each target (default every
+    frame, whatever sample stride the checkpoint was trained with)."""
     check_choice(probabilities, PROBABILITIES, "probabilities")
     dev = resolve_device(device)
     model, ck = load_for_predict(checkpoint, dev)
@@ -96,7 +98,8 @@ def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None =
         raise ConfigError(f"{checkpoint}: trained on {ck['dataset']}, not {dataset} (give --dataset {ck['dataset']})")
     pcfg = from_dict(PreprocessConfig, ck["preprocess_config"])
     # no future is needed to predict: the last frames of a recording are where a deployed predictor is asked
-    pcfg = dataclasses.replace(pcfg, samples=dataclasses.replace(pcfg.samples, need_future=False))
+    # and the checkpoint's sample stride thins training samples; a prediction is asked at every frame (or --stride)
+    pcfg = dataclasses.replace(pcfg, samples=dataclasses.replace(pcfg.samples, need_future=False, stride=stride))
     if DATASET_REGISTRY[dataset].scenario:  # new scenarios sit in any folder: no split to infer, all are predicted
         pcfg = dataclasses.replace(pcfg, samples=dataclasses.replace(pcfg.samples, split="ordered", split_counts=(0, 0)))
     tmp = Path(tempfile.mkdtemp(prefix="mftraj-predict-"))

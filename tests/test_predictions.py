@@ -75,6 +75,32 @@ def test_predict_then_evaluate_predictions_equals_evaluate_run(trip):
     assert _numbers(run_evaluate_predictions(out, pred, split="val", progress=False).metrics) == _numbers(val_run)
 
 
+def test_predict_predicts_every_frame_or_its_stride(folder, trip, tmp_path):
+    """The checkpoint was trained on every 15th frame; predict asks at every frame of a target with
+    a full history (the last ones of a recording included), or every --stride-th, counted from the
+    tracks independently of the sample index."""
+    raw, _, _ = folder
+    out, _ = trip
+    assert ShardReader(out).manifest.preprocess_config.samples.stride == 15
+    work = tmp_path / "work"
+    res = run_predict(out / "runs" / "r" / "best.pt", raw, tmp_path / "all.parquet", work_dir=work, workers=1,
+                      progress=False, device="cpu")
+    reader = ShardReader(work)
+    H = reader.protocol.history
+    tracks = reader.chunk_tables("tracks", ["scene", "agent", "frame", "observed", "segment"])
+    full = tracks.filter(pl.col("observed")
+                         & (pl.col("frame") - pl.col("frame").min().over("scene", "agent", "segment") >= H - 1))
+    got = pl.read_parquet(tmp_path / "all.parquet").select("scene", "agent", "t_frame").unique()
+    assert res.targets == got.height == full.height > 15 * len(ShardReader(out).indices("test"))
+    assert got.sort("scene", "agent", "t_frame").equals(
+        full.select("scene", "agent", t_frame="frame").sort("scene", "agent", "t_frame"))
+    third = run_predict(out / "runs" / "r" / "best.pt", raw, tmp_path / "third.parquet", work_dir=tmp_path / "w3",
+                        workers=1, progress=False, device="cpu", stride=3)
+    assert third.targets == full.filter(pl.col("frame") % 3 == 0).height
+    r = CliRunner().invoke(app, ["predict", str(out / "runs" / "r" / "best.pt"), str(raw), "--stride", "0"])
+    assert r.exit_code == 2 and "stride" in r.output
+
+
 @pytest.mark.slow
 def test_round_trip_on_argoverse2_with_six_modes(tmp_path):
     """Rotated target frames, track ids as keys, six modes with probabilities: still exact."""
