@@ -646,7 +646,7 @@ def report(out_dir: OutDir) -> None:
 @app.command()
 @_friendly
 def info(out_dir: OutDir) -> None:
-    """What is cached in a folder: stages, options, sizes, samples per split, missing-frame sets, runs.
+    """What is cached in a folder: stages, options, sizes, samples per split, data variants, missing-frame sets, runs.
 
     Example: mftraj info out/ngsim
     """
@@ -655,6 +655,26 @@ def info(out_dir: OutDir) -> None:
     found = folder_info(out_dir)
     typer.echo(format_info(found))
     typer.echo("\n" + next_command(found))
+
+
+@app.command()
+@_friendly
+def clean(
+    out_dir: OutDir,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="list what would be removed, remove nothing")] = False,
+) -> None:
+    """Remove the data variants of a folder that no run uses (the current one is kept); --dry-run lists them.
+
+    Example: mftraj clean out/ngsim --dry-run
+    """
+    from .flows.variants import clean_folder
+
+    res = clean_folder(out_dir, dry_run=dry_run)
+    for v in res.variants:
+        typer.echo(f"{'would remove' if dry_run else 'removed'} variant {v['key'][:10]} "
+                   f"({'; '.join(v['options']) or 'the current options, other raw files'}): {v['own'] / 1e6:,.1f} MB")
+    typer.echo(f"{out_dir}: {len(res.variants)} unused variants, {res.freed / 1e6:,.1f} MB "
+               + ("would be freed (--dry-run)" if dry_run else "freed"))
 
 
 def main() -> None:

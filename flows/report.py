@@ -1,8 +1,9 @@
 """``mftraj info`` and ``mftraj report``: what a folder holds, and every result in it in one page.
 
 ``info`` reads only manifests, run records and metric files (no Parquet data), so it is instant
-on any folder. ``report`` collects the evaluations (``eval/*``), robustness tables
-(``robustness/*``), the ablation table (``ablation/``) and the figures (``plots/*``) of a folder
+on any folder; it lists the folder's data variants (:mod:`mftraj.flows.variants`) when it holds
+more than one. ``report`` collects the evaluations (``eval/*``), robustness tables
+(``robustness/*``), the ablation tables (``ablation/*``) and the figures (``plots/*``) of a folder
 and its missing-frame sets into ``OUT_DIR/report.md``, with relative links to the images.
 """
 
@@ -18,6 +19,7 @@ from ..model.reader import describe
 from ..pipeline.samples import describe_protocol
 from ..pipeline.stages import store
 from ..pipeline.stages.manifest import MANIFEST, read_manifest
+from .variants import folder_variants
 
 
 def _size(folder: Path) -> int:
@@ -73,7 +75,7 @@ def folder_info(out_dir: Path) -> dict:
         "rows": sum(c.rows for c in m.chunks), "samples": dict(sorted(splits.items())),
         "stages": {st: {"folder": d["folder"], "size": _size(out_dir / d["folder"])} for st, d in m.stages.items()},
         "config": m.config, "runs": _runs(out_dir), "missing": m.missing,
-        "evaluations": _evaluations(out_dir),
+        "evaluations": _evaluations(out_dir), "variants": folder_variants(out_dir),
         "derived": [], "skipped": m.skipped or {}, "ignored_columns": m.ignored_columns or {},
         "protocol": describe_protocol(m.preprocess_config.samples, m.dataset, m.rate_hz),
     }
@@ -103,6 +105,12 @@ def format_info(info: dict) -> str:
               f"{s.neighbours or 'dataset default'}, train targets {s.train_targets}"
               + (f", heading from t-{s.heading_steps}" if DATASET_REGISTRY[info["dataset"]].scenario else ""),
               "samples: " + ", ".join(f"{k} {v:,}" for k, v in info["samples"].items())]
+    if len(info.get("variants", [])) > 1 or any(not v["current"] for v in info.get("variants", [])):
+        lines += ["", "data variants (options: the current one's -> the variant's; mftraj clean removes those no run uses)",
+                  "variant       size  only here   runs                 options"]
+        for v in info["variants"]:
+            lines.append(f"{v['key'][:10] + (' *' if v['current'] else ''):<12} {_mb(v['size']):>10} {_mb(v['own']):>10}   "
+                         f"{', '.join(v['runs']) or '-':<20} {'; '.join(v['options']) or 'current'}")
     if info.get("skipped"):
         lines += ["", f"skipped scenes ({len(info['skipped'])}, --skip-bad):"]
         lines += [f"  {name}: {rec['reason']}" for name, rec in info["skipped"].items()]

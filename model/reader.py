@@ -69,6 +69,12 @@ def _mark_forked() -> None:
 os.register_at_fork(after_in_child=_mark_forked)
 
 
+def reader_key(manifest: Manifest) -> str:
+    """The name of a variant's flattened arrays under ``OUT_DIR/reader/``: its chunks' keys of the stages read."""
+    return config_hash("reader", READER_VERSION,
+                       [[c.keys[s] for s in ("tracks", "features", "samples")] for c in manifest.chunks])
+
+
 def history_only(manifest: Manifest) -> bool:
     """True for a derived set whose tracks hold only the windows' history (futures in the base set)."""
     return (manifest.missing or {}).get("layout") == "history"
@@ -329,6 +335,9 @@ class ShardReader:
         folder's own training statistics (``mftraj predict`` passes the checkpoint's).
     heading_steps : Argoverse: the target frame's heading from step t - N to t; default: the
         folder's samples option.
+    manifest : which of the folder's data variants to read (``pipeline/stages/manifest.py``,
+        ``read_variant``); default: the current one, ``manifest.json``. A run's variant is read
+        through :func:`mftraj.model.pairing.open_run`.
 
     A batch is gathered on numba's threads unless ``serial`` is set (a ``DataLoader`` worker of
     :mod:`mftraj.model.data` sets it: its parallelism is the workers) or the process was forked
@@ -337,9 +346,10 @@ class ShardReader:
 
     serial = False
 
-    def __init__(self, out_dir: Path, feature_stats: dict | None = None, heading_steps: int | None = None):
+    def __init__(self, out_dir: Path, feature_stats: dict | None = None, heading_steps: int | None = None,
+                 manifest: Manifest | None = None):
         self.out_dir = Path(out_dir)
-        m = read_manifest(self.out_dir)
+        m = manifest or read_manifest(self.out_dir)
         if not m.chunks:
             raise InputError(f"{self.out_dir}: the manifest lists no chunks")
         self.manifest = m
@@ -355,8 +365,7 @@ class ShardReader:
                 if store.output_key(c.path(self.out_dir, st)) != c.keys[st]:
                     raise InputError(f"{c.path(self.out_dir, st)}: missing or not the one the manifest "
                                      f"lists; rerun mftraj preprocess (mftraj verify {self.out_dir} tells more)")
-        key = config_hash("reader", READER_VERSION, [[c.keys[s] for s in ("tracks", "features", "samples")] for c in m.chunks])
-        folder = self.out_dir / "reader" / key
+        folder = self.out_dir / "reader" / reader_key(m)
         if not (folder / "s_nb.npy").exists():
             _build(self.out_dir, m, folder)
         self.derived = history_only(m)

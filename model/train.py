@@ -32,9 +32,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..config import CHECKPOINTS, ConfigError, ModelConfig, TrainConfig, check_choice, config_hash, from_dict, to_dict
+from ..config import CHECKPOINTS, ConfigError, ModelConfig, TrainConfig, check_choice, from_dict, to_dict
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
+from ..pipeline.stages.manifest import variant_key
 from .data import Batches, Folder
 from .device import resolve_device, rng_state, set_rng_state
 from .evaluate import fit_linear, score
@@ -185,7 +186,7 @@ def list_runs(out_dir: Path) -> list[str]:
 
 def data_key(reader: ShardReader) -> str:
     """The cache keys of the shards a run trains on: a run never resumes on other data."""
-    return config_hash([c.keys for c in reader.manifest.chunks])
+    return variant_key(reader.manifest)
 
 
 def fitted_model_config(model_cfg: ModelConfig | None, reader: ShardReader) -> ModelConfig:
@@ -206,11 +207,11 @@ def run_record(reader: ShardReader, model_cfg: ModelConfig, cfg: TrainConfig, wo
             "feature_stats": reader.manifest.feature_stats}
 
 
-def _diff(old, new, path: str = "") -> list[str]:
+def config_differences(old, new, path: str = "") -> list[str]:
     """``path: old -> new`` for every leaf where two JSON-like values differ."""
     if isinstance(old, dict) and isinstance(new, dict):
         return [d for k in sorted(old.keys() | new.keys(), key=str)
-                for d in _diff(old.get(k), new.get(k), f"{path}.{k}" if path else str(k))]
+                for d in config_differences(old.get(k), new.get(k), f"{path}.{k}" if path else str(k))]
     return [] if old == new else [f"{path}: {old!r} -> {new!r}"]
 
 
@@ -225,13 +226,13 @@ def run_differences(ck: dict, record: dict, train: bool = True) -> str:
     """
     parts = []
     if ck.get("data_key") != record["data_key"] or ck.get("feature_stats") != record["feature_stats"]:
-        options = _diff(ck.get("preprocess_config") or {}, record["preprocess_config"] or {})
+        options = config_differences(ck.get("preprocess_config") or {}, record["preprocess_config"] or {})
         parts.append("the data: " + ("; ".join(options[:3]) if options else "other preprocessed files or statistics"))
     sections = [("model", ModelConfig, "model_config")] + ([("training", TrainConfig, "train_config")] if train else [])
     for label, cls, key in sections:
         have, want = to_dict(from_dict(cls, ck[key])), to_dict(from_dict(cls, record[key]))
         if have != want:
-            parts.append(f"the {label} options: " + "; ".join(_diff(have, want)[:3]))
+            parts.append(f"the {label} options: " + "; ".join(config_differences(have, want)[:3]))
     return "; ".join(parts)
 
 

@@ -13,7 +13,8 @@ import polars as pl
 import pytest
 from mftraj.config import FeaturesConfig, ImputeConfig, PreprocessConfig, SamplesConfig
 from mftraj.pipeline.schema import TRACK_COLUMNS
-from mftraj.pipeline.stages.manifest import read_manifest, verify
+from mftraj.flows.variants import clean_folder
+from mftraj.pipeline.stages.manifest import read_manifest, read_variants, verify
 from mftraj.pipeline.stages.preprocess import run_preprocess
 from mftraj.pipeline.synth import PRESETS, run_synth
 
@@ -88,8 +89,11 @@ def test_changed_option_redoes_only_dependent_stages(ngsim_raw, tmp_path):
     assert {p.name: p.read_bytes() for p in (tmp_path / "parsed").iterdir()} == parsed_before
     m = read_manifest(tmp_path)
     assert m.config["impute"]["max_gap_s"] == 0.0
-    assert len(list((tmp_path / "tracks").iterdir())) == 3  # the stale tracks are gone
+    # the earlier variant's tracks are kept beside the new ones (a run may be paired with it) until clean
+    assert len(list((tmp_path / "tracks").iterdir())) == 6 and len(read_variants(tmp_path)) == 2
     assert verify(tmp_path) == []
+    assert len(clean_folder(tmp_path).variants) == 1  # no run uses the earlier one
+    assert {p for p in (tmp_path / "tracks").iterdir()} == {c.path(tmp_path, "tracks") for c in read_manifest(tmp_path).chunks}
 
 
 def test_changed_radius_or_weighting_redoes_only_features(ngsim_raw, tmp_path):
@@ -100,10 +104,13 @@ def test_changed_radius_or_weighting_redoes_only_features(ngsim_raw, tmp_path):
         res = run_preprocess("ngsim", ngsim_raw, tmp_path, PreprocessConfig(features=features), workers=1, progress=False)
         assert res.computed == {"parse": 0, "tracks": 0, "features": 3, "samples": 3}
         assert {p.relative_to(tmp_path): p.read_bytes() for d in ("parsed", "tracks") for p in (tmp_path / d).iterdir()} == upstream
-        new = {p.name for p in (tmp_path / "features").glob("*.parquet")}
-        assert len(new) == 3 and not new & old
-        old = new
+        new = {c.path(tmp_path, "features").name for c in read_manifest(tmp_path).chunks}
+        all_now = {p.name for p in (tmp_path / "features").glob("*.parquet")}
+        assert len(new) == 3 and not new & old and all_now == old | new  # the earlier variants' are kept
+        old = all_now
     assert read_manifest(tmp_path).preprocess_config.features.weighting == "binary"
+    # back to the default radius: every stage a cache hit
+    assert set(run_preprocess("ngsim", ngsim_raw, tmp_path, workers=1, progress=False).computed.values()) == {0}
 
 
 def test_changed_raw_file_redoes_only_its_scene(ngsim_raw, tmp_path):

@@ -6,7 +6,10 @@ cache keys, its output files, row counts). Paths are relative to the output fold
 written by N shard jobs has one ``manifest.d/shard-I-of-N.json`` per finished shard; the shard
 that completes the set merges them into ``manifest.json``, which is byte-identical to the one a
 single-machine run writes; shards written with other stage versions refuse to merge (the versions
-are part of the plan). Later stages read only ``manifest.json``.
+are part of the plan). Later stages read ``manifest.json`` (the current variant) or, for a run,
+the variant it was trained on: every complete manifest is also kept as ``variants/<key>.json``
+(:func:`variant_key`), and the stage files of every recorded variant are kept, so a folder holds
+each data variant it computed until ``mftraj clean`` removes those no run uses.
 """
 
 from __future__ import annotations
@@ -17,12 +20,13 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ...config import PreprocessConfig, from_dict
+from ...config import PreprocessConfig, config_hash, from_dict
 from ..schema import InputError
 from . import store
 
 MANIFEST = "manifest.json"
 PARTS = "manifest.d"
+VARIANTS = "variants"  # variants/<key>.json: every data variant the folder holds (manifest.json: the current one)
 
 
 def _drop_none(obj) -> dict:
@@ -204,23 +208,88 @@ def _finish(out_dir: Path, manifest: Manifest) -> Path:
     return write_manifest(out_dir, manifest)
 
 
+def variant_key(manifest: Manifest | tuple[ChunkRecord, ...]) -> str:
+    """The key of a folder's data variant (a manifest, or its chunk records): the hash of its chunks'
+    cache keys (every stage's config and code version, chained to the raw files' SHA-256). A run
+    records it as its ``data_key``."""
+    chunks = manifest.chunks if isinstance(manifest, Manifest) else manifest
+    return config_hash([c.keys for c in chunks])
+
+
+def _variant_path(out_dir: Path, key: str) -> Path:
+    return Path(out_dir) / VARIANTS / f"{key}.json"
+
+
 def write_manifest(out_dir: Path, manifest: Manifest) -> Path:
-    """Write the complete ``manifest.json`` of ``out_dir`` and drop the files it no longer lists."""
-    path = Path(out_dir) / MANIFEST
+    """Write the complete ``manifest.json`` of ``out_dir`` (and its record among the folder's variants) and
+    drop the files that no variant lists.
+
+    The record ``variants/<key>.json`` is written first: a stage file is never listed by
+    ``manifest.json`` alone, so an earlier variant stays whole (its files and its record) when the
+    folder is preprocessed with other options, and switching back to it computes nothing."""
+    out_dir = Path(out_dir)
+    store.atomic_write_json(_variant_path(out_dir, variant_key(manifest)), manifest.to_dict())
+    path = out_dir / MANIFEST
     store.atomic_write_json(path, manifest.to_dict())
-    collect_garbage(Path(out_dir), manifest)
+    collect_garbage(out_dir, manifest)
     return path
 
 
-def collect_garbage(out_dir: Path, manifest: Manifest) -> None:
-    """Remove stage files no longer referenced by the complete manifest, and stale shard records."""
-    keep = {c.path(out_dir, st) for c in manifest.chunks for st in c.outputs}
+def read_variants(out_dir: Path) -> dict[str, Manifest]:
+    """Every data variant a folder holds, by key (``manifest.json``'s first): the records under
+    ``variants/``, and ``manifest.json`` itself (a folder written before variants were recorded)."""
+    out_dir = Path(out_dir)
+    found: dict[str, Manifest] = {}
+    if (out_dir / MANIFEST).exists():
+        m = read_manifest(out_dir)
+        found[variant_key(m)] = m
+    for p in sorted((out_dir / VARIANTS).glob("*.json")) if (out_dir / VARIANTS).exists() else ():
+        if p.stem not in found:
+            found[p.stem] = Manifest.from_dict(json.loads(p.read_text()))
+    return found
+
+
+def read_variant(out_dir: Path, key: str) -> Manifest | None:
+    """The variant ``key`` of a folder (as :func:`read_variants` finds it), or None if it holds none such."""
+    path = _variant_path(out_dir, key)
+    if path.exists():
+        return Manifest.from_dict(json.loads(path.read_text()))
+    current = Path(out_dir) / MANIFEST
+    if current.exists():
+        m = read_manifest(out_dir)
+        return m if variant_key(m) == key else None
+    return None
+
+
+def remove_variants(out_dir: Path, keys: list[str]) -> list[Path]:
+    """Remove the variants ``keys`` (never the current one) and the files no remaining variant lists.
+
+    Each record goes first (one atomic unlink), its files after: a variant is listed whole or not at
+    all, so no record ever points to a deleted file; a removal killed half-way leaves only files no
+    record lists, which the next one (or the next preprocess) removes. Returns the files removed."""
+    out_dir = Path(out_dir)
+    current = read_manifest(out_dir)
+    if variant_key(current) in keys:
+        raise ValueError("the current variant of a folder is not removed")
+    for k in keys:
+        _variant_path(out_dir, k).unlink(missing_ok=True)
+    return collect_garbage(out_dir, current)
+
+
+def collect_garbage(out_dir: Path, manifest: Manifest) -> list[Path]:
+    """Remove stage files that neither the complete manifest nor any recorded variant lists, and stale
+    shard records; returns the stage files removed."""
+    variants = [manifest] + [Manifest.from_dict(json.loads(p.read_text()))
+                             for p in ((out_dir / VARIANTS).glob("*.json") if (out_dir / VARIANTS).exists() else ())]
+    keep = {c.path(out_dir, st) for m in variants for c in m.chunks for st in c.outputs}
+    removed = []
     for st in manifest.stages.values():
         folder = out_dir / st["folder"]
         if folder.exists():
             for p in folder.glob("*.parquet"):
                 if p not in keep:
                     p.unlink(missing_ok=True)
+                    removed.append(p)
     parts = out_dir / PARTS
     if parts.exists():
         for p in parts.glob("shard-*.json"):
@@ -229,6 +298,7 @@ def collect_garbage(out_dir: Path, manifest: Manifest) -> None:
             parts.rmdir()
         except OSError:  # another shard assembling at the same moment got there first
             pass
+    return removed
 
 
 def read_manifest(out_dir: Path) -> Manifest:
