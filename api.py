@@ -26,7 +26,6 @@ from .config import (
     TrainConfig,
     UseConfig,
     parse_shard,
-    reading_suffix,
 )
 
 if TYPE_CHECKING:
@@ -83,12 +82,15 @@ def evaluate(out_dir: Path | str, config: EvaluateConfig | None = None, use: Use
         return run_evaluate_predictions(out_dir, cfg.predictions, split=use.split, name=cfg.name, progress=progress,
                                         annotations=cfg.annotations, probabilities=cfg.probabilities)
     from .model.annotations import open_reader
-    from .model.evaluate import run_evaluate
+    from .model.evaluate import default_split, report_name, run_evaluate
 
-    name = cfg.name or (f"baseline-{cfg.baseline}" if cfg.baseline else "baselines") + reading_suffix(cfg.probabilities)
-    return run_evaluate(out_dir, None, split=use.split, name=name,
+    reader = open_reader(out_dir, cfg.annotations)
+    split = use.split or default_split(reader)
+    name = cfg.name or report_name(f"baseline-{cfg.baseline}" if cfg.baseline else "baselines", split,
+                                   annotations=cfg.annotations, probabilities=cfg.probabilities)
+    return run_evaluate(out_dir, None, split=split, name=name,
                         baselines=(cfg.baseline,) if cfg.baseline else BASELINES, progress=progress,
-                        reader=open_reader(out_dir, cfg.annotations), probabilities=cfg.probabilities)
+                        reader=reader, probabilities=cfg.probabilities)
 
 
 def predict(checkpoint: Path | str, raw: Path | str, config: PredictConfig | None = None, *, device: str = "auto",

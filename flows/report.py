@@ -162,8 +162,8 @@ def write_report(out_dir: Path) -> Path:
     for md in sorted(out_dir.glob("robustness/*/robustness.md")):
         parts += [f"## Robustness {md.parent.name}", "", md.read_text().strip(), "",
                   f"![robustness]({(md.parent / 'robustness.png').relative_to(out_dir)})", ""]
-    if (out_dir / "ablation" / "ablation.md").exists():
-        parts += ["## Ablation (paper Table 4)", "", (out_dir / "ablation" / "ablation.md").read_text().strip(), ""]
+    for md in sorted(out_dir.glob("ablation/*/ablation.md")):
+        parts += [f"## Ablation (paper Table 4) {md.parent.name}", "", md.read_text().strip(), ""]
     for sheet in sorted(out_dir.glob("plots/*/contact.png")):
         parts += [f"## Predictions {sheet.parent.name}", "", f"![{sheet.parent.name}]({sheet.relative_to(out_dir)})", ""]
     path = out_dir / "report.md"

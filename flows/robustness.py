@@ -86,11 +86,19 @@ def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8
                      "n_scored": s["model"]["n_scored"]})
     result = {"dataset": base.dataset, "split": split, "run": run, "checkpoint": checkpoint, "pattern": pattern,
               "seed": seed, "train_per_level": train_per_level, "history": base.protocol.history, "rows": rows}
-    folder = out_dir / "robustness" / f"{run}-{pattern}-seed{seed}{'-per-level' if train_per_level else ''}"
+    folder = out_dir / "robustness" / robustness_name(run, checkpoint, split, pattern, seed, drops, train_per_level)
     store.atomic_write_json(folder / "robustness.json", result)
     store.atomic_write_bytes(folder / "robustness.md", markdown(result).encode())
     plot(result, folder / "robustness.png")
     return RobustnessResult(folder, result)
+
+
+def robustness_name(run: str, checkpoint: str, split: str, pattern: str, seed: int, drops: tuple[int, ...],
+                    train_per_level: bool = False) -> str:
+    """The table's folder under ``OUT_DIR/robustness/``, named by everything that changes its rows, so that
+    no table overwrites another: ``<run>-<checkpoint>-<split>-<pattern>-seed<S>-drops<i>-<j>...[-per-level]``."""
+    return (f"{run}-{checkpoint}-{split}-{pattern}-seed{seed}-drops{'-'.join(map(str, drops))}"
+            + ("-per-level" if train_per_level else ""))
 
 
 def markdown(result: dict) -> str:

@@ -134,7 +134,8 @@ class AblationResult:
 def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...] = ABLATIONS,
                  model_cfg: ModelConfig | None = None, split: str | None = None, checkpoint: str = "best",
                  progress: bool = True, device: str = "auto") -> AblationResult:
-    """Models A-F of the paper's Table 4, same seed and budget; the table in ``OUT_DIR/ablation/``."""
+    """Models A-F of the paper's Table 4, same seed and budget; the table in
+    ``OUT_DIR/ablation/<checkpoint>-<split>-<variants>/`` (one folder per table: none overwrites another)."""
     check_use(checkpoint, device)
     rows = []
     for v in variants:
@@ -149,7 +150,7 @@ def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...
                      "linear_minFDE": m["baseline_linear"]["minFDE"], "cv_minFDE": m["baseline_cv"]["minFDE"]})
     result = {"split": m["split"], "dataset": m["dataset"], "checkpoint": checkpoint,
               "train_config": dataclasses.asdict(train_cfg), "rows": rows}
-    folder = Path(out_dir) / "ablation"
+    folder = Path(out_dir) / "ablation" / f"{checkpoint}-{m['split']}-{''.join(variants)}"
     store.atomic_write_json(folder / "ablation.json", result)
     store.atomic_write_bytes(folder / "ablation.md", ablation_markdown(result).encode())
     return AblationResult(folder, result)

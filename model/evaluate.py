@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..config import BASELINE_CHOICES, BASELINES, DATASET_REGISTRY, PROBABILITIES, ConfigError, check_choice
+from ..config import (BASELINE_CHOICES, BASELINES, DATASET_REGISTRY, PROBABILITIES, ConfigError, check_choice,
+                      reading_suffix)
 from ..pipeline.samples import describe_protocol
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
@@ -215,8 +216,17 @@ def metrics_record(dataset: str, rate_hz: float, split: str, scores: dict[str, d
     return result
 
 
+def report_name(stem: str, split: str, hide: tuple[str, ...] = (), annotations: Path | None = None,
+                probabilities: str = "given") -> str:
+    """A report folder's default name: ``stem`` (what is scored: ``<run>-<checkpoint>``, ``baselines``,
+    ``predictions-<file stem>``) and everything else that changes its numbers, so that no report
+    overwrites another: ``<stem>-<split>[-no-<input>...][-annotations-<file stem>][-brier]``."""
+    return (f"{stem}-{split}" + "".join(f"-no-{h}" for h in hide)
+            + (f"-annotations-{Path(annotations).stem}" if annotations else "") + reading_suffix(probabilities))
+
+
 def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, split: str | None = None,
-                 name: str = "baselines", baselines: tuple[str, ...] = BASELINES, knn_modes: int | None = None,
+                 name: str | None = None, baselines: tuple[str, ...] = BASELINES, knn_modes: int | None = None,
                  progress: bool = True, reader: ShardReader | None = None,
                  probabilities: str = "given") -> EvaluateResult:
     """Score ``predictors`` (and the baselines) on a split; write metrics.json, metrics.md, horizon.png.
@@ -226,6 +236,7 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     ``reader``: the folder's reader when the caller has one (or one whose futures come from elsewhere,
     :class:`mftraj.model.annotations.AnnotatedReader`); default ``ShardReader(out_dir)``.
     ``probabilities``: how every predictor's probabilities are read (:func:`score`), recorded in metrics.json.
+    ``name``: the report folder under ``OUT_DIR/eval/``; default :func:`report_name` of ``baselines``.
     """
     if any(b not in BASELINE_CHOICES for b in baselines):
         raise ConfigError(f"baselines: choose from {', '.join(BASELINE_CHOICES)}, got {', '.join(baselines)}")
@@ -235,7 +246,7 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     result = metrics_record(reader.dataset, reader.rate_hz, split, scores, probabilities)
     protocol = describe_protocol(reader.manifest.preprocess_config.samples, reader.dataset, reader.rate_hz)
     result["protocol"] = protocol
-    folder = Path(out_dir) / "eval" / name
+    folder = Path(out_dir) / "eval" / (name or report_name("baselines", split, probabilities=probabilities))
     store.atomic_write_json(folder / "metrics.json", result)
     store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset, probabilities,
                                                                       protocol).encode())

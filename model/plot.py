@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import DATASET_REGISTRY, ConfigError, PlotConfig
+from ..config import DATASET_REGISTRY, ConfigError, PlotConfig, config_hash
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .baselines import predict_cv
@@ -142,6 +142,15 @@ class PlotResult:
     samples: list[int]  # the samples drawn, in the order of the files
 
 
+def plot_name(run: str, checkpoint: str, split: str, select: str, n: int, ids: list[int] | None = None) -> str:
+    """The default folder under ``OUT_DIR/plots/``: ``<run>-<checkpoint>-<split>-<select><n>``, or
+    ``<run>-<checkpoint>-ids-<i>-<j>...`` for given samples (``ids-<hash>`` beyond six), so that no
+    sheet of one checkpoint, split or choice overwrites another's."""
+    if ids:
+        return f"{run}-{checkpoint}-ids-" + ("-".join(map(str, ids)) if len(ids) <= 6 else config_hash(list(ids))[:10])
+    return f"{run}-{checkpoint}-{split}-{select}{n}"
+
+
 def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] | None = None, select: str = "worst",
              n: int = 8, split: str | None = None, name: str | None = None, device: str = "auto") -> PlotResult:
     """Figures of ``run``'s predictions: one per sample and a contact sheet."""
@@ -169,7 +178,7 @@ def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] |
     batch = reader.batch(chosen)
     r = _predict(reader, chosen, predict, others=True)
     highway = DATASET_REGISTRY[reader.dataset].scenario is None
-    folder = Path(out_dir) / "plots" / (name or f"{run}-{'ids' if ids else select}")
+    folder = Path(out_dir) / "plots" / (name or plot_name(run, checkpoint, split, select, n, ids))
     files = []
     cols = min(4, len(chosen))
     rows = -(-len(chosen) // cols)

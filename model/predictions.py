@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from ..config import DATASET_REGISTRY, reading_suffix
+from ..config import DATASET_REGISTRY
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .annotations import open_reader
-from .evaluate import EvaluateResult, default_split, run_evaluate
+from .evaluate import EvaluateResult, default_split, report_name, run_evaluate
 from .reader import ShardReader
 
 ARGOVERSE = tuple(name for name, spec in DATASET_REGISTRY.items() if spec.scenario)  # one sample per scenario
@@ -288,7 +288,8 @@ def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None
                              progress: bool = True, annotations: Path | None = None,
                              probabilities: str = "given") -> EvaluateResult:
     """Score a predictions file beside the baselines (``OUT_DIR/eval/<name>/``, default
-    ``predictions-<stem>[-brier]``); ``annotations``: Argoverse 2's test annotations
+    ``predictions-<stem>-<split>[-annotations-<stem>][-brier]``, :func:`mftraj.model.evaluate.report_name`);
+    ``annotations``: Argoverse 2's test annotations
     (:mod:`mftraj.model.annotations`); ``probabilities``: see :func:`mftraj.model.evaluate.score`
     (a file written by ``mftraj predict --probabilities brier`` is mapped already: :func:`score` refuses
     it as given, and with ``brier`` leaves its own probabilities as they are while the baselines' are mapped)."""
@@ -299,6 +300,7 @@ def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None
         raise InputError(f"{out_dir}: no {split} samples to evaluate")
     predictor = read_predictions(predictions, reader, idx)
     label = f"predictions:{Path(predictions).name}"
-    default = f"predictions-{Path(predictions).stem}" + reading_suffix(probabilities)
+    default = report_name(f"predictions-{Path(predictions).stem}", split, annotations=annotations,
+                          probabilities=probabilities)
     return run_evaluate(out_dir, {label: predictor}, split=split, name=name or default, knn_modes=predictor.xy.shape[1],
                         progress=progress, reader=reader, probabilities=probabilities)

@@ -421,7 +421,7 @@ def test_real_scenario_preprocesses_and_evaluates(tmp_path) -> None:
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["evaluate", str(out), "--split", "val", "--no-progress"])
     assert res.exit_code == 0, res.output
-    metrics = json.loads((out / "eval" / "baselines" / "metrics.json").read_text())
+    metrics = json.loads((out / "eval" / "baselines-val" / "metrics.json").read_text())
     for b in ("baseline_cv", "baseline_linear", "baseline_linear_features"):  # all three, scored on the one focal track
         assert metrics[b]["n_samples"] == 1 and np.isfinite(metrics[b]["minFDE"]), b
     res = runner.invoke(app, ["check", "argoverse2", str(raw)])

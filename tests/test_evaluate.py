@@ -293,7 +293,7 @@ def test_evaluate_writes_reports(ngsim_out):
         assert not any(n.endswith("_k6") for n in res[k])  # one trajectory: K = 1 keys only
         assert res[k]["minFDE_k1"] == res[k]["minFDE"] and res[k]["k"] == 1
         assert all(np.isfinite(res[k]["rmse"]))
-    folder = out / "eval" / "baselines"
+    folder = out / "eval" / "baselines-test"
     assert (folder / "metrics.json").exists() and (folder / "horizon.png").stat().st_size > 1000
     md = (folder / "metrics.md").read_text()
     assert "| baseline_linear |" in md and "| baseline_linear_features |" in md
