@@ -31,12 +31,12 @@ from ..pipeline.schema import InputError
 from ..model.device import resolve_device
 from ..model.metrics import order_modes, order_then_map
 from ..model.model import MFTraj
+from ..model.pairing import run_variant
 from ..model.predictions import reader_source_ids
 from ..model.reader import ShardReader
 from ..model.train import load_checkpoint, model_predictor
 from ..pipeline.adapters import canonical_name
 from ..pipeline.stages import store
-from ..pipeline.stages.manifest import read_manifest
 from ..pipeline.stages.preprocess import run_preprocess
 
 PREDICTION_SCHEMA = {"scene": pl.String, "agent": pl.Int64, "source_id": pl.String, "t_frame": pl.Int64,
@@ -50,8 +50,8 @@ def load_for_predict(path: Path, device: str | torch.device = "cpu") -> tuple[MF
     if not path.is_file():
         raise InputError(f"{path}: no such checkpoint file (runs keep theirs in OUT_DIR/runs/NAME/best.pt)")
     model, ck = load_checkpoint(path, device)
-    if "preprocess_config" not in ck:  # runs trained before the options were recorded: their folder has them
-        m = read_manifest(path.parents[2])
+    if "preprocess_config" not in ck:  # runs trained before the options were recorded: their variant has them
+        m = run_variant(path.parents[2], ck, str(path))
         ck = {**ck, "preprocess_config": m.config, "feature_stats": m.feature_stats, "rate_hz": m.rate_hz}
     return model.eval(), ck
 

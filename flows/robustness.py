@@ -6,11 +6,14 @@ samples with the same checkpoint. Constant velocity sees the same refilled posit
 fit is fit once on the complete training split and applied to every level, like the model.
 With ``train_per_level`` a model is instead trained on each level's own training windows
 (``<level folder>/runs/<run>``), every level with the model and training configuration recorded by
-the base run (``OUT_DIR/runs/<run>``, level 0, when it exists): the levels then differ only in their
-data. A level's run that already exists is reused only if its data and options are those (the
-check of :func:`mftraj.flows.run.train_or_reuse`), else the table stops with a line.
+the base run (``OUT_DIR/runs/<run>``): the levels then differ only in their data. Level 0 is the
+base run itself, reused as it is (trained first, with the given configs or the defaults, only
+when there is none). The run is read on its own data variant (:func:`mftraj.model.pairing.open_run`);
+the levels are derived from the folder's current variant, so a run trained on another one is
+refused in one line. A level's run that already exists is reused only if its data and options are
+those (the check of :func:`mftraj.flows.run.train_or_reuse`), else the table stops with a line.
 
-Output under ``OUT_DIR/robustness/<run>-<pattern>-seed<S>/``: ``robustness.json``, ``.md``, ``.png``.
+Output under ``OUT_DIR/robustness/`` + :func:`robustness_name`: ``robustness.json``, ``.md``, ``.png``.
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from ..config import MissingConfig, ModelConfig, TrainConfig, from_dict
 from ..model.baselines import predict_cv
 from ..model.evaluate import default_split, fit_linear, score
 from ..model.reader import ShardReader
-from ..model.train import load_run, model_predictor
+from ..model.pairing import open_run, require_current
+from ..model.train import model_predictor
 from ..pipeline.stages import store
 from ..pipeline.stages.make_missing import run_make_missing
 from .run import check_use, train_or_reuse
@@ -59,24 +63,34 @@ def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8
     # every option is checked before the first level is derived or a model trained: the checkpoint
     # and device here, the drops and the pattern in the levels' configs below (K = 0 included)
     dev = check_use(checkpoint, device)
+    for k in drops:
+        MissingConfig(drop=k, pattern=pattern, seed=seed)
     out_dir = Path(out_dir)
-    base = ShardReader(out_dir)
+    if train_per_level:
+        model_cfg, train_cfg = level_configs(out_dir, run, model_cfg, train_cfg)
+        if not (out_dir / "runs" / run / f"{checkpoint}.pt").exists():  # no base run: level 0 trains one too
+            train_or_reuse(out_dir, model_cfg, train_cfg, run, progress=progress, device=str(dev))
+    # level 0 is the run itself, on its own data variant (never retrained, nor compared with --epochs)
+    paired = open_run(out_dir, run, checkpoint, dev)
+    if any(drops):
+        require_current(paired, run, "the missing-frame levels are derived from the current one")
+    base = paired.reader
     split = split or default_split(base)
     splits = ("train", "val", "test") if train_per_level else (split,)
     levels = {k: MissingConfig(drop=k, pattern=pattern, seed=seed, splits=splits) for k in drops}
     linear = fit_linear(base, progress=progress).predict
-    model = None
-    if train_per_level:
-        model_cfg, train_cfg = level_configs(out_dir, run, model_cfg, train_cfg)
-    else:
-        model, _ = load_run(out_dir, run, checkpoint, dev)
     rows = []
     for k in drops:
         folder = run_make_missing(out_dir, levels[k], progress=progress).folder if k else out_dir
-        if train_per_level:
+        if k == 0:
+            model, reader = paired.model, base
+        elif train_per_level:  # the level's own model, trained with the base run's configs, on its own data
             train_or_reuse(folder, model_cfg, train_cfg, run, progress=progress, device=str(dev))
-            model, _ = load_run(folder, run, checkpoint, dev)
-        reader = ShardReader(folder)
+            level = open_run(folder, run, checkpoint, dev)
+            model, reader = level.model, level.reader
+        else:  # the base run's model on the level, standardised with its statistics
+            model, reader = paired.model, ShardReader(folder, feature_stats=paired.record.get("feature_stats")
+                                                      or base.manifest.feature_stats)
         model_fn = model_predictor(model, dev, dev.type == "cuda", probabilities=True)  # its modes by probability
         s = score(reader, reader.indices(split), {"model": model_fn, "cv": predict_cv, "linear": linear},
                   progress=progress)

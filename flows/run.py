@@ -15,14 +15,12 @@ from pathlib import Path
 
 import torch
 
-from ..config import (ABLATIONS, ConfigError, EvaluateConfig, ModelConfig, PreprocessConfig, TrainConfig, UseConfig,
-                      reading_suffix)
-from ..model.annotations import open_reader
+from ..config import ABLATIONS, ConfigError, EvaluateConfig, ModelConfig, PreprocessConfig, TrainConfig, UseConfig
 from ..model.device import resolve_device
-from ..model.evaluate import EvaluateResult, run_evaluate
+from ..model.evaluate import EvaluateResult, default_split, report_name, run_evaluate
+from ..model.pairing import open_run
 from ..model.reader import ShardReader
-from ..model.train import (TrainResult, fitted_model_config, load_run, model_predictor, run_differences, run_record,
-                           run_train)
+from ..model.train import TrainResult, fitted_model_config, model_predictor, run_differences, run_record, run_train
 from ..pipeline.jit import uncompiled_kernels
 from ..pipeline.stages import store
 from ..pipeline.stages.preprocess import PreprocessResult, run_preprocess
@@ -88,8 +86,8 @@ def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run:
 def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str | None = None,
                  hide: tuple[str, ...] = (), name: str | None = None, progress: bool = True,
                  device: str = "auto", annotations: Path | None = None, probabilities: str = "given") -> EvaluateResult:
-    """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/<run>-<checkpoint>[-no-<input>][-brier]/``),
-    a K > 1 model also beside the K nearest futures.
+    """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/`` + :func:`eval_name`), a K > 1 model
+    also beside the K nearest futures.
 
     ``hide``: inputs the model is scored without (see :func:`mftraj.model.train.hide_inputs`);
     ``annotations``: Argoverse 2's test annotations (:mod:`mftraj.model.annotations`);
@@ -98,17 +96,22 @@ def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str |
     """
     EvaluateConfig(run=run, hide=tuple(hide))  # its check of the hidden inputs' names
     dev = resolve_device(device)
-    model, _ = load_run(out_dir, run, checkpoint, dev)
+    paired = open_run(out_dir, run, checkpoint, dev, annotations)  # the run's own data, never the folder's latest
+    model, reader = paired.model, paired.reader
     suffix = "".join(f"-no-{h}" for h in hide)
     preds = {f"mftraj:{run}:{checkpoint}{suffix}": model_predictor(model, dev, hide=hide, probabilities=True)}
-    return run_evaluate(out_dir, preds, split=split, name=name or eval_name(run, checkpoint, hide, probabilities),
-                        progress=progress, knn_modes=model.cfg.n_modes, reader=open_reader(out_dir, annotations),
-                        probabilities=probabilities)
+    split = split or default_split(reader)
+    return run_evaluate(out_dir, preds, split=split,
+                        name=name or eval_name(run, checkpoint, split, hide, annotations, probabilities),
+                        progress=progress, knn_modes=model.cfg.n_modes, reader=reader, probabilities=probabilities)
 
 
-def eval_name(run: str, checkpoint: str, hide: tuple[str, ...] = (), probabilities: str = "given") -> str:
-    """The report folder of a run's evaluation under ``OUT_DIR/eval/``: one per reading, never overwritten by another."""
-    return f"{run}-{checkpoint}" + "".join(f"-no-{h}" for h in hide) + reading_suffix(probabilities)
+def eval_name(run: str, checkpoint: str, split: str, hide: tuple[str, ...] = (), annotations: Path | None = None,
+              probabilities: str = "given") -> str:
+    """The report folder of a run's evaluation under ``OUT_DIR/eval/``:
+    ``<run>-<checkpoint>-<split>[-no-<input>][-annotations-<stem>][-brier]``, one per everything that
+    changes its numbers (:func:`mftraj.model.evaluate.report_name`), never overwritten by another."""
+    return report_name(f"{run}-{checkpoint}", split, hide, annotations, probabilities)
 
 
 def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,

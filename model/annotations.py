@@ -118,6 +118,7 @@ class AnnotatedReader(ShardReader):
         return b
 
 
-def open_reader(out_dir: Path, annotations: Path | None = None) -> ShardReader:
-    """The folder's reader; with ``annotations``, one whose test split is scored against them."""
-    return AnnotatedReader(out_dir, annotations) if annotations else ShardReader(out_dir)
+def open_reader(out_dir: Path, annotations: Path | None = None, **kwargs) -> ShardReader:
+    """The folder's reader; with ``annotations``, one whose test split is scored against them.
+    ``kwargs``: :class:`~mftraj.model.reader.ShardReader`'s (a run's variant and statistics)."""
+    return AnnotatedReader(out_dir, annotations, **kwargs) if annotations else ShardReader(out_dir, **kwargs)

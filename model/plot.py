@@ -28,7 +28,8 @@ from .device import resolve_device
 from .evaluate import default_split
 from .metrics import order_modes
 from .reader import ShardReader
-from .train import load_run, model_predictor
+from .pairing import open_run
+from .train import model_predictor
 
 POOL = 20_000
 LANE_CHANGE_M = 2.0
@@ -160,9 +161,9 @@ def run_plot(out_dir: Path, run: str, checkpoint: str = "best", ids: list[int] |
     import matplotlib.pyplot as plt
 
     PlotConfig(run=run, samples=tuple(ids) if ids else None, select=select, n=n)  # its checks, before any work
-    reader = ShardReader(out_dir)
     dev = resolve_device(device)
-    model, _ = load_run(out_dir, run, checkpoint, dev)
+    paired = open_run(out_dir, run, checkpoint, dev)  # the run's own data variant and statistics
+    model, reader = paired.model, paired.reader
     predict = model_predictor(model, dev, probabilities=True)
     split = split or default_split(reader)
     if ids:

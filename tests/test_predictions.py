@@ -120,7 +120,7 @@ def test_round_trip_on_argoverse2_with_six_modes(tmp_path):
                 probabilities="brier")
     b_run = evaluate_run(out, "k6", progress=False, device="cpu", probabilities="brier")
     b_file = run_evaluate_predictions(out, tmp_path / "b.parquet", progress=False, probabilities="brier")
-    assert b_run.folder.name == "k6-best-brier" and b_file.folder.name == "predictions-b-brier"
+    assert b_run.folder.name == "k6-best-val-brier" and b_file.folder.name == "predictions-b-val-brier"
     assert _numbers(b_file.metrics) == _numbers(b_run.metrics) and b_run.metrics["probabilities"] == "brier"
     # (brier-minFDE is lower only in expectation and for calibrated probabilities: a one-epoch model's are not)
     assert b_run.metrics["brier_minFDE_k6"] != by_run["brier_minFDE_k6"]
@@ -153,7 +153,7 @@ def test_a_file_mapped_for_brier_is_not_scored_as_calibrated(folder, tmp_path):
     ok = CliRunner().invoke(app, ["evaluate", str(out), "--predictions", str(path), "--probabilities", "brier",
                                   "--no-progress"])
     assert ok.exit_code == 0, ok.output
-    assert json.loads((out / "eval" / "predictions-mapped-brier" / "metrics.json").read_text())["probabilities"] == "brier"
+    assert json.loads((out / "eval" / "predictions-mapped-test-brier" / "metrics.json").read_text())["probabilities"] == "brier"
 
 
 def _broken(folder, tmp_path, change) -> str:

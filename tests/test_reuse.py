@@ -51,7 +51,7 @@ def test_run_after_a_changed_radius_stops_with_a_line(chain, tmp_path):
     scored on them; the command stops with one line naming the option."""
     raw, base, _ = chain
     out = shutil.copytree(base, tmp_path / "out")
-    metrics = out / "eval" / "base-best" / "metrics.json"
+    metrics = out / "eval" / "base-best-test" / "metrics.json"
     before = metrics.read_bytes()
     small = tmp_path / "small.json"
     small.write_text(json.dumps({"model_config": to_dict(SMALL)}))

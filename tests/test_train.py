@@ -272,7 +272,7 @@ def test_six_modes_train_evaluate_predict_and_info(data):
     assert {"minADE", "minFDE", "MR", "rmse"} <= set(m)  # today's keys beside the new ones
     for b in ("baseline_cv", "baseline_linear", "baseline_linear_features"):
         assert {"minADE_k1", "minFDE_k1", "MR_k1"} <= set(m[b]) and not any(k.endswith("_k6") for k in m[b])
-    md = (data / "eval" / "six-best" / "metrics.md").read_text()
+    md = (data / "eval" / f"six-best-{m['split']}" / "metrics.md").read_text()
     assert "brier-minFDE K=6" in md and "baseline_linear_features" in md
 
     model, _ = load_run(data, "six")
