@@ -31,6 +31,7 @@ from typer.core import TyperGroup
 from . import api
 from .version import __version__
 from .config import (
+    DATASET_REGISTRY,
     ConfigError,
     AblateConfig,
     EvaluateConfig,
@@ -45,6 +46,8 @@ from .config import (
     TrainConfig,
     UseConfig,
     UserError,
+    canonical_name,
+    dataset_options,
     from_dict,
     read_config_file,
     to_dict,
@@ -264,9 +267,52 @@ TRAIN_OPTIONS = config_options(TrainConfig)
 USE_OPTIONS = config_options(UseConfig)
 DEVICE_OPTION = config_options(UseConfig, only={"device"})
 
+
+def _dataset_option_groups() -> dict[str, list[_Option]]:
+    """The options of each dataset that declares its own (the tracks table, a plugin's), as options of
+    preprocess, check and run. A plugin's option named like one already there is left out, with a warning."""
+    import warnings
+
+    # every name the commands that take them already use: a clash would break the whole command line
+    taken = {o.param.name for g in (PREPROCESS_OPTIONS, EXECUTION_OPTIONS, MODEL_OPTIONS, TRAIN_OPTIONS, USE_OPTIONS)
+             for o in g} | {"ctx", "dataset", "raw_dir", "out_dir", "config", "run", "progress", "debug", "help"}
+    groups = {}
+    for name, cls in dataset_options().items():
+        group = config_options(cls)
+        clash = [o.param.name for o in group if o.param.name in taken]
+        if clash:
+            warnings.warn(f"mftraj: the options of dataset {name} are left out: --{clash[0].replace('_', '-')} is "
+                          "another option's name", stacklevel=2)
+            continue
+        taken |= {o.param.name for o in group}
+        groups[name] = group
+    return groups
+
+
+DATASET_OPTION_GROUPS = _dataset_option_groups()
+DATASET_OPTIONS = [o for g in DATASET_OPTION_GROUPS.values() for o in g]
+
+
+def with_dataset_options(ctx: typer.Context, opts: dict, dataset: str, cfg: PreprocessConfig) -> PreprocessConfig:
+    """``cfg`` for ``dataset``, its own options (recorded in ``cfg`` or its defaults) with those given applied;
+    an option of another dataset is an error."""
+    name = canonical_name(dataset)
+    for other, group in DATASET_OPTION_GROUPS.items():
+        given = [o.param.name for o in group if _given(ctx, o.param.name)]
+        if other != name and given:
+            raise ConfigError(f"--{given[0].replace('_', '-')} is an option of the dataset {other}, not {name}")
+    own = None
+    if name in DATASET_OPTION_GROUPS:
+        rec = to_dict(cfg.parse.options) if cfg.parse.dataset == name and cfg.parse.options is not None else None
+        own = build_config(ctx, opts, DATASET_OPTION_GROUPS[name], dataset_options()[name], rec)
+    return dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=name, options=own))
+
+
 # shared by the commands that have them: I/O plumbing, one definition each
-Dataset = Annotated[str, typer.Argument(help="ngsim, highd, argoverse1 (alias argoverse), argoverse2 (alias av2), waymo "
-                                                "(alias womd), interaction, ind, round, exid or unid (docs/datasets.md)")]
+# from the registry, so that a dataset registered there (or by an installed plugin) is named here too
+_DATASET_NAMES = ", ".join(n + (f" (alias {', '.join(s.aliases)})" if s.aliases else "") + (f" (from {s.plugin})" if s.plugin else "")
+                           for n, s in DATASET_REGISTRY.items())
+Dataset = Annotated[str, typer.Argument(help=f"the dataset: {_DATASET_NAMES} (docs/datasets.md)")]
 RawDir = Annotated[Path, typer.Argument(help="folder of raw files")]
 NewOutDir = Annotated[Path, typer.Argument(help="output folder (created; reused as a cache)")]
 OutDir = Annotated[Path, typer.Argument(help="a preprocessed folder")]
@@ -285,7 +331,7 @@ def _recorded(config: Path | None, *sections: str) -> dict[str, dict | None]:
 
 @app.command()
 @_friendly
-@_with_options(PREPROCESS_OPTIONS, EXECUTION_OPTIONS)
+@_with_options(PREPROCESS_OPTIONS, DATASET_OPTIONS, EXECUTION_OPTIONS)
 def preprocess(
     ctx: typer.Context,
     dataset: Dataset,
@@ -301,6 +347,7 @@ def preprocess(
     """
     ex = build_config(ctx, opts, EXECUTION_OPTIONS, ExecutionConfig)
     cfg = build_config(ctx, opts, PREPROCESS_OPTIONS, PreprocessConfig, _recorded(config, "preprocess")["preprocess"])
+    cfg = with_dataset_options(ctx, opts, dataset, cfg)
     res = api.preprocess(dataset, raw_dir, out_dir, cfg, ex, progress=progress)
     done = ", ".join(f"{st} {n}" for st, n in res.computed.items())
     typer.echo(f"{res.n_scenes} scenes, {res.rows} track rows in {out_dir} (chunks computed: {done})")
@@ -423,16 +470,16 @@ CHECK_OPTIONS = config_options(ParseConfig, only={"location"})
 
 @app.command()
 @_friendly
-@_with_options(CHECK_OPTIONS)
+@_with_options(CHECK_OPTIONS, DATASET_OPTIONS)
 def check(ctx: typer.Context, dataset: Dataset, raw_dir: RawDir, **opts) -> None:
     """Validate a raw folder against the dataset's data manifest and print what is missing or wrong.
 
     Example: mftraj check ngsim raw/ngsim
     """
-    from .pipeline.adapters import canonical_name
     from .pipeline.check import run_check
 
-    cfg = dataclasses.replace(build_config(ctx, opts, CHECK_OPTIONS, ParseConfig), dataset=canonical_name(dataset))
+    base = PreprocessConfig(parse=build_config(ctx, opts, CHECK_OPTIONS, ParseConfig))
+    cfg = with_dataset_options(ctx, opts, dataset, base).parse
     problems = run_check(dataset, raw_dir, cfg)
     for p in problems:
         typer.echo(p)
@@ -501,7 +548,7 @@ RUN_USE = config_options(UseConfig, only={"checkpoint", "device"})  # --split is
 
 @app.command("run")
 @_friendly
-@_with_options(PREPROCESS_OPTIONS, MODEL_OPTIONS, TRAIN_OPTIONS, RUN_EXECUTION, RUN_USE)
+@_with_options(PREPROCESS_OPTIONS, DATASET_OPTIONS, MODEL_OPTIONS, TRAIN_OPTIONS, RUN_EXECUTION, RUN_USE)
 def run_command(
     ctx: typer.Context,
     dataset: Dataset,
@@ -521,7 +568,8 @@ def run_command(
     use = build_config(ctx, opts, RUN_USE, UseConfig)
     ex = build_config(ctx, opts, RUN_EXECUTION, ExecutionConfig)
     rec = _recorded(config, "preprocess", "model", "train")
-    pcfg = build_config(ctx, opts, PREPROCESS_OPTIONS, PreprocessConfig, rec["preprocess"])
+    pcfg = with_dataset_options(ctx, opts, dataset,
+                                build_config(ctx, opts, PREPROCESS_OPTIONS, PreprocessConfig, rec["preprocess"]))
     model_cfg = build_config(ctx, opts, MODEL_OPTIONS, ModelConfig, rec["model"])
     cfg = build_config(ctx, opts, TRAIN_OPTIONS, TrainConfig, rec["train"])
     res = run_chain(dataset, raw_dir, out_dir, pcfg, model_cfg, cfg, run=run, checkpoint=use.checkpoint,

@@ -48,7 +48,9 @@ class DatasetSpec:
 
     Its adapter is the module ``mftraj.pipeline.adapters.<name>`` (rate, listing, reading), its data
     manifest ``data_manifests/<name>.json``; adding a dataset is this entry plus those two files
-    (``docs/architecture.md``).
+    (``docs/architecture.md``). A dataset of another package (an entry point of the group
+    ``mftraj.datasets``, :func:`load_plugins`) names its own modules in ``adapter``, ``manifest``
+    and ``synth``.
     """
 
     aliases: tuple[str, ...] = ()  # other names a user may type (lower case)
@@ -64,6 +66,13 @@ class DatasetSpec:
     # predictions files name a target by ``agent``: the dataset's own (integer) track ids are the agents
     agent_ids: bool = False
     recordings: Recordings | None = None  # drone recordings: split by recording (docs/datasets.md)
+    # the dataset's own options: a frozen config dataclass (SECTION, fields declared with option()),
+    # held in ParseConfig.options; their command-line options follow from the fields
+    options: type | None = None
+    adapter: str = ""  # the adapter module (default: mftraj.pipeline.adapters.<name>)
+    manifest: str = ""  # "package:file.json", the data manifest (default: mftraj's data_manifests/<name>.json)
+    synth: str = ""  # "module:function(out_dir, cfg: SynthConfig) -> list[Path]" that writes raw files; "" none
+    plugin: str = ""  # the distribution that registered it (set by load_plugins); "" built in
 
 
 # The one dataset registry. Append only: the order seeds synth's generators (writers.recording_rng).
@@ -87,14 +96,23 @@ DATASET_REGISTRY: dict[str, DatasetSpec] = {
 }
 DATASETS = tuple(DATASET_REGISTRY)
 _ALIASES = {a: name for name, spec in DATASET_REGISTRY.items() for a in spec.aliases}
+PLUGIN_GROUP = "mftraj.datasets"  # the entry-point group of datasets from other packages
+PLUGIN_ERRORS: dict[str, str] = {}  # entry point -> why it was not registered (info and the unknown-name error say)
 
 
 def canonical_name(dataset: str) -> str:
     """The registry's name for a dataset name or alias typed by a user (``av2`` -> ``argoverse2``)."""
     name = _ALIASES.get(dataset.lower(), dataset.lower())
     if name not in DATASET_REGISTRY:
-        raise ConfigError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
+        broken = "".join(f"; the plugin {ep} did not load: {why}" for ep, why in PLUGIN_ERRORS.items()
+                         if ep.split(" ")[0] == name)
+        raise ConfigError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}{broken}")
     return name
+
+
+def dataset_options() -> dict[str, type]:
+    """The datasets that declare options of their own, and the config dataclass of each."""
+    return {name: spec.options for name, spec in DATASET_REGISTRY.items() if spec.options is not None}
 
 
 class UserError(ValueError):
@@ -190,9 +208,23 @@ class ParseConfig:
                                          flag="merge_lanes_from", ge=0)
     skip_bad: bool = option(False, "go on past a scene that cannot be used (the default stops with its one-line "
                                    "error); each skipped scene and why is recorded in the manifest", key_if_set=True)
+    # the options of a dataset that declares its own (DatasetSpec.options: the tracks table, a plugin's):
+    # an instance of that class, its defaults if not given; None for the others (so their keys are as before)
+    options: Any = option(None, "the dataset's own options (DatasetSpec.options)", cli=False, key_if_set=True)
 
     def __post_init__(self) -> None:
         check_fields(self)
+        cls, opts = DATASET_REGISTRY[self.dataset].options, self.options
+        if isinstance(opts, dict):  # as recorded (to_dict) or given in a config file
+            if cls is None:
+                raise ConfigError(f"parse: {self.dataset} has no options of its own, got {', '.join(sorted(opts))}")
+            opts = from_dict(cls, opts, strict=True)
+        elif opts is None and cls is not None:
+            opts = cls()
+        if opts is not None and (cls is None or not isinstance(opts, cls)):
+            raise ConfigError(f"parse: options {type(opts).__name__} are not {self.dataset}'s "
+                              f"({cls.__name__ if cls else 'it has none'})")
+        object.__setattr__(self, "options", opts)
 
 
 @dataclass(frozen=True)
@@ -727,3 +759,57 @@ def read_config_file(path: Path) -> dict[str, dict]:
     else:
         raise ConfigError(f"{path}: not a manifest.json, a run's config.json or a preprocessing config")
     return out
+
+
+# ---- datasets of other packages ----------------------------------------------------------------
+
+
+def register_dataset(name: str, spec: DatasetSpec) -> None:
+    """Add ``name`` to :data:`DATASET_REGISTRY` (after the built-in ones; order seeds synth).
+
+    Only while this module is being imported (the built-ins below, then :func:`load_plugins`): the
+    modules that read the registry take their tables of it when they are imported, after this one.
+    """
+    global DATASETS
+    if not name.isidentifier() or name != name.lower():
+        raise ConfigError(f"dataset name {name!r}: a lower-case identifier (it names the adapter module and files)")
+    taken = set(DATASET_REGISTRY) | set(_ALIASES)
+    clash = [n for n in (name, *spec.aliases) if n in taken]
+    if clash:
+        raise ConfigError(f"dataset {name}: the name {clash[0]!r} is taken by "
+                          f"{_ALIASES.get(clash[0], clash[0])}")
+    if spec.options is not None and not (dataclasses.is_dataclass(spec.options) and hasattr(spec.options, "SECTION")):
+        raise ConfigError(f"dataset {name}: options must be a config dataclass with a SECTION (config.option fields)")
+    DATASET_REGISTRY[name] = spec
+    _ALIASES.update({a: name for a in spec.aliases})
+    DATASETS = tuple(DATASET_REGISTRY)
+
+
+def load_plugins() -> None:
+    """Register the datasets of the installed packages' entry points (group ``mftraj.datasets``).
+
+    An entry point ``name = module:SPEC`` names a :class:`DatasetSpec` whose module imports nothing of
+    mftraj but this one (it loads while ``mftraj.config`` is imported, in every process that imports
+    mftraj, Ray's workers included). Entry points load in name order, so the registry's order, and
+    the seeds synth derives from it, do not depend on the installation order. One that fails to load
+    or register is left out with a warning; its error is kept in :data:`PLUGIN_ERRORS`.
+    """
+    import importlib.metadata
+    import warnings
+
+    for ep in sorted(importlib.metadata.entry_points(group=PLUGIN_GROUP), key=lambda e: e.name):
+        dist = getattr(ep, "dist", None)
+        label = f"{ep.name} ({ep.value}{f', from {dist.name}' if dist is not None else ''})"
+        try:
+            spec = ep.load()
+            if not isinstance(spec, DatasetSpec):
+                raise ConfigError(f"{ep.value} is a {type(spec).__name__}, not a mftraj.config.DatasetSpec")
+            if not spec.adapter:
+                raise ConfigError(f"{ep.value}: a plugin's DatasetSpec names its adapter module (adapter=...)")
+            register_dataset(ep.name, dataclasses.replace(spec, plugin=dist.name if dist is not None else ep.value))
+        except Exception as e:  # a broken plugin must not break every command of mftraj
+            PLUGIN_ERRORS[label] = f"{type(e).__name__}: {e}"
+            warnings.warn(f"mftraj: dataset plugin {label} not loaded: {e}", stacklevel=2)
+
+
+load_plugins()

@@ -32,7 +32,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 import polars as pl
 
-from ..config import canonical_name
+from ..config import DATASET_REGISTRY, canonical_name
 from .schema import InputError
 
 BOM = b"\xef\xbb\xbf"
@@ -95,10 +95,15 @@ def _load_manifest_text(name: str) -> str:
 
 
 def load_manifest(dataset: str) -> dict:
-    """The data manifest of ``dataset`` (a manifest name such as ``mocad``, or an adapter alias)."""
+    """The data manifest of ``dataset`` (a manifest name such as ``mocad``, or an adapter alias); a
+    dataset of another package has its own (``DatasetSpec.manifest``, ``package:file.json``)."""
     name = dataset.lower()
     if name not in manifest_names():
         name = canonical_name(dataset)  # aliases such as "argoverse"; raises for unknown names
+        own = DATASET_REGISTRY[name].manifest
+        if own:
+            package, _, file = own.partition(":")
+            return json.loads(importlib.resources.files(package).joinpath(file).read_text("utf-8"))
     return json.loads(_load_manifest_text(name))
 
 

@@ -17,7 +17,8 @@ per-scene queries dominate (Argoverse 1 and 2); the preprocess uses it where an 
 
 Adapters are imported lazily by name so that one format's quirks never load for another. Which
 datasets exist, and their aliases, is ``DATASET_REGISTRY`` in ``mftraj.config``; the adapter of a
-dataset is the module of its name here. An adapter imports nothing from this package's
+dataset is the module of its name here, or the module its registry entry names (``DatasetSpec.adapter``:
+a dataset of another package, registered through an entry point). An adapter imports nothing from this package's
 ``__init__`` (``SceneRef`` is in :mod:`mftraj.pipeline.rawio`), so that this module, which imports
 them, is not imported by them: no cycle.
 """
@@ -27,14 +28,17 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-from ...config import DATASETS, canonical_name
+from ...config import DATASET_REGISTRY, DATASETS, canonical_name
 from ..rawio import SceneRef
 
 __all__ = ["ADAPTERS", "SceneRef", "canonical_name", "get_adapter"]
 
-ADAPTERS = DATASETS  # one adapter module per registered dataset, named after it
+ADAPTERS = DATASETS  # one adapter module per registered dataset, named after it (or by its entry)
 
 
 def get_adapter(dataset: str) -> ModuleType:
     """The adapter module of ``dataset`` (a name or alias of ``mftraj.config.DATASET_REGISTRY``)."""
-    return importlib.import_module(f"{__name__}.{canonical_name(dataset)}")
+    name = canonical_name(dataset)
+    if DATASET_REGISTRY[name].adapter:  # a dataset of another package names its own module
+        return importlib.import_module(DATASET_REGISTRY[name].adapter)
+    return importlib.import_module(f"{__name__}.{name}")

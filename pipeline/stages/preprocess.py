@@ -384,7 +384,9 @@ def run_preprocess(
     check_executor(executor, address, workers)
     dataset = canonical_name(dataset)
     cfg = cfg or PreprocessConfig()
-    cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset))
+    # the dataset's own options stay where they are its (a record of another dataset's carries that one's)
+    own = cfg.parse.options if cfg.parse.dataset == dataset else None
+    cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset, options=own))
     raw_dir, out_dir = Path(raw_dir), Path(out_dir)
     _prepare_out_dir(out_dir)
     cache_dir = out_dir / ".cache"

@@ -9,9 +9,10 @@ Waymo Open Motion's TFRecord shards;
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
-from ...config import DATASETS, ConfigError, canonical_name
+from ...config import DATASET_REGISTRY, DATASETS, ConfigError, canonical_name
 from .config import PRESETS, SynthConfig, SynthOptions
 
 __all__ = ["DATASETS", "PRESETS", "SynthConfig", "SynthOptions", "run_synth"]
@@ -61,6 +62,10 @@ def run_synth(dataset: str, out_dir: Path, cfg: SynthConfig, layout: str | None 
                "waymo": lambda: write_waymo(out_dir, cfg.n_scenarios, seed=cfg.seed, shard_scenarios=cfg.shard_scenarios),
                "interaction": lambda: write_interaction(cfg, out_dir, layout),
                **{d: (lambda d=d: write_drone(d, cfg, out_dir)) for d in ("ind", "round", "exid", "unid")}}
+    own = DATASET_REGISTRY[name].synth  # a plugin's generator, "module:function"
+    if own:
+        module, _, function = own.partition(":")
+        writers[name] = lambda: list(getattr(importlib.import_module(module), function)(out_dir, cfg))
     if name not in writers:  # a registered dataset synth has no generator for
         raise ConfigError(f"synth has no generator for {name}; it writes {', '.join(writers)}")
     return writers[name]()
