@@ -83,8 +83,9 @@ DATASET_REGISTRY: dict[str, DatasetSpec] = {
     "argoverse1": DatasetSpec(aliases=("argoverse", "av1"), chunk_scenes=256, scenario=Scenario(2.0, 3.0, "agent", 19, 50)),
     "argoverse2": DatasetSpec(aliases=("av2",), chunk_scenes=256, scenario=Scenario(5.0, 6.0, "focal", 49, 110),
                               scored_tracks=True),
-    # Waymo Open Motion: 11 observed (t = step 10) + 80 predicted steps; targets = tracks_to_predict
-    "waymo": DatasetSpec(aliases=("womd",), chunk_scenes=512, scenario=Scenario(1.1, 8.0, "target", 10, 91),
+    # Waymo Open Motion: 11 observed (t = step 10) + 80 predicted steps; targets = tracks_to_predict.
+    # 128 scenarios (~600k rows, as 256 of Argoverse 2's) a chunk: a ~490-scenario shard is 4 chunks
+    "waymo": DatasetSpec(aliases=("womd",), chunk_scenes=128, scenario=Scenario(1.1, 8.0, "target", 10, 91),
                          chunk_by_file=True, challenge_metrics=True, agent_ids=True),
     # INTERACTION's prediction challenge: cases of 10 observed + 30 predicted steps at 10 Hz
     "interaction": DatasetSpec(chunk_scenes=256, scenario=Scenario(1.0, 3.0, "agent", 9, 40)),

@@ -473,3 +473,40 @@ def test_short_k6_training_and_predict_keyed_by_scenario_and_track(tmp_path) -> 
     assert p.group_by("scene", "agent").len()["len"].unique().to_list() == [6 * 80]
     by_file = run_evaluate_predictions(out, tmp_path / "p.parquet", split="val", progress=False).metrics
     assert {k: v for k, v in by_file.items() if k != "model"} == {k: v for k, v in by_run.items() if k != "model"}
+
+
+def test_chunks_follow_the_shards_and_read_from_their_first_record(tmp_path) -> None:
+    """A chunk is a run of consecutive records of one shard, never two; reading a chunk that starts
+    inside a shard seeks to its first record and gives the rows the whole shard's read gives."""
+    from mftraj.pipeline.stages.preprocess import plan_chunks
+
+    _synth(tmp_path, n=20, per_shard=8)
+    refs = waymo.list_scenes(tmp_path, CFG)
+    chunks = plan_chunks(refs, 3, by_file=True)
+    for c in chunks:
+        assert len({s.files for s in c.scenes}) == 1 and len(c.scenes) <= 3
+        assert [s.select[0] for s in c.scenes] == list(range(c.scenes[0].select[0], c.scenes[0].select[0] + len(c.scenes)))
+    assert sorted(s.name for c in chunks for s in c.scenes) == sorted(r.name for r in refs)
+    whole, _ = waymo.read_scenes(tmp_path, refs, CFG)
+    inner = next(c for c in chunks if c.scenes[0].select[0] > 0)
+    part, stats = waymo.read_scenes(tmp_path, list(inner.scenes), CFG)
+    want = whole.filter(pl.col("scene").is_in([s.name for s in inner.scenes])).sort("scene", "agent", "frame")
+    assert part.height > 0 and part.sort("scene", "agent", "frame").equals(want)
+    assert [stats[s.name]["record"] for s in inner.scenes] == [s.select[0] for s in inner.scenes]
+
+
+def test_train_targets_moving_widens_training_only(tmp_path) -> None:
+    _synth(tmp_path, n=20)
+    refs = waymo.list_scenes(tmp_path, CFG)
+    tracks = validate_tracks(compute_imputed(waymo.read_scenes(tmp_path, refs, CFG)[0], ImputeConfig(), waymo.RATE_HZ))
+    splits = scene_splits({r.name: list(r.files) for r in refs}, resolve(SamplesConfig(), "waymo", 10.0), SamplesConfig())
+    base = compute_samples(tracks, resolve(SamplesConfig(), "waymo", 10.0), SamplesConfig(), splits)
+    wide_cfg = SamplesConfig(train_targets="moving")
+    wide = compute_samples(tracks, resolve(wide_cfg, "waymo", 10.0), wide_cfg, splits)
+    targets = tracks.filter(pl.col("role") == "target").select("scene", "agent").unique()
+    assert base.select("scene", "agent").sort("scene", "agent").equals(targets.sort("scene", "agent"))
+    assert set(base["frame"]) == set(wide["frame"]) == {10}
+    extra = wide.join(base, on=["scene", "agent"], how="anti")
+    assert extra.height > 0 and set(extra["split"]) == {"train"}
+    assert wide.filter(pl.col("split") != "train").select("scene", "agent").sort("scene", "agent").equals(
+        base.filter(pl.col("split") != "train").select("scene", "agent").sort("scene", "agent"))

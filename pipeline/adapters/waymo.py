@@ -11,8 +11,9 @@ Layout: ``<split>/<split>.tfrecord-NNNNN-of-MMMMM`` (``training/``, ``validation
 and their ``_interactive`` / ``_20s`` variants), each shard ~490 scenarios; any file whose name
 holds ``.tfrecord`` is a shard. One scene per scenario, named by its ``scenario_id``; its
 :class:`SceneRef` holds the shard and the record's index and byte offset, and the preprocess
-chunks scenes shard by shard (``DatasetSpec.chunk_by_file``), so that a chunk (a Ray task) reads
-one shard front to back, one record in memory at a time.
+chunks scenes shard by shard (``DatasetSpec.chunk_by_file``): a chunk (a Ray task) is a run of
+consecutive records of one shard (128 of a shard's ~490), read front to back from the first one's
+byte offset, one record in memory at a time.
 
 The canonical table: one row per (scenario, track, step) where ``valid``; ``agent`` is the track
 ``id``, ``frame`` the step (0..90 at 10 Hz), ``x, y`` = ``center_x/y`` (m), ``heading``,
