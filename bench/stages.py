@@ -70,7 +70,8 @@ def timed(name: str, fn):
 
 # per dataset: the raw files' suffix and the scenario count the projection uses (Argoverse 1.1's
 # train + val + test: 205,942 + 39,472 + 78,143)
-DATASETS = {"argoverse1": ("*.csv", 323_557), "argoverse2": ("*.parquet", 249_876)}
+DATASETS = {"argoverse1": ("*.csv", 323_557), "argoverse2": ("*.parquet", 249_876),
+            "waymo": ("*.tfrecord-*", 487_000)}  # WOMD: shards of many scenarios (its training split)
 
 
 def instrument(dataset: str) -> None:
@@ -106,6 +107,10 @@ def main() -> None:
     pattern, full = DATASETS[args.dataset]
     files = sorted(args.raw_dir.rglob(pattern))
     n = len(files)
+    if args.dataset == "waymo":  # a file is a shard of many scenarios; the warm-up copies its first shard
+        from mftraj.pipeline.tfrecord import iter_records
+
+        n = sum(1 for f in files for _ in iter_records(f))
     cfg = PreprocessConfig(features=FeaturesConfig(frames=args.frames))
     if args.dataset == "argoverse1":  # Argoverse 2's split is its folder
         cfg = dataclasses.replace(cfg, samples=dataclasses.replace(cfg.samples, split="ordered",
