@@ -78,7 +78,7 @@ class SynthConfig:
     lateral_wander_m: float = 0.15  # amplitude of the slow sway around the lane centre
     # --- dataset specific
     highd_lanes_per_direction: int = 3
-    n_scenarios: int = 50  # Argoverse only: files to write
+    n_scenarios: int = 50  # Argoverse, Waymo Open Motion: scenarios to write
     argo_radius_m: float = 80.0  # Argoverse: OTHERS are tracked within this distance of the AV
     shard_scenarios: int = 100  # Waymo Open Motion: scenarios per TFRecord shard (the release: ~490)
 
@@ -126,7 +126,7 @@ class SynthOptions:
     seed: int = option(0, "random seed")
     recordings: int | None = option(None, "recordings to write (default: the preset's)", ge=1)
     duration_s: float | None = option(None, "length of each recording (default: the preset's)", unit="s", gt=0)
-    scenarios: int | None = option(None, "Argoverse: scenarios to write (default: the preset's)", ge=1)
+    scenarios: int | None = option(None, "Argoverse, INTERACTION, Waymo Open Motion: scenarios to write (default: the preset's)", ge=1)
     layout: Literal["txt", "csv", "challenge", "recorded"] | None = option(
         None, "NGSIM: txt (original files, the default) or csv (data.transportation.gov export); INTERACTION: "
               "challenge (the prediction challenge's case files, the default) or recorded (recorded_trackfiles)")
