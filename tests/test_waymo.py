@@ -421,7 +421,8 @@ def test_challenge_metrics_of_shifted_truths_equal_the_raw_scenarios_hand_count(
     _synth(raw)
     run_preprocess("waymo", raw, out, workers=1, progress=False)
     targets = _lateral_predictions(raw, tmp_path / "p.parquet", (2.5, 20, 20, 20, 20, 20))
-    m = run_evaluate_predictions(out, tmp_path / "p.parquet", split="val", progress=False).metrics
+    res = run_evaluate_predictions(out, tmp_path / "p.parquet", split="val", progress=False)
+    m = res.metrics
     assert m["n_scored"] == sum(t["valid"][-1] for t in targets) and m["k"] == 6
     slow = 1.4 + (2.5 / 3 - 0.5) / 0.5 * 9.6
     for k in ("k1", "k6"):
@@ -437,7 +438,7 @@ def test_challenge_metrics_of_shifted_truths_equal_the_raw_scenarios_hand_count(
                 assert r[sec]["minFDE"] == pytest.approx(2.5, abs=2e-3) and r[sec]["minADE"] == pytest.approx(2.5, abs=2e-3)
     assert 0 < m["challenge"]["k6"]["all"]["8s"]["MR"] < 1  # the set holds slow and fast targets
     assert "challenge" in m["baseline_cv"] and "k6" in m["baseline_knn"]["challenge"]
-    md = (out / "eval" / "predictions-p" / "metrics.md").read_text()
+    md = (res.folder / "metrics.md").read_text()
     assert "Waymo Open Motion challenge metrics" in md and "| 6 | pedestrian |" in md
 
 
