@@ -107,7 +107,7 @@ def format_info(info: dict) -> str:
               "samples: " + ", ".join(f"{k} {v:,}" for k, v in info["samples"].items())]
     if len(info.get("variants", [])) > 1 or any(not v["current"] for v in info.get("variants", [])):
         lines += ["", "data variants (options: the current one's -> the variant's; mftraj clean removes those no run uses)",
-                  "variant       size  only here   runs                 options"]
+                  f"{'variant':<12} {'size':>10} {'only here':>10}   {'runs':<20} options"]
         for v in info["variants"]:
             lines.append(f"{v['key'][:10] + (' *' if v['current'] else ''):<12} {_mb(v['size']):>10} {_mb(v['own']):>10}   "
                          f"{', '.join(v['runs']) or '-':<20} {'; '.join(v['options']) or 'current'}")
