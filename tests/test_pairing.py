@@ -168,6 +168,18 @@ def test_a_checkpoint_without_its_options_is_read_with_its_variants(chain, tmp_p
     assert {k: got[k] for k in want} == want
 
 
+def test_a_folder_from_before_variants_keeps_its_runs_data_when_preprocessed_again(chain, tmp_path):
+    """A folder written before variants were recorded (manifest.json only): preprocessing it with another
+    option records the earlier manifest as a variant first, so its run is still scored on its own data."""
+    raw, base, _ = chain
+    out = shutil.copytree(base, tmp_path / "out")
+    want = evaluate_run(out, "r", split="val", progress=False, device="cpu").metrics
+    shutil.rmtree(out / "variants")
+    run_preprocess("ngsim", raw, out, AT_20, workers=1, progress=False)
+    assert len(read_variants(out)) == 2 and not verify(out)
+    assert evaluate_run(out, "r", split="val", progress=False, device="cpu").metrics == want
+
+
 def test_a_run_whose_variant_is_gone_is_refused_in_one_line(chain, tmp_path):
     raw, base, _ = chain
     out = shutil.copytree(base, tmp_path / "out")

@@ -226,10 +226,19 @@ def write_manifest(out_dir: Path, manifest: Manifest) -> Path:
 
     The record ``variants/<key>.json`` is written first: a stage file is never listed by
     ``manifest.json`` alone, so an earlier variant stays whole (its files and its record) when the
-    folder is preprocessed with other options, and switching back to it computes nothing."""
+    folder is preprocessed with other options, and switching back to it computes nothing. A folder
+    written before variants were recorded has its ``manifest.json`` recorded first, so the runs
+    trained on it keep their data too."""
     out_dir = Path(out_dir)
-    store.atomic_write_json(_variant_path(out_dir, variant_key(manifest)), manifest.to_dict())
     path = out_dir / MANIFEST
+    if path.exists():
+        try:
+            previous = Manifest.from_dict(json.loads(path.read_text()))
+        except (ValueError, KeyError, TypeError):  # unreadable (JSON or config errors are ValueErrors): replaced
+            previous = None
+        if previous is not None and not _variant_path(out_dir, variant_key(previous)).exists():
+            store.atomic_write_json(_variant_path(out_dir, variant_key(previous)), previous.to_dict())
+    store.atomic_write_json(_variant_path(out_dir, variant_key(manifest)), manifest.to_dict())
     store.atomic_write_json(path, manifest.to_dict())
     collect_garbage(out_dir, manifest)
     return path
