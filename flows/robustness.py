@@ -30,6 +30,7 @@ from ..model.evaluate import default_split, fit_linear, score
 from ..model.reader import ShardReader
 from ..model.pairing import open_run, require_current
 from ..model.train import model_predictor
+from ..pipeline.samples import describe_protocol
 from ..pipeline.stages import store
 from ..pipeline.stages.make_missing import run_make_missing
 from .run import check_use, train_or_reuse
@@ -100,6 +101,7 @@ def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8
                      "n_scored": s["model"]["n_scored"]})
     result = {"dataset": base.dataset, "split": split, "run": run, "checkpoint": checkpoint, "pattern": pattern,
               "seed": seed, "train_per_level": train_per_level, "history": base.protocol.history, "rows": rows}
+    result["protocol"] = describe_protocol(base.manifest.preprocess_config.samples, base.dataset, base.rate_hz)
     folder = out_dir / "robustness" / robustness_name(run, checkpoint, split, pattern, seed, drops, train_per_level)
     store.atomic_write_json(folder / "robustness.json", result)
     store.atomic_write_bytes(folder / "robustness.md", markdown(result).encode())
@@ -123,6 +125,8 @@ def markdown(result: dict) -> str:
              f"{result['pattern']} drops of {result['history']} observed steps, seed {result['seed']}"
              + (", one model per level" if result["train_per_level"] else ""), "",
              "| dropped | " + " | ".join(head) + " | samples | scored |", "|---" * (len(head) + 3) + "|"]
+    if result.get("protocol"):  # older robustness.json files have none
+        lines.insert(1, f"protocol: {result['protocol']}")
     for r in result["rows"]:
         cells = []
         for p in preds:

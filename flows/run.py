@@ -153,6 +153,7 @@ def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...
                      "linear_minFDE": m["baseline_linear"]["minFDE"], "cv_minFDE": m["baseline_cv"]["minFDE"]})
     result = {"split": m["split"], "dataset": m["dataset"], "checkpoint": checkpoint,
               "train_config": dataclasses.asdict(train_cfg), "rows": rows}
+    result["protocol"] = m.get("protocol")
     folder = Path(out_dir) / "ablation" / f"{checkpoint}-{m['split']}-{''.join(variants)}"
     store.atomic_write_json(folder / "ablation.json", result)
     store.atomic_write_bytes(folder / "ablation.md", ablation_markdown(result).encode())
@@ -170,6 +171,8 @@ def ablation_markdown(result: dict) -> str:
              + f", batch {t['batch_size']}, lr {t['lr']} -> {t['lr_final']}", "",
              "| model | variant | parameters | epochs | minADE (m) | minFDE (m) | MR (%) | samples | scored |",
              "|---" * 9 + "|"]
+    if result.get("protocol"):  # older ablation.json files have none
+        lines.insert(1, f"protocol: {result['protocol']}")
     for r in result["rows"]:
         lines.append(f"| {r['variant']} | {ABLATION_NAMES[r['variant']]} | {r['parameters']:,} | {r['epochs']} | "
                      f"{r['minADE']:.2f} | {r['minFDE']:.2f} | {100 * r['MR']:.1f} | {r.get('n_samples', '-')} | "

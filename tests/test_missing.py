@@ -246,6 +246,8 @@ def test_robustness_table_and_plot(highway):
     for f in ("robustness.json", "robustness.md", "robustness.png"):
         assert (res.folder / f).stat().st_size > 0
     assert "| 4 |" in (res.folder / "robustness.md").read_text()
+    assert (res.folder / "robustness.md").read_text().splitlines()[1] == f"protocol: {res.table['protocol']}"
+    assert res.table["protocol"].startswith("CS-LSTM (Deo and Trivedi 2018)")
     per = run_robustness(highway, "rb", drops=(0, 2), train_per_level=True, model_cfg=small,
                          train_cfg=quick, progress=False)
     assert (highway / "missing-drop2-random-seed0" / "runs" / "rb" / "best.pt").exists()

@@ -85,6 +85,8 @@ def test_ablate_info_report(chain):
     rows = {r["variant"]: r for r in res.table["rows"]}
     assert rows["A"]["parameters"] < rows["F"]["parameters"]
     assert "| A | without the behavior module |" in (res.folder / "ablation.md").read_text()
+    assert (res.folder / "ablation.md").read_text().splitlines()[1] == f"protocol: {res.table['protocol']}"
+    assert res.table["protocol"].startswith("CS-LSTM (Deo and Trivedi 2018): 3 s history (16 steps with t)")
     text = format_info(folder_info(out))
     assert "ngsim" in text and "ablation-A" in text and "e2e" in text and "samples: test" in text
     md = write_report(out).read_text()
