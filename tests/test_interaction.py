@@ -291,3 +291,15 @@ def test_preprocess_and_evaluate_k6(tmp_path: Path, challenge: Path) -> None:
              "(30 steps) at 10 Hz, split folder, neighbours radius, targets: role agent at step 9")
     assert res.metrics["protocol"] == named
     assert (res.folder / "metrics.md").read_text().splitlines()[0] == f"interaction, val split; protocol: {named}"
+
+
+def test_many_cases_at_once_are_the_cases_one_by_one(challenge: Path) -> None:
+    """read_scenes reads each file once for all its cases: the same rows and stats as read_scene on
+    each, in the order asked, whatever that order."""
+    refs = interaction.list_scenes(challenge, CFG)
+    picked = refs[::3][:6][::-1] + refs[1:3]  # several files, not in name order
+    table, stats = interaction.read_scenes(challenge, picked, CFG)
+    one = [interaction.read_scene(challenge, r, CFG) for r in picked]
+    assert table.equals(pl.concat([t for t, _ in one]))
+    assert list(stats) == [r.name for r in picked] and [stats[r.name] for r in picked] == [s for _, s in one]
+    assert all("ignored_columns" in s for s in stats.values())  # vx, vy, ... are not read, in every case

@@ -145,67 +145,73 @@ def _read_file(path: Path, layout: str, extra: list[str]) -> pl.DataFrame:
     return df
 
 
-def _load(raw_dir: Path, ref: SceneRef, cache: dict, extra: dict[str, list[str]]) -> dict[int, pl.DataFrame]:
-    """The rows of ``ref``'s files by case (read once per file for many refs), with a ``file`` column."""
-    key = ref.files
-    if key not in cache:
-        paths = [Path(raw_dir) / f for f in ref.files]
-        if len(ref.files) == 1 and not PurePosixPath(ref.files[0]).name.startswith(VEHICLE_PREFIX):
-            layouts = ["cases"]
-        else:
-            layouts = ["vehicle", "pedestrian"][: len(paths)]
-        parts = []
-        for i, (p, lay) in enumerate(zip(paths, layouts)):
-            cols = extra.setdefault(_label(p, lay), [])
-            parts.append(_read_file(p, lay, cols).with_columns(file=pl.lit(i, pl.Int32)))
-        df = pl.concat(parts, how="diagonal_relaxed") if len(parts) > 1 else parts[0]
-        if layouts[0] != "cases":
-            # cut from the recording's first frame: the devkit's files count from 1, its README from 0
-            rel = pl.col("frame_id") - pl.col("frame_id").min()
-            df = df.with_columns(case=rel // CASE_STEPS, frame=rel % CASE_STEPS)
-        # split once into cases: a challenge file holds thousands, filtering it per case is quadratic
-        cache[key] = {k[0]: v for k, v in df.partition_by("case", as_dict=True, maintain_order=True).items()}
-    return cache[key]
+def _load(raw_dir: Path, files: tuple[str, ...], extra: dict[str, list[str]]) -> pl.DataFrame:
+    """The checked rows of one challenge file or one recording's files, with ``case`` and (for
+    recordings) ``frame`` columns; the columns not read are added to ``extra`` by file label."""
+    paths = [Path(raw_dir) / f for f in files]
+    if len(files) == 1 and not PurePosixPath(files[0]).name.startswith(VEHICLE_PREFIX):
+        layouts = ["cases"]
+    else:
+        layouts = ["vehicle", "pedestrian"][: len(paths)]
+    parts = []
+    for i, (p, lay) in enumerate(zip(paths, layouts)):
+        cols: list[str] = []
+        parts.append(_read_file(p, lay, cols).with_columns(file=pl.lit(i, pl.Int32)))
+        if cols:
+            extra[_label(p, lay)] = cols
+    df = pl.concat(parts, how="diagonal_relaxed") if len(parts) > 1 else parts[0]
+    if layouts[0] != "cases":
+        # cut from the recording's first frame: the devkit's files count from 1, its README from 0
+        rel = pl.col("frame_id") - pl.col("frame_id").min()
+        df = df.with_columns(case=rel // CASE_STEPS, frame=rel % CASE_STEPS)
+    return df
 
 
-def _case_table(cases: dict[int, pl.DataFrame], ref: SceneRef, path: Path) -> tuple[pl.DataFrame, int, int]:
-    """One case's canonical rows, the duplicates dropped and its distinct frames."""
-    rows = cases.get(ref.select[0])
-    if rows is None:
-        raise InputError(f"{path}: no rows of case {ref.select[0]}")
-    first = pl.struct("track_id", "frame_id").is_first_distinct()
-    n_dup = rows.height - rows.select(first.sum()).item()
-    if n_dup:
-        rows = rows.filter(first)
-    if "case_id" in rows.columns:  # a challenge case: frames from its first one
-        first = rows["frame_id"].min()
-        rows = rows.with_columns(frame=pl.col("frame_id") - first)
-        raise_at_row(path, rows, pl.col("frame") >= CASE_STEPS, "frame_id",
-                     f"frame_id {{value}} is past the {CASE_STEPS} frames of case {ref.select[0]}, which starts at "
-                     f"frame_id {first}")
-    n_frames = rows["frame"].n_unique()
-    full = pl.col("frame").n_unique().over("track_id") == CASE_STEPS
-    flagged = rows["track_to_predict"].max() > 0
+def _cases_table(rows: pl.DataFrame, scene_of: dict[int, str], path: Path) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """The canonical rows of the cases ``scene_of`` names (case -> scene), and per scene its
+    distinct frames and the duplicated (track, frame) rows dropped (the first is kept).
+
+    One pass over all the cases of a file: per-case queries cost milliseconds each, and a
+    challenge file holds thousands of cases."""
+    rows = rows.filter(pl.col("case").is_in(list(scene_of)))
+    missing = sorted(set(scene_of) - set(rows["case"].unique().to_list()))
+    if missing:
+        raise InputError(f"{path}: no rows of case {missing[0]}")
+    first = pl.struct("case", "track_id", "frame_id").is_first_distinct()
+    dups = rows.filter(~first).group_by("case").len("n_dup")
+    rows = rows.filter(first)
+    if "case_id" in rows.columns:  # challenge cases: frames from each case's first one
+        rows = rows.with_columns(start=pl.col("frame_id").min().over("case")).with_columns(
+            frame=pl.col("frame_id") - pl.col("start"))
+        hit = rows.filter(pl.col("frame") >= CASE_STEPS).head(1)
+        if hit.height:
+            raise InputError(f"{path}: line {hit['row'][0] + 2}, column frame_id: frame_id {hit['frame_id'][0]} is past "
+                             f"the {CASE_STEPS} frames of case {hit['case'][0]}, which starts at frame_id "
+                             f"{hit['start'][0]}")
+    full = pl.col("frame").n_unique().over("case", "track_id") == CASE_STEPS
+    flagged = pl.col("track_to_predict").max().over("case") > 0
     ego = pl.col("interesting_agent") == 1
-    if flagged:  # the file marks its targets (the test files)
-        role = pl.when(ego).then(pl.lit("av")).when(pl.col("track_to_predict") == 1).then(pl.lit("agent"))
-    else:  # train / val / recordings: every car seen at all 40 frames of the case
-        role = pl.when(full & (pl.col("agent_type") == "car")).then(pl.lit("agent"))
-    rows = rows.with_columns(role=role.otherwise(pl.lit("other")))
+    # the test files mark their targets; in train / val / recordings: every car seen at all 40 frames
+    role = (pl.when(flagged & ego).then(pl.lit("av"))
+            .when(flagged & (pl.col("track_to_predict") == 1)).then(pl.lit("agent"))
+            .when(~flagged & full & (pl.col("agent_type") == "car")).then(pl.lit("agent"))
+            .otherwise(pl.lit("other")))  # fmt: skip
     frame = pl.col("frame").cast(pl.Int64)
     out = rows.select(
         dataset=pl.lit(DATASET),
-        scene=pl.lit(ref.name),
-        agent=(pl.col("track_id").rank("dense") - 1).cast(pl.Int64),
+        scene=pl.col("case").replace_strict(scene_of, return_dtype=pl.String),
+        agent=(pl.col("track_id").rank("dense").over("case") - 1).cast(pl.Int64),
         source_id=pl.col("track_id"),
         frame=frame,
         t=frame_time(frame, RATE_HZ),
         x=pl.col("x"),
         y=pl.col("y"),
         agent_type=pl.col("agent_type").replace_strict(TYPES, return_dtype=pl.String),
-        role=pl.col("role"),
+        role=role,
     )
-    return out, n_dup, n_frames
+    per = (rows.group_by("case").agg(frames=pl.col("frame").n_unique())
+           .join(dups, on="case", how="left").with_columns(pl.col("n_dup").fill_null(0)))
+    return out, per.with_columns(scene=pl.col("case").replace_strict(scene_of, return_dtype=pl.String))
 
 
 def read_scene(raw_dir: Path, ref: SceneRef, cfg: ParseConfig) -> tuple[pl.DataFrame, dict]:
@@ -230,15 +236,21 @@ def read_scenes(raw_dir: Path, refs: list[SceneRef], cfg: ParseConfig) -> tuple[
     _check_rate(cfg)
     if not refs:
         return pl.DataFrame(), {}
-    cache: dict = {}
-    parts, stats = [], {}
+    groups: dict[tuple[str, ...], dict[int, str]] = {}
     for ref in refs:
+        groups.setdefault(ref.files, {})[ref.select[0]] = ref.name
+    parts, stats = [], {}
+    for files, scene_of in groups.items():
         extra: dict[str, list[str]] = {}
-        df = _load(raw_dir, ref, cache, extra)
-        out, n_dup, n_frames = _case_table(df, ref, Path(raw_dir) / ref.files[0])
-        parts.append(validate_tracks(conform(out), f"{Path(raw_dir) / ref.files[0]} case {ref.select[0]}"))
-        stats[ref.name] = {"frames": n_frames, "duplicates_dropped": n_dup}
-        ignored = {k: v for k, v in extra.items() if v}
-        if ignored:
-            stats[ref.name]["ignored_columns"] = ignored
-    return pl.concat(parts), stats
+        path = Path(raw_dir) / files[0]
+        out, per = _cases_table(_load(raw_dir, files, extra), scene_of, path)
+        parts.append(validate_tracks(conform(out), str(path)))
+        for scene, n_frames, n_dup in per.select("scene", "frames", "n_dup").iter_rows():
+            stats[scene] = {"frames": n_frames, "duplicates_dropped": n_dup} | (
+                {"ignored_columns": extra} if extra else {})
+    table = pl.concat(parts)
+    order = [r.name for r in refs]
+    if len(groups) > 1 or order != sorted(order):  # the scenes in the order of refs, as read_scene on each gives
+        rank = {name: i for i, name in enumerate(order)}
+        table = table.sort(pl.col("scene").replace_strict(rank, return_dtype=pl.Int64), "agent", "frame")
+    return table, {name: stats[name] for name in order}
