@@ -75,22 +75,24 @@ def evaluate(out_dir: Path | str, config: EvaluateConfig | None = None, use: Use
 
         return evaluate_run(out_dir, cfg.run, use.checkpoint, split=use.split, hide=cfg.hide, name=cfg.name,
                             progress=progress, device=use.device, annotations=cfg.annotations,
-                            probabilities=cfg.probabilities)
+                            probabilities=cfg.probabilities, single_guess=cfg.single_guess)
     if cfg.predictions:
         from .model.predictions import run_evaluate_predictions
 
         return run_evaluate_predictions(out_dir, cfg.predictions, split=use.split, name=cfg.name, progress=progress,
-                                        annotations=cfg.annotations, probabilities=cfg.probabilities)
+                                        annotations=cfg.annotations, probabilities=cfg.probabilities,
+                                        single_guess=cfg.single_guess)
     from .model.annotations import open_reader
     from .model.evaluate import default_split, report_name, run_evaluate
 
     reader = open_reader(out_dir, cfg.annotations)
     split = use.split or default_split(reader)
     name = cfg.name or report_name(f"baseline-{cfg.baseline}" if cfg.baseline else "baselines", split,
-                                   annotations=cfg.annotations, probabilities=cfg.probabilities)
+                                   annotations=cfg.annotations, probabilities=cfg.probabilities,
+                                   single_guess=cfg.single_guess)
     return run_evaluate(out_dir, None, split=split, name=name,
                         baselines=(cfg.baseline,) if cfg.baseline else BASELINES, progress=progress,
-                        reader=reader, probabilities=cfg.probabilities)
+                        reader=reader, probabilities=cfg.probabilities, single_guess=cfg.single_guess)
 
 
 def predict(checkpoint: Path | str, raw: Path | str, config: PredictConfig | None = None, *, device: str = "auto",

@@ -571,6 +571,24 @@ def reading_suffix(probabilities: str) -> str:
     return "" if probabilities == "given" else f"-{probabilities}"
 
 
+# a K > 1 predictor's single guess, scored under the K = 1 keys (mftraj.model.metrics.single_guess):
+# its most probable mode, the probability-weighted mean of its modes (the least expected L2 error
+# if the probabilities are right), or a model's anchor mode (mode 0 as the network gives it, which
+# anchor_weight > 0 regresses on every sample as K = 1's one mode is: a K = 1 head trained with the
+# modes); the best-of-k keys always score the K modes themselves
+SINGLE_GUESSES = ("most-probable", "weighted-mean", "anchor")
+SINGLE_GUESS_HELP = ("K > 1: the one trajectory scored under the K = 1 keys: the most probable mode, the "
+                     "probability-weighted mean of the modes (weighted-mean) or a model's anchor mode (anchor: "
+                     "mode 0, trained on every sample as a K = 1 model; others keep the most probable); "
+                     "best-of-K keys score the modes")
+
+
+def guess_suffix(single_guess: str) -> str:
+    """What a report folder's default name gets for a single guess: nothing for the most probable
+    mode, ``-weighted-mean`` / ``-anchor`` for the others, so that no reading overwrites another."""
+    return "" if single_guess == "most-probable" else f"-{single_guess}"
+
+
 BASELINE_CHOICES = BASELINES + ("knn",)  # knn: K nearest futures, beside a K > 1 model or when asked for
 HIDEABLE = ("neighbours", "features")  # inputs a model can be scored without (mftraj.model.train.hide_inputs)
 
@@ -592,6 +610,7 @@ class EvaluateConfig:
     annotations: Path | None = option(None, "Argoverse 2: score the test split against the released test "
                                             "annotations (Parquet; docs/predictions.md)")
     probabilities: Literal[PROBABILITIES] = option("given", PROBABILITIES_HELP)
+    single_guess: Literal[SINGLE_GUESSES] = option("most-probable", SINGLE_GUESS_HELP)
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -85,9 +85,11 @@ def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run:
 
 def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str | None = None,
                  hide: tuple[str, ...] = (), name: str | None = None, progress: bool = True,
-                 device: str = "auto", annotations: Path | None = None, probabilities: str = "given") -> EvaluateResult:
+                 device: str = "auto", annotations: Path | None = None, probabilities: str = "given",
+                 single_guess: str = "most-probable") -> EvaluateResult:
     """Score a run's checkpoint beside the baselines (``OUT_DIR/eval/`` + :func:`eval_name`), a K > 1 model
-    also beside the K nearest futures.
+    also beside the K nearest futures; ``single_guess``: what a K > 1 model's single-guess keys score
+    (:func:`mftraj.model.evaluate.score`).
 
     ``hide``: inputs the model is scored without (see :func:`mftraj.model.train.hide_inputs`);
     ``annotations``: Argoverse 2's test annotations (:mod:`mftraj.model.annotations`);
@@ -98,20 +100,24 @@ def evaluate_run(out_dir: Path, run: str, checkpoint: str = "best", split: str |
     dev = resolve_device(device)
     paired = open_run(out_dir, run, checkpoint, dev, annotations)  # the run's own data, never the folder's latest
     model, reader = paired.model, paired.reader
+    if single_guess == "anchor" and not (model.cfg.n_modes > 1 and model.cfg.anchor_weight > 0):
+        raise ConfigError(f"run {run}: --single-guess anchor needs a K > 1 model trained with an anchor mode "
+                          f"(it has K = {model.cfg.n_modes}, anchor weight {model.cfg.anchor_weight})")
     suffix = "".join(f"-no-{h}" for h in hide)
     preds = {f"mftraj:{run}:{checkpoint}{suffix}": model_predictor(model, dev, hide=hide, probabilities=True)}
     split = split or default_split(reader)
     return run_evaluate(out_dir, preds, split=split,
-                        name=name or eval_name(run, checkpoint, split, hide, annotations, probabilities),
-                        progress=progress, knn_modes=model.cfg.n_modes, reader=reader, probabilities=probabilities)
+                        name=name or eval_name(run, checkpoint, split, hide, annotations, probabilities, single_guess),
+                        progress=progress, knn_modes=model.cfg.n_modes, reader=reader, probabilities=probabilities,
+                        single_guess=single_guess)
 
 
 def eval_name(run: str, checkpoint: str, split: str, hide: tuple[str, ...] = (), annotations: Path | None = None,
-              probabilities: str = "given") -> str:
+              probabilities: str = "given", single_guess: str = "most-probable") -> str:
     """The report folder of a run's evaluation under ``OUT_DIR/eval/``:
-    ``<run>-<checkpoint>-<split>[-no-<input>][-annotations-<stem>][-brier]``, one per everything that
-    changes its numbers (:func:`mftraj.model.evaluate.report_name`), never overwritten by another."""
-    return report_name(f"{run}-{checkpoint}", split, hide, annotations, probabilities)
+    ``<run>-<checkpoint>-<split>[-no-<input>][-annotations-<stem>][-brier][-weighted-mean | -anchor]``, one per
+    everything that changes its numbers (:func:`mftraj.model.evaluate.report_name`), never overwritten by another."""
+    return report_name(f"{run}-{checkpoint}", split, hide, annotations, probabilities, single_guess)
 
 
 def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,

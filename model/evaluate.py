@@ -15,7 +15,11 @@ the single-guess baselines (``vs_linear_minFDE``); best-of-k numbers carry ``_k<
 compared with the K-guess baseline only (``vs_knn_minFDE_k<K>``). ``probabilities="brier"``
 scores every predictor's probabilities mapped by :func:`mftraj.model.metrics.brier_optimal` (the
 same guesses in the same order, so only brier-minFDE and the calibration error change); the report
-records which reading it scored.
+records which reading it scored. ``single_guess="weighted-mean"`` scores, under the single-guess
+keys, the probability-weighted mean of a K > 1 predictor's modes instead of its most probable one
+(:func:`mftraj.model.metrics.single_guess`, from the probabilities as given), ``"anchor"`` a
+model's anchor mode (:func:`guess_of`); the best-of-k keys score the modes either way, and each
+K > 1 predictor's ``single_guess`` says which was scored.
 Output under ``OUT_DIR/eval/<name>/``: ``metrics.json``, ``metrics.md`` and ``horizon.png``.
 """
 
@@ -28,13 +32,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..config import (BASELINE_CHOICES, BASELINES, DATASET_REGISTRY, PROBABILITIES, ConfigError, check_choice,
-                      reading_suffix)
+from ..config import (BASELINE_CHOICES, BASELINES, DATASET_REGISTRY, PROBABILITIES, SINGLE_GUESSES, ConfigError,
+                      check_choice, guess_suffix, reading_suffix)
 from ..pipeline.samples import describe_protocol
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .baselines import LinearBaseline, NearestFutures, predict_cv
 from .metrics import LEADERBOARD_K, MetricSums, check_probabilities, l2_errors, order_then_map, paired_bootstrap
+from .metrics import single_guess as single_guess_of
 from .reader import ShardReader
 from .womd_metrics import WaymoMetricSums, target_states
 from .womd_metrics import markdown as womd_markdown
@@ -95,7 +100,7 @@ def check_reading(predictors: dict[str, Predictor], probabilities: str) -> dict[
 
 
 def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor], batch_size: int = 256,
-          progress: bool = False, probabilities: str = "given") -> dict[str, dict]:
+          progress: bool = False, probabilities: str = "given", single_guess: str = "most-probable") -> dict[str, dict]:
     """Metrics of every predictor on samples ``idx``: the keys of
     :meth:`mftraj.model.metrics.MetricSums.result` (the most probable guess's RMSE by second, minADE,
     minFDE, MR, the leaderboard's ``_k1`` keys; for K > 1 the best-of-k keys), and, for paired
@@ -106,8 +111,12 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
     its probabilities are not the given ones). The guesses are ranked by the probabilities as the
     predictor gave them, then mapped (:func:`~mftraj.model.metrics.order_then_map`). On Waymo Open
     Motion also ``challenge``, the challenge's minADE / minFDE / miss rate at 3, 5 and 8 s by agent
-    type (:class:`mftraj.model.womd_metrics.WaymoMetricSums`)."""
+    type (:class:`mftraj.model.womd_metrics.WaymoMetricSums`, of the K modes). ``single_guess``:
+    what a K > 1 predictor's single-guess keys score, its most probable mode, the weighted mean of
+    its modes (by the probabilities it gave, before any ``brier`` map) or its anchor mode
+    (:func:`guess_of`); each K > 1 predictor's ``single_guess`` says which was scored."""
     mapped = check_reading(predictors, probabilities)
+    check_choice(single_guess, SINGLE_GUESSES, "single guess")
     sums: dict[str, MetricSums] = {}
     F = reader.protocol.future
     # Waymo Open Motion: also the challenge's metrics, which need the targets' headings and speeds
@@ -131,10 +140,18 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
                 raise ValueError(f"predictor {name} returned {k} trajectories, {sums[name].k} before")
             prob = np.asarray(got[1], dtype=np.float64) if isinstance(got, tuple) else np.full((n, k), 1.0 / k)
             prob = check_probabilities(prob, n, k, f"predictor {name}")
+            fut = b["fut"].astype(np.float64)
+            guess = guess_of(fn, k, single_guess)
+            one = None  # the most probable mode: column 0 once ordered
+            if guess != "most-probable":  # from the network's own mode order and given probabilities
+                if guess == "weighted-mean" and mapped[name]:
+                    raise ConfigError(f"predictor {name}: its probabilities are mapped for brier-minFDE, so they "
+                                      "cannot weight a weighted-mean single guess; score the file of given ones")
+                one = np.linalg.norm(single_guess_of(pred, prob, guess) - fut, axis=-1)
             # a file mapped by predict is read as it is; sorted by its own (mapped) probabilities
             pred, prob = order_then_map(pred, prob, brier=probabilities == "brier" and not mapped[name])
-            sums.setdefault(name, MetricSums(k, F)).add(
-                l2_errors(pred.astype(np.float64), b["fut"].astype(np.float64)), prob, b["fut_mask"])
+            sums.setdefault(name, MetricSums(k, F, guess)).add(
+                l2_errors(pred.astype(np.float64), fut), prob, b["fut_mask"], one)
             if challenge:  # the errors back in the scene frame (scene = origin + local @ rotation.T)
                 local = pred.astype(np.float64) - b["fut"].astype(np.float64)[:, None]
                 sl = slice(at, at + n)
@@ -149,6 +166,16 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
         if name in wsums:
             out[name]["challenge"] = wsums[name].result()
     return out
+
+
+def guess_of(predictor: Predictor, k: int, single_guess: str) -> str:
+    """The single guess a predictor of ``k`` guesses is scored by when ``single_guess`` is asked for:
+    ``anchor`` only where the predictor says its guess 0 is one (``anchor_mode``, set by
+    :func:`mftraj.model.train.model_predictor` for a model trained with ``anchor_weight`` > 0),
+    the most probable guess of the others; one guess is that guess."""
+    if k == 1 or (single_guess == "anchor" and not getattr(predictor, "anchor_mode", False)):
+        return "most-probable"
+    return single_guess
 
 
 @dataclass(frozen=True)
@@ -166,7 +193,7 @@ class EvaluateResult:
 
 def compare(reader: ShardReader, predictors: dict[str, Predictor] | None = None, split: str | None = None,
             baselines: tuple[str, ...] = BASELINES, knn_modes: int | None = None, progress: bool = True,
-            probabilities: str = "given") -> tuple[str, dict[str, dict]]:
+            probabilities: str = "given", single_guess: str = "most-probable") -> tuple[str, dict[str, dict]]:
     """``(split, scores)``: :func:`score` of ``predictors`` and the baselines on a split (default
     :func:`default_split`), each model's paired bootstrap against them under ``vs_linear_minFDE`` (and
     ``vs_knn_minFDE_k<K>``), the per-sample errors kept. What ``mftraj evaluate`` and
@@ -187,7 +214,7 @@ def compare(reader: ShardReader, predictors: dict[str, Predictor] | None = None,
     knn_k = knn_modes if knn_modes and knn_modes > 1 else (LEADERBOARD_K if "knn" in baselines else None)
     if knn_k:
         preds["baseline_knn"] = fit_knn(reader, knn_k, progress=progress).predict
-    scores = score(reader, idx, preds, progress=progress, probabilities=probabilities)
+    scores = score(reader, idx, preds, progress=progress, probabilities=probabilities, single_guess=single_guess)
     if scores[next(iter(scores))]["n_scored"] == 0:
         raise InputError(f"{reader.out_dir}: the {split} split has no samples with an observed future to score")
     # is a model's edge over a baseline more than the noise of these samples? Like with like: the
@@ -202,11 +229,13 @@ def compare(reader: ShardReader, predictors: dict[str, Predictor] | None = None,
     return split, scores
 
 
-def metrics_record(dataset: str, rate_hz: float, split: str, scores: dict[str, dict], probabilities: str = "given") -> dict:
+def metrics_record(dataset: str, rate_hz: float, split: str, scores: dict[str, dict], probabilities: str = "given",
+                   single_guess: str = "most-probable") -> dict:
     """What ``metrics.json`` holds for :func:`compare`'s scores (the per-sample errors left out)."""
     scores = {k: {m: v for m, v in s.items() if not m.startswith("per_sample_")} for k, s in scores.items()}
     models = [k for k in scores if not k.startswith("baseline_")]
-    result: dict = {"dataset": dataset, "split": split, "rate_hz": rate_hz, "probabilities": probabilities}
+    result: dict = {"dataset": dataset, "split": split, "rate_hz": rate_hz, "probabilities": probabilities,
+                    "single_guess": single_guess}
     if len(models) == 1:
         result.update(scores[models[0]])
         result["model"] = models[0]
@@ -217,18 +246,19 @@ def metrics_record(dataset: str, rate_hz: float, split: str, scores: dict[str, d
 
 
 def report_name(stem: str, split: str, hide: tuple[str, ...] = (), annotations: Path | None = None,
-                probabilities: str = "given") -> str:
+                probabilities: str = "given", single_guess: str = "most-probable") -> str:
     """A report folder's default name: ``stem`` (what is scored: ``<run>-<checkpoint>``, ``baselines``,
     ``predictions-<file stem>``) and everything else that changes its numbers, so that no report
-    overwrites another: ``<stem>-<split>[-no-<input>...][-annotations-<file stem>][-brier]``."""
+    overwrites another: ``<stem>-<split>[-no-<input>...][-annotations-<file stem>][-brier][-weighted-mean | -anchor]``."""
     return (f"{stem}-{split}" + "".join(f"-no-{h}" for h in hide)
-            + (f"-annotations-{Path(annotations).stem}" if annotations else "") + reading_suffix(probabilities))
+            + (f"-annotations-{Path(annotations).stem}" if annotations else "") + reading_suffix(probabilities)
+            + guess_suffix(single_guess))
 
 
 def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, split: str | None = None,
                  name: str | None = None, baselines: tuple[str, ...] = BASELINES, knn_modes: int | None = None,
                  progress: bool = True, reader: ShardReader | None = None,
-                 probabilities: str = "given") -> EvaluateResult:
+                 probabilities: str = "given", single_guess: str = "most-probable") -> EvaluateResult:
     """Score ``predictors`` (and the baselines) on a split; write metrics.json, metrics.md, horizon.png.
 
     ``knn_modes``: the guesses of the nearest-futures baseline, scored when it is above 1 or
@@ -236,20 +266,24 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     ``reader``: the folder's reader when the caller has one (or one whose futures come from elsewhere,
     :class:`mftraj.model.annotations.AnnotatedReader`); default ``ShardReader(out_dir)``.
     ``probabilities``: how every predictor's probabilities are read (:func:`score`), recorded in metrics.json.
-    ``name``: the report folder under ``OUT_DIR/eval/``; default :func:`report_name` of ``baselines``.
+    ``name``: the report folder under ``OUT_DIR/eval/``; default :func:`report_name` of ``baselines``;
+    ``single_guess``: what the single-guess keys of a K > 1 predictor score (:func:`score`), recorded
+    in metrics.json (top level and each K > 1 predictor's ``single_guess``) and metrics.md.
     """
     if any(b not in BASELINE_CHOICES for b in baselines):
         raise ConfigError(f"baselines: choose from {', '.join(BASELINE_CHOICES)}, got {', '.join(baselines)}")
     check_reading(predictors or {}, probabilities)  # score's refusal, before the baselines are fit
+    check_choice(single_guess, SINGLE_GUESSES, "single guess")
     reader = reader or ShardReader(out_dir)
-    split, scores = compare(reader, predictors, split, baselines, knn_modes, progress, probabilities)
-    result = metrics_record(reader.dataset, reader.rate_hz, split, scores, probabilities)
+    split, scores = compare(reader, predictors, split, baselines, knn_modes, progress, probabilities, single_guess)
+    result = metrics_record(reader.dataset, reader.rate_hz, split, scores, probabilities, single_guess)
     protocol = describe_protocol(reader.manifest.preprocess_config.samples, reader.dataset, reader.rate_hz)
     result["protocol"] = protocol
-    folder = Path(out_dir) / "eval" / (name or report_name("baselines", split, probabilities=probabilities))
+    folder = Path(out_dir) / "eval" / (name or report_name("baselines", split, probabilities=probabilities,
+                                                                single_guess=single_guess))
     store.atomic_write_json(folder / "metrics.json", result)
     store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset, probabilities,
-                                                                      protocol).encode())
+                                                                      protocol, single_guess=single_guess).encode())
     plot_horizon(scores, reader.rate_hz, folder / "horizon.png")
     return EvaluateResult(folder, result)
 
@@ -270,17 +304,19 @@ class Scores:
     rate_hz: float
     scores: dict[str, dict]
     probabilities: str = "given"
+    single_guess: str = "most-probable"
 
     def __getitem__(self, name: str) -> dict:
         return self.scores[name]
 
     def table(self) -> str:
         """The markdown table of ``mftraj evaluate`` (one row per predictor, then each model's paired edge)."""
-        return markdown_table(self.scores, self.split, self.dataset, self.probabilities)
+        return markdown_table(self.scores, self.split, self.dataset, self.probabilities,
+                              single_guess=self.single_guess)
 
     def to_dict(self) -> dict:
         """What ``mftraj evaluate`` writes to ``metrics.json`` for these scores (JSON-ready)."""
-        return metrics_record(self.dataset, self.rate_hz, self.split, self.scores, self.probabilities)
+        return metrics_record(self.dataset, self.rate_hz, self.split, self.scores, self.probabilities, self.single_guess)
 
     def _repr_markdown_(self) -> str:
         return self.table()
@@ -290,7 +326,7 @@ class Scores:
 
 
 def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilities: str = "given",
-                   protocol: str | None = None) -> str:
+                   protocol: str | None = None, single_guess: str = "most-probable") -> str:
     """One row per predictor: RMSE at each second, minADE, minFDE, MR (the most probable trajectory),
     samples and how many of them were scored (an observed last future step); when a predictor gives
     several trajectories, also K and the best of the 6 most probable: minFDE, MR, brier-minFDE, the top-1 hit rate and the probabilities' expected calibration
@@ -318,7 +354,11 @@ def markdown_table(scores: dict[str, dict], split: str, dataset: str, probabilit
                          f"minFDE {s[f'minFDE_k{k}']:.2f} m, MR {100 * s[f'MR_k{k}']:.1f} %, brier-minFDE "
                          f"{s[f'brier_minFDE_k{k}']:.2f} m (metrics.json: _k{k}), comparable only with other bests of {k}")
     if multi:
-        lines.append("\nRMSE, minADE, minFDE and MR: the most probable trajectory of each predictor (the "
+        one = {"most-probable": "the most probable trajectory",
+               "weighted-mean": "the single guess weighted-mean (the probability-weighted mean of the trajectories)",
+               "anchor": "the single guess anchor (a model's mode 0, trained on every sample as a K=1 model's "
+                         "one mode; the most probable trajectory of a predictor without one)"}[single_guess]
+        lines.append(f"\nRMSE, minADE, minFDE and MR: {one} of each predictor (the "
                      "leaderboard's K=1); K=6: the best of its 6 most probable, compared only with each other. "
                      "ECE: expected calibration error of those 6 probabilities (0: a trajectory given p is the "
                      "best one with frequency p).")

@@ -12,7 +12,9 @@
 
 A predictor's K guesses are put in order of probability first (:func:`order_modes`), so mode 0 is
 the most probable. Every single-guess number (RMSE, minADE / minFDE / MR without a suffix, the
-``_k1`` keys) is that mode's; a best-of-k number carries ``_k<k>`` in its name
+``_k1`` keys) is that mode's, or, when asked for, the probability-weighted mean of the K modes
+(:func:`single_guess`: the guess of least expected L2 error if the probabilities are right) or a
+model's anchor mode; a best-of-k number carries ``_k<k>`` in its name and always scores the modes themselves
 (:class:`MetricSums`). Nothing here holds an [N, K, F] array over a split: :class:`MetricSums`
 keeps sums and two scalars per scored sample, :func:`paired_bootstrap` draws its resamples in
 blocks of bounded size.
@@ -21,6 +23,8 @@ blocks of bounded size.
 from __future__ import annotations
 
 import numpy as np
+
+from ..config import SINGLE_GUESSES, check_choice
 
 MISS_THRESHOLD_M = 2.0
 BOOTSTRAP_BLOCK = 1 << 21  # resample draws held at once: 2 M int64 indices and their 2 M values, 32 MB
@@ -47,6 +51,26 @@ def order_then_map(pred: np.ndarray, prob: np.ndarray, brier: bool) -> tuple[np.
     rank the guesses it sets to 0 (tied) by their index, and so choose another six of K > 6."""
     pred, prob = order_modes(pred, prob)
     return pred, (brier_optimal(prob) if brier else prob)
+
+
+def single_guess(pred: np.ndarray, prob: np.ndarray, how: str = "most-probable") -> np.ndarray:
+    """One trajectory [N, F, 2] of the K guesses ``pred`` [N, K, F, 2] with probabilities ``prob`` [N, K].
+
+    ``most-probable``: the guess of the highest probability (ties: the earlier, as :func:`order_modes`);
+    ``weighted-mean``: sum_k p_k pred_k with p normalised to sum to 1 per sample. Of all single
+    answers the weighted mean has the least expected squared error at every step if the future is one
+    of the modes with the given probabilities; it need not lie on any mode (between two modes that
+    split a turn from going straight it is neither). ``anchor``: guess 0 in the order given, which
+    means something only for a model whose mode 0 is trained as an anchor (``anchor_weight`` > 0)
+    and whose guesses are not yet put in order of probability."""
+    check_choice(how, SINGLE_GUESSES, "single guess")
+    if how == "anchor":
+        return pred[:, 0]
+    p = np.asarray(prob, dtype=np.float64)
+    if how == "most-probable":
+        return pred[np.arange(len(pred)), np.argmax(p, axis=1)]  # argmax: the first of ties
+    p = p / p.sum(1, keepdims=True)
+    return np.einsum("nk,nkfd->nfd", p, pred.astype(np.float64))
 
 
 def rmse_by_step(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -268,8 +292,10 @@ class MetricSums:
     floats per scored sample, whatever K and F).
 
     :meth:`add` takes each batch's errors [B, K, F] with the guesses in order of probability
-    (:func:`order_modes`), their probabilities [B, K] and the future mask [B, F].
-    :meth:`result` gives every single-guess number of the most probable guess (``rmse``,
+    (:func:`order_modes`), their probabilities [B, K], the future mask [B, F] and, optionally, the
+    errors [B, F] of the single guess (default: the most probable guess's, ``err[:, 0]``); ``single_guess``
+    names it (:func:`single_guess`) and is reported for K > 1 as ``single_guess``.
+    :meth:`result` gives every single-guess number of that single guess (``rmse``,
     ``rmse_by_step``, ``minADE``, ``minFDE``, ``MR``, ``n_scored`` and the leaderboard's ``_k1``
     keys, which are equal to them), and for K > 1, for each k of :func:`best_of`, the best of
     the k most probable guesses: ``minADE_k<k>``, ``minFDE_k<k>``, ``MR_k<k>``,
@@ -279,8 +305,9 @@ class MetricSums:
     sample order, for paired comparisons.
     """
 
-    def __init__(self, k: int, future: int):
-        self.k, self.ks = k, best_of(k)
+    def __init__(self, k: int, future: int, single_guess: str = "most-probable"):
+        check_choice(single_guess, SINGLE_GUESSES, "single guess")
+        self.k, self.ks, self.single_guess = k, best_of(k), single_guess
         self.sq, self.n_step = np.zeros(future), np.zeros(future, np.int64)
         self.n_samples = 0
         self.sums = {kk: np.zeros(5) for kk in (1, *self.ks)}  # ade, fde, misses, brier, hits
@@ -288,12 +315,15 @@ class MetricSums:
         self._fde: list[np.ndarray] = []
         self._min_fde: list[np.ndarray] = self._fde if k == 1 else []  # the best of one guess is that guess
 
-    def add(self, err: np.ndarray, prob: np.ndarray, mask: np.ndarray) -> None:
+    def add(self, err: np.ndarray, prob: np.ndarray, mask: np.ndarray, single: np.ndarray | None = None) -> None:
+        one = err[:, 0] if single is None else single
         self.n_samples += len(err)
-        self.sq += (np.where(mask, err[:, 0], 0.0) ** 2).sum(0)
+        self.sq += (np.where(mask, one, 0.0) ** 2).sum(0)
         self.n_step += mask.sum(0)
         for kk in self.sums:
-            s = ranked_per_sample(err, prob, mask, kk)
+            # K = 1 keys: the single guess alone (probability 1, so no Brier term); best of k: the modes
+            s = (ranked_per_sample(one[:, None], np.ones((len(one), 1)), mask, 1) if kk == 1
+                 else ranked_per_sample(err, prob, mask, kk))
             self.sums[kk] += [s["ade"].sum(), s["fde"].sum(), (s["fde"] > MISS_THRESHOLD_M).sum(), s["brier"].sum(),
                               s["hit"].sum()]
             if kk in self.calibration:
@@ -324,6 +354,8 @@ class MetricSums:
             out |= {f"{name}_k{kk}": float(v) for name, v in zip(("minADE", "minFDE", "MR", "brier_minFDE", "top1_hit"),
                                                                  mean[kk])}
             out[f"ece_k{kk}"] = calibration_error(self.calibration[kk])
+        if self.k > 1:
+            out["single_guess"] = self.single_guess
         return out | {"n_samples": self.n_samples, "k": self.k}
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from ..config import DATASET_REGISTRY
+from ..config import DATASET_REGISTRY, ConfigError
 from ..pipeline.schema import InputError
 from ..pipeline.stages import store
 from .annotations import open_reader
@@ -286,13 +286,18 @@ def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray, chunk_row
 
 def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None = None, name: str | None = None,
                              progress: bool = True, annotations: Path | None = None,
-                             probabilities: str = "given") -> EvaluateResult:
+                             probabilities: str = "given", single_guess: str = "most-probable") -> EvaluateResult:
     """Score a predictions file beside the baselines (``OUT_DIR/eval/<name>/``, default
-    ``predictions-<stem>-<split>[-annotations-<stem>][-brier]``, :func:`mftraj.model.evaluate.report_name`);
+    ``predictions-<stem>-<split>[-annotations-<stem>][-brier][-weighted-mean]``,
+    :func:`mftraj.model.evaluate.report_name`); ``single_guess``: see :func:`mftraj.model.evaluate.score`
+    (not ``anchor``: a file holds its modes in order of probability, so a model's mode 0 is lost);
     ``annotations``: Argoverse 2's test annotations
     (:mod:`mftraj.model.annotations`); ``probabilities``: see :func:`mftraj.model.evaluate.score`
     (a file written by ``mftraj predict --probabilities brier`` is mapped already: :func:`score` refuses
     it as given, and with ``brier`` leaves its own probabilities as they are while the baselines' are mapped)."""
+    if single_guess == "anchor":
+        raise ConfigError(f"{predictions}: --single-guess anchor scores a model's mode 0, which a predictions file "
+                          "does not keep (its modes are in order of probability); evaluate the run (--run) instead")
     reader = open_reader(out_dir, annotations)
     split = split or default_split(reader)
     idx = reader.indices(split)
@@ -301,6 +306,6 @@ def run_evaluate_predictions(out_dir: Path, predictions: Path, split: str | None
     predictor = read_predictions(predictions, reader, idx)
     label = f"predictions:{Path(predictions).name}"
     default = report_name(f"predictions-{Path(predictions).stem}", split, annotations=annotations,
-                          probabilities=probabilities)
+                          probabilities=probabilities, single_guess=single_guess)
     return run_evaluate(out_dir, {label: predictor}, split=split, name=name or default, knn_modes=predictor.xy.shape[1],
-                        progress=progress, reader=reader, probabilities=probabilities)
+                        progress=progress, reader=reader, probabilities=probabilities, single_guess=single_guess)

@@ -149,6 +149,9 @@ def model_predictor(model: MFTraj, device: torch.device, amp: bool = False, hide
         pred, prob = np.concatenate(preds)[back], np.concatenate(probs)[back]
         return (pred, prob) if probabilities else pred
 
+    # mode 0 of a K > 1 model trained with an anchor term is its K = 1 guess (single guess "anchor");
+    # the predictions keep the network's mode order, so evaluate can find it
+    predict.anchor_mode = model.cfg.n_modes > 1 and model.cfg.anchor_weight > 0
     return predict
 
 

@@ -397,6 +397,40 @@ def test_k_mode_model_is_compared_like_with_like(ngsim_out):
     assert alone["baseline_knn"]["k"] == 6 and set(alone) >= {"baseline_knn"} and "baseline_cv" not in alone
 
 
+def test_weighted_mean_single_guess_is_reported_by_name(ngsim_out):
+    """The oracle's weighted mean is 0.2 truth + 0.8 constant velocity, 0.8 times constant velocity's
+    error at every step: its minFDE is 0.8 of constant velocity's, exactly, under the K = 1 keys;
+    metrics.json and metrics.md name the single guess; the best-of-2 keys are the modes' either way."""
+    from mftraj.config import EvaluateConfig
+    from mftraj.flows.run import eval_name
+
+    _, out = ngsim_out
+    reader = ShardReader(out)
+    kw = dict(split="test", knn_modes=2, progress=False, baselines=("cv",))
+    top = run_evaluate(out, {"two": _oracle_two_modes(reader)}, name="two-top", **kw).metrics
+    mean = run_evaluate(out, {"two": _oracle_two_modes(reader)}, name="two-mean", single_guess="weighted-mean",
+                        **kw).metrics
+    cv = mean["baseline_cv"]
+    assert mean["minFDE"] == pytest.approx(0.8 * cv["minFDE"]) and mean["minFDE_k1"] == mean["minFDE"]
+    assert mean["rmse"] == pytest.approx([0.8 * r for r in cv["rmse"]])
+    assert top["minFDE"] == pytest.approx(cv["minFDE"])  # the most probable mode is constant velocity
+    assert mean["single_guess"] == "weighted-mean" and top["single_guess"] == "most-probable"
+    assert mean["baseline_knn"]["single_guess"] == "weighted-mean" and "single_guess" not in cv
+    for k in ("minFDE_k2", "MR_k2", "brier_minFDE_k2", "top1_hit_k2", "ece_k2"):
+        assert mean[k] == top[k]
+    assert "single guess weighted-mean" in (out / "eval" / "two-mean" / "metrics.md").read_text()
+    assert "the most probable trajectory of each" in (out / "eval" / "two-top" / "metrics.md").read_text()
+    saved = json.loads((out / "eval" / "two-mean" / "metrics.json").read_text())
+    assert saved["single_guess"] == "weighted-mean" and saved["minFDE"] == pytest.approx(mean["minFDE"])
+    # the two readings of one run never share a report folder; the option is checked
+    assert eval_name("r", "best", "test") == "r-best-test"
+    assert eval_name("r", "best", "test", single_guess="weighted-mean") == "r-best-test-weighted-mean"
+    assert eval_name("r", "best", "val", single_guess="anchor", probabilities="brier") == "r-best-val-brier-anchor"
+    assert EvaluateConfig(single_guess="weighted-mean").single_guess == "weighted-mean"
+    with pytest.raises(ValueError, match="single_guess"):
+        EvaluateConfig(single_guess="median")
+
+
 def test_predictions_are_streamed_in_probability_order(ngsim_out, tmp_path):
     """write_predictions: one row group per batch, the file only when complete (none after a failure),
     mode 0 the most probable, the same table as the in-memory one."""

@@ -20,6 +20,7 @@ from mftraj.model.metrics import (
     ranked_metrics,
     rmse_by_step,
     ranked_per_sample,
+    single_guess,
 )
 
 
@@ -275,3 +276,93 @@ def test_brier_reading_changes_brier_and_calibration_only():
     assert {k: given[k] for k in same} == {k: brier[k] for k in same} and given["minFDE"] == 0.0
     with pytest.raises(ConfigError, match=r"^probabilities must be one of given, brier, got 'sharp'$"):
         score(reader, np.arange(1), {"m": predict}, probabilities="sharp")
+
+
+def test_weighted_mean_single_guess_by_hand():
+    """Two samples, three modes of two steps; the weighted mean is sum_k p_k x_k with p normalised
+    (sample 1's 2 / 1 / 1 become 0.5 / 0.25 / 0.25), worked out on paper."""
+    pred = np.array([[[[0.0, 0.0], [10.0, 0.0]], [[0.0, 0.0], [0.0, 10.0]], [[0.0, 0.0], [0.0, -10.0]]],
+                     [[[1.0, 1.0], [4.0, 0.0]], [[3.0, 1.0], [0.0, 8.0]], [[1.0, 5.0], [0.0, 0.0]]]])  # [2, 3, 2, 2]
+    prob = np.array([[0.5, 0.3, 0.2], [0.5, 0.25, 0.25]])
+    mean = single_guess(pred, prob, "weighted-mean")
+    # sample 0, step 2: x = 0.5 * 10 = 5, y = 0.3 * 10 - 0.2 * 10 = 1
+    # sample 1, step 1: x = 0.5 + 0.75 + 0.25 = 1.5, y = 0.5 + 0.25 + 1.25 = 2; step 2: x = 2, y = 2
+    assert mean == pytest.approx(np.array([[[0.0, 0.0], [5.0, 1.0]], [[1.5, 2.0], [2.0, 2.0]]]))
+    assert single_guess(pred, prob * 4, "weighted-mean") == pytest.approx(mean)  # unnormalised: the same
+    top = single_guess(pred, np.array([[0.2, 0.5, 0.3], [0.4, 0.4, 0.2]]), "most-probable")
+    assert top.tolist() == [pred[0, 1].tolist(), pred[1, 0].tolist()]  # a tie keeps the earlier mode
+    with pytest.raises(Exception, match="single guess must be one of most-probable, weighted-mean, anchor"):
+        single_guess(pred, prob, "median")
+    # and on random modes, against the plain loop over samples and modes
+    rng = np.random.default_rng(3)
+    pred, prob = rng.normal(size=(7, 6, 4, 2)), rng.random((7, 6))
+    loop = np.array([sum(prob[n, k] * pred[n, k] for k in range(6)) / prob[n].sum() for n in range(7)])
+    assert single_guess(pred, prob, "weighted-mean") == pytest.approx(loop, abs=1e-12)
+
+
+def test_weighted_mean_is_scored_under_the_k1_keys_only():
+    """Two modes 4 m either side of the truth at p 0.5 each: the most probable mode is 4 m off at
+    the end, their weighted mean exact. The single-guess keys (RMSE, minADE / minFDE / MR, _k1,
+    per_sample_FDE) follow the option; the best-of-K keys score the modes whatever it is."""
+    fut = np.stack([np.arange(1.0, 6.0), np.zeros(5)], -1)[None]  # [1, 5, 2]
+    reader = FakeReader(fut, np.ones((1, 5), bool))
+    off = np.stack([np.zeros(5), np.linspace(0.8, 4.0, 5)], -1)  # lateral, growing to 4 m
+    pred = np.stack([fut[0] + off, fut[0] - off])[None]
+
+    def predict(batch):
+        return pred[batch["index"]], np.array([[0.5, 0.5]])
+
+    top = score(reader, np.arange(1), {"m": predict})["m"]
+    mean = score(reader, np.arange(1), {"m": predict}, single_guess="weighted-mean")["m"]
+    assert top["single_guess"] == "most-probable" and mean["single_guess"] == "weighted-mean"
+    assert top["minFDE"] == top["minFDE_k1"] == pytest.approx(4.0) and top["MR"] == 1.0
+    assert top["minADE"] == pytest.approx(2.4) and top["rmse"][-1] == pytest.approx(4.0)
+    assert mean["minFDE"] == mean["minFDE_k1"] == mean["minADE"] == mean["MR"] == 0.0
+    assert mean["rmse"] == [0.0] * 5 and mean["per_sample_FDE"].tolist() == [0.0]
+    best = {k for k in top if k.endswith("_k2") or k == "per_sample_minFDE"}
+    assert len(best) == 7 and all(np.all(top[k] == mean[k]) for k in best)
+    assert top["minFDE_k2"] == pytest.approx(4.0) and top["brier_minFDE_k2"] == pytest.approx(4.25)
+    # a one-guess predictor has no single-guess choice to record, and is scored the same either way
+    lone = score(reader, np.arange(1), {"m": lambda b: pred[b["index"], :1]}, single_guess="weighted-mean")["m"]
+    assert "single_guess" not in lone and lone["minFDE"] == pytest.approx(4.0)
+
+
+def test_anchor_single_guess_is_mode_zero_of_a_model_that_has_one():
+    """Mode 0 exact at p 0.3, mode 1 5 m off at p 0.7: the anchor reading scores mode 0 (FDE 0) for
+    a predictor that says it has an anchor, the most probable mode (FDE 5) for one that does not,
+    and records which; the best-of-K keys are the modes' in both."""
+    fut = np.stack([np.arange(1.0, 6.0), np.zeros(5)], -1)[None]  # [1, 5, 2]
+    reader = FakeReader(fut, np.ones((1, 5), bool))
+    pred = np.stack([fut[0], fut[0] + [5.0, 0.0]])[None]  # [1, 2, 5, 2]
+    prob = np.array([[0.3, 0.7]])
+    assert single_guess(pred, prob, "anchor").tolist() == pred[:, 0].tolist()
+
+    def anchored(batch):
+        return pred[batch["index"]], prob
+
+    def plain(batch):
+        return pred[batch["index"]], prob
+
+    anchored.anchor_mode = True
+    got = score(reader, np.arange(1), {"a": anchored, "p": plain}, single_guess="anchor")
+    a, p = got["a"], got["p"]
+    assert a["single_guess"] == "anchor" and a["minFDE"] == a["minFDE_k1"] == 0.0 and a["MR"] == 0.0
+    assert p["single_guess"] == "most-probable" and p["minFDE"] == pytest.approx(5.0) and p["MR"] == 1.0
+    assert a["per_sample_FDE"].tolist() == [0.0] and p["per_sample_FDE"].tolist() == [5.0]
+    for k in ("minFDE_k2", "MR_k2", "brier_minFDE_k2", "top1_hit_k2", "per_sample_minFDE"):
+        assert np.all(a[k] == p[k])
+    assert a["minFDE_k2"] == 0.0 and a["brier_minFDE_k2"] == pytest.approx(0.7 ** 2)
+
+
+def test_model_predictor_marks_an_anchor_mode_only_where_one_was_trained():
+    """model_predictor's ``anchor_mode``: K > 1 with anchor_weight > 0 only (K = 1 has one mode;
+    anchor_weight 0 trains mode 0 as any other winner)."""
+    import torch
+    from mftraj.config import ModelConfig
+    from mftraj.model.model import MFTraj
+    from mftraj.model.train import model_predictor
+
+    cpu = torch.device("cpu")
+    flags = [model_predictor(MFTraj(ModelConfig(n_modes=k, anchor_weight=w)), cpu).anchor_mode
+             for k, w in ((6, 1.0), (6, 0.0), (1, 1.0))]
+    assert flags == [True, False, False]

@@ -291,6 +291,63 @@ def test_six_modes_train_evaluate_predict_and_info(data):
     assert f"{m['minFDE_k6']:.3f}" in ev and f"{m['brier_minFDE_k6']:.3f}" in ev
 
 
+def test_single_guess_readings_of_a_trained_k_mode_model(data, tmp_path):
+    """``evaluate --run R --single-guess most-probable | weighted-mean | anchor`` on a 3-mode run: three
+    report folders; each K = 1 number equals the same trajectory scored as a one-guess predictor
+    (mode 0 as the network orders them, and the probability-weighted mean computed here with
+    numpy); the best-of-K keys are the same in all three. Anchor is refused for a run without an
+    anchor mode and for a predictions file (its modes are in probability order)."""
+    from mftraj.cli import app
+    from mftraj.config import ConfigError
+    from mftraj.flows.run import evaluate_run
+    from mftraj.model.evaluate import score
+    from mftraj.model.predictions import run_evaluate_predictions
+    from mftraj.model.reader import ShardReader
+    from typer.testing import CliRunner
+
+    torch.set_num_threads(1)
+    # SMALL is a K = 1 config, whose anchor weight reads 0: the 3-mode run asks for the anchor
+    run_train(data, dataclasses.replace(SMALL, n_modes=3, anchor_weight=1.0), TrainConfig(epochs=1, batch_size=32),
+              run="three", progress=False)
+    from mftraj.model.evaluate import default_split
+
+    split = default_split(ShardReader(data))
+    got = {}
+    for guess, folder in (("most-probable", f"three-best-{split}"), ("weighted-mean", f"three-best-{split}-weighted-mean"),
+                          ("anchor", f"three-best-{split}-anchor")):
+        r = CliRunner().invoke(app, ["evaluate", str(data), "--run", "three", "--single-guess", guess, "--no-progress"])
+        assert r.exit_code == 0, r.output
+        got[guess] = json.loads((data / "eval" / folder / "metrics.json").read_text())
+        assert got[guess]["single_guess"] == guess and got[guess]["k"] == 3
+    model, _ = load_run(data, "three")
+    reader = ShardReader(data)
+    full = model_predictor(model, torch.device("cpu"), probabilities=True)
+
+    def mode0(b):
+        return full(b)[0][:, :1]
+
+    def mean(b):
+        pred, prob = full(b)
+        return (np.einsum("nk,nkfd->nfd", prob / prob.sum(1, keepdims=True), pred))[:, None]
+
+    alone = score(reader, reader.indices(split), {"anchor": mode0, "weighted-mean": mean})
+    for guess in ("anchor", "weighted-mean"):
+        for k in ("minADE", "minFDE", "MR", "minFDE_k1"):
+            assert got[guess][k] == pytest.approx(alone[guess][k], rel=1e-6), (guess, k)
+    assert got["anchor"]["minFDE"] != got["most-probable"]["minFDE"] != got["weighted-mean"]["minFDE"]
+    for k in ("minADE_k3", "minFDE_k3", "MR_k3", "brier_minFDE_k3", "ece_k3", "top1_hit_k3"):
+        assert got["most-probable"][k] == got["weighted-mean"][k] == got["anchor"][k], k
+    # the nearest futures have no anchor mode: scored by their most probable guess, and saying so
+    assert got["anchor"]["baseline_knn"]["single_guess"] == "most-probable"
+
+    run_train(data, dataclasses.replace(SMALL, n_modes=3, anchor_weight=0.0),
+              TrainConfig(epochs=1, batch_size=32, max_minutes=1e-4), run="three-wta", progress=False)
+    with pytest.raises(ConfigError, match="anchor mode"):
+        evaluate_run(data, "three-wta", single_guess="anchor", progress=False)
+    with pytest.raises(ConfigError, match="does not keep"):
+        run_evaluate_predictions(data, tmp_path / "any.parquet", single_guess="anchor", progress=False)
+
+
 def test_time_budget_ends_the_epoch_in_progress(data):
     """One process stops at the step where ``max_minutes`` runs out, not at the end of its epoch."""
     cfg = TrainConfig(epochs=3, batch_size=16, max_minutes=1e-4, schedule="cosine")  # 6 ms: spent by step 1
