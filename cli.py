@@ -369,6 +369,7 @@ def train(
     resume: Annotated[bool, typer.Option(help="continue the run from its last checkpoint")] = False,
     print_model: Annotated[bool, typer.Option(help="print the parameter count per module and exit")] = False,
     progress: Progress = True,
+    seeds: Annotated[int, typer.Option(min=1, help="train the recipe with seeds --seed to --seed + N - 1 (runs <run>-s<seed>) and report the mean and spread of their validation numbers (OUT_DIR/seeds/<run>.json, .md)")] = 1,
     **opts,
 ) -> None:
     """Train MFTraj on a preprocessed folder (plain PyTorch; torchrun for several GPUs/processes).
@@ -385,6 +386,14 @@ def train(
 
         proto = ShardReader(out_dir).protocol
         typer.echo(describe_model(dataclasses.replace(model_cfg, future_steps=proto.future, history_steps=proto.history)))
+        return
+    if seeds > 1:
+        from .flows.seeds import train_seeds
+
+        many = train_seeds(out_dir, model_cfg, cfg, seeds, run=run, resume=resume, device=use.device,
+                           progress=progress)
+        typer.echo(many.path.with_suffix(".md").read_text())
+        typer.echo(f"written: {many.path} and .md ({', '.join(r.run for r in many.runs)})")
         return
     res = api.train(out_dir, model_cfg, cfg, run=run, resume=resume, device=use.device, progress=progress)
     if res.epochs:
