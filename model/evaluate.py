@@ -110,7 +110,7 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
     true, whose probabilities are mapped already; such a predictor is refused with ``given``, since
     its probabilities are not the given ones). The guesses are ranked by the probabilities as the
     predictor gave them, then mapped (:func:`~mftraj.model.metrics.order_then_map`). On Waymo Open
-    Motion also ``challenge``, the challenge's minADE / minFDE / miss rate at 3, 5 and 8 s by agent
+    Motion also ``challenge``, the challenge's minADE / minFDE / miss rate / mAP at 3, 5 and 8 s by agent
     type (:class:`mftraj.model.womd_metrics.WaymoMetricSums`, of the K modes). ``single_guess``:
     what a K > 1 predictor's single-guess keys score, its most probable mode, the weighted mean of
     its modes (by the probabilities it gave, before any ``brier`` map) or its anchor mode
@@ -157,7 +157,7 @@ def score(reader: ShardReader, idx: np.ndarray, predictors: dict[str, Predictor]
                 sl = slice(at, at + n)
                 wsums.setdefault(name, WaymoMetricSums(k)).add(
                     np.einsum("bkfi,bji->bkfj", local, b["rotation"]), b["fut_mask"], ctx["heading"][sl],
-                    ctx["speed"][sl], ctx["agent_type"][sl])
+                    ctx["speed"][sl], ctx["agent_type"][sl], prob, ctx["trajectory_type"][sl])
         at += len(b["index"])
     out = {}
     for name in predictors:

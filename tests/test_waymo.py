@@ -436,6 +436,7 @@ def test_challenge_metrics_of_shifted_truths_equal_the_raw_scenarios_hand_count(
             assert r["3s"]["MR"] == r["5s"]["MR"] == 1.0
             for sec in ("3s", "5s", "8s"):
                 assert r[sec]["minFDE"] == pytest.approx(2.5, abs=2e-3) and r[sec]["minADE"] == pytest.approx(2.5, abs=2e-3)
+            assert r["3s"]["mAP"] == 0.0 and 0 <= r["8s"]["mAP"] <= 1  # no true positive before 8 s
     assert 0 < m["challenge"]["k6"]["all"]["8s"]["MR"] < 1  # the set holds slow and fast targets
     assert "challenge" in m["baseline_cv"] and "k6" in m["baseline_knn"]["challenge"]
     md = (res.folder / "metrics.md").read_text()

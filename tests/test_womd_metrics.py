@@ -118,3 +118,48 @@ def test_means_by_agent_type_and_pooled() -> None:
     assert a["3s"]["minFDE"] == pytest.approx((1 + 3 + 0.8) / 3) and a["3s"]["MR"] == pytest.approx(2 / 3)
     assert a["8s"]["n_FDE"] == 3 and a["8s"]["MR"] == pytest.approx(0.0)
     assert WaymoMetricSums(1).ks == (1,) and WaymoMetricSums(3).ks == (1, 3) and WaymoMetricSums(10).ks == (1, 6)
+
+
+def test_average_precision_by_hand() -> None:
+    from mftraj.model.womd_metrics import average_precision
+
+    # sorted (0.9 T) (0.8 F) (0.7 T) of 3 targets: precision 1, 1/2, 2/3 at recall 1/3, 1/3, 2/3; the
+    # envelope from the back: 2/3 over recall (1/3, 2/3], then 1 over [0, 1/3]: 2/9 + 1/3 = 5/9
+    assert average_precision(np.array([0.7, 0.9, 0.8]), np.array([True, True, False]), 3) == pytest.approx(5 / 9)
+    # a tie: the false positive counts first, so the true one's precision is 1/2, not 1
+    assert average_precision(np.array([0.5, 0.5]), np.array([True, False]), 1) == pytest.approx(0.5)
+    assert average_precision(np.zeros(0), np.zeros(0, bool), 2) == 0.0
+
+
+def test_classify_follows_the_official_thresholds() -> None:
+    from mftraj.model.womd_metrics import TRAJECTORY_TYPES, classify
+
+    # (end x, end y, end heading, end speed) from the origin heading +x at 10 m/s
+    cases = {"stationary": (3.0, 0.0, 0.0, 0.0), "straight": (50.0, 4.0, 0.2, 10.0),
+             "straight_left": (50.0, 6.0, 0.2, 10.0), "straight_right": (50.0, -6.0, -0.2, 10.0),
+             "right_turn": (20.0, -20.0, -np.pi / 2, 10.0), "left_turn": (20.0, 20.0, np.pi / 2, 10.0),
+             "left_u_turn": (-6.0, 10.0, np.pi, 10.0)}
+    cases["right u-turn"] = (-6.0, -10.0, -np.pi, 10.0)  # binned with right turns
+    ex, ey, eh, ev = (np.array(v) for v in zip(*cases.values()))
+    n = len(ex)
+    start = {"x": np.zeros(n), "y": np.zeros(n), "heading": np.zeros(n), "vx": np.full(n, 10.0), "vy": np.zeros(n)}
+    start["vx"][0] = 0.0
+    end = {"x": ex, "y": ey, "heading": eh, "vx": ev * np.cos(eh), "vy": ev * np.sin(eh)}
+    got = [TRAJECTORY_TYPES[i] for i in classify(start, end)]
+    assert got == [*list(cases)[:-1], "right_turn"]
+    end["x"] = np.where(np.arange(n) == 1, np.nan, ex)
+    assert classify(start, end)[1] == -1  # no valid future state: no bucket
+
+
+def test_map_of_one_bucket_through_the_sums() -> None:
+    # two straight vehicles at 8 s: target 0's second guess hits (first misses), target 1 none hits
+    e = np.full((2, 2, F, 2), 50.0)
+    e[0, 1] = 0.0
+    prob = np.array([[0.6, 0.4], [0.7, 0.3]])
+    acc = WaymoMetricSums(2)
+    acc.add(e, np.ones((2, F), bool), np.zeros((2, F)), np.array([20.0, 20.0]), np.array(["vehicle", "vehicle"]),
+            prob, np.array([1, 1]))
+    # samples by confidence: 0.7 F, 0.6 F, 0.4 T, 0.3 F of 2 targets: precision 1/3 at recall 1/2
+    # is the envelope over [0, 1/2]: AP = 1/6
+    assert acc.result()["k2"]["vehicle"]["8s"]["mAP"] == pytest.approx(1 / 6)
+    assert acc.result()["k1"]["all"]["8s"]["mAP"] == 0.0  # the first guesses never hit
