@@ -1,4 +1,4 @@
-"""The Waymo Open Motion challenge's minADE, minFDE and miss rate at 3, 5 and 8 s, overall and by agent type.
+"""The Waymo Open Motion challenge's minADE, minFDE, miss rate and mAP at 3, 5 and 8 s, overall and by agent type.
 
 As ``waymo_open_dataset/metrics/motion_metrics.cc`` computes them with ``GetChallengeConfig()``
 (:data:`CHALLENGE`): the 80 future steps at 10 Hz are scored at 2 Hz, the prediction step q
