@@ -313,7 +313,7 @@ def with_dataset_options(ctx: typer.Context, opts: dict, dataset: str, cfg: Prep
 _DATASET_NAMES = ", ".join(n + (f" (alias {', '.join(s.aliases)})" if s.aliases else "") + (f" (from {s.plugin})" if s.plugin else "")
                            for n, s in DATASET_REGISTRY.items())
 Dataset = Annotated[str, typer.Argument(help=f"the dataset: {_DATASET_NAMES} (docs/datasets.md)")]
-RawDir = Annotated[Path, typer.Argument(help="folder of raw files")]
+RawDir = Annotated[Path, typer.Argument(help="folder of raw files (tracks: also one table file)")]
 NewOutDir = Annotated[Path, typer.Argument(help="output folder (created; reused as a cache)")]
 OutDir = Annotated[Path, typer.Argument(help="a preprocessed folder")]
 ConfigFile = Annotated[Path | None, typer.Option(
@@ -474,7 +474,7 @@ def robustness(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, *
     typer.echo(f"written: {res.folder}/robustness.json, robustness.md, robustness.png")
 
 
-CHECK_OPTIONS = config_options(ParseConfig, only={"location"})
+CHECK_OPTIONS = config_options(ParseConfig, only={"location", "rate_hz"})  # rate: the tracks table's t
 
 
 @app.command()

@@ -27,8 +27,10 @@ class Scenario:
     history_s: float  # default history, t included
     future_s: float  # default future
     target_role: str
-    t_step: int  # the prediction time: the last observed step of the official split
-    steps: int  # steps of a train/val scenario (t_step + 1 + the official future)
+    # the prediction time, the last observed step of the official split; None: the last step of the
+    # history window (the plain tracks table, whose scenes start at their window: history steps - 1)
+    t_step: int | None
+    steps: int | None  # steps of a train/val scenario (t_step + 1 + the official future); None: any
 
 
 @dataclass(frozen=True)
@@ -832,4 +834,26 @@ def load_plugins() -> None:
             warnings.warn(f"mftraj: dataset plugin {label} not loaded: {e}", stacklevel=2)
 
 
+@dataclass(frozen=True)
+class TracksOptions:
+    """``mftraj preprocess tracks``: the plain tracks table's own options (``pipeline/adapters/tracks.py``)."""
+
+    SECTION: ClassVar[str] = "tracks"
+
+    tracks_max_speed_mps: float = option(
+        100.0, "tracks table: a scene whose median moving speed is over this is an error (positions not in "
+               "metres); 0: no check", unit="m/s", ge=0)
+    # set from the FILE of `preprocess tracks FILE OUT` (its folder is the raw folder): read only it
+    tracks_file: str | None = option(None, "the one table of the raw folder to read (default: every *.parquet "
+                                           "and *.csv under it)", cli=False)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+# a plain table (scene, agent, t or frame, x, y): one sample per scene and target at the last history
+# step, 2 s of history and 3 s of future at 10 Hz unless told (docs/tracks.md); registered here, after
+# the registry's entries, as its options are declared with option()
+register_dataset("tracks", DatasetSpec(chunk_scenes=256, scenario=Scenario(2.0, 3.0, "agent", None, None),
+                                       options=TracksOptions))
 load_plugins()

@@ -35,7 +35,7 @@ from ..model.pairing import run_variant
 from ..model.predictions import reader_source_ids
 from ..model.reader import ShardReader
 from ..model.train import load_checkpoint, model_predictor
-from ..pipeline.adapters import canonical_name
+from ..pipeline.adapters import canonical_name, get_adapter
 from ..pipeline.stages import store
 from ..pipeline.stages.preprocess import run_preprocess
 
@@ -105,7 +105,9 @@ def run_predict(checkpoint: Path, raw: Path, output: Path, dataset: str | None =
     tmp = Path(tempfile.mkdtemp(prefix="mftraj-predict-"))
     try:
         work = Path(work_dir) if work_dir else tmp / "out"
-        run_preprocess(dataset, _raw_folder(raw, tmp), work, pcfg, workers=workers, progress=progress)
+        # an adapter that reads single files (the tracks table) takes the file itself
+        raw_in = Path(raw) if hasattr(get_adapter(dataset), "from_raw") else _raw_folder(raw, tmp)
+        run_preprocess(dataset, raw_in, work, pcfg, workers=workers, progress=progress)
         # the checkpoint's standardisation: the model has only seen its training set's scale
         reader = ShardReader(work, feature_stats=ck["feature_stats"])
         if (reader.protocol.history, reader.protocol.future) != (ck["protocol"]["history"], ck["protocol"]["future"]):

@@ -103,9 +103,13 @@ def run_check(dataset: str, raw_dir: Path, cfg: ParseConfig | None = None) -> li
     adapter_name = man.get("adapter", man["dataset"])
     if cfg is None:
         cfg = from_dict(ParseConfig, {"dataset": canonical_name(adapter_name), **man.get("parse_config", {})})
+    only = None
+    if raw_dir.is_file() and hasattr(get_adapter(adapter_name), "from_raw"):  # one table (the tracks table)
+        only = raw_dir.name
+        raw_dir, cfg = get_adapter(adapter_name).from_raw(raw_dir, cfg)
     if not raw_dir.is_dir():
         return [f"{raw_dir}: raw folder does not exist"]
-    files = walk_raw(raw_dir)
+    files = [only] if only else walk_raw(raw_dir)
     if not files:
         return [f"{raw_dir}: raw folder is empty"]
 

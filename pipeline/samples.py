@@ -109,15 +109,17 @@ def resolve(cfg: SamplesConfig, dataset: str, rate_hz: float) -> Protocol:
         raise ConfigError("samples: need at least 2 history steps and 1 future step")
     if argo and cfg.heading_steps >= history:
         raise ConfigError(f"samples: heading_steps must be below the {history} history steps")
-    if scen and history > scen.t_step + 1:
+    # a scene that starts at its window (the tracks table) predicts at the last history step
+    t_step = None if not scen else scen.t_step if scen.t_step is not None else history - 1
+    if scen and history > t_step + 1:
         raise ConfigError(f"samples: history_s {history_s:g} s is {history} steps; {dataset} predicts at step "
-                          f"{scen.t_step}, so at most {scen.t_step + 1} steps (t included) are observed")
-    if scen and scen.t_step + future >= scen.steps:
+                          f"{t_step}, so at most {t_step + 1} steps (t included) are observed")
+    if scen and scen.steps is not None and t_step + future >= scen.steps:
         raise ConfigError(f"samples: future_s {future_s:g} s is {future} steps; a {dataset} scenario has "
-                          f"{scen.steps - scen.t_step - 1} steps after t = step {scen.t_step}")
+                          f"{scen.steps - t_step - 1} steps after t = step {t_step}")
     neighbours = cfg.neighbours or ("radius" if argo else rec.neighbours if rec else "grid")
     return Protocol(argo, history, future, split, neighbours, cfg.full_future,
-                    cfg.heading_steps, role, scen.t_step if scen else None, cfg.need_future)
+                    cfg.heading_steps, role, t_step, cfg.need_future)
 
 
 def scene_fold(scene: str, folds: int) -> tuple[int, bool]:

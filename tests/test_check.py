@@ -73,7 +73,7 @@ def highd_raw(tmp_path: Path) -> Path:
 
 def test_manifests_are_complete() -> None:
     assert manifest_names() == ["argoverse1", "argoverse2", "exid", "highd", "ind", "interaction", "mocad", "ngsim",
-                                "round", "unid", "waymo"]
+                                "round", "tracks", "unid", "waymo"]
     for name in manifest_names():
         m = load_manifest(name)
         assert m["dataset"] == name and m["license"]["name"] and "access" in m["source"]
@@ -172,6 +172,7 @@ def test_manifests_match_the_code() -> None:
            "argoverse2": formats.ARGOVERSE2_RATE_HZ, "interaction": formats.INTERACTION_RATE_HZ}
     raw |= {d: formats.LEVELX_RATE_HZ for d in ("ind", "round", "exid", "unid")}
     adapters["waymo"], raw["waymo"] = waymo, waymo.RATE_HZ
+    adapters["tracks"], raw["tracks"] = get_adapter("tracks"), 10.0  # the default of --rate-hz, raw and canonical
     for name in manifest_names():
         m = load_manifest(name)
         assert get_adapter(m["adapter"]) is adapters[name]
@@ -188,6 +189,10 @@ def test_manifests_match_the_code() -> None:
             assert (p["observed_steps"], p["predicted_steps"]) == (proto.history, proto.future)
             assert p["observed_s"] * p["rate_hz"] == proto.history and proto.split == "folder"
             assert (p["split"]["folders"]["train"], p["split"]["folders"]["val"]) == ("train", "val")
+        elif m["adapter"] == "tracks":  # t = the last history step: 2 s = 20 steps including t, 3 s after it
+            assert (p["observed_steps"], p["predicted_steps"], p["reference_step"]) == (
+                proto.history, proto.future, proto.t_step) == (20, 30, 19)
+            assert p["observed_s"] * p["rate_hz"] == proto.history and proto.split == "folder"
         elif m["adapter"] in ("ind", "round", "exid", "unid"):
             assert (p["history_steps"], p["future_steps"]) == (proto.history, proto.future)
             assert p["future_s"] * p["rate_hz"] == proto.future and proto.split == p["split"]["kind"] == "recording"

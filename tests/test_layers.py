@@ -288,11 +288,22 @@ def _registry() -> ast.Dict:
                 and getattr(n.target, "id", "") == "DATASET_REGISTRY")
 
 
+def _registered() -> dict[str, ast.Call]:
+    """Every dataset config.py registers, name -> its DatasetSpec call: the registry's entries and the
+    ``register_dataset(name, DatasetSpec(...))`` calls after it (the tracks table's)."""
+    reg = _registry()
+    out = {k.value: v for k, v in zip(reg.keys, reg.values)}
+    for n in ast.walk(ast.parse((ROOT / "config.py").read_text())):
+        if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "register_dataset" and isinstance(n.args[0], ast.Constant):
+            out[n.args[0].value] = n.args[1]
+    return out
+
+
 def _registry_names() -> set[str]:
     """The registered names and their aliases."""
-    reg = _registry()
-    names = {k.value for k in reg.keys}
-    for call in reg.values:
+    names = set()
+    for name, call in _registered().items():
+        names.add(name)
         for kw in call.keywords:
             if kw.arg == "aliases":
                 names |= {e.value for e in kw.value.elts}
@@ -300,7 +311,9 @@ def _registry_names() -> set[str]:
 
 
 def test_datasets_are_registered_in_one_place():
-    names = _registry_names()
+    # "tracks" names the plain tracks table and the stage (its folder, its cache key) alike; as data
+    # outside the registry it is the stage's, so it is not looked for
+    names = _registry_names() - {"tracks"}
     assert {"ngsim", "highd", "argoverse1", "argoverse2", "av2", "argoverse"} <= names
     found = {}
     for path in _modules():
@@ -318,7 +331,9 @@ def test_the_registry_check_sees_a_second_list(tmp_path):
 
 
 def test_every_registered_dataset_has_its_adapter_and_manifest():
-    for key in _registry().keys:
+    assert "tracks" in _registered()  # register_dataset's too
+    for name in _registered():
+        key = ast.Constant(name)
         adapter = ROOT / "pipeline" / "adapters" / f"{key.value}.py"
         assert adapter.exists(), f"{key.value} is registered but has no adapter {adapter.relative_to(ROOT)}"
         body = ast.parse(adapter.read_text()).body

@@ -388,6 +388,7 @@ def run_preprocess(
     own = cfg.parse.options if cfg.parse.dataset == dataset else None
     cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset, options=own))
     raw_dir, out_dir = Path(raw_dir), Path(out_dir)
+    raw_dir, cfg = raw_file(dataset, raw_dir, cfg)
     _prepare_out_dir(out_dir)
     cache_dir = out_dir / ".cache"
 
@@ -426,6 +427,18 @@ def _without_future(out_dir: Path, chunks: tuple[ChunkRecord, ...]) -> tuple[str
     return tuple(names.to_list())
 
 
+def raw_file(dataset: str, raw: Path, cfg: PreprocessConfig) -> tuple[Path, PreprocessConfig]:
+    """The raw folder and config of ``raw``: as they are, unless the dataset's adapter reads single
+    files too (``from_raw``: the tracks table), whose hook gives a file's folder and the config that
+    reads only it (and a folder's config that reads all of it), so that the manifest, the cache keys
+    and the fingerprints work on a folder as for every dataset."""
+    from_raw = getattr(get_adapter(dataset), "from_raw", None)
+    if from_raw is None:
+        return raw, cfg
+    folder, parse = from_raw(raw, cfg.parse)
+    return folder, dataclasses.replace(cfg, parse=parse)
+
+
 def _prepare_out_dir(out_dir: Path) -> None:
     """Create the output folder and remove what an interrupted earlier run left half-written."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -441,7 +454,12 @@ def _chunk_jobs(dataset: str, cfg: PreprocessConfig, scenes: list[SceneRef], min
     every shard assigns a scene the same split."""
     proto = resolve_protocol(cfg.samples, dataset, cfg.parse.rate_hz or get_adapter(dataset).RATE_HZ)
     scene_level = proto.per_scenario or proto.split == "recording"
-    splits = scene_splits({s.name: list(s.files) for s in scenes}, proto, cfg.samples) if scene_level else None
+    splits = None
+    if scene_level:
+        # an adapter may know each scene's split itself (the tracks table's split column), unless --split says
+        own = getattr(get_adapter(dataset), "scene_splits", None)
+        splits = own(scenes) if own and proto.per_scenario and cfg.samples.split is None else None
+        splits = splits or scene_splits({s.name: list(s.files) for s in scenes}, proto, cfg.samples)
     jobs = []
     for c in mine:
         c_splits = {s.name: splits[s.name] for s in c.scenes} if splits else None
