@@ -125,3 +125,36 @@ def test_plugin_bad_file_is_one_line_naming_file_line_column(env, tmp_path):
     assert r.stderr.strip() == f"error: {raw / 'a.txt'}: line 2, column x: nan is not finite"
     r = mftraj(env, "check", "trajnet", raw, ok=False)
     assert r.returncode == 1 and r.stdout.strip() == f"{raw / 'a.txt'}: line 2, column x: nan is not finite"
+
+
+
+@pytest.mark.slow
+def test_plugin_dataset_on_ray_equals_one_machine(env, raw, tmp_path, monkeypatch):
+    """The Ray path: each task's worker process imports mftraj, whose config registers the plugin, so a
+    chunk of a plugin's dataset runs there as here. The cluster is this test's own (its workers inherit
+    the environment that sees the plugin), the command connects by --address."""
+    ray = pytest.importorskip("ray")
+    import hashlib
+    import shutil
+    import tempfile
+
+    def digests(out: Path) -> dict[str, str]:
+        return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(out.rglob("*")) if p.is_file()}
+
+    args = ["--neighbours", "radius", "--stride", "5", "--no-progress"]
+    mftraj(env, "preprocess", "trajnet", raw, tmp_path / "local", *args, "--workers", "1")
+    for k, v in env.items():
+        if k == "PYTHONPATH":
+            monkeypatch.setenv(k, v)
+    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths have a length limit
+    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=temp_dir, log_to_driver=False)
+    try:
+        address = ray.get_runtime_context().gcs_address
+        r = mftraj(env, "preprocess", "trajnet", raw, tmp_path / "ray", *args, "--executor", "ray", "--address", address)
+    finally:
+        ray.shutdown()
+        shutil.rmtree(temp_dir, ignore_errors=True)
+    assert sorted(line.split(":")[0] for line in r.stdout.splitlines() if ": ran on " in line) == [
+        "part-00000", "part-00001"]
+    assert digests(tmp_path / "ray") == digests(tmp_path / "local")
