@@ -196,20 +196,25 @@ def recording_splits(scenes: dict[str, list[str]], fractions: tuple[float, float
     """Whole recordings to train / val / test, so that no agent is in two splits.
 
     A recording is the first raw file of a scene (highD's two scenes of a recording go together).
-    The n recordings, sorted by that path, take slots ``(i * s) mod n`` with ``s`` the first of
-    :data:`STRIDES` coprime to n; slot k is train if ``(k + 0.5) / n < fractions[0]``, val if
-    ``< fractions[1]``, else test. The counts are those of cutting the sorted list (70 / 10 / 20 by
-    default) while each split is spread over the whole list: the drone datasets number their
-    recordings location by location, so a plain cut would leave whole locations out of the test split.
+    Of the n recordings, ``round((fractions[1] - fractions[0]) * n)`` are val and
+    ``round((1 - fractions[1]) * n)`` test (each at least one from n = 3 on, so that a small
+    folder still has a validation and a test recording), the rest train. Sorted by that path,
+    recording i takes slot ``(i * s) mod n`` with ``s`` the first of :data:`STRIDES` coprime to n;
+    the first slots are train, then val, then test. Each split is so spread over the whole list:
+    the drone datasets number their recordings location by location, and a plain cut would leave
+    whole locations out of the test split.
     """
     recs = sorted({files[0] for files in scenes.values()})
     n = len(recs)
     s = next((p for p in STRIDES if math.gcd(p, n) == 1), 1)
     lo, hi = fractions
+    n_val, n_test = _round_half_up((hi - lo) * n), _round_half_up((1 - hi) * n)
+    if n >= 3:
+        n_val, n_test = max(1, n_val), max(1, n_test)
+    n_train = max(0, n - n_val - n_test)
 
     def split(k: int) -> str:
-        u = (k + 0.5) / n
-        return "train" if u < lo else "val" if u < hi else "test"
+        return "train" if k < n_train else "val" if k < n_train + n_val else "test"
 
     of = {r: split((i * s) % n) for i, r in enumerate(recs)}
     return {name: of[files[0]] for name, files in scenes.items()}

@@ -256,6 +256,10 @@ def test_recording_splits_are_whole_recordings_spread_over_the_list() -> None:
     test = sorted(int(k) for k, v in got.items() if v == "test")
     assert all(any(a <= t < a + 12 for t in test) for a in range(0, 22))
     assert recording_splits(scenes_, (0.7, 0.8)) == got  # a pure function of the names
+    # rounD's 24, exiD's 93: the counts of a plain 70 / 10 / 20 cut
+    for n, want in ((24, (17, 2, 5)), (93, (65, 9, 19)), (10, (7, 1, 2)), (4, (2, 1, 1)), (3, (1, 1, 1)), (2, (2, 0, 0))):
+        s = recording_splits({f"{i:02d}": [f"{i:02d}_tracks.csv"] for i in range(n)}, (0.7, 0.8))
+        assert tuple(sum(v == sp for v in s.values()) for sp in ("train", "val", "test")) == want, n
     # highD's two scenes of a recording go to one split
     hd = {"01-upper": ["01_tracks.csv"], "01-lower": ["01_tracks.csv"], "02-upper": ["02_tracks.csv"],
           "02-lower": ["02_tracks.csv"]}
