@@ -248,6 +248,6 @@ def test_a_val_scenario_without_a_future_is_said_and_the_table_counts_the_scored
                     f"observed steps, outside a test/ folder?): {sid}"]
     m = run_evaluate(tmp_path / "out", split="val", baselines=("cv",), progress=False).metrics
     assert (m["baseline_cv"]["n_samples"], m["baseline_cv"]["n_scored"]) == (3, 2)
-    md = (tmp_path / "out" / "eval" / "baselines" / "metrics.md").read_text()
+    md = (tmp_path / "out" / "eval" / "baselines-val" / "metrics.md").read_text()
     assert "| samples | scored |" in md and next(x for x in md.splitlines() if x.startswith("| baseline_cv |")).endswith(
         "| 3 | 2 |")

@@ -87,7 +87,9 @@ def test_plugin_dataset_preprocess_check_info_train_evaluate(env, raw, tmp_path)
 
     mftraj(env, "train", out, "--epochs", "1", "--run", "one", "--batch-size", "64", "--no-progress")
     r = mftraj(env, "evaluate", out, "--run", "one", "--no-progress")
-    m = json.loads((out / "eval" / "one-best" / "metrics.json").read_text())
+    (report,) = (out / "eval").glob("one-best-*")  # named by its split too (docs/samples.md)
+    m = json.loads((report / "metrics.json").read_text())
+    assert report.name == f"one-best-{m['split']}"
     assert m["dataset"] == "trajnet" and m["model"] == "mftraj:one:best" and m["n_samples"] > 0
     assert m["minFDE"] > 0 and m["baseline_cv"]["n_samples"] == m["n_samples"]
 
