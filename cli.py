@@ -8,12 +8,6 @@ traceback, a line asking to report it, and exit status 1 (see :func:`_friendly`)
 from __future__ import annotations
 
 import os
-
-# LAPACK's own threads fight numba's for the cores (the spectral kernels call eigh on a Lanczos
-# tridiagonal per component, and a dense eigh or solve where the sparse paths do not settle):
-# one BLAS thread per process, set before numpy loads. An explicit user setting wins.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
 import dataclasses
 import difflib
 import functools
@@ -116,6 +110,7 @@ def _friendly(fn):
     def wrapper(*args, **kwargs):
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
         try:
+            own_process(fn.__name__)
             return fn(*args, **kwargs)
         except (typer.Exit, typer.Abort, _CLICK_ERROR):
             raise
@@ -131,6 +126,31 @@ def _friendly(fn):
             raise typer.Exit(1) from None
 
     return wrapper
+
+
+# What the command sets for its own process, and only the command (the library sets none of it, and
+# offers each as an explicit step: docs/data.md, "What the command sets for its process").
+# (by the commands' function names; set as a command starts, so never for its --help)
+TRAINING_COMMANDS = ("train", "run_command", "demo", "ablate", "robustness")  # training steps reuse freed memory
+FEATURE_COMMANDS = ("preprocess", "run_command", "demo")  # they run the feature kernels
+
+
+def own_process(command: str | None) -> None:
+    """Set what the ``mftraj`` process needs for ``command``: one BLAS thread (LAPACK's own threads
+    fight numba's for the cores: the spectral kernels call eigh on a Lanczos tridiagonal per
+    component), set before numpy loads, an explicit user setting winning; the trainer's allocator
+    policy (:func:`mftraj.model.memory.keep_freed_memory`) for the commands that train; and the
+    kernels' numba caches dropped when their sources changed (:func:`mftraj.pipeline.kernels.refresh_caches`)
+    for the commands that compute features."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    if command in TRAINING_COMMANDS:
+        from .model.memory import keep_freed_memory
+
+        keep_freed_memory()
+    if command in FEATURE_COMMANDS:
+        from .pipeline.kernels import refresh_caches
+
+        refresh_caches()
 
 
 @app.callback()

@@ -30,7 +30,9 @@ USER_VARIABLES = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TO
 def keep_freed_memory() -> bool:
     """Apply :data:`SETTINGS` with glibc's ``mallopt``; True if they were applied.
 
-    Process-wide and lasting (forked data workers inherit it); called by the trainer, never on import.
+    Process-wide and lasting (forked data workers inherit it), so an explicit opt-in: the ``mftraj``
+    commands that train call it for their own process; :func:`mftraj.model.train.run_train` does
+    not, and code that trains in a notebook or a larger program calls it itself if it wants it.
     """
     if any(v in os.environ for v in USER_VARIABLES) or platform.libc_ver()[0] != "glibc":
         return False

@@ -57,16 +57,15 @@ SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 
 # numba's OpenMP threading layer (the one it picks where TBB is not installed) kills a forked child
 # that runs a parallel kernel after its parent has run one ("fork() called from a process already
-# using GNU OpenMP, this is unsafe"): a process forked from this one gathers on its own thread.
-_forked = False
+# using GNU OpenMP, this is unsafe"): a process forked from this one gathers on its own thread. It
+# is told by its pid: a forked child inherits this constant and has another pid (no fork hook, no
+# state of the process to change); a spawned one imports the module afresh, and may run threads.
+_IMPORTED_IN = os.getpid()
 
 
-def _mark_forked() -> None:
-    global _forked
-    _forked = True
-
-
-os.register_at_fork(after_in_child=_mark_forked)
+def _forked() -> bool:
+    """Whether this process was forked from the one that imported this module."""
+    return os.getpid() != _IMPORTED_IN
 
 
 def reader_key(manifest: Manifest) -> str:
@@ -427,7 +426,7 @@ class ShardReader:
         }
         rows = np.full((B, A, H), -1, np.int64)
         f0 = self._feats[0]
-        _gather(self.serial or _forked, agents, np.ascontiguousarray(self._fuid[idx]), a["s_t"][idx], self._arrays,
+        _gather(self.serial or _forked(), agents, np.ascontiguousarray(self._fuid[idx]), a["s_t"][idx], self._arrays,
                 self._future, not self.derived, self.rotate, self.protocol.heading_steps, H, F, f0, 0, len(f0),
                 self.mean, self.std, out["hist"], out["disp"], out["rel"], out["feat"], rows, out["mask"], out["fut"],
                 out["fut_mask"], out["origin"], out["rotation"])
@@ -442,7 +441,7 @@ class ShardReader:
         touched = np.unique(np.searchsorted(self._row0, rows[rows >= 0], side="right") - 1)
         for i in touched[touched > 0]:  # chunk 0's were filled by _gather
             lo = int(self._row0[i])
-            _standardise(self.serial or _forked, rows, lo, lo + len(self._feats[i]), self._feats[i], self.mean,
+            _standardise(self.serial or _forked(), rows, lo, lo + len(self._feats[i]), self._feats[i], self.mean,
                          self.std, out)
 
     def batches(self, idx: np.ndarray, batch_size: int, shuffle: bool = False, seed: int = 0):

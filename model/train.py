@@ -40,7 +40,6 @@ from .data import Batches, Folder
 from .device import resolve_device, rng_state, set_rng_state
 from .evaluate import fit_linear, score
 from .metrics import BEST_CRITERION, LAST_EPOCH, LEADERBOARD_K, OLD_BEST_OF_K, best_criterion
-from .memory import keep_freed_memory
 from .model import MFTraj, param_counts
 from .reader import ShardReader
 
@@ -258,7 +257,6 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
     rank 0 (:func:`_validate`), checkpoint (:func:`_checkpoint`) and agree on stopping (:func:`_stop`).
     """
     cfg = cfg or TrainConfig()
-    keep_freed_memory()  # every step allocates what the last one freed: keep it (mftraj.model.memory)
     proc = _join(device)
     try:
         data = Folder(out_dir)

@@ -42,8 +42,10 @@ def pytest_sessionstart(session):
     workers start (``warm_kernels.py``): otherwise every xdist worker compiles them itself."""
     if hasattr(session.config, "workerinput"):  # an xdist worker: the controller has done it
         return
+    from mftraj.pipeline.kernels import refresh_caches
     from warm_kernels import cold_kernels, warm
 
+    refresh_caches()  # the suite's own step, as the feature commands': importing the kernels drops no cache
     cold = cold_kernels()
     if cold:
         term = session.config.pluginmanager.get_plugin("terminalreporter")

@@ -23,7 +23,19 @@ from .graph import (
     set_threads,
 )
 
-drop_stale_caches([criteria, graph, paths, spectral])  # they call across files; before any kernel is loaded
+
+
+def refresh_caches() -> bool:
+    """Make numba recompile these kernels when any of their files changed (they call across files,
+    which numba's own check misses: :func:`mftraj.pipeline.jit.drop_stale_caches`); True if it will.
+
+    It removes numba's cache index files of the kernels, so it is an explicit step, never an
+    import's: ``mftraj preprocess``, ``run`` and ``demo`` take it for their process, and so does the
+    test suite. Code that imports the kernels from a source checkout whose files change (an edit,
+    a ``git pull``) calls it before any kernel runs; an installed package's files change together.
+    """
+    return drop_stale_caches([criteria, graph, paths, spectral])
+
 
 __all__ = [
     "BINARY",
@@ -38,5 +50,6 @@ __all__ = [
     "compute_behavior_criteria",
     "compute_frame_centralities",
     "get_threads",
+    "refresh_caches",
     "set_threads",
 ]

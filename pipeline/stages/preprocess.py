@@ -333,19 +333,22 @@ def _pool(workers: int, threads: int) -> Iterator[ProcessPoolExecutor]:
     unpickling its initializer (this module imports polars), before the initializer could set
     ``POLARS_MAX_THREADS``: so the variable is set here, in the environment the workers inherit,
     unless the user set it. (Set in the initializer it had no effect: every worker ran as many
-    polars threads as the machine has cores.)
+    polars threads as the machine has cores.) ``OPENBLAS_NUM_THREADS`` the same way, to 1: LAPACK's
+    own threads would fight the kernels' for the cores. Both only while the pool runs: the
+    caller's environment is as it was afterwards.
     """
     import multiprocessing as mp
 
-    before = os.environ.get("POLARS_MAX_THREADS")
-    os.environ.setdefault("POLARS_MAX_THREADS", str(threads))
+    want = {"POLARS_MAX_THREADS": str(threads), "OPENBLAS_NUM_THREADS": "1"}
+    unset = [k for k in want if k not in os.environ]
+    os.environ.update({k: want[k] for k in unset})
     try:
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init, initargs=(threads,)) as pool:
             yield pool
     finally:
-        if before is None:
-            os.environ.pop("POLARS_MAX_THREADS", None)
+        for k in unset:
+            os.environ.pop(k, None)
 
 
 def run_preprocess(
