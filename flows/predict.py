@@ -32,7 +32,6 @@ from ..model.device import resolve_device
 from ..model.metrics import order_modes, order_then_map
 from ..model.model import MFTraj
 from ..model.pairing import run_variant
-from ..model.predictions import reader_source_ids
 from ..model.reader import ShardReader
 from ..model.train import load_checkpoint, model_predictor
 from ..pipeline.adapters import canonical_name, get_adapter
@@ -139,9 +138,7 @@ def _brier_read(predict: Predict) -> Predict:
 def iter_predictions(reader: ShardReader, predict: Predict, batch_size: int = 256) -> Iterator[pl.DataFrame]:
     """The predictions table of every sample of a preprocessed folder, one batch of samples at a time,
     in the scene frame, with each target's modes in order of falling probability."""
-    samples = reader.chunk_tables("samples", ["scene", "agent", "frame"])
-    ids = reader_source_ids(reader)
-    rows = samples.with_row_index("i").join(ids, on=["scene", "agent"], how="left", maintain_order="left")
+    rows = reader.target_tracks()  # in sample order, with each target's source id
     for b in reader.batches(np.arange(reader.n_samples), batch_size):
         local, prob = predict({k: v for k, v in b.items() if k not in ("fut", "fut_mask")})
         local, prob = order_modes(np.asarray(local), np.asarray(prob, dtype=np.float64))

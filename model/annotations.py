@@ -67,10 +67,9 @@ def read_annotations(path: Path, reader: ShardReader) -> tuple[np.ndarray, np.nd
         raise InputError(f"{path}: row {dup['row'][0]}: a second row for focal track {dup['track_id'][0]!r} of "
                          f"scenario {dup['scenario_id'][0]!r}")
     test = reader.indices("test")
-    samples = reader.chunk_tables("samples", ["scene", "agent"]).with_row_index("i")
-    samples = samples.join(pl.DataFrame({"i": test.astype(np.uint32)}).with_row_index("pos"), on="i", how="inner")
-    ids = reader.chunk_tables("tracks", ["scene", "agent", "source_id"]).unique(["scene", "agent"], keep="first")
-    samples = samples.join(ids, on=["scene", "agent"], how="left").sort("pos")
+    # the test samples' targets and their source ids (the folder's one lookup, read chunk by chunk)
+    samples = reader.target_tracks(test).select("i", "scene", "agent", "source_id").join(
+        pl.DataFrame({"i": test.astype(np.int64)}).with_row_index("pos"), on="i", how="inner").sort("pos")
     got = samples.join(ann, left_on=["scene", "source_id"], right_on=["scenario_id", "track_id"], how="left",
                        maintain_order="left")
     lacking = got.filter(pl.col("row").is_null())

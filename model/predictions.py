@@ -37,9 +37,9 @@ VALUE_COLUMNS = {"mode": pl.Int64, "step": pl.Int64, "x": pl.Float64, "y": pl.Fl
 
 
 def reader_source_ids(reader: ShardReader) -> pl.DataFrame:
-    """(scene, agent) -> the dataset's own id of the agent (Argoverse TRACK_ID, NGSIM Vehicle_ID)."""
-    return reader.chunk_tables("tracks", ["scene", "agent", "source_id"]).unique(["scene", "agent"], keep="first",
-                                                                                  maintain_order=True)
+    """(scene, agent) -> the dataset's own id (Argoverse TRACK_ID, NGSIM Vehicle_ID) of every sample's
+    target: :meth:`~mftraj.model.reader.ShardReader.target_tracks`, one row per target."""
+    return reader.target_tracks().select("scene", "agent", "source_id").unique(["scene", "agent"], maintain_order=True)
 
 
 def target_column(dataset: str) -> str:
@@ -137,13 +137,33 @@ def _row_checks(df: pl.DataFrame, want: dict, tg: pl.DataFrame, target: str, F: 
     return df, checks
 
 
-def _targets(reader: ShardReader) -> pl.DataFrame:
-    """Each (scene, agent) of the folder's tracks, its id as the file names it, and its first and last frame."""
+def _targets(reader: ShardReader, samples: pl.DataFrame, path: Path, want: dict, rows: int) -> pl.DataFrame:
+    """(scene, agent) of every track the file names, its id as the file names it (``_target``) and
+    its first and last frame: the samples' targets (``samples``, from
+    :meth:`~mftraj.model.reader.ShardReader.target_tracks`), and the other tracks of the folder that
+    the file names (predictions of an agent no sample targets are not scored, but they are not
+    extra samples either). Those are found by a first pass over the file's two key columns and read
+    chunk by chunk from the tracks of their scenes only: no whole tracks table is ever held."""
     target = target_column(reader.dataset)
-    tracks = reader.chunk_tables("tracks", ["scene", "agent", "source_id", "frame"])
-    return tracks.group_by("scene", "agent", maintain_order=True).agg(
-        pl.col("source_id").first(), f0=pl.col("frame").min(), f1=pl.col("frame").max()
-    ).select("scene", "agent", pl.col(target).alias("_target"), "f0", "f1")
+    tg = samples.unique(["scene", "agent"], maintain_order=True).select(
+        "scene", "agent", pl.col(target).alias("_target"), "f0", "f1")
+    keys = {"scene": want["scene"], target: want[target]}
+    others = []
+    for df in store.parquet_chunks(path, list(keys), rows):
+        df = df.with_columns(pl.col(c).cast(dt) for c, dt in keys.items()).rename({target: "_target"}).drop_nulls()
+        others.append(df.unique().join(tg, on=["scene", "_target"], how="anti"))
+    others = pl.concat(others).unique() if others else pl.DataFrame()
+    if not others.height:
+        return tg
+    found = []
+    for c in reader.manifest.chunks:  # only the scenes of those targets, four columns
+        part = (pl.scan_parquet(c.path(reader.out_dir, "tracks")).select("scene", "agent", "source_id", "frame")
+                .filter(pl.col("scene").is_in(others["scene"].unique().to_list()))
+                .group_by("scene", "agent").agg(pl.col("source_id").first(), f0=pl.col("frame").min(),
+                                                f1=pl.col("frame").max())
+                .select("scene", "agent", pl.col(target).alias("_target"), "f0", "f1").collect())
+        found.append(part.join(others, on=["scene", "_target"], how="semi"))
+    return pl.concat([tg, *found]).unique(["scene", "_target"], maintain_order=True)
 
 
 F32_MAX = float(np.finfo(np.float32).max)
@@ -203,10 +223,12 @@ def read_predictions(path: Path, reader: ShardReader, idx: np.ndarray, chunk_row
     path, F, ds = Path(path), reader.protocol.future, reader.dataset
     target = target_column(ds)
     want = _columns(path, ds)
-    tg = _targets(reader)
-    samples = reader.chunk_tables("samples", ["scene", "agent", "frame"]).with_row_index("i")
-    chosen = pl.DataFrame({"i": np.asarray(idx, dtype=np.uint32)}).with_row_index("pos")
-    samples = samples.join(chosen, on="i", how="inner").rename({"frame": "t_frame"})
+    every = reader.target_tracks()
+    tg = _targets(reader, every, path, want, chunk_rows or CHUNK_ROWS)
+    chosen = pl.DataFrame({"i": np.asarray(idx, dtype=np.int64)}).with_row_index("pos")
+    samples = every.select("i", "scene", "agent", "frame").join(chosen, on="i", how="inner").rename(
+        {"frame": "t_frame"})
+    del every
     n = len(idx)
     # a complete file has K F rows for each of the n samples: a mode beyond rows / (n F) makes some
     # sample short (refused below), so the arrays never hold more modes than the file has rows for

@@ -453,6 +453,35 @@ class ShardReader:
             yield self.batch(idx[i : i + batch_size])
 
 
+    def target_tracks(self, idx: np.ndarray | None = None) -> pl.DataFrame:
+        """The one (scene, agent) -> source id lookup: per sample of ``idx`` (default every sample), in
+        index order, ``i`` (its index), ``scene``, ``agent`` (the target), ``frame`` (t), the target's
+        ``source_id`` (the dataset's own id) and the first and last frame of its track, ``f0`` / ``f1``.
+
+        Read one chunk at a time, and of each chunk's tracks only these four columns of its samples'
+        targets: memory is one chunk's share plus one row per sample, never a folder's tracks (a full
+        Argoverse 2 folder holds hundreds of millions of track rows)."""
+        want = None if idx is None else np.unique(np.asarray(idx, dtype=np.int64))
+        parts, row0 = [], 0
+        for c in self.manifest.chunks:
+            s = pl.read_parquet(c.path(self.out_dir, "samples"), columns=["scene", "agent", "frame"])
+            s = s.with_row_index("i", offset=row0).with_columns(pl.col("i").cast(pl.Int64))
+            row0 += s.height
+            if want is not None:
+                s = s.filter(pl.col("i").is_in(want[(want >= row0 - s.height) & (want < row0)].tolist()))
+            if s.height == 0:
+                continue
+            keys = s.select("scene", "agent").unique()
+            tracks = (pl.scan_parquet(c.path(self.out_dir, "tracks")).select("scene", "agent", "source_id", "frame")
+                      .join(keys.lazy(), on=["scene", "agent"], how="semi")
+                      .group_by("scene", "agent").agg(pl.col("source_id").first(), f0=pl.col("frame").min(),
+                                                      f1=pl.col("frame").max()).collect())
+            parts.append(s.join(tracks, on=["scene", "agent"], how="left", maintain_order="left"))
+        if not parts:
+            return pl.DataFrame(schema={"i": pl.Int64, "scene": pl.String, "agent": pl.Int64, "frame": pl.Int64,
+                                        "source_id": pl.String, "f0": pl.Int64, "f1": pl.Int64})
+        return pl.concat(parts)
+
     def chunk_tables(self, stage: str, columns: list[str] | None = None) -> pl.DataFrame:
         """One stage's files of every chunk as one table, in the index's order (``samples``: row i = sample i)."""
         return pl.concat([pl.read_parquet(c.path(self.out_dir, stage), columns=columns) for c in self.manifest.chunks])

@@ -371,3 +371,34 @@ def test_argoverse2_test_annotations_are_the_futures(tmp_path):
     t.with_columns(gt_trajectory_x=pl.col("gt_trajectory_x").list.head(59)).write_parquet(tmp_path / "len.parquet")
     with pytest.raises(InputError, match=r"len.parquet: row 0: gt_trajectory_x must hold 60 finite positions"):
         AnnotatedReader(a, tmp_path / "len.parquet")
+
+
+def test_rows_of_an_agent_no_sample_targets_are_ignored(tmp_path):
+    """Argoverse 1: rows for an OTHERS track the folder holds are not scored and not refused (the
+    targets' lookup holds the samples' targets only, and finds that track in a second read bounded
+    to the scenes the file names beyond them); an id the folder lacks is an extra sample."""
+    from mftraj.flows.predict import iter_predictions
+    from mftraj.model.baselines import predict_cv
+
+    raw, out = tmp_path / "raw", tmp_path / "out"
+    run_synth("argoverse1", raw, dataclasses.replace(PRESETS["small"], n_scenarios=4, seed=1))
+    run_preprocess("argoverse1", raw, out, PreprocessConfig(samples=SamplesConfig(split="ordered", split_counts=(2, 1))),
+                   workers=1, progress=False)
+    reader = ShardReader(out)
+    F = reader.protocol.future
+    table = pl.concat(list(iter_predictions(reader, lambda b: (predict_cv({**b, "future_steps": F}),
+                                                                 np.ones((len(b["index"]), 1))))))
+    table.write_parquet(tmp_path / "p.parquet")
+    idx = reader.indices("test")
+    ref = read_predictions(tmp_path / "p.parquet", reader, idx)
+    targets = set(reader.target_tracks()["source_id"])
+    tracks = pl.read_parquet(reader.manifest.chunks[0].path(out, "tracks"), columns=["scene", "source_id", "frame"])
+    other = tracks.filter(~pl.col("source_id").is_in(list(targets)) & (pl.col("frame") == 19)).row(0, named=True)
+    extra = table.head(F).with_columns(scene=pl.lit(other["scene"]), source_id=pl.lit(other["source_id"]))
+    pl.concat([table, extra]).write_parquet(tmp_path / "other.parquet")
+    got = read_predictions(tmp_path / "other.parquet", reader, idx)
+    np.testing.assert_array_equal(got.xy, ref.xy)
+    stranger = extra.with_columns(source_id=pl.lit("no-such-track"))
+    pl.concat([table, stranger]).write_parquet(tmp_path / "stranger.parquet")
+    with pytest.raises(InputError, match=rf"row {table.height}: source_id 'no-such-track' of scene .* is not a target"):
+        read_predictions(tmp_path / "stranger.parquet", reader, idx)
