@@ -144,7 +144,7 @@ def describe_protocol(cfg: SamplesConfig, dataset: str, rate_hz: float) -> str:
     try:
         manifest = load_manifest(dataset)
         name, canonical = manifest["protocol"]["name"], manifest["canonical_rate_hz"]
-    except (ConfigError, OSError):  # a dataset without a data manifest
+    except (ConfigError, OSError, KeyError):  # a dataset without a data manifest, or one without a protocol (a plugin's)
         name, canonical = f"{dataset} defaults", rate_hz
     p = resolve(cfg, dataset, rate_hz)
     base = resolve(SamplesConfig(), dataset, canonical)
