@@ -13,7 +13,6 @@ import json
 import os
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import polars as pl
@@ -34,6 +33,7 @@ def env(tmp_path_factory) -> dict[str, str]:
         return dict(os.environ)
     if REQUIRE:
         pytest.fail("MFTRAJ_REQUIRE_PLUGIN is set and docs/examples/plugin is not installed", pytrace=False)
+    tomllib = pytest.importorskip("tomllib", reason="Python 3.11's tomllib reads the plugin's pyproject.toml")
     meta = tomllib.loads((PLUGIN / "pyproject.toml").read_text())["project"]
     site = tmp_path_factory.mktemp("site")
     info = site / f"{meta['name'].replace('-', '_')}-{meta['version']}.dist-info"
@@ -84,6 +84,7 @@ def test_plugin_dataset_preprocess_check_info_train_evaluate(env, raw, tmp_path)
     assert sum(sum(c["samples"].values()) for c in man["chunks"]) > 30
     r = mftraj(env, "info", out)
     assert r.stdout.startswith(f"{out}: trajnet at 2.5 Hz, 2 chunks")
+    assert "mftraj's recording protocol on TrajNet files, modified" in r.stdout  # the plugin manifest's name
 
     mftraj(env, "train", out, "--epochs", "1", "--run", "one", "--batch-size", "64", "--no-progress")
     r = mftraj(env, "evaluate", out, "--run", "one", "--no-progress")
