@@ -197,3 +197,28 @@ def test_speed_check_can_be_turned_off_and_a_table_in_metres_passes(tmp_path):
     cfg = ParseConfig(dataset="tracks", rate_hz=5.0, options=TracksOptions(tracks_file=path.name, tracks_max_speed_mps=0))
     df, _ = adapter.read_scenes(tmp_path, adapter.list_scenes(tmp_path, cfg), cfg)
     assert df.height == 18 and df["x"].max() == mm["x"].max()
+
+
+@pytest.mark.slow
+def test_a_model_trained_on_a_table_predicts_another_table_file(tmp_path):
+    """predict takes a table file itself (the adapter's from_raw): not the training table's name, which
+    the checkpoint's preprocessing config records."""
+    train = tmp_path / "train.parquet"
+    small_table(n_scenes=8).with_columns(split=pl.lit("train")).with_columns(
+        split=pl.when(pl.col("scene") == "s7").then(pl.lit("val")).otherwise("split")).write_parquet(train)
+    new = tmp_path / "new.csv"
+    small_table(n_scenes=2, seed=1).drop("split").write_csv(new)
+    out = tmp_path / "out"
+    common = ["--rate-hz", "5", "--history-s", "1", "--future-s", "2", "--no-progress"]
+    r = CliRunner().invoke(app, ["preprocess", "tracks", str(train), str(out), *common, "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["train", str(out), "--epochs", "1", "--run", "one", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    preds = tmp_path / "preds.parquet"
+    r = CliRunner().invoke(app, ["predict", str(out / "runs" / "one" / "best.pt"), str(new), "-o", str(preds),
+                                 "--no-progress"])
+    assert r.exit_code == 0, r.output
+    p = pl.read_parquet(preds)
+    assert sorted(p["scene"].unique().to_list()) == ["s0", "s1"] and set(p["agent"]) == {0}
+    # one mode (K = 1), the 10 future steps (2 s at 5 Hz) of each scene's target
+    assert p.height == 2 * 10 and sorted(set(p["step"])) == list(range(1, 11)) and set(p["mode"]) == {0}
