@@ -477,7 +477,7 @@ ROBUSTNESS_TRAIN = config_options(TrainConfig, only={"epochs"})
 def robustness(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **opts) -> None:
     """Score one model and the baselines across missing-frame levels: a table and a plot (paper Table 1).
 
-    Example: mftraj robustness out/ngsim --run first --drops 0,3,5,8,10
+    Example: mftraj robustness out/ngsim --run first --drops 0,3,5,8,10 --seeds 3
     """
     from .flows.robustness import level_configs, run_robustness
 
@@ -489,7 +489,7 @@ def robustness(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, *
     train_cfg = train_cfg if _given(ctx, "epochs") else None
     res = run_robustness(out_dir, cfg.run, cfg.drops, pattern=drop.pattern, seed=drop.seed, split=use.split,
                          checkpoint=use.checkpoint, train_per_level=cfg.train_per_level, train_cfg=train_cfg,
-                         progress=progress, device=use.device)
+                         progress=progress, device=use.device, seeds=cfg.seeds)
     typer.echo((res.folder / "robustness.md").read_text())
     typer.echo(f"written: {res.folder}/robustness.json, robustness.md, robustness.png")
 
@@ -693,17 +693,17 @@ ABLATE_TRAIN = config_options(TrainConfig, only={"epochs", "max_minutes", "batch
 @_friendly
 @_with_options(ABLATE_OPTIONS, ABLATE_TRAIN, USE_OPTIONS)
 def ablate(ctx: typer.Context, out_dir: OutDir, progress: Progress = True, **opts) -> None:
-    """Train and evaluate models A-F of the paper's Table 4 with one seed and budget; write the table.
+    """Train and evaluate models A-F of the paper's Table 4 with one budget (and N seeds); write the table.
 
-    Example: mftraj ablate out/ngsim --epochs 5
+    Example: mftraj ablate out/ngsim --epochs 5 --seeds 3
     """
     from .flows.run import run_ablation
 
     use = build_config(ctx, opts, USE_OPTIONS, UseConfig)
-    variants = build_config(ctx, opts, ABLATE_OPTIONS, AblateConfig).variants
+    abl = build_config(ctx, opts, ABLATE_OPTIONS, AblateConfig)
     cfg = build_config(ctx, opts, ABLATE_TRAIN, TrainConfig)
-    res = run_ablation(out_dir, cfg, variants, split=use.split, checkpoint=use.checkpoint, progress=progress,
-                       device=use.device)
+    res = run_ablation(out_dir, cfg, abl.variants, split=use.split, checkpoint=use.checkpoint, progress=progress,
+                       device=use.device, seeds=abl.seeds)
     typer.echo((res.folder / "ablation.md").read_text())
     typer.echo(f"written: {res.folder}/ablation.json, ablation.md")
 

@@ -652,6 +652,9 @@ class RobustnessConfig:
     drops: tuple[int, ...] = option((0, 3, 5, 8, 10), "comma-separated K values (0 = the preprocessed set)", ge=0)
     train_per_level: bool = option(False, "train one model per level (named RUN inside each level's folder) "
                                           "instead of scoring one")
+    seeds: int = option(1, "score N models: RUN and N - 1 runs RUN-s<S> trained as RUN was, with its training seed "
+                           "+ 1, + 2, ... (reused where they exist); each model cell the mean over them beside "
+                           "their sd", ge=1)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -665,6 +668,8 @@ class AblateConfig:
 
     variants: tuple[Literal[ABLATIONS], ...] = option(ABLATIONS, "comma-separated models of paper Table 4 (the same "
                                                                  "training options for each)")
+    seeds: int = option(1, "train every model with seeds --seed to --seed + N - 1 (ablation-<V>, then "
+                           "ablation-<V>-s<S>); each cell the mean over the seeds beside their sd", ge=1)
 
     def __post_init__(self) -> None:
         # a,b means A,B; set before the checks (the class is frozen, hence object.__setattr__)

@@ -19,21 +19,22 @@ Output under ``OUT_DIR/robustness/`` + :func:`robustness_name`: ``robustness.jso
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from ..config import MissingConfig, ModelConfig, TrainConfig, from_dict
+from ..config import ConfigError, MissingConfig, ModelConfig, TrainConfig, from_dict
 from ..model.baselines import predict_cv
 from ..model.evaluate import default_split, fit_linear, score
+from ..model.metrics import paired_bootstrap
 from ..model.reader import ShardReader
 from ..model.pairing import open_run, require_current
 from ..model.train import model_predictor
 from ..pipeline.samples import describe_protocol
 from ..pipeline.stages import store
 from ..pipeline.stages.make_missing import run_make_missing
-from .run import check_use, train_or_reuse
+from .run import check_use, interval, mean_sd, train_or_reuse
 
 METRICS = ("minADE", "minFDE", "MR")
 
@@ -59,16 +60,24 @@ class RobustnessResult:
 def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8, 10), pattern: str = "random",
                    seed: int = 0, split: str | None = None, checkpoint: str = "best", train_per_level: bool = False,
                    model_cfg: ModelConfig | None = None, train_cfg: TrainConfig | None = None,
-                   progress: bool = True, device: str = "auto") -> RobustnessResult:
-    """Score ``run`` (or one model per level) and the baselines at every drop level; write the table and plot."""
+                   progress: bool = True, device: str = "auto", seeds: int = 1) -> RobustnessResult:
+    """Score ``run`` (or one model per level) and the baselines at every drop level; write the table and plot.
+
+    ``seeds``: the model is ``run`` and ``seeds - 1`` runs ``<run>-s<S>`` beside it (S the base run's
+    training seed + 1, + 2, ...), trained as the base run was (:func:`level_configs`) unless they exist;
+    each model cell is then the mean over the seeds beside their standard deviation. Every row has the paired interval of the
+    linear fit's error minus the model's (averaged over the seeds)."""
     # every option is checked before the first level is derived or a model trained: the checkpoint
     # and device here, the drops and the pattern in the levels' configs below (K = 0 included)
     dev = check_use(checkpoint, device)
     for k in drops:
         MissingConfig(drop=k, pattern=pattern, seed=seed)
     out_dir = Path(out_dir)
-    if train_per_level:
+    if seeds < 1:
+        raise ConfigError(f"--seeds: at least 1, got {seeds}")
+    if train_per_level or seeds > 1:
         model_cfg, train_cfg = level_configs(out_dir, run, model_cfg, train_cfg)
+    if train_per_level:
         if not (out_dir / "runs" / run / f"{checkpoint}.pt").exists():  # no base run: level 0 trains one too
             train_or_reuse(out_dir, model_cfg, train_cfg, run, progress=progress, device=str(dev))
     # level 0 is the run itself, on its own data variant (never retrained, nor compared with --epochs)
@@ -80,29 +89,52 @@ def run_robustness(out_dir: Path, run: str, drops: tuple[int, ...] = (0, 3, 5, 8
     splits = ("train", "val", "test") if train_per_level else (split,)
     levels = {k: MissingConfig(drop=k, pattern=pattern, seed=seed, splits=splits) for k in drops}
     linear = fit_linear(base, progress=progress).predict
+    # the base run is the first seed's model; the others are trained beside it as it was (or reused)
+    others = [(f"{run}-s{s}", s) for s in range(train_cfg.seed + 1, train_cfg.seed + seeds)] if seeds > 1 else []
+    for name, s in others:
+        train_or_reuse(out_dir, model_cfg, replace(train_cfg, seed=s), name, progress=progress, device=str(dev))
+    runs = [run] + [name for name, _ in others]
+    rest = [open_run(out_dir, name, checkpoint, dev) for name, _ in others]
+    if any(drops):
+        for name, p in zip(runs[1:], rest):
+            require_current(p, name, "the missing-frame levels are derived from the current one")
     rows = []
     for k in drops:
         folder = run_make_missing(out_dir, levels[k], progress=progress).folder if k else out_dir
         if k == 0:
-            model, reader = paired.model, base
-        elif train_per_level:  # the level's own model, trained with the base run's configs, on its own data
-            train_or_reuse(folder, model_cfg, train_cfg, run, progress=progress, device=str(dev))
-            level = open_run(folder, run, checkpoint, dev)
-            model, reader = level.model, level.reader
-        else:  # the base run's model on the level, standardised with its statistics
-            model, reader = paired.model, ShardReader(folder, feature_stats=paired.record.get("feature_stats")
-                                                      or base.manifest.feature_stats)
-        model_fn = model_predictor(model, dev, dev.type == "cuda", probabilities=True)  # its modes by probability
-        s = score(reader, reader.indices(split), {"model": model_fn, "cv": predict_cv, "linear": linear},
-                  progress=progress)
-        rows.append({"drop": k, "folder": str(folder.relative_to(out_dir)) if folder != out_dir else ".",
-                     **{f"{p}_{m}": s[p][m] for p in s for m in METRICS},
-                     **{f"{p}_rmse": s[p]["rmse"] for p in s}, "n_samples": s["model"]["n_samples"],
-                     "n_scored": s["model"]["n_scored"]})
+            models, reader = [paired.model] + [p.model for p in rest], base
+        elif train_per_level:  # the level's own models, trained with the base run's configs, on its own data
+            for name, s in [(run, None), *others]:
+                cfg = train_cfg if s is None else replace(train_cfg, seed=s)
+                train_or_reuse(folder, model_cfg, cfg, name, progress=progress, device=str(dev))
+            level = [open_run(folder, name, checkpoint, dev) for name in runs]
+            models, reader = [lv.model for lv in level], level[0].reader
+        else:  # the base run's models on the level, standardised with its statistics (the seeds share its data)
+            models = [paired.model] + [p.model for p in rest]
+            reader = ShardReader(folder, feature_stats=paired.record.get("feature_stats") or base.manifest.feature_stats)
+        # each model's modes by probability
+        fns = {f"model:{name}": model_predictor(m, dev, dev.type == "cuda", probabilities=True)
+               for name, m in zip(runs, models)}
+        s = score(reader, reader.indices(split), {**fns, "cv": predict_cv, "linear": linear}, progress=progress)
+        row = {"drop": k, "folder": str(folder.relative_to(out_dir)) if folder != out_dir else "."}
+        for m in METRICS:
+            vals = np.array([s[f][m] for f in fns], dtype=float)
+            row[f"model_{m}"] = float(vals.mean())
+            row[f"model_{m}_sd"] = float(vals.std(ddof=1)) if len(vals) > 1 else None
+        row["model_rmse"] = [float(x) for x in np.mean([s[f]["rmse"] for f in fns], axis=0)]
+        row.update({f"{p}_{m}": s[p][m] for p in ("cv", "linear") for m in METRICS})
+        row.update({f"{p}_rmse": s[p]["rmse"] for p in ("cv", "linear")})
+        row["model_per_seed_minFDE"] = [s[f]["minFDE"] for f in fns]
+        row["model_vs_linear_minFDE"] = paired_bootstrap(
+            s["linear"]["per_sample_FDE"], np.mean([s[f]["per_sample_FDE"] for f in fns], axis=0))
+        row["n_samples"], row["n_scored"] = s["linear"]["n_samples"], s["linear"]["n_scored"]
+        rows.append(row)
     result = {"dataset": base.dataset, "split": split, "run": run, "checkpoint": checkpoint, "pattern": pattern,
-              "seed": seed, "train_per_level": train_per_level, "history": base.protocol.history, "rows": rows}
+              "seed": seed, "train_per_level": train_per_level, "history": base.protocol.history,
+              "runs": runs, "seeds": [train_cfg.seed + i for i in range(seeds)] if seeds > 1 else None, "rows": rows}
     result["protocol"] = describe_protocol(base.manifest.preprocess_config.samples, base.dataset, base.rate_hz)
-    folder = out_dir / "robustness" / robustness_name(run, checkpoint, split, pattern, seed, drops, train_per_level)
+    folder = out_dir / "robustness" / (robustness_name(run, checkpoint, split, pattern, seed, drops, train_per_level)
+                                       + (f"-seeds{seeds}" if seeds > 1 else ""))
     store.atomic_write_json(folder / "robustness.json", result)
     store.atomic_write_bytes(folder / "robustness.md", markdown(result).encode())
     plot(result, folder / "robustness.png")
@@ -124,14 +156,20 @@ def markdown(result: dict) -> str:
     lines = [f"{result['dataset']}, {result['split']} split, run {result['run']} ({result['checkpoint']}), "
              f"{result['pattern']} drops of {result['history']} observed steps, seed {result['seed']}"
              + (", one model per level" if result["train_per_level"] else ""), "",
-             "| dropped | " + " | ".join(head) + " | samples | scored |", "|---" * (len(head) + 3) + "|"]
+             "| dropped | " + " | ".join(head) + " | linear minus model minFDE (m), paired 95 % interval | samples | scored |",
+             "|---" * (len(head) + 4) + "|"]
     if result.get("protocol"):  # older robustness.json files have none
         lines.insert(1, f"protocol: {result['protocol']}")
     for r in result["rows"]:
         cells = []
         for p in preds:
-            cells += [f"{r[f'{p}_minADE']:.2f}", f"{r[f'{p}_minFDE']:.2f}", f"{100 * r[f'{p}_MR']:.1f}"]
-        lines.append(f"| {r['drop']} | " + " | ".join(cells) + f" | {r['n_samples']} | {r.get('n_scored', '-')} |")
+            cells += [mean_sd(r[f"{p}_{m}"], r.get(f"{p}_{m}_sd"), scale, digits)
+                      for m, scale, digits in (("minADE", 1, 2), ("minFDE", 1, 2), ("MR", 100, 1))]
+        edge = r.get("model_vs_linear_minFDE")
+        lines.append(f"| {r['drop']} | " + " | ".join(cells) + f" | {interval(edge) if edge else '-'} | {r['n_samples']} | {r.get('n_scored', '-')} |")
+    if result.get("seeds"):
+        lines += ["", f"model: mean ± sd over the runs {', '.join(result['runs'])}; the interval is of the linear "
+                  "fit's error minus the model's averaged over them."]
     return "\n".join(lines) + "\n"
 
 

@@ -13,6 +13,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..config import ABLATIONS, ConfigError, EvaluateConfig, ModelConfig, PreprocessConfig, TrainConfig, UseConfig
@@ -142,49 +143,120 @@ class AblationResult:
 
 def run_ablation(out_dir: Path, train_cfg: TrainConfig, variants: tuple[str, ...] = ABLATIONS,
                  model_cfg: ModelConfig | None = None, split: str | None = None, checkpoint: str = "best",
-                 progress: bool = True, device: str = "auto") -> AblationResult:
-    """Models A-F of the paper's Table 4, same seed and budget; the table in
-    ``OUT_DIR/ablation/<checkpoint>-<split>-<variants>/`` (one folder per table: none overwrites another)."""
+                 progress: bool = True, device: str = "auto", seeds: int = 1) -> AblationResult:
+    """Models A-F of the paper's Table 4, same budget; the table in
+    ``OUT_DIR/ablation/<checkpoint>-<split>-<variants>[-seeds<N>]/`` (one folder per table: none overwrites another).
+
+    ``seeds``: every variant is trained with seeds ``train_cfg.seed`` to ``train_cfg.seed + seeds - 1``
+    (runs ``ablation-<V>`` for the first, ``ablation-<V>-s<S>`` for the others) and its cells are the means over the
+    seeds beside their standard deviation, since a seed alone moves minFDE by tenths of a metre; its
+    paired interval is of the linear fit's error minus the model's averaged over the seeds.
+    """
     check_use(checkpoint, device)
+    if seeds < 1:
+        raise ConfigError(f"--seeds: at least 1, got {seeds}")
+    from ..model.model import MFTraj, param_counts
+
+    order = list(range(train_cfg.seed, train_cfg.seed + seeds))
     rows = []
     for v in variants:
         cfg = dataclasses.replace(model_cfg or ModelConfig(), ablation=v)
-        trained = train_or_reuse(out_dir, cfg, train_cfg, f"ablation-{v}", progress, device)
-        m = evaluate_run(out_dir, f"ablation-{v}", checkpoint, split=split, progress=progress, device=device).metrics
-        from ..model.model import MFTraj, param_counts
-
-        rows.append({"variant": v, "run": f"ablation-{v}", "epochs": len(trained.epochs),
-                     "parameters": param_counts(MFTraj(cfg))["total"],
-                     **{k: m[k] for k in ("minADE", "minFDE", "MR", "n_samples", "n_scored")}, "rmse": m["rmse"],
-                     "linear_minFDE": m["baseline_linear"]["minFDE"], "cv_minFDE": m["baseline_cv"]["minFDE"]})
-    result = {"split": m["split"], "dataset": m["dataset"], "checkpoint": checkpoint,
+        runs = [f"ablation-{v}"] + [f"ablation-{v}-s{s}" for s in order[1:]]  # the first seed's: as without --seeds
+        epochs = [len(train_or_reuse(out_dir, cfg, dataclasses.replace(train_cfg, seed=s), run, progress, device).epochs)
+                  for s, run in zip(order, runs)]
+        ev = evaluate_runs(out_dir, runs, checkpoint, split=split, progress=progress, device=device)
+        rows.append({"variant": v, "run": runs[0], "runs": runs, "seeds": order, "epochs": epochs[0],
+                     "parameters": param_counts(MFTraj(cfg))["total"], **ev})
+    m = rows[0]
+    result = {"split": m.pop("split"), "dataset": m.pop("dataset"), "checkpoint": checkpoint, "seeds": order,
               "train_config": dataclasses.asdict(train_cfg), "rows": rows}
-    result["protocol"] = m.get("protocol")
-    folder = Path(out_dir) / "ablation" / f"{checkpoint}-{m['split']}-{''.join(variants)}"
+    result["protocol"] = m.pop("protocol", None)
+    for r in rows[1:]:
+        r.pop("split"), r.pop("dataset"), r.pop("protocol", None)
+    folder = (Path(out_dir) / "ablation"
+              / (f"{checkpoint}-{result['split']}-{''.join(variants)}" + (f"-seeds{seeds}" if seeds > 1 else "")))
     store.atomic_write_json(folder / "ablation.json", result)
     store.atomic_write_bytes(folder / "ablation.md", ablation_markdown(result).encode())
     return AblationResult(folder, result)
+
+
+SEED_METRICS = ("minADE", "minFDE", "MR")
+
+
+def evaluate_runs(out_dir: Path, runs: list[str], checkpoint: str = "best", split: str | None = None,
+                  name: str | None = None, progress: bool = True, device: str = "auto") -> dict:
+    """Score runs of one recipe trained with different seeds, in one report beside the baselines: each
+    metric's mean over the runs and its standard deviation (``<metric>_sd``, None for one run), every
+    run's own (``per_seed``), and the paired interval of the linear fit's error minus the runs' mean
+    error (``vs_linear_minFDE``: per sample, the most probable guess's FDE averaged over the runs)."""
+    if len(runs) == 1:
+        res = evaluate_run(out_dir, runs[0], checkpoint, split=split, name=name, progress=progress, device=device)
+        per = [res.metrics]
+    else:
+        dev = resolve_device(device)
+        preds, k, reader = {}, None, None
+        for run in runs:
+            paired = open_run(out_dir, run, checkpoint, dev)  # each run's own data variant
+            reader = reader or paired.reader
+            preds[f"mftraj:{run}:{checkpoint}"] = model_predictor(paired.model, dev, probabilities=True)
+            k = paired.model.cfg.n_modes
+        split = split or default_split(reader)
+        name = name or report_name(f"{runs[0]}-seeds{len(runs)}-{checkpoint}", split)
+        res = run_evaluate(out_dir, preds, split=split, name=name, progress=progress, knn_modes=k, reader=reader)
+        per = [res.metrics[p] for p in preds]
+    from ..model.metrics import paired_bootstrap
+
+    lin = res.scores["baseline_linear"]["per_sample_FDE"]
+    mean_fde = np.mean([res.scores[p]["per_sample_FDE"] for p in res.scores if not p.startswith("baseline_")], axis=0)
+    out = {"split": res.metrics["split"], "dataset": res.metrics["dataset"], "protocol": res.metrics.get("protocol")}
+    for key in SEED_METRICS:
+        vals = np.array([m[key] for m in per], dtype=float)
+        out[key], out[f"{key}_sd"] = float(vals.mean()), (float(vals.std(ddof=1)) if len(vals) > 1 else None)
+    out["rmse"] = [float(x) for x in np.mean([m["rmse"] for m in per], axis=0)]
+    out["per_seed"] = [{key: m[key] for key in SEED_METRICS} for m in per]
+    out["vs_linear_minFDE"] = paired_bootstrap(lin, mean_fde)
+    out["n_samples"], out["n_scored"] = per[0]["n_samples"], per[0]["n_scored"]
+    out["linear_minFDE"] = res.metrics["baseline_linear"]["minFDE"]
+    out["cv_minFDE"] = res.metrics["baseline_cv"]["minFDE"]
+    out["eval"] = res.folder.name
+    return out
 
 
 ABLATION_NAMES = {"A": "without the behavior module", "B": "absolute positions", "C": "without GCN and Linformer",
                   "D": "without Linformer", "E": "standard GCN", "F": "full model"}
 
 
+def mean_sd(value: float, sd: float | None, scale: float = 1.0, digits: int = 2) -> str:
+    """A cell: the mean over seeds, and their standard deviation beside it when there are several."""
+    return f"{scale * value:.{digits}f}" + (f" ± {scale * sd:.{digits}f}" if sd is not None else "")
+
+
+def interval(edge: dict) -> str:
+    lo, hi = edge["ci95"]
+    return f"{edge['mean']:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+
+
 def ablation_markdown(result: dict) -> str:
     t = result["train_config"]
+    seeds = result.get("seeds", [t["seed"]])
     lines = [f"{result['dataset']}, {result['split']} split, {result['checkpoint']} checkpoints; every model: "
-             f"seed {t['seed']}, {t['epochs']} epochs" + (f" or {t['max_minutes']} min" if t["max_minutes"] else "")
+             + (f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]} (mean ± sd over the {len(seeds)})")
+             + f", {t['epochs']} epochs" + (f" or {t['max_minutes']} min" if t["max_minutes"] else "")
              + f", batch {t['batch_size']}, lr {t['lr']} -> {t['lr_final']}", "",
-             "| model | variant | parameters | epochs | minADE (m) | minFDE (m) | MR (%) | samples | scored |",
-             "|---" * 9 + "|"]
+             "| model | variant | parameters | epochs | minADE (m) | minFDE (m) | MR (%) | linear minus model minFDE "
+             "(m), paired 95 % interval | samples | scored |", "|---" * 10 + "|"]
     if result.get("protocol"):  # older ablation.json files have none
         lines.insert(1, f"protocol: {result['protocol']}")
     for r in result["rows"]:
         lines.append(f"| {r['variant']} | {ABLATION_NAMES[r['variant']]} | {r['parameters']:,} | {r['epochs']} | "
-                     f"{r['minADE']:.2f} | {r['minFDE']:.2f} | {100 * r['MR']:.1f} | {r.get('n_samples', '-')} | "
-                     f"{r.get('n_scored', '-')} |")
+                     f"{mean_sd(r['minADE'], r.get('minADE_sd'))} | {mean_sd(r['minFDE'], r.get('minFDE_sd'))} | "
+                     f"{mean_sd(r['MR'], r.get('MR_sd'), 100, 1)} | {interval(r['vs_linear_minFDE'])} | "
+                     f"{r.get('n_samples', '-')} | {r.get('n_scored', '-')} |")
     r0 = result["rows"][0]
     lines += ["", f"Same samples: constant velocity minFDE {r0['cv_minFDE']:.2f} m, linear {r0['linear_minFDE']:.2f} m."]
+    if len(seeds) > 1:
+        lines.append("The interval is of the linear fit's error minus the model's averaged over the seeds; the sd is "
+                     "the spread of the seeds' own numbers: a difference between variants smaller than both is noise.")
     return "\n".join(lines) + "\n"
 
 

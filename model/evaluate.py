@@ -189,6 +189,9 @@ class EvaluateResult:
 
     folder: Path  # OUT_DIR/eval/<name>
     metrics: dict
+    # each predictor's scores with its per-sample errors (``per_sample_FDE``, ``per_sample_minFDE``),
+    # for pooling several runs' errors (``mftraj ablate --seeds``)
+    scores: dict | None = None
 
 
 def compare(reader: ShardReader, predictors: dict[str, Predictor] | None = None, split: str | None = None,
@@ -285,7 +288,7 @@ def run_evaluate(out_dir: Path, predictors: dict[str, Predictor] | None = None, 
     store.atomic_write_bytes(folder / "metrics.md", markdown_table(scores, split, reader.dataset, probabilities,
                                                                       protocol, single_guess=single_guess).encode())
     plot_horizon(scores, reader.rate_hz, folder / "horizon.png")
-    return EvaluateResult(folder, result)
+    return EvaluateResult(folder, result, scores)
 
 
 @dataclass(frozen=True)
