@@ -57,6 +57,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from ..config import BASELINES, ConfigError
 from ..pipeline.features import FEATURE_COLUMNS
+from ..pipeline.samples import describe_protocol
 from ..pipeline.schema import InputError
 from ..pipeline.stages.manifest import read_manifest
 from .evaluate import Scores, compare
@@ -182,7 +183,8 @@ class Folder:
 
         wrapped = {name: _from_tensors(fn) for name, fn in predictors.items()}
         split, scores = compare(self.reader, wrapped, split, baselines, knn_modes, progress, probabilities)
-        return Scores(self.dataset, split, self.rate_hz, scores, probabilities)
+        protocol = describe_protocol(self.reader.manifest.preprocess_config.samples, self.dataset, self.rate_hz)
+        return Scores(self.dataset, split, self.rate_hz, scores, probabilities, protocol=protocol)
 
 
 def _numpy(x):

@@ -308,18 +308,20 @@ class Scores:
     scores: dict[str, dict]
     probabilities: str = "given"
     single_guess: str = "most-probable"
+    protocol: str | None = None  # the folder's protocol, as metrics.json and metrics.md name it (describe_protocol)
 
     def __getitem__(self, name: str) -> dict:
         return self.scores[name]
 
     def table(self) -> str:
         """The markdown table of ``mftraj evaluate`` (one row per predictor, then each model's paired edge)."""
-        return markdown_table(self.scores, self.split, self.dataset, self.probabilities,
+        return markdown_table(self.scores, self.split, self.dataset, self.probabilities, self.protocol,
                               single_guess=self.single_guess)
 
     def to_dict(self) -> dict:
         """What ``mftraj evaluate`` writes to ``metrics.json`` for these scores (JSON-ready)."""
-        return metrics_record(self.dataset, self.rate_hz, self.split, self.scores, self.probabilities, self.single_guess)
+        record = metrics_record(self.dataset, self.rate_hz, self.split, self.scores, self.probabilities, self.single_guess)
+        return {**record, "protocol": self.protocol} if self.protocol is not None else record
 
     def _repr_markdown_(self) -> str:
         return self.table()
