@@ -85,4 +85,7 @@ def test_synth_argoverse2_goes_through_run_synth(tmp_path):
 
 def test_preprocess_help_names_the_aliases():
     r = CliRunner().invoke(app, ["preprocess", "--help"], terminal_width=200)
-    assert "argoverse2 (alias av2)" in r.output and "argoverse1 (alias argoverse)" in r.output
+    # rich wraps the argument's help at the console's width (80 under pytest, whatever terminal_width
+    # says) and boxes it: read the words with the box and the line breaks taken out
+    text = " ".join(r.output.replace("\u2502", " ").split())
+    assert "argoverse2 (alias av2)" in text and "argoverse1 (alias argoverse, av1)" in text, r.output
