@@ -177,3 +177,17 @@ def test_bad_input_in_a_task_is_the_local_one_line_error(cluster, raw, tmp_path)
                        executor="ray")
     assert victim.name in str(local.value) and str(on_ray.value) == str(local.value)
     assert type(on_ray.value) is type(local.value)
+
+
+@pytest.mark.slow
+def test_waymo_shards_on_a_ray_cluster_equal_one_machine(cluster, tmp_path_factory):
+    """Waymo Open Motion on Ray: each shard's chunk is a task, and the folder is the one-machine run's."""
+    base = tmp_path_factory.mktemp("womd")
+    raw = base / "raw"
+    run_synth("waymo", raw, dataclasses.replace(PRESETS["small"], n_scenarios=12, seed=2, shard_scenarios=4))
+    one = run_preprocess("waymo", raw, base / "one", workers=1, progress=False)
+    res = run_preprocess("waymo", raw, base / "ray", progress=False, executor="ray")
+    chunks = [c.name for c in one.chunks]
+    assert len(chunks) >= 3 and sorted(res.placement) == sorted(chunks)  # a shard per task, every one on Ray
+    assert digests(base / "ray") == digests(base / "one")
+    assert verify(base / "ray") == []

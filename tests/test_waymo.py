@@ -512,3 +512,27 @@ def test_train_targets_moving_widens_training_only(tmp_path) -> None:
     assert extra.height > 0 and set(extra["split"]) == {"train"}
     assert wide.filter(pl.col("split") != "train").select("scene", "agent").sort("scene", "agent").equals(
         base.filter(pl.col("split") != "train").select("scene", "agent").sort("scene", "agent"))
+
+
+def test_make_missing_on_womd_drops_k_history_steps_and_scores(tmp_path) -> None:
+    """``make-missing`` on a WOMD folder: every val target keeps at most 11 - K of its 11 observed steps
+    (exactly 11 - K where all were observed), its step at t always, and the derived set is scored."""
+    from mftraj.config import MissingConfig
+    from mftraj.model.evaluate import run_evaluate
+    from mftraj.pipeline.stages.make_missing import run_make_missing
+    from mftraj.pipeline.stages.manifest import read_manifest
+    from mftraj.pipeline.stages.preprocess import run_preprocess
+
+    raw, out = tmp_path / "raw", tmp_path / "out"
+    _synth(raw, n=20)
+    run_preprocess("waymo", raw, out, workers=1, progress=False)
+    res = run_make_missing(out, MissingConfig(drop=3, seed=1, splits=("val",)), progress=False)
+    n_val = read_manifest(out).split_counts()["val"]
+    tracks = pl.concat([pl.read_parquet(p) for p in sorted((res.folder / "tracks").glob("*.parquet"))])
+    samples = pl.concat([pl.read_parquet(p) for p in sorted((res.folder / "samples").glob("*.parquet"))])
+    assert samples.height == n_val > 0 and set(samples["split"]) == {"val"}
+    hist = tracks.join(samples.select("scene", "agent"), on=["scene", "agent"]).filter(pl.col("frame") <= 10)
+    per = hist.sort("frame").group_by("scene", "agent").agg(n=pl.col("observed").sum(), last=pl.col("observed").last())
+    assert per.height == n_val and per["last"].all() and (per["n"] <= 8).all() and (per["n"] == 8).any()
+    r = run_evaluate(res.folder, baselines=("cv",), split="val", progress=False).metrics
+    assert r["baseline_cv"]["n_samples"] == n_val
