@@ -13,15 +13,15 @@ this repository (the license forbids it); the tests use hand-made files in the e
 from __future__ import annotations
 
 import math
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 import polars as pl
 
 from ...config import ParseConfig
 from ..formats import HIGHD_RECORDING_META, HIGHD_SUFFIXES, HIGHD_TRACKS, HIGHD_TRACKS_META
-from ..rawio import SceneRef, raise_at_row, read_csv_checked, walk_raw
+from ..rawio import SceneRef, raise_at_row, read_csv_checked
 from ..schema import InputError, conform, frame_time, validate_tracks
-from .levelx import frame_step, unique_rows  # what the drone family shares with highD
+from .levelx import find_recordings, frame_step, unique_rows  # what the drone family shares with highD
 
 RATE_HZ = 5.0
 DATASET = "highd"
@@ -49,28 +49,7 @@ def list_scenes(raw_dir: Path, cfg: ParseConfig) -> list[SceneRef]:
         a missing or empty folder, no ``*_tracks.csv``, a recording lacking its tracksMeta or
         recordingMeta file, or two recordings with the same number in different folders.
     """
-    raw_dir = Path(raw_dir)
-    if not raw_dir.is_dir():
-        raise InputError(f"{raw_dir}: raw folder does not exist")
-    found: dict[str, PurePosixPath] = {}
-    files = [PurePosixPath(f) for f in walk_raw(raw_dir)]
-    n_files = len(files)
-    present = set(files)
-    for f in files:
-        if not f.name.endswith(SUFFIXES[0]):
-            continue
-        rec, base = f.name[: -len(SUFFIXES[0])], f.parent
-        for suffix in SUFFIXES[1:]:
-            if base / (rec + suffix) not in present:
-                raise InputError(f"{raw_dir / f}: recording {rec} has no {rec + suffix} beside it")
-        if rec in found:
-            raise InputError(f"{raw_dir}: recording {rec} is in two folders ({found[rec]} and {base})")
-        found[rec] = base
-    if not found:
-        what = (
-            f"no highD recordings (*_tracks.csv) among {n_files} files" if n_files else "raw folder is empty"
-        )
-        raise InputError(f"{raw_dir}: {what}")
+    found = find_recordings(Path(raw_dir), "highD")
     refs = [
         SceneRef(f"{rec}-{name}", tuple((base / (rec + s)).as_posix() for s in SUFFIXES), (direction,))
         for rec, base in found.items()

@@ -77,7 +77,21 @@ def list_scenes(raw_dir: Path, cfg: ParseConfig, dataset: str) -> list[SceneRef]
         a missing or empty folder, no ``*_tracks.csv``, a recording lacking its tracksMeta or
         recordingMeta file, or two recordings with the same number in different folders.
     """
-    raw_dir = Path(raw_dir)
+    found = find_recordings(Path(raw_dir), TITLES[dataset])
+    refs = [SceneRef(rec, tuple((base / (rec + s)).as_posix() for s in SUFFIXES)) for rec, base in found.items()]
+    return sorted(refs, key=lambda r: r.name)
+
+
+def find_recordings(raw_dir: Path, title: str) -> dict[str, PurePosixPath]:
+    """Recording number -> its folder (relative to ``raw_dir``), for every ``XX_tracks.csv`` whose
+    tracksMeta and recordingMeta lie beside it: the listing highD and the drone family share.
+
+    Raises
+    ------
+    InputError
+        a missing or empty folder, no ``*_tracks.csv``, a recording lacking its tracksMeta or
+        recordingMeta file, or two recordings with the same number in different folders.
+    """
     if not raw_dir.is_dir():
         raise InputError(f"{raw_dir}: raw folder does not exist")
     files = [PurePosixPath(f) for f in walk_raw(raw_dir)]
@@ -94,10 +108,9 @@ def list_scenes(raw_dir: Path, cfg: ParseConfig, dataset: str) -> list[SceneRef]
             raise InputError(f"{raw_dir}: recording {rec} is in two folders ({found[rec]} and {base})")
         found[rec] = base
     if not found:
-        what = f"no {TITLES[dataset]} recordings (*_tracks.csv) among {len(files)} files" if files else "raw folder is empty"
+        what = f"no {title} recordings (*_tracks.csv) among {len(files)} files" if files else "raw folder is empty"
         raise InputError(f"{raw_dir}: {what}")
-    refs = [SceneRef(rec, tuple((base / (rec + s)).as_posix() for s in SUFFIXES)) for rec, base in found.items()]
-    return sorted(refs, key=lambda r: r.name)
+    return found
 
 
 def read_scene(raw_dir: Path, ref: SceneRef, cfg: ParseConfig, dataset: str) -> tuple[pl.DataFrame, dict]:
