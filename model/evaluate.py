@@ -67,9 +67,9 @@ def fit_linear(reader: ShardReader, batch_size: int = 512, progress: bool = Fals
 def default_split(reader: ShardReader) -> str:
     """``test`` when its samples have a future to score against, else ``val`` (Argoverse's test has none)."""
     test = reader.indices("test")
-    if len(test) and reader.batch(test[:256])["fut_mask"].any():
-        return "test"
-    return "val"
+    has_future = len(test) and reader.batch(test[:256])["fut_mask"].any()
+    reader.release()
+    return "test" if has_future else "val"
 
 
 def fit_knn(reader: ShardReader, k: int, bank: int = 100_000, seed: int = 0, batch_size: int = 512,

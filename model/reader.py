@@ -5,7 +5,9 @@ shards, chunk by chunk, into a few ``.npy`` arrays under ``OUT_DIR/reader/<key>/
 atomically, keyed on the manifest's cache keys, so a changed feature option builds a new one).
 It then memory-maps them: a batch is gathered with vectorised lookups through a (track, frame)
 -> row table (arithmetic for a track with one row per frame of its span, a dense table only for
-tracks with holes), never with graph code or a Python loop over samples or agents.
+tracks with holes), never with graph code or a Python loop over samples or agents. A pass over
+a split (:meth:`ShardReader.batches`: the baselines' fits, scoring) drops the mapped pages of each
+batch before the next, so that it holds one batch's pages of the arrays, not the folder's.
 
 A sample sees a row only if ``available <= t`` (the causality rule of the pipeline), and its
 future only where the target was really observed. A derived missing-frame set (manifest
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import mmap
 import os
 import shutil
 from pathlib import Path
@@ -61,6 +64,24 @@ SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 # is told by its pid: a forked child inherits this constant and has another pid (no fork hook, no
 # state of the process to change); a spawned one imports the module afresh, and may run threads.
 _IMPORTED_IN = os.getpid()
+
+
+def _map(path: Path) -> tuple[np.ndarray, mmap.mmap | None]:
+    """A ``.npy`` file as a read-only array over a mapping of it, and the mapping (None for an empty
+    array): ``np.load(mmap_mode="r")`` as a plain ndarray (indexing a ``np.memmap`` costs ~8 us a
+    call, most of a small batch), with the mapping kept so that :meth:`ShardReader.release` can
+    drop its pages from the process."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(f)
+        offset = f.tell()
+        count = int(np.prod(shape))
+        if count == 0 or dtype.itemsize == 0:
+            return np.empty(shape, dtype), None
+        m = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    a = np.frombuffer(m, dtype, count, offset).reshape(shape, order="F" if fortran else "C")
+    return a, m
 
 
 def _forked() -> bool:
@@ -368,16 +389,18 @@ class ShardReader:
         if not (folder / "s_nb.npy").exists():
             _build(self.out_dir, m, folder)
         self.derived = history_only(m)
-        # plain views of the mapped files (indexing a np.memmap costs ~8 us a call, most of a small batch)
-        a = {k: np.asarray(np.load(folder / f"{k}.npy", mmap_mode="r")) for k in ARRAYS + (FUTURE_ARRAYS if self.derived else ())}
+        maps = {k: _map(folder / f"{k}.npy") for k in ARRAYS + (FUTURE_ARRAYS if self.derived else ())}
+        a = {k: arr for k, (arr, _) in maps.items()}
         self.a = a
         self._arrays = tuple(a[k] for k in ("xy", "available", "t_base", "t_f0", "t_span", "t_dense", "dense"))
         # the features: one array in the reader's folder, or (a version-3 derived set) the set's own
         # per-chunk arrays, chunk i holding the rows from row0[i] on
         if features_in_set(m):
-            self._feats = [np.asarray(np.load(c.path(self.out_dir, "features"), mmap_mode="r")) for c in m.chunks]
+            feats = [_map(c.path(self.out_dir, "features")) for c in m.chunks]
+            self._feats = [f for f, _ in feats]
         else:
-            self._feats = [a["feat"]]
+            feats, self._feats = [], [a["feat"]]
+        self._maps = [mm for _, mm in list(maps.values()) + feats if mm is not None]
         self._row0 = np.cumsum([0] + [len(f) for f in self._feats[:-1]])
         if sum(len(f) for f in self._feats) != len(a["xy"]):
             raise InputError(f"{self.out_dir}: the feature arrays do not match the tracks; rerun mftraj make-missing")
@@ -410,7 +433,9 @@ class ShardReader:
         row = np.asarray(a["t_base"])[uid] + off
         holes = d >= 0
         row[holes] = np.asarray(a["dense"])[d[holes] + off[holes]]
-        return np.asarray(a["xy"])[row].astype(np.float64)
+        xy = np.asarray(a["xy"])[row].astype(np.float64)
+        self.release()  # a page per sample, otherwise held: a full split's worth
+        return xy
 
     def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """The padded arrays of samples ``idx`` (see the module docstring for the layout)."""
@@ -445,12 +470,25 @@ class ShardReader:
                          self.std, out)
 
     def batches(self, idx: np.ndarray, batch_size: int, shuffle: bool = False, seed: int = 0):
-        """Yield batches over ``idx``; in order unless ``shuffle`` (seeded); the last batch is kept."""
+        """Yield batches over ``idx``; in order unless ``shuffle`` (seeded); the last batch is kept.
+        The mapped pages a batch touched are dropped from the process before the next (:meth:`release`),
+        so that a pass over a split holds one batch's pages, not the folder's."""
         idx = np.asarray(idx)
         if shuffle:
             idx = idx[np.random.default_rng(seed).permutation(len(idx))]
         for i in range(0, len(idx), batch_size):
             yield self.batch(idx[i : i + batch_size])
+            self.release()
+
+    def release(self) -> None:
+        """Drop the pages of the mapped arrays from this process (``MADV_DONTNEED``; a no-op where the
+        platform has no such advice). Every page a batch reads stays mapped, and counts in the process's
+        resident memory, until then: a pass over the training split of a full Argoverse 2 folder would
+        otherwise hold most of its gigabytes. The file's pages stay in the page cache, so reading them
+        again costs a minor fault, not a disk read."""
+        if hasattr(mmap, "MADV_DONTNEED"):
+            for m in self._maps:
+                m.madvise(mmap.MADV_DONTNEED)
 
 
     def target_tracks(self, idx: np.ndarray | None = None) -> pl.DataFrame:

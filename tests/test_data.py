@@ -9,7 +9,7 @@ import torch
 from mftraj.config import ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
 from mftraj.model import train as train_module
 from mftraj.model.data import Batches, Folder, feature_table
-from mftraj.model.reader import describe
+from mftraj.model.reader import ShardReader, describe
 from mftraj.pipeline.features import FEATURE_COLUMNS
 from mftraj.pipeline.stages.preprocess import run_preprocess
 from mftraj.pipeline.synth import PRESETS, run_synth
@@ -156,9 +156,16 @@ def worker_memory(out, context: str, steps: int = 5) -> list[dict]:
     return list(DataLoader(ds, batch_size=None, num_workers=2, multiprocessing_context=context))
 
 
+@pytest.fixture(scope="module")
+def sizes(tmp_path_factory):
+    """A folder of one 300 s recording and one of ten."""
+    root = tmp_path_factory.mktemp("sizes")
+    return make_folder(root / "small", 1, 300.0), make_folder(root / "big", 10, 300.0)
+
+
 @pytest.mark.slow
-def test_a_workers_memory_does_not_grow_with_the_folder(tmp_path):
-    small, big = make_folder(tmp_path / "small", 1, 300.0), make_folder(tmp_path / "big", 10, 300.0)
+def test_a_workers_memory_does_not_grow_with_the_folder(sizes):
+    small, big = sizes
     arrays = {}
     for name, out in (("small", small), ("big", big)):
         Folder(out)  # builds the reader's arrays
@@ -171,3 +178,44 @@ def test_a_workers_memory_does_not_grow_with_the_folder(tmp_path):
     # the test can tell: a copy of the big folder's arrays into a spawned worker (what pickling them
     # would do; a forked one shares its parent's pages) would have broken the 20 %
     assert arrays["big"] - arrays["small"] > 0.2 * max(m["RssAnon"] for m in a), (arrays, a)
+
+
+def mapped_mb(folder) -> float:
+    """Resident MB of this process's mappings of the files under ``folder`` (``/proc/self/smaps``)."""
+    total, inside, prefix = 0.0, False, str(folder)
+    for line in open("/proc/self/smaps"):
+        head = line.split()
+        if len(head) >= 5 and "-" in head[0] and not head[0].endswith(":"):  # a mapping's first line
+            inside = len(head) >= 6 and head[5].startswith(prefix)
+        elif inside and head[0] == "Rss:":
+            total += int(head[1]) / 1024
+    return total
+
+
+@pytest.mark.slow
+def test_a_pass_over_a_split_holds_one_batchs_pages_not_the_folders(sizes):
+    """``ShardReader.batches`` (every evaluation pass: the linear fit, the nearest futures, scoring)
+    drops the mapped pages each batch read before the next: a pass over the training split of a
+    folder ten times larger holds no more of its arrays' pages at once, none after, and the batches
+    are those of ``batch``."""
+    small, big = sizes
+    peak = {}
+    for name, out in (("small", small), ("big", big)):
+        reader = ShardReader(out)
+        train = reader.indices("train")
+        peak[name], n = 0.0, 0
+        for i, b in enumerate(reader.batches(train, 256)):
+            peak[name] = max(peak[name], mapped_mb(out / "reader"))
+            if i % 7 == 0:
+                want = reader.batch(train[256 * i : 256 * (i + 1)])
+                assert all(np.array_equal(b[k], want[k]) for k in want)
+            n += 1
+        assert mapped_mb(out / "reader") < 1.0  # released after the last batch
+    assert peak["big"] <= 1.2 * peak["small"] + 2.0, peak
+    # the test can tell: the same batches without the release hold most of the big folder's arrays
+    reader = ShardReader(big)
+    train = reader.indices("train")
+    for i in range(0, len(train), 256):
+        reader.batch(train[i : i + 256])
+    held = mapped_mb(big / "reader")
+    assert held > 3 * peak["big"], (held, peak)
