@@ -10,21 +10,24 @@ saying what differs.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..config import ABLATIONS, ConfigError, EvaluateConfig, ModelConfig, PreprocessConfig, TrainConfig, UseConfig
+from ..config import (ABLATIONS, ConfigError, EvaluateConfig, ModelConfig, PreprocessConfig, TrainConfig, UseConfig,
+                      from_dict, key_form)
 from ..model.device import resolve_device
 from ..model.evaluate import EvaluateResult, default_split, report_name, run_evaluate
 from ..model.pairing import open_run
 from ..model.reader import ShardReader
-from ..model.train import TrainResult, fitted_model_config, model_predictor, run_differences, run_record, run_train
+from ..model.train import (TrainResult, config_differences, fitted_model_config, model_predictor, run_differences,
+                           run_record, run_train)
 from ..pipeline.jit import uncompiled_kernels
 from ..pipeline.stages import store
-from ..pipeline.stages.preprocess import PreprocessResult, run_preprocess
+from ..pipeline.stages.preprocess import PreprocessResult, resolved_config, run_preprocess
 
 
 @dataclass(frozen=True)
@@ -121,12 +124,28 @@ def eval_name(run: str, checkpoint: str, split: str, hide: tuple[str, ...] = (),
     return report_name(f"{run}-{checkpoint}", split, hide, annotations, probabilities, single_guess)
 
 
+def check_run_data(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None, run: str) -> None:
+    """Refuse, before any preprocessing, a chain whose run exists trained on other preprocessing
+    options: :func:`train_or_reuse` would refuse it anyway, after the new variant had been computed
+    for nothing. The message is that refusal's."""
+    path = Path(out_dir) / "runs" / run / "config.json"
+    had = json.loads(path.read_text()).get("preprocess_config") if path.exists() else None
+    if had is None:
+        return
+    _, want = resolved_config(dataset, raw_dir, pcfg)
+    differs = config_differences(key_form(from_dict(PreprocessConfig, had)), key_form(want))
+    if differs:
+        raise ConfigError(f"{path.parent}: a run of this name exists with other options or data (the data: "
+                          f"{'; '.join(differs[:3])}); choose another --run name (or remove the folder) to train a new model")
+
+
 def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,
               model_cfg: ModelConfig | None = None, train_cfg: TrainConfig | None = None, run: str = "mftraj",
               checkpoint: str = "best", workers: int | None = None, chunk_scenes: int | None = None,
               progress: bool = True, device: str = "auto") -> RunResult:
     """Preprocess, train and evaluate with each stage's defaults (or the given configs)."""
     check_use(checkpoint, device)
+    check_run_data(dataset, raw_dir, out_dir, pcfg, run)
     pre = run_preprocess(dataset, raw_dir, out_dir, pcfg, workers=workers, chunk_scenes=chunk_scenes, progress=progress)
     trained = train_or_reuse(out_dir, model_cfg or ModelConfig(), train_cfg or TrainConfig(), run, progress, device)
     ev = evaluate_run(out_dir, run, checkpoint, progress=progress, device=device)

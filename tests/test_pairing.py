@@ -180,6 +180,22 @@ def test_a_folder_from_before_variants_keeps_its_runs_data_when_preprocessed_aga
     assert evaluate_run(out, "r", split="val", progress=False, device="cpu").metrics == want
 
 
+def test_run_with_other_options_is_refused_before_it_preprocesses(chain, tmp_path):
+    """``mftraj run ... --run r --radius-m 25`` on a folder whose ``r`` was trained at 30 m: refused in one
+    line naming the option, and nothing preprocessed (no new variant, the folder's manifest unchanged)."""
+    raw, base, _ = chain
+    out = shutil.copytree(base, tmp_path / "out")
+    variants, manifest = sorted(p.name for p in (out / "variants").iterdir()), (out / "manifest.json").read_bytes()
+    with pytest.raises(ConfigError, match=r"features.radius_m: 30.0 -> 25.0"):
+        run_chain("ngsim", raw, out, AT_25, SMALL, QUICK, run="r", progress=False, device="cpu")
+    r = CliRunner().invoke(app, ["run", "ngsim", str(raw), str(out), "--run", "r", "--radius-m", "25", "--stride", "15",
+                                 "--no-progress", "--device", "cpu"])
+    lines = r.output.strip().splitlines()
+    assert r.exit_code == 2 and len(lines) == 1 and "features.radius_m: 30.0 -> 25.0" in lines[0], r.output
+    assert sorted(p.name for p in (out / "variants").iterdir()) == variants
+    assert (out / "manifest.json").read_bytes() == manifest
+
+
 def test_a_run_whose_variant_is_gone_is_refused_in_one_line(chain, tmp_path):
     raw, base, _ = chain
     out = shutil.copytree(base, tmp_path / "out")

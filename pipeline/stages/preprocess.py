@@ -386,12 +386,8 @@ def run_preprocess(
     """
     check_executor(executor, address, workers)
     dataset = canonical_name(dataset)
-    cfg = cfg or PreprocessConfig()
-    # the dataset's own options stay where they are its (a record of another dataset's carries that one's)
-    own = cfg.parse.options if cfg.parse.dataset == dataset else None
-    cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset, options=own))
-    raw_dir, out_dir = Path(raw_dir), Path(out_dir)
-    raw_dir, cfg = raw_file(dataset, raw_dir, cfg)
+    raw_dir, cfg = resolved_config(dataset, raw_dir, cfg)
+    out_dir = Path(out_dir)
     _prepare_out_dir(out_dir)
     cache_dir = out_dir / ".cache"
 
@@ -428,6 +424,17 @@ def _without_future(out_dir: Path, chunks: tuple[ChunkRecord, ...]) -> tuple[str
         log.warning("%d scenarios of the train/val splits have no future to score (a test-layout file, only "
                     "the observed steps, outside a test/ folder?): %s", len(names), shown)
     return tuple(names.to_list())
+
+
+def resolved_config(dataset: str, raw_dir: Path, cfg: PreprocessConfig | None) -> tuple[Path, PreprocessConfig]:
+    """The raw folder and the config :func:`run_preprocess` works with (and records in the manifest,
+    as :func:`mftraj.config.key_form` of it): ``cfg`` (default: the defaults) for ``dataset``."""
+    dataset = canonical_name(dataset)
+    cfg = cfg or PreprocessConfig()
+    # the dataset's own options stay where they are its (a record of another dataset's carries that one's)
+    own = cfg.parse.options if cfg.parse.dataset == dataset else None
+    cfg = dataclasses.replace(cfg, parse=dataclasses.replace(cfg.parse, dataset=dataset, options=own))
+    return raw_file(dataset, Path(raw_dir), cfg)
 
 
 def raw_file(dataset: str, raw: Path, cfg: PreprocessConfig) -> tuple[Path, PreprocessConfig]:
