@@ -389,7 +389,7 @@ def train(
     resume: Annotated[bool, typer.Option(help="continue the run from its last checkpoint")] = False,
     print_model: Annotated[bool, typer.Option(help="print the parameter count per module and exit")] = False,
     progress: Progress = True,
-    seeds: Annotated[int, typer.Option(min=1, help="train the recipe with seeds --seed to --seed + N - 1 (runs <run>-s<seed>) and report the mean and spread of their validation numbers (OUT_DIR/seeds/<run>.json, .md)")] = 1,
+    seeds: Annotated[int, typer.Option(min=1, help="train the recipe with seeds --seed to --seed + N - 1 (runs <run> for the first, <run>-s<seed> for the others, as robustness and ablate --seeds name them) and report the mean and spread of their validation numbers (OUT_DIR/seeds/<run>.json, .md)")] = 1,
     **opts,
 ) -> None:
     """Train MFTraj on a preprocessed folder (plain PyTorch; torchrun for several GPUs/processes).

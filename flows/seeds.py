@@ -3,9 +3,11 @@ validation numbers, so that no number rests on one seed.
 
 The seed moves a run's validation minFDE by 0.2-0.4 m on the 200 validation scenes of the real
 Argoverse 1 excerpt (issue 42), as much as many of the options compared there; a recipe read from
-one run says as much about its seed as about the recipe. Each seed S is a run of its own,
-``OUT_DIR/runs/<run>-s<S>`` (seeds ``cfg.seed`` to ``cfg.seed + N - 1``), and the summary, of each
-run's ``best.pt`` epoch, goes to ``OUT_DIR/seeds/<run>.json`` and ``.md``.
+one run says as much about its seed as about the recipe. Each seed is a run of its own, seeds
+``cfg.seed`` to ``cfg.seed + N - 1``: the first is ``OUT_DIR/runs/<run>`` (the run ``mftraj train``
+without ``--seeds`` would write), each other seed S ``<run>-s<S>``, the names ``mftraj robustness
+--seeds`` and ``mftraj ablate --seeds`` give, so that one reuses the runs the other trained. The
+summary, of each run's ``best.pt`` epoch, goes to ``OUT_DIR/seeds/<run>.json`` and ``.md``.
 """
 
 from __future__ import annotations
@@ -66,14 +68,16 @@ def markdown(name: str, seeds: list[int], summary: dict[str, dict]) -> str:
 
 def train_seeds(out_dir: Path, model_cfg: ModelConfig | None, cfg: TrainConfig, seeds: int, run: str | None = None,
                 resume: bool = False, device: str = "auto", progress: bool = True) -> SeedsResult:
-    """Train the recipe once per seed (``<run>-s<seed>``, each as :func:`mftraj.model.train.run_train`
-    would, ``resume`` resuming each) and write the summary over seeds of their ``best.pt`` epochs."""
+    """Train the recipe once per seed (``<run>`` for the first, ``<run>-s<seed>`` for the others, each as
+    :func:`mftraj.model.train.run_train` would, ``resume`` resuming each) and write the summary over
+    seeds of their ``best.pt`` epochs."""
     if seeds < 1:
         raise ValueError(f"seeds: at least 1, got {seeds}")
     name = run or time.strftime("%Y%m%d-%H%M%S")
     order = list(range(cfg.seed, cfg.seed + seeds))
-    runs = [run_train(out_dir, model_cfg, dataclasses.replace(cfg, seed=s), run=f"{name}-s{s}", resume=resume,
-                      device=device, progress=progress) for s in order]
+    names = [name] + [f"{name}-s{s}" for s in order[1:]]
+    runs = [run_train(out_dir, model_cfg, dataclasses.replace(cfg, seed=s), run=n, resume=resume,
+                      device=device, progress=progress) for s, n in zip(order, names)]
     summary = seed_summary([best_line(r) for r in runs if r.epochs])
     doc = {"run": name, "seeds": order, "runs": [r.run for r in runs],
            "best_epochs": [r.best.get("epoch") for r in runs], "summary": summary}

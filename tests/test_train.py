@@ -178,7 +178,8 @@ def test_train_config_of_a_run_reproduces_its_options(data, tmp_path):
 
 @pytest.mark.slow
 def test_train_seeds_reports_the_mean_and_spread_over_seeds(data, tmp_path):
-    """``mftraj train --seeds 2 --seed 5``: runs <run>-s5 and <run>-s6 trained with those seeds, and
+    """``mftraj train --seeds 2 --seed 5``: runs <run> and <run>-s6 trained with seeds 5 and 6 (the
+    names ``robustness --seeds`` gives), and
     OUT_DIR/seeds/<run>.json holds each run's best.pt epoch's val minFDE (as its metrics.jsonl
     says), their mean and sample standard deviation; the .md table is printed."""
     from mftraj.cli import app
@@ -191,11 +192,11 @@ def test_train_seeds_reports_the_mean_and_spread_over_seeds(data, tmp_path):
                                  "--seeds", "2", "--seed", "5", "--epochs", "2", "--batch-size", "16"])
     assert r.exit_code == 0, r.output
     doc = json.loads((data / "seeds" / "sd.json").read_text())
-    assert doc["runs"] == ["sd-s5", "sd-s6"] and doc["seeds"] == [5, 6]
+    assert doc["runs"] == ["sd", "sd-s6"] and doc["seeds"] == [5, 6]
     got = []
-    for run, epoch in zip(doc["runs"], doc["best_epochs"]):
+    for run, seed, epoch in zip(doc["runs"], doc["seeds"], doc["best_epochs"]):
         rec = json.loads((data / "runs" / run / "config.json").read_text())
-        assert rec["train_config"]["seed"] == int(run[-1])
+        assert rec["train_config"]["seed"] == seed
         lines = [json.loads(x) for x in (data / "runs" / run / "metrics.jsonl").read_text().splitlines()]
         assert len(lines) == 2 and lines[epoch - 1]["val_minFDE"] == min(x["val_minFDE"] for x in lines)
         got.append(lines[epoch - 1]["val_minFDE"])
@@ -203,7 +204,7 @@ def test_train_seeds_reports_the_mean_and_spread_over_seeds(data, tmp_path):
     assert s["values"] == got and got[0] != got[1]  # two seeds, two models
     assert s["mean"] == pytest.approx(np.mean(got)) and s["sd"] == pytest.approx(abs(got[0] - got[1]) / np.sqrt(2))
     assert "val_minFDE_k6" not in doc["summary"]  # K = 1: no best-of-six keys
-    assert "| val_minFDE |" in r.output and "sd-s5, sd-s6" in r.output
+    assert "| val_minFDE |" in r.output and "sd, sd-s6" in r.output
 
 
 @pytest.mark.slow
