@@ -29,6 +29,9 @@ Usage::
 (``mftraj.flows.run.train_or_reuse``), so a second call only re-scores. Each fold's scores are
 kept in ``OUT/fold<I>/kfold-scores.pkl``; ``--summary-only`` trains and scores nothing and pools
 the folds scored so far (the table then names them: a partial k-fold, not every scene).
+``--checkpoint last`` scores the runs' ``last.pt`` instead of ``best.pt`` (chosen by the most
+probable mode's validation minFDE, whichever reading is scored), its scores and tables kept apart
+(``kfold-scores-last.pkl``, ``OUT/kfold-last.json`` / ``.md``).
 """
 
 from __future__ import annotations
@@ -242,11 +245,12 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     folds = [int(v) for v in args.only_folds.split(",")] if args.only_folds else list(range(args.folds))
+    tag = "" if args.checkpoint == "best" else f"-{args.checkpoint}"  # each checkpoint's scores and tables apart
     raw = scene_subset(args.raw, args.out, args.scenes)
     cpu0 = time.process_time()
     scored, done = [], []
     for fold in folds:
-        saved = args.out / f"fold{fold}" / "kfold-scores.pkl"  # a fold's scores, for --summary-only
+        saved = args.out / f"fold{fold}" / f"kfold-scores{tag}.pkl"  # a fold's scores, for --summary-only
         if args.summary_only:
             if saved.exists():
                 scored.append(pickle.loads(saved.read_bytes()))
@@ -269,9 +273,9 @@ def main() -> None:
     res = summarise(scored)
     res["folds_scored"] = done
     res["args"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    (args.out / "kfold.json").write_text(json.dumps(res, indent=1))
+    (args.out / f"kfold{tag}.json").write_text(json.dumps(res, indent=1))
     md = markdown(res, args)
-    (args.out / "kfold.md").write_text(md)
+    (args.out / f"kfold{tag}.md").write_text(md)
     print(md)
 
 
