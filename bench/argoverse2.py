@@ -56,10 +56,12 @@ def _tree_rss(proc: psutil.Process) -> int:
     return total
 
 
-def run_once(raw: Path, out: Path, workers: int, chunk: int) -> tuple[float, int, int, float]:
-    """(seconds, scenarios, peak tree RSS in bytes, CPU seconds) of one preprocess in a fresh process."""
+def measure_child(code: str, args: list[str], what: str) -> tuple[str, int, float]:
+    """(stdout, peak RSS of its process tree in bytes, CPU seconds of the tree) of ``python -c code args``
+    in a fresh process; the RSS sampled every 50 ms, the CPU time exact (the child and the workers it
+    waited for). ``what`` names it in the error if it fails."""
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(raw), str(out), str(workers), str(chunk)],
+    proc = subprocess.Popen([sys.executable, "-c", code, *args],
                             stdout=subprocess.PIPE, text=True, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
     ps, peak, done = psutil.Process(proc.pid), 0, threading.Event()
 
@@ -75,10 +77,15 @@ def run_once(raw: Path, out: Path, workers: int, chunk: int) -> tuple[float, int
     done.set()
     th.join()
     if proc.returncode:
-        raise SystemExit(f"preprocess failed (exit {proc.returncode})")
-    seconds, scenes = stdout.split()[-2:]
+        raise SystemExit(f"{what} failed (exit {proc.returncode})")
     cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the child and the workers it waited for
-    cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
+    return stdout, peak, (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
+
+
+def run_once(raw: Path, out: Path, workers: int, chunk: int) -> tuple[float, int, int, float]:
+    """(seconds, scenarios, peak tree RSS in bytes, CPU seconds) of one preprocess in a fresh process."""
+    stdout, peak, cpu = measure_child(CHILD, [str(raw), str(out), str(workers), str(chunk)], "preprocess")
+    seconds, scenes = stdout.split()[-2:]
     return float(seconds), int(scenes), peak, cpu
 
 

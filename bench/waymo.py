@@ -26,10 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import psutil
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from argoverse2 import _tree_rss  # noqa: E402  (the RSS of a process and its workers)
+from argoverse2 import measure_child  # noqa: E402  (peak RSS and CPU of a process and its workers)
 
 FULL_TRAINING = 487_000  # scenarios of the WOMD training split, in 1,000 shards
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "waymo-motion" / "motion_data_one_scenario.tfrecord"
@@ -47,34 +45,9 @@ print(time.perf_counter() - t, res.n_scenes)
 
 def run_once(dataset: str, raw: Path, out: Path, workers: int) -> tuple[float, int, int, float]:
     """(seconds, scenarios, peak tree RSS in bytes, CPU seconds of the tree) of one preprocess in a fresh process."""
-    import subprocess
-    import threading
-
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, dataset, str(raw), str(out), str(workers)],
-                            stdout=subprocess.PIPE, text=True, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
-    ps, peak, cpu, done = psutil.Process(proc.pid), 0, {}, threading.Event()
-
-    def sample() -> None:
-        nonlocal peak
-        while not done.is_set():
-            peak = max(peak, _tree_rss(ps))
-            try:  # CPU of every process of the tree, the workers' last sample kept after they end
-                for p in [ps, *ps.children(recursive=True)]:
-                    t = p.cpu_times()
-                    cpu[p.pid] = t.user + t.system
-            except psutil.Error:
-                pass
-            time.sleep(0.05)
-
-    th = threading.Thread(target=sample, daemon=True)
-    th.start()
-    stdout, _ = proc.communicate()
-    done.set()
-    th.join()
-    if proc.returncode:
-        raise SystemExit(f"{dataset} preprocess failed (exit {proc.returncode})")
+    stdout, peak, cpu = measure_child(CHILD, [dataset, str(raw), str(out), str(workers)], f"{dataset} preprocess")
     seconds, scenes = stdout.split()[-2:]
-    return float(seconds), int(scenes), peak, sum(cpu.values())
+    return float(seconds), int(scenes), peak, cpu
 
 
 def _link_shards(src: Path, dst: Path, n: int) -> None:
