@@ -6,8 +6,9 @@ atomically, keyed on the manifest's cache keys, so a changed feature option buil
 It then memory-maps them: a batch is gathered with vectorised lookups through a (track, frame)
 -> row table (arithmetic for a track with one row per frame of its span, a dense table only for
 tracks with holes), never with graph code or a Python loop over samples or agents. A pass over
-a split (:meth:`ShardReader.batches`: the baselines' fits, scoring) drops the mapped pages of each
-batch before the next, so that it holds one batch's pages of the arrays, not the folder's.
+a split (:meth:`ShardReader.batches`: the baselines' fits, scoring) drops the mapped pages it has
+read whenever the process holds ``release_bytes`` (256 MB) more file pages than as it began, and
+at its end, so that it holds at most that much of the arrays (and one batch), not the folder's.
 
 A sample sees a row only if ``available <= t`` (the causality rule of the pipeline), and its
 future only where the target was really observed. A derived missing-frame set (manifest
@@ -64,6 +65,15 @@ SPLIT_CODES = {"train": 0, "val": 1, "test": 2}
 # is told by its pid: a forked child inherits this constant and has another pid (no fork hook, no
 # state of the process to change); a spawned one imports the module afresh, and may run threads.
 _IMPORTED_IN = os.getpid()
+
+
+def _file_pages() -> int | None:
+    """The file-backed pages this process holds (Linux ``/proc/self/statm``, its third field), or None."""
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            return int(f.read().split()[2])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _map(path: Path) -> tuple[np.ndarray, mmap.mmap | None]:
@@ -365,6 +375,9 @@ class ShardReader:
     """
 
     serial = False
+    # the pages of the mapped arrays a pass over a split may hold before it drops them (batches):
+    # dropped pages are read again at a minor fault each, so a pass over a small folder drops none
+    release_bytes = 256 << 20
 
     def __init__(self, out_dir: Path, feature_stats: dict | None = None, heading_steps: int | None = None,
                  manifest: Manifest | None = None):
@@ -471,14 +484,20 @@ class ShardReader:
 
     def batches(self, idx: np.ndarray, batch_size: int, shuffle: bool = False, seed: int = 0):
         """Yield batches over ``idx``; in order unless ``shuffle`` (seeded); the last batch is kept.
-        The mapped pages a batch touched are dropped from the process before the next (:meth:`release`),
-        so that a pass over a split holds one batch's pages, not the folder's."""
+        The mapped pages read are dropped from the process (:meth:`release`) whenever the process holds
+        more than :attr:`release_bytes` of file pages beyond what it held as the pass began (after each
+        batch where that cannot be read), and at the end: a pass over a split holds at most that much of
+        the arrays' pages and one batch's, not the folder's."""
         idx = np.asarray(idx)
         if shuffle:
             idx = idx[np.random.default_rng(seed).permutation(len(idx))]
+        base = _file_pages()
         for i in range(0, len(idx), batch_size):
             yield self.batch(idx[i : i + batch_size])
-            self.release()
+            now = _file_pages()
+            if now is None or base is None or (now - base) * mmap.PAGESIZE > self.release_bytes:
+                self.release()
+        self.release()
 
     def release(self) -> None:
         """Drop the pages of the mapped arrays from this process (``MADV_DONTNEED``; a no-op where the

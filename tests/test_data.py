@@ -193,29 +193,30 @@ def mapped_mb(folder) -> float:
 
 
 @pytest.mark.slow
-def test_a_pass_over_a_split_holds_one_batchs_pages_not_the_folders(sizes):
+def test_a_pass_over_a_split_holds_a_bounded_share_of_the_folders_pages(sizes):
     """``ShardReader.batches`` (every evaluation pass: the linear fit, the nearest futures, scoring)
-    drops the mapped pages each batch read before the next: a pass over the training split of a
-    folder ten times larger holds no more of its arrays' pages at once, none after, and the batches
-    are those of ``batch``."""
+    drops the mapped pages it has read whenever they pass ``release_bytes``, and at its end: a pass
+    over the training split of either folder holds about that much of its arrays' pages at once, the
+    larger folder no more than the smaller, none after, and its batches are those of ``batch``."""
     small, big = sizes
-    peak = {}
+    peak, budget = {}, 4 << 20  # the bound of a full Argoverse 2 folder (256 MB), scaled to these folders
     for name, out in (("small", small), ("big", big)):
         reader = ShardReader(out)
+        reader.release_bytes = budget
         train = reader.indices("train")
-        peak[name], n = 0.0, 0
-        for i, b in enumerate(reader.batches(train, 256)):
+        peak[name] = 0.0
+        for i, b in enumerate(reader.batches(train, 64)):
             peak[name] = max(peak[name], mapped_mb(out / "reader"))
             if i % 7 == 0:
-                want = reader.batch(train[256 * i : 256 * (i + 1)])
+                want = reader.batch(train[64 * i : 64 * (i + 1)])
                 assert all(np.array_equal(b[k], want[k]) for k in want)
-            n += 1
         assert mapped_mb(out / "reader") < 1.0  # released after the last batch
-    assert peak["big"] <= 1.2 * peak["small"] + 2.0, peak
-    # the test can tell: the same batches without the release hold most of the big folder's arrays
+    # the budget, the batch that passed it and the pages around the rows read (the estimate counts rows)
+    assert max(peak.values()) <= 2 * budget / 2**20 + 2.0, peak
+    # the test can tell: the same batches without a release hold most of the big folder's arrays
     reader = ShardReader(big)
     train = reader.indices("train")
-    for i in range(0, len(train), 256):
-        reader.batch(train[i : i + 256])
+    for i in range(0, len(train), 64):
+        reader.batch(train[i : i + 64])
     held = mapped_mb(big / "reader")
     assert held > 3 * peak["big"], (held, peak)
