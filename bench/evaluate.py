@@ -31,7 +31,8 @@ the whole file.
 defaults) instead of NGSIM recordings, the val split scored (the test scenarios have no future),
 and the file's K modes constant velocity and its copies shifted as above (no run is trained). Peak
 RSS should stay flat with the folder: the (scene, agent) -> source id lookup holds one row per
-sample, not the folder's tracks.
+sample, not the folder's tracks, and the reader's passes over the training split drop the mapped
+pages they read past a budget (``ShardReader.release_bytes``).
 """
 
 from __future__ import annotations
