@@ -205,10 +205,10 @@ def test_a_pass_over_a_split_holds_a_bounded_share_of_the_folders_pages(sizes):
         reader.release_bytes = budget
         train = reader.indices("train")
         peak[name] = 0.0
-        for i, b in enumerate(reader.batches(train, 64)):
+        for i, b in enumerate(reader.batches(train, 256)):
             peak[name] = max(peak[name], mapped_mb(out / "reader"))
             if i % 7 == 0:
-                want = reader.batch(train[64 * i : 64 * (i + 1)])
+                want = reader.batch(train[256 * i : 256 * (i + 1)])
                 assert all(np.array_equal(b[k], want[k]) for k in want)
         assert mapped_mb(out / "reader") < 1.0  # released after the last batch
     # the budget, the batch that passed it and the pages around the rows read (the estimate counts rows)
@@ -216,7 +216,7 @@ def test_a_pass_over_a_split_holds_a_bounded_share_of_the_folders_pages(sizes):
     # the test can tell: the same batches without a release hold most of the big folder's arrays
     reader = ShardReader(big)
     train = reader.indices("train")
-    for i in range(0, len(train), 64):
-        reader.batch(train[i : i + 64])
+    for i in range(0, len(train), 256):
+        reader.batch(train[i : i + 256])
     held = mapped_mb(big / "reader")
     assert held > 3 * peak["big"], (held, peak)
