@@ -62,6 +62,12 @@ def check_use(checkpoint: str = "best", device: str = "auto") -> torch.device:
     return resolve_device(device)
 
 
+def run_exists(folder: Path, differs: str) -> ConfigError:
+    """The refusal of a run name taken by a run with other options or data (``differs``: what differs)."""
+    return ConfigError(f"{folder}: a run of this name exists with other options or data ({differs}); "
+                       "choose another --run name (or remove the folder) to train a new model")
+
+
 def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run: str, progress: bool = True,
                    device: str = "auto") -> TrainedRun:
     """Train ``run`` unless it has finished with these options on this data; resume it if it was interrupted.
@@ -78,8 +84,7 @@ def train_or_reuse(out_dir: Path, model_cfg: ModelConfig, cfg: TrainConfig, run:
         reader = ShardReader(out_dir)
         differs = run_differences(ck, run_record(reader, fitted_model_config(model_cfg, reader), cfg))
         if differs:
-            raise ConfigError(f"{folder}: a run of this name exists with other options or data ({differs}); "
-                              "choose another --run name (or remove the folder) to train a new model")
+            raise run_exists(folder, differs)
         if ck.get("finished", ck["epoch"] + 1 >= cfg.epochs):
             return TrainedRun(run, folder, ck["history"], ck["best"], reused=True)
         return _trained(run_train(out_dir, model_cfg, cfg, run=run, resume=True, device=device, progress=progress),
@@ -135,8 +140,7 @@ def check_run_data(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessC
     _, want = resolved_config(dataset, raw_dir, pcfg)
     differs = config_differences(key_form(from_dict(PreprocessConfig, had)), key_form(want))
     if differs:
-        raise ConfigError(f"{path.parent}: a run of this name exists with other options or data (the data: "
-                          f"{'; '.join(differs[:3])}); choose another --run name (or remove the folder) to train a new model")
+        raise run_exists(path.parent, "the data: " + "; ".join(differs[:3]))
 
 
 def run_chain(dataset: str, raw_dir: Path, out_dir: Path, pcfg: PreprocessConfig | None = None,

@@ -376,7 +376,8 @@ class ShardReader:
 
     serial = False
     # the pages of the mapped arrays a pass over a split may hold before it drops them (batches):
-    # dropped pages are read again at a minor fault each, so a pass over a small folder drops none
+    # dropped pages are read again at a minor fault each, so a pass over a small folder drops them
+    # only at its end
     release_bytes = 256 << 20
 
     def __init__(self, out_dir: Path, feature_stats: dict | None = None, heading_steps: int | None = None,
