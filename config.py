@@ -462,6 +462,11 @@ class ModelConfig:
         1.0, "K > 1: weight of a regression of mode 0 on every sample, besides the winner's: an anchor mode "
              "trained as the K = 1 model is, toward the central future (0: winner-takes-all alone)",
         ge=0, absent=0.0)
+    anchor: Literal["shared", "dedicated"] = option(
+        "shared", "K > 1: shared, mode 0 is one of the decoder's K outputs and the winner-takes-all term "
+                  "trains it too; dedicated, mode 0 is a K = 1 network's one trajectory trained by the anchor "
+                  "term alone, and the other modes and the scores are heads on its context without gradient, "
+                  "so they never change the single guess's network", absent="shared")
     d_behavior: int = option(128, "width of O_behavior (the GRU after the VRNN)", cli=False)
     d_position: int = option(128, "width of O_position (the two-layer LSTM)", cli=False)
     vrnn_hidden: int = option(96, "VRNN recurrent state h_t and feature/latent embeddings", cli=False)
@@ -486,6 +491,15 @@ class ModelConfig:
             # K = 1's one mode is the anchor already: recorded as 0, so a K = 1 run's record (what
             # `mftraj run` and --resume compare) does not depend on an option it never reads
             object.__setattr__(self, "anchor_weight", 0.0)
+        if self.n_modes == 1 and self.anchor != "shared":
+            object.__setattr__(self, "anchor", "shared")  # as anchor_weight: K = 1 has no other modes to keep apart
+        if self.anchor == "dedicated":
+            if not self.anchor_weight:
+                raise ConfigError("model: --anchor dedicated trains mode 0 by the anchor term alone: "
+                                  "it needs --anchor-weight above 0")
+            if self.top_weight or self.scale_grad:
+                raise ConfigError("model: --anchor dedicated keeps the modes' terms off the anchor's network; "
+                                  "--top-weight and --scale-grad would train it")
         if self.node_dim % self.n_heads or self.node_dim % self.gn_groups:
             raise ConfigError(f"model: node width {self.node_dim} must divide by n_heads and gn_groups")
 

@@ -21,6 +21,7 @@ Usage::
 
     python bench/kfold.py RAW_DIR OUT [--folds 5] [--modes 1,6] [--epochs 14] [--seeds 1] [--mirror]
         [--train-targets moving] [--heading-steps 5] [--checkpoint best] [--scenes N] [--linear-init]
+        [--anchor shared|dedicated]
         [--threads T] [--train-only] [--summary-only]
 
 ``--scenes N`` scales the protocol down: the first N scenario files of RAW_DIR in sorted order
@@ -89,9 +90,10 @@ def train_fold(folder: Path, args) -> dict[tuple[int, int], str]:
     runs = {}
     for k in args.modes:
         for seed in range(args.seed, args.seed + args.seeds):
-            name = f"k{k}-s{seed}"
+            model_cfg = ModelConfig(n_modes=k, **({"anchor": args.anchor} if args.anchor else {}))
+            name = f"k{k}" + (f"-{model_cfg.anchor}" if k > 1 and args.anchor else "") + f"-s{seed}"
             t0 = time.process_time()
-            tr = train_or_reuse(folder, ModelConfig(n_modes=k),
+            tr = train_or_reuse(folder, model_cfg,
                                 TrainConfig(epochs=args.epochs, mirror=args.mirror, seed=seed, batch_size=args.batch_size,
                                             linear_init=args.linear_init), name, progress=False, device="cpu")
             print(f"  {folder.name} {name}: {'reused' if tr.reused else f'trained, {time.process_time() - t0:.0f} s CPU'}"
@@ -196,7 +198,8 @@ def markdown(res: dict, args) -> str:
     part = "" if len(args.done) == args.folds else f" (only folds {', '.join(map(str, args.done))} scored)"
     lines = [f"k-fold, {args.folds} folds{part}, {n} scored scenes each scored once by a model that did not train on "
              f"it; epochs {args.epochs}, seeds {args.seed}..{args.seed + args.seeds - 1}, checkpoint "
-             f"{args.checkpoint}" + (", linear init" if args.linear_init else ""), "",
+             f"{args.checkpoint}" + (", linear init" if args.linear_init else "")
+             + (f", anchor {args.anchor}" if args.anchor else ""), "",
              "| predictor | minADE (m) | minFDE (m) | MR (%) | minFDE fold mean (sd) | minFDE by fold | "
              "minFDE seed sd | minFDE K=6 (m) | MR K=6 (%) |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -230,6 +233,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--mirror", action="store_true")
     ap.add_argument("--linear-init", action="store_true", help="start each model's linear residual at the ridge fit")
+    ap.add_argument("--anchor", choices=("shared", "dedicated"), default=None,
+                    help="K > 1: the anchor mode's form (ModelConfig.anchor; default: its default)")
     ap.add_argument("--train-targets", default="moving")
     ap.add_argument("--heading-steps", type=int, default=5)
     ap.add_argument("--checkpoint", default="best")

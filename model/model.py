@@ -14,7 +14,10 @@ Usage::
 With ``n_modes`` K > 1 the decoder gives K trajectories and a score head (an MLP on the target's
 context, or with ``score_input="modes"`` on the context and each mode's trajectory without gradient;
 softmax over K) their probabilities; the loss is winner-takes-all, plus (``anchor_weight``, default 1)
-mode 0 regressed on every sample as K = 1's one mode is (``docs/samples.md``). With
+mode 0 regressed on every sample as K = 1's one mode is (``docs/samples.md``); with ``anchor="dedicated"``
+mode 0 is a K = 1 network's one trajectory, trained by that term alone, and the other K - 1 modes
+and the scores are heads on its context without gradient (the same network as the K = 1 model of
+the seed, bit for bit: ``tests/test_demo.py``). With
 ``score_target="mixture"`` a third head gives each mode's final point a Laplace scale (``scale``), and
 the scores are trained by that mixture's likelihood of the true final point instead of a cross-entropy.
 K = 1 builds no score head, so its parameters, their creation order (the RNG draws) and its loss
@@ -43,6 +46,7 @@ decoder (which never feed its state) after the loop, over all steps at once.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -397,13 +401,23 @@ class MFTraj(nn.Module):
         self.linformer = (
             None if ab in "CD" else LinformerLayer(d, cfg.n_heads, cfg.lin_k, cfg.max_agents, cfg.d_ff)
         )
-        self.decoder = ResidualDecoder(d, cfg.gn_groups, cfg.n_modes, cfg.future_steps)
+        # anchor "dedicated": the decoder and the residual are a K = 1 model's (mode 0), the other
+        # modes come from heads created after every other module, so the anchor's network draws the
+        # initial weights of a K = 1 model of the same seed
+        own = 1 if cfg.anchor == "dedicated" else cfg.n_modes
+        self.decoder = ResidualDecoder(d, cfg.gn_groups, own, cfg.future_steps)
         # The paper's residual decoder "comprises a linear residual and projection layer": we read the
         # linear residual as a linear path from the target's observed history (positions, mask) to its
         # future, so the network learns the scene's correction to a kinematic fit, not the fit itself.
         steps_in = 3 * cfg.history_steps
-        self.residual = nn.Linear(steps_in, cfg.n_modes * cfg.future_steps * 2) if cfg.linear_residual else None
-        # created last and only for K > 1: a K = 1 model draws the same initial weights as before it existed
+        self.residual = nn.Linear(steps_in, own * cfg.future_steps * 2) if cfg.linear_residual else None
+        # the heads on the context, created last and only for K > 1: a K = 1 model draws the same initial
+        # weights as before they existed; with a dedicated anchor they draw from a copy of the generator,
+        # so the anchor's network also trains on a K = 1 model's random draws (the VRNN's samples)
+        with torch.random.fork_rng(devices=[]) if cfg.anchor == "dedicated" else contextlib.nullcontext():
+            self._heads(cfg, d, steps_in)
+
+    def _heads(self, cfg: ModelConfig, d: int, steps_in: int) -> None:
         self.score = None
         if cfg.n_modes > 1:
             self.score = (nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.n_modes))
@@ -411,6 +425,13 @@ class MFTraj(nn.Module):
         # score_target "mixture": each mode's final point is a Laplace distribution whose scale this
         # head gives (x and y); created after the score head, so no other module's initial weights move
         self.scale = nn.Linear(d, cfg.n_modes * 2) if cfg.n_modes > 1 and cfg.score_target == "mixture" else None
+        # anchor "dedicated": modes 1..K-1, a decoder of their own on the context without gradient
+        # (and a linear residual of their own), so the winner-takes-all term trains these heads only
+        self.modes = self.modes_residual = None
+        if cfg.anchor == "dedicated":
+            self.modes = ResidualDecoder(d, cfg.gn_groups, cfg.n_modes - 1, cfg.future_steps)
+            if cfg.linear_residual:
+                self.modes_residual = nn.Linear(steps_in, (cfg.n_modes - 1) * cfg.future_steps * 2)
 
     def forward(self, batch: dict, losses: bool = True) -> dict:
         """batch of tensors (``fut`` never read) -> {"pred" [B, K, F, 2], "kl" [], "recon" []}.
@@ -443,16 +464,17 @@ class MFTraj(nn.Module):
                 z = layer(z, pos, graph)
         z = graph.padded(z)  # [B, A, D], zeros in the absent slots (the Linformer masks them)
         ctx = z[:, 0] if self.linformer is None else self.linformer(z, am)  # [B, D]
-        pred = self.decoder(ctx)  # [B, K, F, 2]
-        if self.residual is not None:
-            if steps != self.cfg.history_steps:
-                raise WindowMismatch(f"model: built for {self.cfg.history_steps} history steps, the batch has {steps}: "
-                                     "its data was preprocessed with other windows (--history-s) than the model's; "
-                                     "preprocess it with the options of the model's run")
-            own = torch.cat([hist[:, 0].reshape(b, -1), m[:, 0].float()], -1)  # [B, 3H]
-            pred = pred + self.residual(own).view_as(pred)
+        if self.residual is not None and steps != self.cfg.history_steps:
+            raise WindowMismatch(f"model: built for {self.cfg.history_steps} history steps, the batch has {steps}: "
+                                 "its data was preprocessed with other windows (--history-s) than the model's; "
+                                 "preprocess it with the options of the model's run")
+        own = torch.cat([hist[:, 0].reshape(b, -1), m[:, 0].float()], -1)  # [B, 3H]
+        pred = self._decode(self.decoder, self.residual, ctx, own)  # [B, K, F, 2] (dedicated: [B, 1, F, 2])
         if self.score is None:
             return {"pred": pred, "prob": pred.new_ones(b, 1), "kl": kl, "recon": recon}
+        if self.modes is not None:  # the heads read the anchor's context without gradient
+            ctx = ctx.detach()
+            pred = torch.cat([pred, self._decode(self.modes, self.modes_residual, ctx, own)], 1)
         # "modes": the head reads the trajectories without gradient, so the score loss ranks the modes
         # and never moves them towards what is easy to rank
         logits = (self.score(ctx) if self.cfg.score_input == "context" else self.score(ctx, pred.detach())).float()
@@ -464,6 +486,22 @@ class MFTraj(nn.Module):
             src = ctx if self.cfg.scale_grad else ctx.detach()
             out["scale"] = F.softplus(self.scale(src).float()).view(b, -1, 2) + MIN_SCALE
         return out
+
+    @staticmethod
+    def _decode(decoder: ResidualDecoder, residual: nn.Linear | None, ctx: torch.Tensor,
+                own: torch.Tensor) -> torch.Tensor:
+        """The decoder's modes from the context, plus the linear residual's from the target's own history."""
+        pred = decoder(ctx)  # [B, K, F, 2]
+        return pred if residual is None else pred + residual(own).view_as(pred)
+
+    def clip_groups(self) -> list[list[nn.Parameter]]:
+        """The parameters whose gradient norm is clipped together: all of them, or (anchor "dedicated")
+        the anchor's network apart from the heads on its context, so the heads never rescale its steps."""
+        heads = [m for m in (self.score, self.scale, self.modes, self.modes_residual) if m is not None]
+        if self.modes is None:
+            return [list(self.parameters())]
+        ids = {id(p) for m in heads for p in m.parameters()}
+        return [[p for p in self.parameters() if id(p) not in ids], [p for m in heads for p in m.parameters()]]
 
     def _encode(self, x: torch.Tensor, feat: torch.Tensor | None, m: torch.Tensor, losses: bool):
         """Per agent (x [N, H, C], feat [N, H, X] or None, m [N, H]): z^(0) = O_behavior || O_position [N, D],
@@ -502,7 +540,9 @@ class MFTraj(nn.Module):
         points there without gradient, scales ``out["scale"]`` (:func:`mixture_nll`; QCNet's score
         loss); with ``top_weight`` > 0, that weight times the same smooth-L1 on the most probable mode
         (argmax of the logits); with ``anchor_weight`` > 0, that weight times it on mode 0 of every
-        sample (the anchor, trained as K = 1's one mode is).
+        sample (the anchor, trained as K = 1's one mode is). With ``anchor`` ``dedicated`` a sample that
+        mode 0 wins adds no winner term (mode 0 is the anchor term's alone), so the K = 1 network's loss
+        is the anchor term and the heads' terms reach only the heads.
         """
         pred = out["pred"].float()  # [B, K, F, 2]
         fm = torch.as_tensor(batch["fut_mask"], device=pred.device).bool()  # [B, F]
@@ -531,6 +571,8 @@ class MFTraj(nn.Module):
                 per = F.cross_entropy(out["logits"].float(), target, reduction="none")
             parts["score"] = (per * seen).sum() / seen.sum().clamp(min=1)
             pred = pred[rows, best]  # [B, F, 2]
+            if self.cfg.anchor == "dedicated":  # a sample mode 0 wins trains no head: the anchor term has it
+                fm = fm & (best != 0)[:, None]
         else:
             pred = pred[:, 0]
         traj = _masked_smooth_l1(pred, fut, fm)
@@ -589,7 +631,8 @@ def mode_distance(pred: torch.Tensor, fut: torch.Tensor, fm: torch.Tensor, crite
 
 def param_counts(model: MFTraj) -> dict[str, int]:
     """Trainable parameters per top-level module (0 where ablated) and ``"total"``."""
-    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "score", "scale")
+    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "score", "scale", "modes",
+             "modes_residual")
     counts = {
         n: sum(p.numel() for p in getattr(model, n).parameters()) if getattr(model, n) is not None else 0
         for n in names

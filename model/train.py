@@ -400,7 +400,8 @@ def _train_epoch(ddp: torch.nn.Module, model: MFTraj, opt: torch.optim.Optimizer
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            for group in model.clip_groups():
+                torch.nn.utils.clip_grad_norm_(group, cfg.grad_clip)
         opt.step()
         total += float(loss.detach()) * len(batch["index"])
         n += len(batch["index"])
@@ -465,11 +466,14 @@ def linear_init(model: MFTraj, reader: ShardReader) -> None:
     starts at the baseline and its network only has the scene's correction to learn.
     """
     w = fit_linear(reader).w  # [F, 3H + 1, 2]: history positions and mask, then the constant
-    k = model.cfg.n_modes
-    weight = np.tile(w[:, :-1].transpose(0, 2, 1).reshape(-1, w.shape[1] - 1), (k, 1))  # row (k, f, xy)
-    with torch.no_grad():
-        model.residual.weight.copy_(torch.from_numpy(weight))
-        model.residual.bias.copy_(torch.from_numpy(np.tile(w[:, -1].reshape(-1), k)))
+    weight = w[:, :-1].transpose(0, 2, 1).reshape(-1, w.shape[1] - 1)  # row (f, xy)
+    for residual in (model.residual, model.modes_residual):  # every mode's (dedicated anchor: two layers)
+        if residual is None:
+            continue
+        k = residual.out_features // weight.shape[0]
+        with torch.no_grad():
+            residual.weight.copy_(torch.from_numpy(np.tile(weight, (k, 1))))  # row (k, f, xy)
+            residual.bias.copy_(torch.from_numpy(np.tile(w[:, -1].reshape(-1), k)))
 
 
 def _ranks_agree(model: torch.nn.Module) -> bool:

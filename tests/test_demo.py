@@ -15,7 +15,7 @@ from mftraj.model.evaluate import fit_linear
 from mftraj.model.model import MFTraj
 from mftraj.model.plot import run_plot
 from mftraj.model.reader import ShardReader
-from mftraj.model.train import linear_init, lr_at, run_train, to_torch
+from mftraj.model.train import linear_init, load_run, lr_at, model_predictor, run_train, to_torch
 from mftraj.pipeline.stages.preprocess import run_preprocess
 from mftraj.pipeline.synth import PRESETS, run_synth
 
@@ -32,19 +32,42 @@ def out(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("modes", [1, 3])
-def test_linear_init_starts_every_mode_at_the_linear_fit(out, modes):
+@pytest.mark.parametrize("modes,anchor", [(1, "shared"), (3, "shared"), (3, "dedicated")])
+def test_linear_init_starts_every_mode_at_the_linear_fit(out, modes, anchor):
     reader = ShardReader(out)
-    model = MFTraj(dataclasses.replace(SMALL, n_modes=modes, future_steps=reader.protocol.future,
-                                       history_steps=reader.protocol.history))
+    model = MFTraj(dataclasses.replace(SMALL, n_modes=modes, future_steps=reader.protocol.future, anchor=anchor,
+                                       anchor_weight=1.0, history_steps=reader.protocol.history))
     linear_init(model, reader)
     batch = reader.batch(reader.indices("test")[:50])
     t = to_torch(batch, torch.device("cpu"))
     own = torch.cat([torch.where(t["mask"][:, 0, :, None], t["hist"][:, 0], 0.0).reshape(len(batch["index"]), -1),
                      t["mask"][:, 0].float()], -1)
-    got = model.residual(own).view(len(batch["index"]), modes, reader.protocol.future, 2).detach().numpy()
+    layers = [model.residual] + ([model.modes_residual] if anchor == "dedicated" else [])
+    got = torch.cat([r(own) for r in layers], 1).view(len(batch["index"]), modes, reader.protocol.future, 2)
+    got = got.detach().numpy()
     want = fit_linear(reader).predict(batch)  # [B, 1, F, 2]
     np.testing.assert_allclose(got, np.repeat(want, modes, 1), atol=1e-3)
+
+
+def test_a_dedicated_anchor_is_the_k1_model_of_its_seed(out):
+    """anchor dedicated: trained with linear init, mirroring and gradient clipping, mode 0 of a K = 3
+    model is the K = 1 model of the same seed and options to the bit (weights and predictions), while
+    its other modes move away from mode 0 and its scores are not uniform."""
+    cfg = TrainConfig(epochs=2, batch_size=16, linear_init=True, mirror=True)
+    k1 = run_train(out, SMALL, cfg, run="k1", progress=False)
+    k3 = run_train(out, dataclasses.replace(SMALL, n_modes=3, anchor="dedicated", anchor_weight=1.0), cfg,
+                   run="k3-dedicated", progress=False)
+    a, b = (torch.load(r.folder / "last.pt", weights_only=False)["model"] for r in (k1, k3))
+    assert a.keys() < b.keys() and all(torch.equal(v, b[n]) for n, v in a.items())
+    reader = ShardReader(out)
+    batch = reader.batch(reader.indices("test"))
+    preds = {}
+    for r in (k1, k3):
+        model, _ = load_run(out, r.folder.name, "last")
+        preds[r.folder.name] = model_predictor(model, torch.device("cpu"), probabilities=True)(batch)
+    (p1, _), (p3, prob) = preds["k1"], preds["k3-dedicated"]
+    assert p3.shape[1] == 3 and np.array_equal(p3[:, 0], p1[:, 0])
+    assert np.abs(p3[:, 1:] - p3[:, :1]).max() > 0.1 and prob.std() > 0.01
 
 
 @pytest.mark.slow

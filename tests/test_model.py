@@ -825,3 +825,56 @@ def test_a_run_recorded_before_the_loss_options_rebuilds_the_loss_it_trained():
     default = ModelConfig(n_modes=6)
     assert (fresh.winner, fresh.score_target, fresh.score_temperature, fresh.score_input, fresh.anchor_weight) == (
         default.winner, default.score_target, default.score_temperature, default.score_input, 1.0)
+
+
+def test_dedicated_anchor_loss_leaves_mode_0_to_the_anchor_term():
+    """anchor dedicated: the winner term trains a head mode only where it wins, never mode 0 (sample 1's
+    winner, trained by the anchor term alone); the loss is the same modes' loss with mode 0's
+    winner share taken out."""
+    batch = make_batch(b=2, a=2)
+    base, zero = _final_step_off_modes(batch), torch.zeros(())
+    logits = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, -1.0]])
+    ce = (-torch.log_softmax(logits[0], 0)[2] - torch.log_softmax(logits[1], 0)[0]) / 2
+    model = build(n_modes=3, kl_weight=0.0, recon_weight=0.0, winner="ade", anchor_weight=2.0, anchor="dedicated")
+    pred = base.clone().requires_grad_()
+    loss, parts = model.loss(batch, {"pred": pred, "logits": logits, "kl": zero, "recon": zero})
+    # sample 0's winner (mode 2) is exact on its 20 observed steps: 0; sample 1's is mode 0: no term
+    torch.testing.assert_close(parts["traj"], torch.tensor(0.0))
+    torch.testing.assert_close(loss.detach(), ce + 2.0 * parts["anchor"])
+    loss.backward()
+    anchor_only = torch.autograd.grad(2.0 * F.smooth_l1_loss(pred[:, 0], batch["fut"], reduction="none").sum(-1)
+                                      .mul(batch["fut_mask"]).sum() / batch["fut_mask"].sum(), pred)[0]
+    torch.testing.assert_close(pred.grad[:, 0], anchor_only[:, 0])  # mode 0: the anchor's gradient alone
+    assert pred.grad[1, 1:].abs().sum() == 0  # sample 1: its winner is mode 0, no head trains on it
+
+
+def test_dedicated_anchor_heads_read_the_context_without_gradient():
+    """anchor dedicated: mode 0 is a K = 1 network (same modules, same initial weights for a seed), and
+    the other modes' and the scores' losses reach their own heads only, never the network before them."""
+    k1 = build(seed=3)
+    ded = build(seed=3, n_modes=4, anchor="dedicated", anchor_weight=1.0)
+    assert ded.decoder.proj.out_features == k1.decoder.proj.out_features  # one mode's decoder
+    own = k1.state_dict()
+    assert all(torch.equal(v, ded.state_dict()[n]) for n, v in own.items())
+    ded.train()
+    batch = make_batch(b=3, a=4)
+    out = ded(batch)
+    assert out["pred"].shape == (3, 4, FUT, 2) and out["prob"].shape == (3, 4)
+    (out["pred"][:, 1:].sum() + out["logits"].sum()).backward()  # the heads' outputs alone
+    heads = ("score.", "modes.", "modes_residual.")
+    for n, p in ded.named_parameters():
+        assert (p.grad is not None and p.grad.abs().sum() > 0) == n.startswith(heads), n
+    trunk, rest = ded.clip_groups()
+    assert {id(p) for p in trunk} == {id(p) for n, p in ded.named_parameters() if not n.startswith(heads)}
+    assert len(rest) == sum(1 for n, _ in ded.named_parameters() if n.startswith(heads))
+    assert len(k1.clip_groups()) == 1 and len(build(n_modes=3).clip_groups()) == 1
+
+
+def test_dedicated_anchor_options_are_checked():
+    """It needs the anchor term and takes no term that trains mode 0 beyond it; K = 1 records shared."""
+    assert ModelConfig(anchor="dedicated").anchor == "shared"  # K = 1: no other modes
+    assert ModelConfig(n_modes=6, anchor="dedicated").anchor == "dedicated"
+    for bad in ({"anchor_weight": 0.0}, {"top_weight": 1.0},
+                {"score_target": "mixture", "scale_grad": True}):
+        with pytest.raises(Exception, match="--anchor dedicated"):
+            ModelConfig(n_modes=6, anchor="dedicated", **bad)
