@@ -21,12 +21,12 @@ Usage::
 
     python bench/kfold.py RAW_DIR OUT [--folds 5] [--modes 1,6] [--epochs 14] [--seeds 1] [--mirror]
         [--train-targets moving] [--heading-steps 5] [--checkpoint best] [--scenes N] [--linear-init]
-        [--anchor shared|dedicated]
+        [--anchor shared,dedicated]
         [--threads T] [--train-only] [--summary-only]
 
 ``--scenes N`` scales the protocol down: the first N scenario files of RAW_DIR in sorted order
-(linked into ``OUT/raw``) instead of all. Runs are named ``k<K>-s<seed>`` inside
-``OUT/fold<I>/runs/`` and reused when finished with the same options
+(linked into ``OUT/raw``) instead of all. Runs are named ``k<K>-s<seed>`` (``k<K>-<anchor>-s<seed>``
+with ``--anchor``) inside ``OUT/fold<I>/runs/`` and reused when finished with the same options
 (``mftraj.flows.run.train_or_reuse``), so a second call only re-scores. Each fold's scores are
 kept in ``OUT/fold<I>/kfold-scores.pkl``; ``--summary-only`` trains and scores nothing and pools
 the folds scored so far (the table then names them: a partial k-fold, not every scene).
@@ -86,19 +86,26 @@ def preprocess_fold(raw: Path, out: Path, fold: int, args) -> Path:
     return folder
 
 
-def train_fold(folder: Path, args) -> dict[tuple[int, int], str]:
+def model_names(args) -> list[tuple[int, str | None, str]]:
+    """(K, anchor, predictor name) of each model: ``k1``, ``k6`` (the default anchor) or ``k6-<anchor>``."""
+    return [(k, a, f"k{k}" + (f"-{a}" if k > 1 and a else ""))
+            for k in args.modes for a in (args.anchor if k > 1 else [None])]
+
+
+def train_fold(folder: Path, args) -> dict[tuple[str, int], tuple[int, str]]:
+    """(predictor name, seed) -> (K, run name) of each model trained (or reused) on the fold."""
     runs = {}
-    for k in args.modes:
+    for k, anchor, base in model_names(args):
         for seed in range(args.seed, args.seed + args.seeds):
-            model_cfg = ModelConfig(n_modes=k, **({"anchor": args.anchor} if args.anchor else {}))
-            name = f"k{k}" + (f"-{model_cfg.anchor}" if k > 1 and args.anchor else "") + f"-s{seed}"
+            model_cfg = ModelConfig(n_modes=k, **({"anchor": anchor} if anchor else {}))
+            name = f"{base}-s{seed}"
             t0 = time.process_time()
             tr = train_or_reuse(folder, model_cfg,
                                 TrainConfig(epochs=args.epochs, mirror=args.mirror, seed=seed, batch_size=args.batch_size,
                                             linear_init=args.linear_init), name, progress=False, device="cpu")
             print(f"  {folder.name} {name}: {'reused' if tr.reused else f'trained, {time.process_time() - t0:.0f} s CPU'}"
                   f", best val minFDE {tr.best['val_minFDE']:.3f} (epoch {tr.best['epoch']})", flush=True)
-            runs[(k, seed)] = name
+            runs[(base, seed)] = (k, name)
     return runs
 
 
@@ -116,7 +123,7 @@ def once(predict):
     return cached
 
 
-def score_fold(folder: Path, runs: dict[tuple[int, int], str], args) -> dict[str, dict]:
+def score_fold(folder: Path, runs: dict[tuple[str, int], tuple[int, str]], args) -> dict[str, dict]:
     """Per predictor name (``linear``, ``knn6``, ``k1@s0``, ``k6:most-probable@s0``...) the fold's
     test metrics and per-scene FDEs (the single guess's; ``knn6``: the best of six's)."""
     reader = ShardReader(folder)
@@ -125,11 +132,11 @@ def score_fold(folder: Path, runs: dict[tuple[int, int], str], args) -> dict[str
     if any(k > 1 for k in args.modes):
         knn = score(reader, idx, {"knn6": fit_knn(reader, LEADERBOARD_K).predict})["knn6"]
         out["knn6"] = knn | {"per_sample_FDE": knn["per_sample_minFDE"]}
-    for (k, seed), run in runs.items():
+    for (base, seed), (k, run) in runs.items():
         model, _ = load_run(folder, run, args.checkpoint, "cpu")
         pred = once(model_predictor(model, torch.device("cpu"), probabilities=True))
         for guess in (SINGLE_GUESSES[:1] if k == 1 else args.single_guess):
-            name = f"k{k}" if k == 1 else f"k{k}:{guess}"
+            name = base if k == 1 else f"{base}:{guess}"
             got = score(reader, idx, {name: pred}, single_guess=guess)[name]
             if k > 1 and got["single_guess"] != guess:
                 raise SystemExit(f"{folder}/runs/{run}: scored by {got['single_guess']}, not {guess}")
@@ -178,6 +185,9 @@ def summarise(folds: list[dict[str, dict]]) -> dict:
         refs = {"linear": table["linear"]["per_scene_FDE"]}
         if not base.startswith("k1") and f"k1@{seed}" in table:
             refs[f"k1@{seed}"] = table[f"k1@{seed}"]["per_scene_FDE"]
+        shared = base.replace("-dedicated:", "-shared:")  # the two anchors' models, reading by reading
+        if shared != base and f"{shared}@{seed}" in table:
+            refs[f"{shared}@{seed}"] = table[f"{shared}@{seed}"]["per_scene_FDE"]
         for ref, fde in refs.items():
             paired[f"{ref} - {name}"] = paired_bootstrap(fde, row["per_scene_FDE"])
         if "knn6" in table and "minFDE_k6" in row:  # best of six against the six nearest futures
@@ -199,7 +209,7 @@ def markdown(res: dict, args) -> str:
     lines = [f"k-fold, {args.folds} folds{part}, {n} scored scenes each scored once by a model that did not train on "
              f"it; epochs {args.epochs}, seeds {args.seed}..{args.seed + args.seeds - 1}, checkpoint "
              f"{args.checkpoint}" + (", linear init" if args.linear_init else "")
-             + (f", anchor {args.anchor}" if args.anchor else ""), "",
+             + (f", anchor {' / '.join(args.anchor)}" if args.anchor != [None] else ""), "",
              "| predictor | minADE (m) | minFDE (m) | MR (%) | minFDE fold mean (sd) | minFDE by fold | "
              "minFDE seed sd | minFDE K=6 (m) | MR K=6 (%) |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -233,8 +243,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--mirror", action="store_true")
     ap.add_argument("--linear-init", action="store_true", help="start each model's linear residual at the ridge fit")
-    ap.add_argument("--anchor", choices=("shared", "dedicated"), default=None,
-                    help="K > 1: the anchor mode's form (ModelConfig.anchor; default: its default)")
+    ap.add_argument("--anchor", type=lambda s: s.split(","), default=[None],
+                    help="K > 1: comma-separated forms of the anchor mode (ModelConfig.anchor: shared, "
+                         "dedicated), one model each, named k<K>-<anchor> (default: one model, k<K>, its default)")
     ap.add_argument("--train-targets", default="moving")
     ap.add_argument("--heading-steps", type=int, default=5)
     ap.add_argument("--checkpoint", default="best")
@@ -247,6 +258,8 @@ def main() -> None:
     bad = set(args.single_guess) - set(SINGLE_GUESSES)
     if bad:
         ap.error(f"--single-guess: choose from {', '.join(SINGLE_GUESSES)}, got {', '.join(sorted(bad))}")
+    if args.anchor != [None] and set(args.anchor) - {"shared", "dedicated"}:
+        ap.error(f"--anchor: choose from shared, dedicated, got {','.join(args.anchor)}")
     if args.threads:
         torch.set_num_threads(args.threads)
     folds = [int(v) for v in args.only_folds.split(",")] if args.only_folds else list(range(args.folds))
