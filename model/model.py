@@ -497,11 +497,12 @@ class MFTraj(nn.Module):
     def clip_groups(self) -> list[list[nn.Parameter]]:
         """The parameters whose gradient norm is clipped together: all of them, or (anchor "dedicated")
         the anchor's network apart from the heads on its context, so the heads never rescale its steps."""
-        heads = [m for m in (self.score, self.scale, self.modes, self.modes_residual) if m is not None]
         if self.modes is None:
             return [list(self.parameters())]
-        ids = {id(p) for m in heads for p in m.parameters()}
-        return [[p for p in self.parameters() if id(p) not in ids], [p for m in heads for p in m.parameters()]]
+        heads = [p for m in (self.score, self.scale, self.modes, self.modes_residual) if m is not None
+                 for p in m.parameters()]
+        ids = {id(p) for p in heads}
+        return [[p for p in self.parameters() if id(p) not in ids], heads]
 
     def _encode(self, x: torch.Tensor, feat: torch.Tensor | None, m: torch.Tensor, losses: bool):
         """Per agent (x [N, H, C], feat [N, H, X] or None, m [N, H]): z^(0) = O_behavior || O_position [N, D],
