@@ -32,7 +32,8 @@ kept in ``OUT/fold<I>/kfold-scores.pkl``; ``--summary-only`` trains and scores n
 the folds scored so far (the table then names them: a partial k-fold, not every scene).
 ``--checkpoint last`` scores the runs' ``last.pt`` instead of ``best.pt`` (chosen by the most
 probable mode's validation minFDE, whichever reading is scored), its scores and tables kept apart
-(``kfold-scores-last.pkl``, ``OUT/kfold-last.json`` / ``.md``).
+(``kfold-scores-last.pkl``, ``OUT/kfold-last.json`` / ``.md``), as are those of each ``--anchor``
+list (``kfold-scores-shared-dedicated.pkl``, ``OUT/kfold-shared-dedicated.md``).
 """
 
 from __future__ import annotations
@@ -263,7 +264,9 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     folds = [int(v) for v in args.only_folds.split(",")] if args.only_folds else list(range(args.folds))
-    tag = "" if args.checkpoint == "best" else f"-{args.checkpoint}"  # each checkpoint's scores and tables apart
+    # each checkpoint's and each set of anchor forms' scores and tables apart
+    tag = ("" if args.checkpoint == "best" else f"-{args.checkpoint}") + (
+        "" if args.anchor == [None] else "-" + "-".join(args.anchor))
     raw = scene_subset(args.raw, args.out, args.scenes)
     cpu0 = time.process_time()
     scored, done = [], []
