@@ -82,3 +82,23 @@ def test_robustness_trains_every_level_as_the_base_run(chain, tmp_path):
     with pytest.raises(ConfigError, match=r"the training options: seed: 0 -> 1"):
         run_robustness(out, "base", drops=(0, 2), train_per_level=True, train_cfg=dataclasses.replace(QUICK, seed=1),
                        progress=False)
+
+
+def test_a_changed_anchor_form_is_refused_and_an_old_record_reads_shared(chain):
+    """--anchor is a model option like the others: a K = 3 run trained shared is not reused as dedicated
+    (the refusal names the option), a record written before the option existed reads as shared, and
+    an impossible combination is one line from the CLI."""
+    raw, out, _ = chain
+    k3 = dataclasses.replace(SMALL, n_modes=3, anchor_weight=1.0)
+    run_chain("ngsim", raw, out, TINY, k3, QUICK, run="k3", progress=False)
+    with pytest.raises(ConfigError, match=r"the model options: anchor: 'shared' -> 'dedicated'"):
+        run_chain("ngsim", raw, out, TINY, dataclasses.replace(k3, anchor="dedicated"), QUICK, run="k3",
+                  progress=False)
+    from mftraj.config import from_dict
+
+    old = {k: v for k, v in to_dict(k3).items() if k != "anchor"}
+    assert from_dict(ModelConfig, old).anchor == "shared"
+    res = CliRunner().invoke(app, ["train", str(out), "--modes", "3", "--anchor", "dedicated", "--anchor-weight", "0"])
+    assert res.exit_code != 0
+    line = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(line) == 1 and "--anchor dedicated" in line[0] and "Traceback" not in res.output
