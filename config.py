@@ -467,6 +467,10 @@ class ModelConfig:
                   "trains it too; dedicated, mode 0 is a K = 1 network's one trajectory trained by the anchor "
                   "term alone, and the other modes and the scores are heads on its context without gradient, "
                   "so they never change the single guess's network", absent="shared")
+    history_mlp: int = option(
+        0, "width of a two-layer MLP from the target's own observed history to its future, added beside the "
+           "linear residual (0: none, the paper's decoder); --linear-init also fits it on the training split",
+        ge=0)
     d_behavior: int = option(128, "width of O_behavior (the GRU after the VRNN)", cli=False)
     d_position: int = option(128, "width of O_position (the two-layer LSTM)", cli=False)
     vrnn_hidden: int = option(96, "VRNN recurrent state h_t and feature/latent embeddings", cli=False)
@@ -530,7 +534,8 @@ class TrainConfig:
                                      "in progress there, torchrun's ranks at the end of that epoch",
                                 unit="min", ge=0)
     bucket: bool = option(True, "batch samples of similar agent counts together (less padding)")
-    linear_init: bool = option(False, "start the model's linear residual at the ridge fit of the training split")
+    linear_init: bool = option(False, "start the model's linear residual at the ridge fit of the training split "
+                                      "(and a --history-mlp at its fit to the ridge fit's residuals)")
     mirror: bool = option(False, "augment: reflect a random half of each batch across the target's heading (y -> -y)")
 
     def __post_init__(self) -> None:

@@ -21,7 +21,7 @@ Usage::
 
     python bench/kfold.py RAW_DIR OUT [--folds 5] [--modes 1,6] [--epochs 14] [--seeds 1] [--mirror]
         [--train-targets moving] [--heading-steps 5] [--checkpoint best] [--scenes N] [--linear-init]
-        [--anchor shared,dedicated]
+        [--anchor shared,dedicated] [--history-mlp 128]
         [--threads T] [--train-only] [--summary-only]
 
 ``--scenes N`` scales the protocol down: the first N scenario files of RAW_DIR in sorted order
@@ -98,7 +98,7 @@ def train_fold(folder: Path, args) -> dict[tuple[str, int], tuple[int, str]]:
     runs = {}
     for k, anchor, base in model_names(args):
         for seed in range(args.seed, args.seed + args.seeds):
-            model_cfg = ModelConfig(n_modes=k, **({"anchor": anchor} if anchor else {}))
+            model_cfg = ModelConfig(n_modes=k, history_mlp=args.history_mlp, **({"anchor": anchor} if anchor else {}))
             name = f"{base}-s{seed}"
             t0 = time.process_time()
             tr = train_or_reuse(folder, model_cfg,
@@ -244,6 +244,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--mirror", action="store_true")
     ap.add_argument("--linear-init", action="store_true", help="start each model's linear residual at the ridge fit")
+    ap.add_argument("--history-mlp", type=int, default=0,
+                    help="ModelConfig.history_mlp: width of the MLP on the target's own history (0: none)")
     ap.add_argument("--anchor", type=lambda s: s.split(","), default=[None],
                     help="K > 1: comma-separated forms of the anchor mode (ModelConfig.anchor: shared, "
                          "dedicated), one model each, named k<K>-<anchor> (default: one model, k<K>, its default)")

@@ -367,6 +367,32 @@ class ResidualDecoder(nn.Module):
         return self.proj(o + self.f(o)).view(o.shape[0], self.k, self.t, 2)
 
 
+class HistoryMLP(nn.Module):
+    """A two-layer MLP from the target's own observed history (positions, mask) to K * F * 2 future
+    positions, its inputs standardised by the training split's mean and scale (buffers the trainer
+    sets, :meth:`standardise`; 0 and 1 until then). Its last layer starts at zero, so
+    the model starts where its linear residual does."""
+
+    def __init__(self, steps_in: int, hidden: int, n_modes: int, future_steps: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(steps_in))
+        self.register_buffer("scale", torch.ones(steps_in))
+        self.net = nn.Sequential(nn.Linear(steps_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, n_modes * future_steps * 2))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    @torch.no_grad()
+    def standardise(self, own: torch.Tensor) -> None:
+        """Read inputs by the mean and standard deviation (at least 1e-3) of ``own`` [N, 3H]."""
+        self.mean.copy_(own.mean(0))
+        self.scale.copy_(own.std(0).clamp(min=1e-3))
+
+    def forward(self, own: torch.Tensor) -> torch.Tensor:
+        """own [B, 3H] -> [B, K * F * 2]."""
+        return self.net((own - self.mean) / self.scale)
+
+
 class ModeScorer(nn.Module):
     """Logit of each mode from the target's context and that mode's trajectory: one MLP shared by the modes.
 
@@ -411,6 +437,11 @@ class MFTraj(nn.Module):
         # future, so the network learns the scene's correction to a kinematic fit, not the fit itself.
         steps_in = 3 * cfg.history_steps
         self.residual = nn.Linear(steps_in, own * cfg.future_steps * 2) if cfg.linear_residual else None
+        # history_mlp > 0: the kinematic fit made nonlinear, a small MLP on the same inputs beside the
+        # linear residual (not in the paper; off by default). On 3,700 Argoverse 1 training samples the
+        # network's context alone did not learn what this MLP learns in a minute (docs/samples.md).
+        self.history = (HistoryMLP(steps_in, cfg.history_mlp, own, cfg.future_steps)
+                        if cfg.history_mlp else None)
         # the heads on the context, created last and only for K > 1: a K = 1 model draws the same initial
         # weights as before they existed; with a dedicated anchor they draw from a copy of the generator,
         # so the anchor's network also trains on a K = 1 model's random draws (the VRNN's samples)
@@ -427,11 +458,13 @@ class MFTraj(nn.Module):
         self.scale = nn.Linear(d, cfg.n_modes * 2) if cfg.n_modes > 1 and cfg.score_target == "mixture" else None
         # anchor "dedicated": modes 1..K-1, a decoder of their own on the context without gradient
         # (and a linear residual of their own), so the winner-takes-all term trains these heads only
-        self.modes = self.modes_residual = None
+        self.modes = self.modes_residual = self.modes_history = None
         if cfg.anchor == "dedicated":
             self.modes = ResidualDecoder(d, cfg.gn_groups, cfg.n_modes - 1, cfg.future_steps)
             if cfg.linear_residual:
                 self.modes_residual = nn.Linear(steps_in, (cfg.n_modes - 1) * cfg.future_steps * 2)
+            if cfg.history_mlp:
+                self.modes_history = HistoryMLP(steps_in, cfg.history_mlp, cfg.n_modes - 1, cfg.future_steps)
 
     def forward(self, batch: dict, losses: bool = True) -> dict:
         """batch of tensors (``fut`` never read) -> {"pred" [B, K, F, 2], "kl" [], "recon" []}.
@@ -469,12 +502,12 @@ class MFTraj(nn.Module):
                                  "its data was preprocessed with other windows (--history-s) than the model's; "
                                  "preprocess it with the options of the model's run")
         own = torch.cat([hist[:, 0].reshape(b, -1), m[:, 0].float()], -1)  # [B, 3H]
-        pred = self._decode(self.decoder, self.residual, ctx, own)  # [B, K, F, 2] (dedicated: [B, 1, F, 2])
+        pred = self._decode(self.decoder, self.residual, self.history, ctx, own)  # [B, K, F, 2] (dedicated: [B, 1, F, 2])
         if self.score is None:
             return {"pred": pred, "prob": pred.new_ones(b, 1), "kl": kl, "recon": recon}
         if self.modes is not None:  # the heads read the anchor's context without gradient
             ctx = ctx.detach()
-            pred = torch.cat([pred, self._decode(self.modes, self.modes_residual, ctx, own)], 1)
+            pred = torch.cat([pred, self._decode(self.modes, self.modes_residual, self.modes_history, ctx, own)], 1)
         # "modes": the head reads the trajectories without gradient, so the score loss ranks the modes
         # and never moves them towards what is easy to rank
         logits = (self.score(ctx) if self.cfg.score_input == "context" else self.score(ctx, pred.detach())).float()
@@ -488,18 +521,22 @@ class MFTraj(nn.Module):
         return out
 
     @staticmethod
-    def _decode(decoder: ResidualDecoder, residual: nn.Linear | None, ctx: torch.Tensor,
-                own: torch.Tensor) -> torch.Tensor:
-        """The decoder's modes from the context, plus the linear residual's from the target's own history."""
+    def _decode(decoder: ResidualDecoder, residual: nn.Linear | None, history: HistoryMLP | None,
+                ctx: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+        """The decoder's modes from the context, plus the linear residual's and the history MLP's from
+        the target's own history."""
         pred = decoder(ctx)  # [B, K, F, 2]
-        return pred if residual is None else pred + residual(own).view_as(pred)
+        for path in (residual, history):
+            if path is not None:
+                pred = pred + path(own).view_as(pred)
+        return pred
 
     def clip_groups(self) -> list[list[nn.Parameter]]:
         """The parameters whose gradient norm is clipped together: all of them, or (anchor "dedicated")
         the anchor's network apart from the heads on its context, so the heads never rescale its steps."""
         if self.modes is None:
             return [list(self.parameters())]
-        heads = [p for m in (self.score, self.scale, self.modes, self.modes_residual) if m is not None
+        heads = [p for m in (self.score, self.scale, self.modes, self.modes_residual, self.modes_history) if m is not None
                  for p in m.parameters()]
         ids = {id(p) for p in heads}
         return [[p for p in self.parameters() if id(p) not in ids], heads]
@@ -632,8 +669,8 @@ def mode_distance(pred: torch.Tensor, fut: torch.Tensor, fm: torch.Tensor, crite
 
 def param_counts(model: MFTraj) -> dict[str, int]:
     """Trainable parameters per top-level module (0 where ablated) and ``"total"``."""
-    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "score", "scale", "modes",
-             "modes_residual")
+    names = ("behavior", "position", "interaction", "linformer", "decoder", "residual", "history", "score", "scale",
+             "modes", "modes_residual", "modes_history")
     counts = {
         n: sum(p.numel() for p in getattr(model, n).parameters()) if getattr(model, n) is not None else 0
         for n in names

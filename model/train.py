@@ -40,7 +40,7 @@ from .data import Batches, Folder
 from .device import resolve_device, rng_state, set_rng_state
 from .evaluate import fit_linear, score
 from .metrics import BEST_CRITERION, LAST_EPOCH, LEADERBOARD_K, OLD_BEST_OF_K, best_criterion
-from .model import MFTraj, param_counts
+from .model import HistoryMLP, MFTraj, _last_observed, _masked_smooth_l1, param_counts
 from .reader import ShardReader
 
 
@@ -270,7 +270,12 @@ def run_train(out_dir: Path, model_cfg: ModelConfig | None = None, cfg: TrainCon
         torch.manual_seed(cfg.seed)
         model = MFTraj(model_cfg).to(proc.device)
         if cfg.linear_init and model.residual is not None and not resume:
-            linear_init(model, reader)
+            linear_init(model, reader, cfg.seed)
+        elif model.history is not None and not resume:  # unfitted, but reading standardised inputs
+            own = _own_history(reader, "train")[0]
+            for h in (model.history, model.modes_history):
+                if h is not None:
+                    h.standardise(own)
         opt = adam(model, cfg.lr, cfg.weight_decay)
         if resume:
             start, history, best = _resume(folder, record, model, opt, proc.device)
@@ -459,13 +464,15 @@ def _stop(proc: _Process, clock: _Clock) -> bool:
     return bool(flag.item())
 
 
-def linear_init(model: MFTraj, reader: ShardReader) -> None:
-    """Set the linear residual to the ridge fit of the training split (the linear baseline's weights).
+def linear_init(model: MFTraj, reader: ShardReader, seed: int = 0) -> None:
+    """Set the linear residual to the ridge fit of the training split (the linear baseline's weights),
+    and a history MLP (``history_mlp``) to its fit of the ridge fit's residuals (:func:`fit_history`).
 
     Both map the same inputs (the target's history positions and mask) to the future, so the model
-    starts at the baseline and its network only has the scene's correction to learn.
+    starts at the fit and its network only has the scene's correction to learn.
     """
-    w = fit_linear(reader).w  # [F, 3H + 1, 2]: history positions and mask, then the constant
+    lin = fit_linear(reader)
+    w = lin.w  # [F, 3H + 1, 2]: history positions and mask, then the constant
     weight = w[:, :-1].transpose(0, 2, 1).reshape(-1, w.shape[1] - 1)  # row (f, xy)
     for residual in (model.residual, model.modes_residual):  # every mode's (dedicated anchor: two layers)
         if residual is None:
@@ -474,6 +481,80 @@ def linear_init(model: MFTraj, reader: ShardReader) -> None:
         with torch.no_grad():
             residual.weight.copy_(torch.from_numpy(np.tile(weight, (k, 1))))  # row (k, f, xy)
             residual.bias.copy_(torch.from_numpy(np.tile(w[:, -1].reshape(-1), k)))
+    if model.history is None:
+        return
+    fitted = fit_history(reader, lin, model.cfg.history_mlp, seed)
+    for history in (model.history, model.modes_history):
+        if history is None:
+            continue
+        state = {k: v.clone() for k, v in fitted.state_dict().items()}
+        last = f"net.{len(history.net) - 1}"
+        k = history.net[-1].out_features // fitted.net[-1].out_features
+        state[f"{last}.weight"], state[f"{last}.bias"] = state[f"{last}.weight"].repeat(k, 1), state[f"{last}.bias"].repeat(k)
+        history.load_state_dict(state)
+
+
+HISTORY_FIT = {"epochs": 60, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4}  # measured in docs/samples.md
+
+
+def fit_history(reader: ShardReader, lin, hidden: int, seed: int = 0) -> HistoryMLP:
+    """A one-mode :class:`HistoryMLP` fit on the training split to what the ridge fit ``lin`` leaves
+    (the model's own smooth-L1 on the future), the epoch kept the one of the lowest validation
+    minFDE, the zero start (the ridge fit alone) included (the last epoch without a validation split).
+
+    Its initial weights and shuffles draw from generators of their own, seeded by ``seed``, so the
+    global one (the network's later draws) is where it was; on CPU it takes seconds (3,700
+    Argoverse 1 samples: ~15 s).
+    """
+    tr = _own_history(reader, "train", lin)
+    va = _own_history(reader, "val", lin) if len(reader.indices("val")) else None
+    with torch.random.fork_rng(devices=[]):  # its initial weights too: the global generator stays where it was
+        torch.manual_seed(seed)
+        net = HistoryMLP(tr[0].shape[1], hidden, 1, tr[1].shape[1])
+    net.standardise(tr[0])
+    opt = torch.optim.Adam(net.parameters(), HISTORY_FIT["lr"], weight_decay=HISTORY_FIT["weight_decay"])
+    gen = torch.Generator().manual_seed(seed)
+    steps = tr[1].shape[1]
+
+    def fde(d):
+        with torch.no_grad():
+            pred = d[3] + net(d[0]).view(-1, steps, 2)
+        last = _last_observed(d[2].bool())
+        err = (pred - d[1])[torch.arange(len(pred)), last].norm(dim=-1)
+        seen = d[2].bool().any(-1)
+        return float(err[seen].mean()) if seen.any() else float("inf")
+
+    # the zero start (the ridge fit alone) competes too: the fit is never worse than it on validation
+    best, keep = (fde(va), {k: t.clone() for k, t in net.state_dict().items()}) if va is not None else (0.0, None)
+    for _ in range(HISTORY_FIT["epochs"]):
+        perm = torch.randperm(len(tr[0]), generator=gen)
+        for i in range(0, len(perm), HISTORY_FIT["batch_size"]):
+            j = perm[i:i + HISTORY_FIT["batch_size"]]
+            loss = _masked_smooth_l1(tr[3][j] + net(tr[0][j]).view(-1, steps, 2), tr[1][j], tr[2][j].bool())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if va is not None and (v := fde(va)) < best:
+            best, keep = v, {k: t.clone() for k, t in net.state_dict().items()}
+    if keep is not None:
+        net.load_state_dict(keep)
+    return net
+
+
+def _own_history(reader: ShardReader, split: str, lin=None) -> list[torch.Tensor]:
+    """The split's target histories as the model's linear paths read them ([N, 3H]: positions, 0
+    where hidden, then the mask), futures [N, F, 2] (0 where unobserved), future masks [N, F] and,
+    given the ridge fit ``lin``, its predictions [N, F, 2]."""
+    own, fut, fm, base = [], [], [], []
+    for b in reader.batches(reader.indices(split), 512):
+        m = b["mask"][:, 0]
+        own.append(np.concatenate([np.where(m[..., None], b["hist"][:, 0], 0.0).reshape(len(m), -1),
+                                   m.astype(np.float64)], 1))
+        fut.append(np.nan_to_num(b["fut"]))
+        fm.append(b["fut_mask"])
+        if lin is not None:
+            base.append(lin.predict(b)[:, 0])
+    return [torch.from_numpy(np.concatenate(v)).float() for v in (own, fut, fm, base) if v]
 
 
 def _ranks_agree(model: torch.nn.Module) -> bool:

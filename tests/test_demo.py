@@ -49,13 +49,73 @@ def test_linear_init_starts_every_mode_at_the_linear_fit(out, modes, anchor):
     np.testing.assert_allclose(got, np.repeat(want, modes, 1), atol=1e-3)
 
 
+@pytest.mark.parametrize("modes,anchor", [(1, "shared"), (3, "shared"), (3, "dedicated")])
+def test_linear_init_fits_the_history_mlp_on_the_training_split_only(out, modes, anchor):
+    """history_mlp: --linear-init fits it to the ridge fit's residuals and copies it into every mode; its
+    fit moves no global random state, is no worse than the ridge fit on validation (its zero start
+    competes), and reads no test sample (the same fit with the test split's futures scrambled)."""
+    reader = ShardReader(out)
+    cfg = dataclasses.replace(SMALL, n_modes=modes, future_steps=reader.protocol.future, anchor=anchor,
+                              anchor_weight=1.0, history_steps=reader.protocol.history, history_mlp=32)
+    torch.manual_seed(0)
+    model = MFTraj(cfg)
+    assert all(not h.net[-1].weight.detach().any() for h in (model.history, model.modes_history) if h)
+    state = torch.get_rng_state()
+    linear_init(model, reader, seed=1)
+    assert torch.equal(state, torch.get_rng_state())
+    heads = [model.history] + ([model.modes_history] if anchor == "dedicated" else [])
+    batch = reader.batch(reader.indices("val"))
+    t = to_torch(batch, torch.device("cpu"))
+    own = torch.cat([torch.where(t["mask"][:, 0, :, None], t["hist"][:, 0], 0.0).reshape(len(batch["index"]), -1),
+                     t["mask"][:, 0].float()], -1)
+    with torch.no_grad():
+        got = torch.cat([h(own) for h in heads], 1).view(len(own), modes, reader.protocol.future, 2).numpy()
+    assert np.abs(got).max() > 0.01 and np.allclose(got, got[:, :1], atol=1e-6)  # moved, the same in every mode
+    lin = fit_linear(reader).predict(batch)[:, 0]
+    fde = lambda p: np.linalg.norm(p[:, -1] - batch["fut"][:, -1], axis=-1)[batch["fut_mask"][:, -1]].mean()
+    assert fde(lin + got[:, 0]) <= fde(lin)
+    # the fit is a function of the training and validation samples alone
+    torch.manual_seed(0)
+    again = MFTraj(cfg)
+    test = reader.indices("test")
+    real = reader.batch
+
+    def scrambled(idx):
+        b = real(idx)
+        if np.isin(idx, test).any():
+            b["fut"] = np.where(np.isin(idx, test)[:, None, None], 1e3, b["fut"]).astype(b["fut"].dtype)
+        return b
+
+    reader.batch = scrambled
+    try:
+        linear_init(again, reader, seed=1)
+    finally:
+        reader.batch = real
+    assert all(torch.equal(v, again.state_dict()[n]) for n, v in model.state_dict().items())
+
+
+def test_without_linear_init_the_history_mlp_still_reads_standardised_inputs(out):
+    """history_mlp without --linear-init: the MLP is not fit before training, but its inputs are
+    standardised by the training split, whose statistics the checkpoint keeps."""
+    res = run_train(out, dataclasses.replace(SMALL, history_mlp=8), TrainConfig(epochs=1, batch_size=16),
+                    run="history-no-init", progress=False)
+    model, _ = load_run(out, res.folder.name, "last")
+    reader = ShardReader(out)
+    b = reader.batch(reader.indices("train"))
+    m = b["mask"][:, 0]
+    own = np.concatenate([np.where(m[..., None], b["hist"][:, 0], 0.0).reshape(len(m), -1), m], 1)
+    np.testing.assert_allclose(model.history.mean.numpy(), own.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(model.history.scale.numpy(), np.maximum(own.std(0, ddof=1), 1e-3), rtol=1e-3)
+
+
 def test_a_dedicated_anchor_is_the_k1_model_of_its_seed(out):
     """anchor dedicated: trained with linear init, mirroring and gradient clipping, mode 0 of a K = 3
     model is the K = 1 model of the same seed and options to the bit (weights and predictions), while
-    its other modes move away from mode 0 and its scores are not uniform."""
+    its other modes move away from mode 0 and its scores are not uniform; with a history MLP too."""
     cfg = TrainConfig(epochs=2, batch_size=16, linear_init=True, mirror=True)
-    k1 = run_train(out, SMALL, cfg, run="k1", progress=False)
-    k3 = run_train(out, dataclasses.replace(SMALL, n_modes=3, anchor="dedicated", anchor_weight=1.0), cfg,
+    small = dataclasses.replace(SMALL, history_mlp=16)
+    k1 = run_train(out, small, cfg, run="k1", progress=False)
+    k3 = run_train(out, dataclasses.replace(small, n_modes=3, anchor="dedicated", anchor_weight=1.0), cfg,
                    run="k3-dedicated", progress=False)
     a, b = (torch.load(r.folder / "last.pt", weights_only=False)["model"] for r in (k1, k3))
     assert a.keys() < b.keys() and all(torch.equal(v, b[n]) for n, v in a.items())

@@ -851,23 +851,43 @@ def test_dedicated_anchor_loss_leaves_mode_0_to_the_anchor_term():
 def test_dedicated_anchor_heads_read_the_context_without_gradient():
     """anchor dedicated: mode 0 is a K = 1 network (same modules, same initial weights for a seed), and
     the other modes' and the scores' losses reach their own heads only, never the network before them."""
-    k1 = build(seed=3)
-    ded = build(seed=3, n_modes=4, anchor="dedicated", anchor_weight=1.0)
+    k1 = build(seed=3, history_mlp=8)
+    ded = build(seed=3, n_modes=4, anchor="dedicated", anchor_weight=1.0, history_mlp=8)
     assert ded.decoder.proj.out_features == k1.decoder.proj.out_features  # one mode's decoder
     own = k1.state_dict()
     assert all(torch.equal(v, ded.state_dict()[n]) for n, v in own.items())
+    with torch.no_grad():  # the history MLPs start at zero, where no gradient reaches their first layers
+        for h in (ded.history, ded.modes_history):
+            h.net[-1].weight.normal_()
     ded.train()
     batch = make_batch(b=3, a=4)
     out = ded(batch)
     assert out["pred"].shape == (3, 4, FUT, 2) and out["prob"].shape == (3, 4)
     (out["pred"][:, 1:].sum() + out["logits"].sum()).backward()  # the heads' outputs alone
-    heads = ("score.", "modes.", "modes_residual.")
+    heads = ("score.", "modes.", "modes_residual.", "modes_history.")
     for n, p in ded.named_parameters():
         assert (p.grad is not None and p.grad.abs().sum() > 0) == n.startswith(heads), n
     trunk, rest = ded.clip_groups()
     assert {id(p) for p in trunk} == {id(p) for n, p in ded.named_parameters() if not n.startswith(heads)}
     assert len(rest) == sum(1 for n, _ in ded.named_parameters() if n.startswith(heads))
     assert len(k1.clip_groups()) == 1 and len(build(n_modes=3).clip_groups()) == 1
+
+
+def test_the_history_mlp_starts_at_zero_and_trains_beside_the_linear_residual():
+    """history_mlp: the same predictions as the model without it at the start (its last layer is
+    zero), its own parameters and the rest of the network in the loss's gradient, and the model
+    without it keeps its parameters and their initial draws."""
+    plain, mlp = build(seed=2), build(seed=2, history_mlp=8)
+    assert mlp.history.net[0].in_features == 3 * H and param_counts(plain)["history"] == 0
+    assert all(torch.equal(v, mlp.state_dict()[n]) for n, v in plain.state_dict().items())  # drawn after the rest
+    batch = make_batch(b=3, a=4)
+    plain.eval(), mlp.eval()
+    torch.testing.assert_close(mlp(batch, losses=False)["pred"], plain(batch, losses=False)["pred"])
+    mlp.train()
+    loss, _ = mlp.loss(batch, mlp(batch))
+    loss.backward()
+    assert mlp.history.net[-1].weight.grad.abs().sum() > 0 and mlp.decoder.proj.weight.grad.abs().sum() > 0
+    assert not any(n.startswith("history.") for n, _ in plain.named_parameters())
 
 
 def test_dedicated_anchor_options_are_checked():
