@@ -44,6 +44,7 @@ from numba import njit, prange
 from ..config import ConfigError, config_hash
 from ..pipeline.schema import InputError
 from ..pipeline.features import FEATURE_COLUMNS
+from ..pipeline.jit import torch_threads_kept
 from ..pipeline.samples import resolve
 from ..pipeline.stages import store
 from ..pipeline.stages.manifest import ChunkRecord, Manifest, read_manifest
@@ -465,10 +466,11 @@ class ShardReader:
         }
         rows = np.full((B, A, H), -1, np.int64)
         f0 = self._feats[0]
-        _gather(self.serial or _forked(), agents, np.ascontiguousarray(self._fuid[idx]), a["s_t"][idx], self._arrays,
-                self._future, not self.derived, self.rotate, self.protocol.heading_steps, H, F, f0, 0, len(f0),
-                self.mean, self.std, out["hist"], out["disp"], out["rel"], out["feat"], rows, out["mask"], out["fut"],
-                out["fut_mask"], out["origin"], out["rotation"])
+        with torch_threads_kept():  # the first call launches numba's threads
+            _gather(self.serial or _forked(), agents, np.ascontiguousarray(self._fuid[idx]), a["s_t"][idx], self._arrays,
+                    self._future, not self.derived, self.rotate, self.protocol.heading_steps, H, F, f0, 0, len(f0),
+                    self.mean, self.std, out["hist"], out["disp"], out["rel"], out["feat"], rows, out["mask"], out["fut"],
+                    out["fut_mask"], out["origin"], out["rotation"])
         if len(self._feats) > 1:  # a derived set's other chunks
             self._features(rows.reshape(-1), out["feat"].reshape(-1, len(self.mean)))
         out["agent_mask"] = agents >= 0
@@ -480,8 +482,9 @@ class ShardReader:
         touched = np.unique(np.searchsorted(self._row0, rows[rows >= 0], side="right") - 1)
         for i in touched[touched > 0]:  # chunk 0's were filled by _gather
             lo = int(self._row0[i])
-            _standardise(self.serial or _forked(), rows, lo, lo + len(self._feats[i]), self._feats[i], self.mean,
-                         self.std, out)
+            with torch_threads_kept():
+                _standardise(self.serial or _forked(), rows, lo, lo + len(self._feats[i]), self._feats[i], self.mean,
+                             self.std, out)
 
     def batches(self, idx: np.ndarray, batch_size: int, shuffle: bool = False, seed: int = 0):
         """Yield batches over ``idx``; in order unless ``shuffle`` (seeded); the last batch is kept.

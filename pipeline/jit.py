@@ -7,11 +7,33 @@ looks at every loaded module of the package that holds kernels, the batch reader
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import sys
 from pathlib import Path
 
 STAMP = "mftraj-kernels.sha256"  # beside the kernels' caches: the digest of the sources they were compiled from
+
+
+@contextlib.contextmanager
+def torch_threads_kept():
+    """Leave torch's intra-op thread count as it was around a parallel numba kernel.
+
+    numba's OpenMP threading layer, launched by the first parallel kernel a process runs (or loads
+    from its cache), sets the calling thread's OpenMP thread count to numba's own (the cores); torch
+    runs on the same libgomp, so its operators then used that many threads whatever
+    ``torch.set_num_threads`` had asked. Two one-thread trainings on a 2-core machine ran 20x slower
+    for it, their OpenMP teams waiting on each other at every operator. Imports nothing: where torch
+    is not loaded there is nothing to keep.
+    """
+    torch = sys.modules.get("torch")
+    n = torch.get_num_threads() if torch is not None else None
+    try:
+        yield
+    finally:
+        if torch is not None and torch.get_num_threads() != n:
+            torch.set_num_threads(n)
 
 
 def drop_stale_caches(modules: list) -> bool:

@@ -32,6 +32,38 @@ def out(tmp_path_factory):
     return out
 
 
+THREADS_KEPT = """
+import sys, torch
+from pathlib import Path
+torch.set_num_threads(1)
+torch.ones(1 << 20).sum()  # torch's threads start: a later omp_set_num_threads is what they run with
+from mftraj.config import PreprocessConfig, SamplesConfig
+from mftraj.model.reader import ShardReader
+from mftraj.pipeline.stages.preprocess import run_preprocess
+raw, out, fresh = map(Path, sys.argv[1:])
+if raw.name == "raw":
+    run_preprocess("ngsim", raw, fresh, PreprocessConfig(samples=SamplesConfig(stride=15)), workers=1, progress=False)
+else:
+    r = ShardReader(out)
+    r.batch(r.indices("train")[:8])
+print(torch.get_num_threads())
+"""
+
+
+def test_numba_kernels_leave_torch_threads_as_asked(out, tmp_path):
+    """A fresh process that asked torch for one thread, and ran a torch operator, still has one
+    thread after its first parallel numba kernels: the features computed in the process, or the
+    batch reader's gather. numba's OpenMP layer, launched there, sets the calling thread's OpenMP
+    thread count, which torch's operators then ran with (two such trainings, 20x slower)."""
+    raw = tmp_path / "raw"
+    run_synth("ngsim", raw, dataclasses.replace(PRESETS["small"], duration_s=10.0, seed=5))
+    for first in (raw, tmp_path / "no-raw"):  # preprocess, or read batches, as the first numba work
+        res = subprocess.run([sys.executable, "-c", THREADS_KEPT, str(first), str(out), str(tmp_path / "fresh")],
+                             capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        assert res.stdout.split() == ["1"], first
+
+
 @pytest.mark.parametrize("modes,anchor", [(1, "shared"), (3, "shared"), (3, "dedicated")])
 def test_linear_init_starts_every_mode_at_the_linear_fit(out, modes, anchor):
     reader = ShardReader(out)

@@ -35,6 +35,7 @@ from ...config import DATASET_REGISTRY, PreprocessConfig, config_hash, key_form
 from ..adapters import SceneRef, canonical_name, get_adapter
 from ..features import FEATURE_COLUMNS, FEATURES_VERSION, _run_starts, compute_features
 from ..impute import compute_imputed
+from ..jit import torch_threads_kept
 from ..rawio import walk_raw, walk_tree
 from ..samples import compute_samples, scene_splits, train_feature_stats
 from ..samples import resolve as resolve_protocol
@@ -399,7 +400,8 @@ def run_preprocess(
                                            cache_dir / "fingerprints.json")
     jobs = _chunk_jobs(dataset, cfg, scenes, mine, fingerprints)
 
-    records, placement = _run_jobs(dataset, raw_dir, out_dir, cfg, jobs, workers, executor, address, progress)
+    with torch_threads_kept():  # in a process that also trains (mftraj run), the kernels launch numba's threads
+        records, placement = _run_jobs(dataset, raw_dir, out_dir, cfg, jobs, workers, executor, address, progress)
     computed = {st: sum(st in ran for _, ran in records) for st in STAGES}
     part = _shard_manifest(dataset, raw_dir, out_dir, cfg, chunks, fingerprints, [r for r, _ in records])
     manifest_path = write_shard_manifest(out_dir, part, shard)
