@@ -4,7 +4,9 @@ For each fold I of ``--folds`` the folder is preprocessed with ``--split kfold -
 (``docs/samples.md``: fold I's scenes are the test split, a ``folds``-th of the others validation
 for ``best.pt``, the rest training), then one model per ``--modes`` value and seed is trained on it
 and scored on fold I's test split, beside the linear fit (fit on the same fold's training split)
-and, when a K > 1 model is trained, the six nearest futures (best of six only). A K > 1 model is
+and, when a K > 1 model is trained, the six nearest futures (best of six only); with ``--history-mlp``
+also ``history-fit``, the ridge fit plus the history MLP fit that ``--linear-init`` starts the models
+from, without their network. A K > 1 model is
 scored once per single-guess reading (``--single-guess``: the most probable mode, the
 probability-weighted mean of the modes and the anchor mode, ``mftraj.model.metrics.single_guess``);
 the readings share the one trained model, and its best-of-K keys are the same under each.
@@ -15,7 +17,8 @@ Printed and written to ``OUT/kfold.json`` / ``OUT/kfold.md``, per predictor:
   fold-to-fold standard deviation; with several seeds, the mean and standard deviation over seeds
   of the pooled numbers;
 * paired bootstrap intervals over all scenes (``mftraj.model.metrics.paired_bootstrap``, seed 0) of
-  the per-scene FDE differences: each single guess against the K = 1 model and the linear fit.
+  the per-scene FDE differences: each single guess against the K = 1 model, the linear fit and
+  (``--history-mlp``) the history fit.
 
 Usage::
 
@@ -52,7 +55,7 @@ from mftraj.flows.run import train_or_reuse
 from mftraj.model.evaluate import fit_knn, fit_linear, score
 from mftraj.model.metrics import LEADERBOARD_K, paired_bootstrap
 from mftraj.model.reader import ShardReader
-from mftraj.model.train import load_run, model_predictor
+from mftraj.model.train import fit_history, load_run, model_predictor
 from mftraj.pipeline.stages.preprocess import run_preprocess
 
 KEYS = ("minADE", "minFDE", "MR", "minFDE_k6", "MR_k6")
@@ -129,7 +132,10 @@ def score_fold(folder: Path, runs: dict[tuple[str, int], tuple[int, str]], args)
     test metrics and per-scene FDEs (the single guess's; ``knn6``: the best of six's)."""
     reader = ShardReader(folder)
     idx = reader.indices("test")
-    out = {"linear": score(reader, idx, {"linear": fit_linear(reader).predict})["linear"]}
+    lin = fit_linear(reader)
+    out = {"linear": score(reader, idx, {"linear": lin.predict})["linear"]}
+    if args.history_mlp:  # the models' kinematic start alone: the ridge fit plus the fitted history MLP
+        out["history-fit"] = score(reader, idx, {"history-fit": history_fit(reader, lin, args)})["history-fit"]
     if any(k > 1 for k in args.modes):
         knn = score(reader, idx, {"knn6": fit_knn(reader, LEADERBOARD_K).predict})["knn6"]
         out["knn6"] = knn | {"per_sample_FDE": knn["per_sample_minFDE"]}
@@ -143,6 +149,21 @@ def score_fold(folder: Path, runs: dict[tuple[str, int], tuple[int, str]], args)
                 raise SystemExit(f"{folder}/runs/{run}: scored by {got['single_guess']}, not {guess}")
             out[f"{name}@s{seed}"] = got
     return out
+
+
+def history_fit(reader: ShardReader, lin, args):
+    """The ridge fit plus the history MLP that ``--linear-init`` fits before training (seed ``--seed``):
+    what a model with ``--history-mlp`` starts from, without its network."""
+    net = fit_history(reader, lin, args.history_mlp, args.seed)
+
+    def predict(batch):
+        m = batch["mask"][:, 0]
+        own = np.concatenate([np.where(m[..., None], batch["hist"][:, 0], 0.0).reshape(len(m), -1), m], 1)
+        with torch.no_grad():
+            extra = net(torch.from_numpy(own).float()).view(len(m), 1, -1, 2).numpy()
+        return lin.predict(batch) + extra
+
+    return predict
 
 
 def summarise(folds: list[dict[str, dict]]) -> dict:
@@ -183,7 +204,7 @@ def summarise(folds: list[dict[str, dict]]) -> dict:
         if "@" not in name:
             continue
         base, seed = name.split("@")
-        refs = {"linear": table["linear"]["per_scene_FDE"]}
+        refs = {r: table[r]["per_scene_FDE"] for r in ("linear", "history-fit") if r in table}
         if not base.startswith("k1") and f"k1@{seed}" in table:
             refs[f"k1@{seed}"] = table[f"k1@{seed}"]["per_scene_FDE"]
         shared = base.replace("-dedicated:", "-shared:")  # the two anchors' models, reading by reading
