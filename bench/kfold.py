@@ -52,6 +52,7 @@ import numpy as np
 import torch
 from mftraj.config import SINGLE_GUESSES, ModelConfig, PreprocessConfig, SamplesConfig, TrainConfig
 from mftraj.flows.run import train_or_reuse
+from mftraj.model.baselines import own_history
 from mftraj.model.evaluate import fit_knn, fit_linear, score
 from mftraj.model.metrics import LEADERBOARD_K, paired_bootstrap
 from mftraj.model.reader import ShardReader
@@ -157,10 +158,8 @@ def history_fit(reader: ShardReader, lin, args):
     net = fit_history(reader, lin, args.history_mlp, args.seed)
 
     def predict(batch):
-        m = batch["mask"][:, 0]
-        own = np.concatenate([np.where(m[..., None], batch["hist"][:, 0], 0.0).reshape(len(m), -1), m], 1)
         with torch.no_grad():
-            extra = net(torch.from_numpy(own).float()).view(len(m), 1, -1, 2).numpy()
+            extra = net(torch.from_numpy(own_history(batch)).float()).view(len(batch["hist"]), 1, -1, 2).numpy()
         return lin.predict(batch) + extra
 
     return predict

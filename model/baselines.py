@@ -24,10 +24,15 @@ def predict_cv(batch: dict) -> np.ndarray:
     return (hist[:, -1][:, None, :] + k[None, :, None] * v[:, None, :])[:, None].astype(np.float32)
 
 
-def _design(batch: dict, features: bool = False) -> np.ndarray:
+def own_history(batch: dict) -> np.ndarray:
+    """The target's observed history as the linear fit, the linear residual and the history MLP read
+    it: positions (0 where hidden), then the mask, [B, 3H]."""
     hist, mask = batch["hist"][:, 0], batch["mask"][:, 0]
-    x = np.where(mask[..., None], hist, 0.0).reshape(len(hist), -1)
-    cols = [x, mask.astype(np.float64), np.ones((len(hist), 1))]
+    return np.concatenate([np.where(mask[..., None], hist, 0.0).reshape(len(hist), -1), mask.astype(np.float64)], 1)
+
+
+def _design(batch: dict, features: bool = False) -> np.ndarray:
+    cols = [own_history(batch), np.ones((len(batch["hist"]), 1))]
     if features:
         cols += behavior_summary(batch)
     return np.concatenate(cols, axis=1)

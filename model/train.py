@@ -38,6 +38,7 @@ from ..pipeline.stages import store
 from ..pipeline.stages.manifest import variant_key
 from .data import Batches, Folder
 from .device import resolve_device, rng_state, set_rng_state
+from .baselines import own_history
 from .evaluate import fit_linear, score
 from .metrics import BEST_CRITERION, LAST_EPOCH, LEADERBOARD_K, OLD_BEST_OF_K, best_criterion
 from .model import HistoryMLP, MFTraj, _last_observed, _masked_smooth_l1, param_counts
@@ -547,9 +548,7 @@ def _own_history(reader: ShardReader, split: str, lin=None) -> list[torch.Tensor
     given the ridge fit ``lin``, its predictions [N, F, 2]."""
     own, fut, fm, base = [], [], [], []
     for b in reader.batches(reader.indices(split), 512):
-        m = b["mask"][:, 0]
-        own.append(np.concatenate([np.where(m[..., None], b["hist"][:, 0], 0.0).reshape(len(m), -1),
-                                   m.astype(np.float64)], 1))
+        own.append(own_history(b))
         fut.append(np.nan_to_num(b["fut"]))
         fm.append(b["fut_mask"])
         if lin is not None:
