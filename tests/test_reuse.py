@@ -102,3 +102,22 @@ def test_a_changed_anchor_form_is_refused_and_an_old_record_reads_shared(chain):
     assert res.exit_code != 0
     line = [ln for ln in res.output.splitlines() if ln.strip()]
     assert len(line) == 1 and "--anchor dedicated" in line[0] and "Traceback" not in res.output
+
+
+def test_a_changed_history_mlp_is_refused_and_an_old_record_reads_none(chain):
+    """--history-mlp is a model option like the others: a run trained without it is not reused with
+    it (the refusal names the option), a record written before the option existed reads as 0 (the
+    paper's decoder, what it trained), and a negative width is one line from the CLI."""
+    raw, out, _ = chain
+    run_chain("ngsim", raw, out, TINY, SMALL, QUICK, run="plain", progress=False)
+    with pytest.raises(ConfigError, match=r"the model options: history_mlp: 0 -> 8"):
+        run_chain("ngsim", raw, out, TINY, dataclasses.replace(SMALL, history_mlp=8), QUICK, run="plain",
+                  progress=False)
+    from mftraj.config import from_dict
+
+    old = {k: v for k, v in to_dict(SMALL).items() if k != "history_mlp"}
+    assert from_dict(ModelConfig, old).history_mlp == 0
+    res = CliRunner().invoke(app, ["train", str(out), "--history-mlp", "-1"])
+    assert res.exit_code != 0
+    line = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(line) == 1 and "history" in line[0] and "Traceback" not in res.output
